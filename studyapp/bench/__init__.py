@@ -1,0 +1,16 @@
+"""Benchmarks behind `studyapp bench NAME`: each prints its own figures, none is a unit test.
+
+A benchmark module defines ``add_arguments(parser)``, ``run(args) -> dict`` (plain JSON-able figures) and
+``format_text(result) -> str``. Modules are imported only when their benchmark is asked for, so heavy
+libraries (torch, pybullet) load only then.
+"""
+
+BENCHES: dict[str, tuple[str, str]] = {
+    # name: (module, one-line help)
+    "ta": (
+        "studyapp.bench.ta",
+        "trajectory adaptation step (field, U, R, GICP) vs the straightforward reference",
+    ),
+    "policy": ("studyapp.bench.policy", "action-chunk latency per method (observation to 8 actions)"),
+    "sim": ("studyapp.bench.sim", "one 500-step simulated trial: physics, rendering and point-cloud time"),
+}

@@ -1,0 +1,24 @@
+"""Small pieces every sub-command shares: the --study argument and opening the study it names."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_study_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--study", required=True, type=Path, metavar="DIR", help="the study folder")
+
+
+def open_from(args: argparse.Namespace):  # -> StudyHandle
+    from studyapp.study import open_study
+
+    return open_study(args.study)
+
+
+def table(rows: list[list[str]], header: list[str]) -> str:
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows, strict=True)]
+    lines = ["  ".join(str(h).ljust(w) for h, w in zip(header, widths, strict=True))]
+    lines.append("  ".join("-" * w for w in widths))
+    lines += ["  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    return "\n".join(lines)

@@ -1,0 +1,265 @@
+"""The tidy per-trial table: one row per planned trial with its accepted attempt's outcomes and ratings.
+
+This table (and the provenance beside it) is the only interface between a study and analysis/: the analysis
+works the same on a study folder and on an exported CSV.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from sqlalchemy import select
+from sqlalchemy.orm import selectinload
+
+from protocols import vocabulary as V
+from studyapp import __version__
+from studyapp.errors import UserError
+from studyapp.store.models import Condition, MethodCode, ParticipantSlot, PolicyCheckpoint, Study, Trial
+from studyapp.study import StudyHandle, open_study
+
+# name -> (dtype, description): the data dictionary written beside every export.
+COLUMNS: dict[str, tuple[str, str]] = {
+    "study": ("str", "study folder name"),
+    "protocol": ("str", "protocol name (canonical_motion, capability, sim_benchmark or a lab's own)"),
+    "protocol_kind": ("str", "human | capability | sim_benchmark"),
+    "participant": (
+        "str",
+        "pseudonym (P01, ...) from the slot number, never from identity; empty if not enrolled",
+    ),
+    "participant_slot": ("int", "planned participant slot, 1-based"),
+    "sex": ("str", "f | m | x, as the participant reported"),
+    "height_cm": ("float", "body height in cm (only in identified exports)"),
+    "arm_length_cm": ("float", "arm length hand to shoulder in cm (only in identified exports)"),
+    "block": ("int", "condition block within the participant, 1-based, in run order"),
+    "order": ("int", "position of the method within its block, 1-based"),
+    "trial_id": ("int", "trial id in the study store"),
+    "garment": ("str", "vest | shirt | windbreaker"),
+    "motion": ("str", "arm motion of the condition (canonical motion, sim pattern or capability swing)"),
+    "method": ("str", "method key (ours, ours_no_ta, dp3, dp3_ta, dp_image, diff_mpc, bc_lstm)"),
+    "method_label": ("str", "method name as in the paper"),
+    "method_code": ("str", "the study's blinded code of the method (what participants saw)"),
+    "speed_rad_s": ("float", "simulation benchmark: arm joint speed in rad/s"),
+    "amplitude_cm": ("float", "capability test: swing amplitude in cm"),
+    "frequency_hz": ("float", "capability test: swing frequency in Hz"),
+    "body_model": ("str", "simulation: virtual participant's body model"),
+    "motion_seed": (
+        "int",
+        "seed of the condition's motion sequence, the same for every method of the condition",
+    ),
+    "status": ("str", "pending | running | awaiting_outcome | completed | skipped"),
+    "attempt": ("int", "number of the accepted attempt (empty if none)"),
+    "n_attempts": ("int", "attempts made at this trial, all kept in the store"),
+    "termination_reason": (
+        "str",
+        "why the accepted attempt ended (dressing_complete, invalid_contact, stall, ...)",
+    ),
+    "covered_arm_length_cm": ("float", "measured dressed arm length in cm"),
+    "dressing_ratio": ("float", "covered arm length / arm length, in [0, 1]"),
+    "insertion_success": ("bool", "the hand passed through the sleeve opening"),
+    "freedom_of_movement": ("float", "freedom-of-movement rating as a score, 1.0 (best) .. 0.0"),
+    "comfort": ("float", "comfort rating as a score, 1.0 (best) .. 0.0"),
+    "freedom_of_movement_level": ("int", "freedom-of-movement level 0 (best) .. 5"),
+    "comfort_level": ("int", "comfort level 0 (best) .. 5"),
+    "simulated": ("bool", "the trial ran in simulation"),
+    "ratings_simulated": ("bool", "the ratings came from the virtual-participant model, not a person"),
+    "backend": ("str", "sim | real"),
+    "tier": ("str", "simulation fidelity tier (cloth | fast), empty on the real rig"),
+    "started_at": ("str", "attempt start, ISO 8601 UTC"),
+    "ended_at": ("str", "attempt end, ISO 8601 UTC"),
+    "duration_s": ("float", "attempt duration in seconds"),
+}
+IDENTIFYING = ("height_cm", "arm_length_cm")
+
+
+def _iso(dt: datetime | None) -> str | None:
+    if dt is None:
+        return None
+    if dt.tzinfo is None:
+        dt = dt.replace(tzinfo=UTC)
+    return dt.astimezone(UTC).isoformat()
+
+
+def trial_table(study: StudyHandle, *, deidentified: bool = True) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """The tidy trial table and its provenance for an open study."""
+    with study.session() as s:
+        st = s.get(Study, study.study_id)
+        assert st is not None
+        codes = {m.method: m.code for m in s.scalars(select(MethodCode).where(MethodCode.study_id == st.id))}
+        checkpoints = {c.method: c.sha256 for c in s.scalars(select(PolicyCheckpoint))}
+        trials = s.scalars(
+            select(Trial)
+            .join(Condition)
+            .join(ParticipantSlot)
+            .where(ParticipantSlot.study_id == st.id)
+            .options(
+                selectinload(Trial.attempts),
+                selectinload(Trial.condition)
+                .selectinload(Condition.slot)
+                .selectinload(ParticipantSlot.participant),
+            )
+            .order_by(ParticipantSlot.slot, Condition.block, Trial.order)
+        ).all()
+        records = []
+        for t in trials:
+            cond, slot = t.condition, t.condition.slot
+            p = slot.participant
+            params = json.loads(cond.params_json)
+            acc = next((a for a in t.attempts if a.accepted), None)
+            ratings = {r.scale: r for r in acc.ratings} if acc else {}
+            fom, com = ratings.get("freedom_of_movement"), ratings.get("comfort")
+            rec: dict[str, Any] = {
+                "study": st.name,
+                "protocol": st.protocol_name,
+                "protocol_kind": st.protocol_kind,
+                "participant": p.pseudonym if p else None,
+                "participant_slot": slot.slot,
+                "sex": p.sex if p else None,
+                "height_cm": p.height_cm if p else None,
+                "arm_length_cm": p.arm_length_cm if p else None,
+                "block": cond.block,
+                "order": t.order,
+                "trial_id": t.id,
+                "garment": cond.garment,
+                "motion": cond.motion,
+                "method": t.method,
+                "method_label": V.METHODS.get(t.method, t.method),
+                "method_code": codes.get(t.method),
+                "speed_rad_s": params.get("speed_rad_s"),
+                "amplitude_cm": params.get("amplitude_cm"),
+                "frequency_hz": params.get("frequency_hz"),
+                "body_model": params.get("body_model", slot.body_model),
+                "motion_seed": cond.motion_seed,
+                "status": t.status,
+                "attempt": acc.number if acc else None,
+                "n_attempts": len(t.attempts),
+                "termination_reason": acc.termination_reason if acc else None,
+                "covered_arm_length_cm": acc.covered_arm_length_cm if acc else None,
+                "dressing_ratio": acc.dressing_ratio if acc else None,
+                "insertion_success": acc.insertion_success if acc else None,
+                "freedom_of_movement": fom.score if fom else None,
+                "comfort": com.score if com else None,
+                "freedom_of_movement_level": fom.level if fom else None,
+                "comfort_level": com.level if com else None,
+                "simulated": acc.simulated if acc else None,
+                "ratings_simulated": (fom.simulated if fom else (com.simulated if com else None)),
+                "backend": acc.backend if acc else None,
+                "tier": acc.tier if acc else None,
+                "started_at": _iso(acc.started_at) if acc else None,
+                "ended_at": _iso(acc.ended_at) if acc else None,
+                "duration_s": (
+                    (acc.ended_at - acc.started_at).total_seconds() if acc and acc.ended_at else None
+                ),
+            }
+            records.append(rec)
+        spec = study.protocol.spec
+        design = spec.design
+        provenance = {
+            "study": st.name,
+            "protocol": st.protocol_name,
+            "protocol_kind": st.protocol_kind,
+            "protocol_sha256": st.protocol_sha256,
+            "seed": st.seed,
+            "software_version": st.software_version,
+            "exported_with": __version__,
+            "exported_at": datetime.now(UTC).isoformat(),
+            "methods": list(spec.methods),
+            "method_labels": {m: V.METHODS.get(m, m) for m in spec.methods},
+            "method_codes": codes,
+            "garments": list(getattr(design, "garments", None) or [getattr(design, "garment", "")]),
+            "motions": list(design.motions),
+            "checkpoints": {m: checkpoints.get(m) for m in spec.methods},
+            "deidentified": deidentified,
+            "n_planned_trials": len(records),
+        }
+    columns = [c for c in COLUMNS if not (deidentified and c in IDENTIFYING)]
+    df = pd.DataFrame.from_records(records, columns=list(COLUMNS))[columns]
+    return _typed(df), provenance
+
+
+def _typed(df: pd.DataFrame) -> pd.DataFrame:
+    """Give every column its dictionary dtype, with missing values as <NA>/NaN (never 0)."""
+    kinds = {"int": "Int64", "float": "Float64", "bool": "boolean", "str": "string"}
+    return df.astype({c: kinds[COLUMNS[c][0]] for c in df.columns})
+
+
+def load_trial_table(study_dir: Path, *, deidentified: bool = True) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """The tidy trial table and provenance of the study folder `study_dir`."""
+    with open_study(Path(study_dir)) as study:
+        return trial_table(study, deidentified=deidentified)
+
+
+def read_trial_csv(path: Path) -> pd.DataFrame:
+    """Read an exported trial table back with its dictionary dtypes (the inverse of ``write_export``)."""
+    df = pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
+    unknown = [c for c in df.columns if c not in COLUMNS]
+    if unknown:
+        raise UserError(f"{path}: unknown column(s) {', '.join(unknown)} (see the data dictionary)")
+    for c in df.columns:
+        if COLUMNS[c][0] == "bool":
+            df[c] = df[c].map(
+                {"True": True, "False": False, "true": True, "false": False}, na_action="ignore"
+            )
+    return _typed(df)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def dictionary_paths(out: Path) -> tuple[Path, Path]:
+    base = out.with_suffix("")
+    return base.with_name(base.name + ".meta.json"), base.with_name(base.name + ".dictionary.md")
+
+
+def write_export(
+    study: StudyHandle, out: Path, *, deidentified: bool = True
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Write FILE.csv, FILE.meta.json (provenance + column dictionary) and FILE.dictionary.md, each atomically."""
+    out = Path(out)
+    if out.suffix.lower() != ".csv":
+        raise UserError(f"--out must name a .csv file, got {out}")
+    if not out.parent.is_dir():
+        raise UserError(f"folder {out.parent} does not exist")
+    df, provenance = trial_table(study, deidentified=deidentified)
+    meta_path, md_path = dictionary_paths(out)
+    columns = {c: {"dtype": COLUMNS[c][0], "description": COLUMNS[c][1]} for c in df.columns}
+    md = [
+        f"# Data dictionary: {out.name}",
+        "",
+        f"Study `{provenance['study']}`, protocol `{provenance['protocol']}` (sha256 `{provenance['protocol_sha256']}`), "
+        f"seed {provenance['seed']}, exported {provenance['exported_at']} with studyapp {__version__}. "
+        f"{'De-identified: no anthropometrics.' if deidentified else 'IDENTIFIED export: contains anthropometrics.'}",
+        "",
+        "One row per planned trial; outcomes are those of the accepted attempt; an empty cell is missing, never 0.",
+        "",
+        "| column | type | meaning |",
+        "|---|---|---|",
+        *(f"| `{c}` | {v['dtype']} | {v['description']} |" for c, v in columns.items()),
+        "",
+        "Blinded method codes: "
+        + ", ".join(
+            f"{c} = {m}" for m, c in sorted(provenance["method_codes"].items(), key=lambda kv: kv[1])
+        ),
+        "",
+    ]
+    _atomic_write(out, df.to_csv(index=False))
+    _atomic_write(
+        meta_path, json.dumps({"provenance": provenance, "columns": columns}, indent=2, sort_keys=True)
+    )
+    _atomic_write(md_path, "\n".join(md))
+    return df, provenance

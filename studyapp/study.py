@@ -1,0 +1,573 @@
+"""Headless study operations: create a study folder, enrol and withdraw participants, read the schedule, record
+and edit outcomes. The CLI and the TUI are faces over these functions; every change goes through the audited store.
+"""
+
+from __future__ import annotations
+
+import getpass
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from datetime import UTC, date, datetime
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, selectinload
+
+from protocols.design import build_schedule
+from protocols.schema import Protocol, ProtocolError, load_protocol, parse_protocol
+from studyapp import __version__
+from studyapp.errors import StateError, UserError
+from studyapp.store.db import Store, open_store
+from studyapp.store.models import (
+    Attempt,
+    Condition,
+    MethodCode,
+    Participant,
+    ParticipantSlot,
+    Rating,
+    Study,
+    Trial,
+)
+
+DB_NAME = "study.db"
+SEXES = ("f", "m", "x")
+HANDEDNESS = ("left", "right", "ambidextrous")
+
+
+def default_actor() -> str:
+    """Who is at the keyboard: $STUDYAPP_OPERATOR, else the login name."""
+    return os.environ.get("STUDYAPP_OPERATOR") or getpass.getuser()
+
+
+@dataclass
+class StudyHandle:
+    """An open study folder: its store, its row id and its frozen protocol."""
+
+    path: Path
+    store: Store
+    study_id: int
+    protocol: Protocol
+
+    @property
+    def recordings_dir(self) -> Path:
+        return self.path / "recordings"
+
+    @property
+    def reports_dir(self) -> Path:
+        return self.path / "reports"
+
+    @contextmanager
+    def session(self, actor: str | None = None, reason: str | None = None) -> Iterator[Session]:
+        with self.store.session(actor=actor or default_actor(), reason=reason) as s:
+            yield s
+
+    def close(self) -> None:
+        self.store.close()
+
+    def __enter__(self) -> StudyHandle:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Creating and opening
+
+
+def create_study(path: Path, protocol: str | Path, seed: int, *, actor: str | None = None) -> StudyHandle:
+    """Create a study folder with its store and frozen schedule. All or nothing: on any error no folder is left."""
+    path = Path(path)
+    if seed < 0:
+        raise UserError(f"--seed must be a non-negative integer, got {seed}")
+    try:
+        proto = load_protocol(protocol)
+    except ProtocolError as exc:
+        raise UserError(str(exc)) from None
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise UserError(f"{path} already exists and is not an empty folder; choose a new study folder")
+    schedule = build_schedule(proto, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # Build in a sibling temp folder and rename into place, so an interrupted init never leaves a half study.
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.init-", dir=path.parent))
+    try:
+        (tmp / "recordings").mkdir()
+        (tmp / "reports").mkdir()
+        (tmp / "protocol.toml").write_text(proto.text, encoding="utf-8")
+        store = open_store(tmp / DB_NAME, create=True)
+        try:
+            with store.session(actor=actor or default_actor(), reason="study created") as s:
+                study = Study(
+                    name=path.name,
+                    protocol_name=proto.name,
+                    protocol_kind=proto.spec.kind,
+                    protocol_text=proto.text,
+                    protocol_sha256=proto.sha256,
+                    seed=seed,
+                    software_version=__version__,
+                    balance_json=json.dumps(asdict(schedule.balance), sort_keys=True),
+                )
+                s.add(study)
+                s.flush()
+                for pos, method in enumerate(proto.spec.methods, start=1):
+                    s.add(
+                        MethodCode(
+                            study_id=study.id, method=method, position=pos, code=schedule.method_codes[method]
+                        )
+                    )
+                for slot in schedule.slots:
+                    slot_row = ParticipantSlot(study_id=study.id, slot=slot.slot, body_model=slot.body_model)
+                    s.add(slot_row)
+                    for block in slot.blocks:
+                        cond = Condition(
+                            slot=slot_row,
+                            block=block.index,
+                            garment=block.garment,
+                            motion=block.motion,
+                            params_json=json.dumps(block.params, sort_keys=True),
+                            motion_seed=block.motion_seed,
+                        )
+                        s.add(cond)
+                        for order, method in enumerate(block.methods, start=1):
+                            s.add(Trial(condition=cond, order=order, method=method, status="pending"))
+        finally:
+            store.close()
+        if path.exists():
+            path.rmdir()
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return open_study(path)
+
+
+def open_study(path: Path) -> StudyHandle:
+    path = Path(path)
+    db = path / DB_NAME
+    if not db.is_file():
+        raise UserError(f"{path} is not a study folder (no {DB_NAME}); create one with `studyapp init`")
+    store = open_store(db)
+    with store.session() as s:
+        study = s.scalars(select(Study)).one_or_none()
+        if study is None:
+            store.close()
+            raise UserError(f"{db} holds no study")
+        proto = parse_protocol(study.protocol_text, source=f"{path.name}/protocol (frozen)")
+        return StudyHandle(path=path, store=store, study_id=study.id, protocol=proto)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Participants
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParticipantInfo:
+    pseudonym: str
+    slot: int
+    sex: str
+    height_cm: float
+    arm_length_cm: float
+    handedness: str | None
+    simulated: bool
+    enrolled_at: datetime
+    withdrawn: bool
+    withdrawal_reason: str | None
+    trials_done: int
+    trials_total: int
+
+
+def pseudonym_for(slot: int) -> str:
+    # From the slot number, never from identity; wide enough for any planned study size.
+    return f"P{slot:02d}"
+
+
+def _check_range(name: str, value: float, lo: float, hi: float, unit: str) -> None:
+    if not (lo <= value <= hi):
+        raise UserError(f"{name} must be between {lo:g} and {hi:g} {unit}, got {value:g}")
+
+
+def enrol(
+    study: StudyHandle,
+    *,
+    sex: str,
+    height_cm: float,
+    arm_length_cm: float,
+    handedness: str | None = None,
+    consent_form_version: str | None = None,
+    consent_date: str | None = None,
+    consent_obtained_by: str | None = None,
+    simulated: bool = False,
+    actor: str | None = None,
+) -> ParticipantInfo:
+    """Enrol the next planned slot and return the new participant (pseudonym P01, P02, ...)."""
+    if sex not in SEXES:
+        raise UserError(f"--sex must be one of {', '.join(SEXES)}, got {sex!r}")
+    _check_range("--height-cm", height_cm, 50, 250, "cm")
+    _check_range("--arm-length-cm", arm_length_cm, 20, 120, "cm")
+    if arm_length_cm >= height_cm:
+        raise UserError(
+            f"--arm-length-cm ({arm_length_cm:g}) must be shorter than --height-cm ({height_cm:g})"
+        )
+    if handedness is not None and handedness not in HANDEDNESS:
+        raise UserError(f"--handedness must be one of {', '.join(HANDEDNESS)}, got {handedness!r}")
+    if not simulated:
+        consent_form_version = consent_form_version or (
+            study.protocol.spec.consent.form_version if study.protocol.spec.consent else None
+        )
+        if not consent_form_version:
+            raise UserError("--consent-form is required: the protocol names no consent form version")
+        consent_date = consent_date or date.today().isoformat()
+        try:
+            date.fromisoformat(consent_date)
+        except ValueError:
+            raise UserError(
+                f"--consent-date must be an ISO date (YYYY-MM-DD), got {consent_date!r}"
+            ) from None
+        consent_obtained_by = consent_obtained_by or actor or default_actor()
+    with study.session(actor=actor, reason="participant enrolled") as s:
+        slot = s.scalars(
+            select(ParticipantSlot)
+            .where(ParticipantSlot.study_id == study.study_id, ~ParticipantSlot.participant.has())
+            .order_by(ParticipantSlot.slot)
+            .limit(1)
+        ).first()
+        if slot is None:
+            n = s.scalar(
+                select(func.count())
+                .select_from(ParticipantSlot)
+                .where(ParticipantSlot.study_id == study.study_id)
+            )
+            raise StateError(f"all {n} planned participant slots of this study are enrolled; no slot left")
+        p = Participant(
+            study_id=study.study_id,
+            slot_id=slot.id,
+            pseudonym=pseudonym_for(slot.slot),
+            sex=sex,
+            height_cm=float(height_cm),
+            arm_length_cm=float(arm_length_cm),
+            handedness=handedness,
+            simulated=simulated,
+            consent_form_version=consent_form_version,
+            consent_date=consent_date,
+            consent_obtained_by=consent_obtained_by,
+        )
+        s.add(p)
+        s.flush()
+        return _participant_info(s, p)
+
+
+def _participant_info(s: Session, p: Participant) -> ParticipantInfo:
+    trials = s.scalars(select(Trial.status).join(Condition).where(Condition.slot_id == p.slot_id)).all()
+    return ParticipantInfo(
+        pseudonym=p.pseudonym,
+        slot=p.slot.slot,
+        sex=p.sex,
+        height_cm=p.height_cm,
+        arm_length_cm=p.arm_length_cm,
+        handedness=p.handedness,
+        simulated=p.simulated,
+        enrolled_at=p.enrolled_at,
+        withdrawn=p.withdrawn_at is not None,
+        withdrawal_reason=p.withdrawal_reason,
+        trials_done=sum(t in ("completed", "skipped") for t in trials),
+        trials_total=len(trials),
+    )
+
+
+def _participant(s: Session, study: StudyHandle, pseudonym: str) -> Participant:
+    p = s.scalars(
+        select(Participant).where(Participant.study_id == study.study_id, Participant.pseudonym == pseudonym)
+    ).one_or_none()
+    if p is None:
+        known = s.scalars(select(Participant.pseudonym).where(Participant.study_id == study.study_id)).all()
+        raise UserError(
+            f"no participant {pseudonym!r} in this study (enrolled: {', '.join(known) or 'none'})"
+        )
+    return p
+
+
+def list_participants(study: StudyHandle) -> list[ParticipantInfo]:
+    with study.session() as s:
+        ps = s.scalars(
+            select(Participant).where(Participant.study_id == study.study_id).order_by(Participant.pseudonym)
+        ).all()
+        return [_participant_info(s, p) for p in ps]
+
+
+def withdraw(study: StudyHandle, pseudonym: str, reason: str, *, actor: str | None = None) -> ParticipantInfo:
+    """Withdraw a participant: their finished trials are kept, no further attempt can be started."""
+    if not reason.strip():
+        raise UserError("--reason must say why the participant is withdrawn")
+    with study.session(actor=actor, reason=reason) as s:
+        p = _participant(s, study, pseudonym)
+        if p.withdrawn_at is not None:
+            raise StateError(f"{pseudonym} was already withdrawn on {p.withdrawn_at:%Y-%m-%d}")
+        p.withdrawn_at = datetime.now(UTC)
+        p.withdrawal_reason = reason
+        s.flush()
+        return _participant_info(s, p)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Schedule
+
+
+def schedule_rows(study: StudyHandle, participant: str | None = None) -> list[dict[str, Any]]:
+    """The frozen schedule as rows, one per trial, in slot, block and order order."""
+    with study.session() as s:
+        codes = dict(
+            s.execute(
+                select(MethodCode.method, MethodCode.code).where(MethodCode.study_id == study.study_id)
+            ).all()
+        )
+        q = (
+            select(Trial, Condition, ParticipantSlot)
+            .join(Condition, Trial.condition_id == Condition.id)
+            .join(ParticipantSlot, Condition.slot_id == ParticipantSlot.id)
+            .where(ParticipantSlot.study_id == study.study_id)
+            .options(selectinload(Trial.attempts), selectinload(ParticipantSlot.participant))
+            .order_by(ParticipantSlot.slot, Condition.block, Trial.order)
+        )
+        if participant is not None:
+            p = _participant(s, study, participant)
+            q = q.where(ParticipantSlot.id == p.slot_id)
+        rows = []
+        for trial, cond, slot in s.execute(q).all():
+            p = slot.participant
+            rows.append(
+                {
+                    "trial_id": trial.id,
+                    "participant_slot": slot.slot,
+                    "participant_id": p.pseudonym if p else None,
+                    "block": cond.block,
+                    "order": trial.order,
+                    "garment": cond.garment,
+                    "motion": cond.motion,
+                    "method": trial.method,
+                    "method_code": codes[trial.method],
+                    "params": json.loads(cond.params_json),
+                    "motion_seed": cond.motion_seed,
+                    "status": trial.status,
+                    "attempts": len(trial.attempts),
+                    "withdrawn": bool(p and p.withdrawn_at is not None),
+                }
+            )
+        return rows
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Attempts and outcomes
+
+
+def _trial(s: Session, study: StudyHandle, trial_id: int) -> Trial:
+    t = s.get(Trial, trial_id)
+    if t is None or t.condition.slot.study_id != study.study_id:
+        raise UserError(f"no trial {trial_id} in this study (see `studyapp schedule` for trial ids)")
+    return t
+
+
+def start_attempt(
+    study: StudyHandle,
+    trial_id: int,
+    *,
+    backend: str,
+    tier: str | None = None,
+    simulated: bool = False,
+    actor: str | None = None,
+) -> int:
+    """Open a new attempt of a trial (the runner calls this); returns the attempt id."""
+    with study.session(actor=actor, reason="attempt started") as s:
+        t = _trial(s, study, trial_id)
+        participant = t.condition.slot.participant
+        if participant is None:
+            raise StateError(
+                f"trial {trial_id} belongs to slot {t.condition.slot.slot}, which nobody is enrolled in"
+            )
+        if participant.withdrawn_at is not None:
+            raise StateError(f"{participant.pseudonym} is withdrawn; no new attempts")
+        if t.status in ("completed", "running", "awaiting_outcome"):
+            raise StateError(f"trial {trial_id} is {t.status}; start a rerun with --rerun to add an attempt")
+        number = 1 + max((a.number for a in t.attempts), default=0)
+        a = Attempt(
+            trial_id=t.id,
+            number=number,
+            status="running",
+            backend=backend,
+            tier=tier,
+            simulated=simulated,
+            operator=actor or default_actor(),
+        )
+        s.add(a)
+        t.status = "running"
+        s.flush()
+        return a.id
+
+
+def finish_attempt(
+    study: StudyHandle,
+    attempt_id: int,
+    *,
+    termination_reason: str,
+    recording_path: str | None = None,
+    recording_sha256: str | None = None,
+    actor: str | None = None,
+) -> None:
+    """The trial ended (any reason); it now waits for the measured outcome and the ratings."""
+    with study.session(actor=actor, reason=f"attempt ended: {termination_reason}") as s:
+        a = _attempt(s, study, attempt_id)
+        if a.status != "running":
+            raise StateError(f"attempt {attempt_id} is {a.status}, not running")
+        a.status = "awaiting_outcome"
+        a.ended_at = datetime.now(UTC)
+        a.termination_reason = termination_reason
+        a.recording_path = recording_path
+        a.recording_sha256 = recording_sha256
+        a.trial.status = "awaiting_outcome"
+
+
+def _attempt(s: Session, study: StudyHandle, attempt_id: int) -> Attempt:
+    a = s.get(Attempt, attempt_id)
+    if a is None or a.trial.condition.slot.study_id != study.study_id:
+        raise UserError(f"no attempt {attempt_id} in this study")
+    return a
+
+
+def _rating_score(study: StudyHandle, scale: str, level: int) -> float:
+    try:
+        rating = study.protocol.spec.rating(scale)
+    except KeyError:
+        raise UserError(f"this study's protocol has no {scale!r} rating") from None
+    if not 0 <= level < len(rating.scores):
+        raise UserError(
+            f"{scale} level must be 0..{len(rating.scores) - 1} (0 = {rating.levels[0]!r}, "
+            f"{len(rating.scores) - 1} = {rating.levels[-1]!r}), got {level}"
+        )
+    return rating.scores[level]
+
+
+def enter_outcome(
+    study: StudyHandle,
+    attempt_id: int,
+    *,
+    covered_arm_length_cm: float,
+    insertion_success: bool,
+    ratings: dict[str, int],
+    simulated_ratings: bool = False,
+    actor: str | None = None,
+) -> float:
+    """Record the measured covered arm length, insertion and ratings; commit the attempt. Returns the ratio."""
+    with study.session(actor=actor, reason="outcome entered") as s:
+        a = _attempt(s, study, attempt_id)
+        if a.status != "awaiting_outcome":
+            raise StateError(
+                f"attempt {attempt_id} is {a.status}; use `studyapp outcome edit` to change an outcome"
+            )
+        arm = a.trial.condition.slot.participant.arm_length_cm  # type: ignore[union-attr]
+        ratio = _ratio(covered_arm_length_cm, arm)
+        missing = [r.key for r in study.protocol.spec.ratings if r.key not in ratings]
+        if missing:
+            raise UserError(f"missing rating(s): {', '.join(missing)}")
+        scores = {scale: _rating_score(study, scale, level) for scale, level in ratings.items()}
+        a.covered_arm_length_cm = float(covered_arm_length_cm)
+        a.dressing_ratio = ratio
+        a.insertion_success = bool(insertion_success)
+        for scale, level in ratings.items():
+            a.ratings.append(
+                Rating(scale=scale, level=level, score=scores[scale], simulated=simulated_ratings)
+            )
+        a.status = "completed"
+        # The newest completed attempt is the accepted one; earlier ones stay, unaccepted.
+        for other in a.trial.attempts:
+            if other.accepted and other is not a:
+                other.accepted = False
+        a.accepted = True
+        a.trial.status = "completed"
+        return ratio
+
+
+def _ratio(covered_cm: float, arm_cm: float) -> float:
+    if covered_cm < 0:
+        raise UserError(f"covered arm length must be >= 0 cm, got {covered_cm:g}")
+    if covered_cm > arm_cm:
+        raise UserError(
+            f"covered arm length {covered_cm:g} cm exceeds the participant's arm length {arm_cm:g} cm"
+        )
+    return covered_cm / arm_cm
+
+
+EDITABLE_FIELDS = (
+    "covered_arm_length_cm",
+    "insertion_success",
+    "freedom_of_movement",
+    "comfort",
+    "termination_reason",
+)
+
+
+def edit_outcome(
+    study: StudyHandle, attempt_id: int, field: str, value: str, *, reason: str, actor: str | None = None
+) -> tuple[str, str]:
+    """Correct one recorded value of a finished attempt. The audit trail keeps the old and the new value."""
+    if field not in EDITABLE_FIELDS:
+        raise UserError(f"--field must be one of {', '.join(EDITABLE_FIELDS)}, got {field!r}")
+    if not reason.strip():
+        raise UserError("--reason is required: say why the recorded value is being changed")
+    with study.session(actor=actor, reason=reason) as s:
+        a = _attempt(s, study, attempt_id)
+        if a.status != "completed":
+            raise StateError(
+                f"attempt {attempt_id} is {a.status}; only completed attempts have outcomes to edit"
+            )
+        if field == "covered_arm_length_cm":
+            covered = _parse_float(field, value)
+            arm = a.trial.condition.slot.participant.arm_length_cm  # type: ignore[union-attr]
+            old = f"{a.covered_arm_length_cm:g}"
+            a.dressing_ratio = _ratio(covered, arm)
+            a.covered_arm_length_cm = covered
+            return old, f"{covered:g}"
+        if field == "insertion_success":
+            new = parse_bool(value, field)
+            old = str(a.insertion_success).lower()
+            a.insertion_success = new
+            return old, str(new).lower()
+        if field == "termination_reason":
+            old = a.termination_reason or ""
+            a.termination_reason = value
+            return old, value
+        level = _parse_int(field, value)
+        score = _rating_score(study, field, level)
+        rating = next((r for r in a.ratings if r.scale == field), None)
+        if rating is None:
+            raise StateError(f"attempt {attempt_id} has no {field} rating to edit")
+        old = str(rating.level)
+        rating.level, rating.score = level, score
+        return old, str(level)
+
+
+def parse_bool(value: str, name: str) -> bool:
+    v = value.strip().lower()
+    if v in ("yes", "y", "true", "1"):
+        return True
+    if v in ("no", "n", "false", "0"):
+        return False
+    raise UserError(f"{name} must be yes or no, got {value!r}")
+
+
+def _parse_float(name: str, value: str) -> float:
+    try:
+        return float(value)
+    except ValueError:
+        raise UserError(f"{name} must be a number, got {value!r}") from None
+
+
+def _parse_int(name: str, value: str) -> int:
+    try:
+        return int(value)
+    except ValueError:
+        raise UserError(f"{name} must be a whole number, got {value!r}") from None

@@ -1,0 +1,89 @@
+"""The protocol format: the built-ins encode the paper; bad files fail with errors naming file, key, expectation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from protocols.schema import ProtocolError, builtin_names, load_protocol, parse_protocol
+
+CANONICAL = Path(__file__).parents[2] / "protocols" / "builtin" / "canonical_motion.toml"
+
+
+def test_builtins_are_the_three_paper_protocols() -> None:
+    assert builtin_names() == ["canonical_motion", "capability", "sim_benchmark"]
+
+
+def test_canonical_protocol_encodes_the_paper() -> None:
+    spec = load_protocol("canonical_motion").spec
+    d = spec.design
+    assert spec.kind == "human"
+    assert d.participants == 9
+    assert sorted(d.garments) == ["shirt", "vest", "windbreaker"] and d.garments_per_participant == 2
+    assert len(d.motions) == 6 and d.motions_per_participant == 2
+    assert len(d.methods) == 7 and "dp3_ta" in d.methods  # the seventh slot (SPEC.md)
+    assert d.participants * d.garments_per_participant * d.motions_per_participant * len(d.methods) == 252
+    assert spec.phases.sequence == ["static_insertion", "motion"]
+    assert spec.termination.stall_timeout_s == 5.0 and spec.termination.sim_max_steps == 500
+    assert spec.safety.max_joint_momentum_kgms == 20.0 and spec.safety.max_tool_force_n == 120.0
+    assert [r.key for r in spec.ratings] == ["freedom_of_movement", "comfort"]
+    for r in spec.ratings:
+        assert r.scores == [1.0, 0.8, 0.6, 0.4, 0.2, 0.0] and len(r.levels) == 6
+    assert spec.outcomes.dressing_ratio and spec.outcomes.insertion_success
+    assert (spec.control.prediction_horizon, spec.control.execution_horizon) == (8, 4)
+
+
+def test_capability_and_sim_benchmark_sizes() -> None:
+    cap = load_protocol("capability").spec.design
+    cells = len(cap.motions) * len(cap.amplitudes_cm) * len(cap.frequencies_hz)
+    assert cells == 50 and cap.participants * cells * cap.repetitions_per_participant == 150
+    assert cap.amplitudes_cm == [20, 40, 60, 80, 100] and cap.frequencies_hz == [0.2, 0.4, 0.6, 0.8, 1.0]
+    sim = load_protocol("sim_benchmark").spec.design
+    assert (len(sim.body_models), len(sim.garments), len(sim.motions)) == (4, 3, 10)
+    assert sim.speeds_rad_s == [0.0, 1.0, 2.0] and sim.trials_per_method_and_speed == 70
+    assert len(sim.methods) * len(sim.speeds_rad_s) * sim.trials_per_method_and_speed == 1470
+
+
+def test_protocol_hash_is_of_the_exact_text() -> None:
+    a = load_protocol("canonical_motion")
+    b = parse_protocol(a.text + "\n# a comment changes the frozen text\n", "x.toml")
+    assert a.sha256 != b.sha256 and len(a.sha256) == 64
+
+
+def _bad(old: str, new: str) -> str:
+    text = CANONICAL.read_text()
+    assert old in text
+    return text.replace(old, new, 1)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "expected"),
+    [
+        ('"waving"', '"jumping"', "bad.toml: design.motions[3]: unknown motion 'jumping'"),
+        ('"vest", "shirt"', '"vest", "cape"', "bad.toml: design.garments[1]: unknown garment 'cape'"),
+        ('"dp3_ta"', '"dp4"', "bad.toml: design.methods[3]: unknown method 'dp4'"),
+        ("max_tool_force_n = 120.0", "max_tool_force_n = 150.0", "bad.toml: safety.max_tool_force_n: "),
+        ("stall_timeout_s = 5.0", "stall_timeout = 5.0", "bad.toml: termination.stall_timeout: unknown key"),
+        ("participants = 9", 'participants = "nine"', "bad.toml: design.participants: "),
+        ("motions_per_participant = 2", "motions_per_participant = 7", "motions_per_participant = 7 exceeds"),
+        ("scores = [1.0, 0.8, 0.6, 0.4, 0.2, 0.0]", "scores = [1.0, 0.8]", "6 levels but 2 scores"),
+        ('kind = "human"', 'kind = "humane"', "bad.toml: kind: "),
+    ],
+)
+def test_bad_protocols_name_the_key(old: str, new: str, expected: str) -> None:
+    with pytest.raises(ProtocolError) as exc:
+        parse_protocol(_bad(old, new), "bad.toml")
+    assert expected in str(exc.value)
+
+
+def test_toml_syntax_error_names_the_file(tmp_path: Path) -> None:
+    f = tmp_path / "broken.toml"
+    f.write_text("name = [unclosed\n")
+    with pytest.raises(ProtocolError, match=r"broken.toml: not valid TOML"):
+        load_protocol(f)
+
+
+def test_unknown_protocol_lists_the_builtins() -> None:
+    with pytest.raises(ProtocolError, match="built-ins: canonical_motion, capability, sim_benchmark"):
+        load_protocol("canonical")

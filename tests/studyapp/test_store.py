@@ -1,0 +1,146 @@
+"""The store: migrations, durability settings and the constraints that reject impossible values."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from alembic.script import ScriptDirectory
+from sqlalchemy import inspect, text
+from sqlalchemy.exc import IntegrityError
+
+from studyapp.store.db import (
+    alembic_config,
+    current_revision,
+    head_revision,
+    make_engine,
+    migrate,
+    open_store,
+)
+from studyapp.store.models import Base
+from studyapp.study import StudyHandle, enter_outcome, finish_attempt, start_attempt, withdraw
+
+
+def test_empty_database_upgrades_to_head_with_every_table(tmp_path: Path) -> None:
+    engine = make_engine(f"sqlite:///{tmp_path / 'empty.db'}")
+    assert current_revision(engine) is None
+    migrate(engine)
+    assert current_revision(engine) == head_revision(engine)
+    tables = set(inspect(engine).get_table_names())
+    assert set(Base.metadata.tables) <= tables
+    engine.dispose()
+
+
+def test_revision_chain_is_linear(tmp_path: Path) -> None:
+    engine = make_engine(f"sqlite:///{tmp_path / 'x.db'}")
+    script = ScriptDirectory.from_config(alembic_config(engine))
+    revisions = list(script.walk_revisions())
+    assert len(script.get_heads()) == 1 and len(script.get_bases()) == 1
+    for rev in revisions:
+        down = rev.down_revision
+        assert down is None or isinstance(down, str), f"{rev.revision} merges {down}"
+    downs = [r.down_revision for r in revisions if r.down_revision]
+    assert len(downs) == len(set(downs)), "two revisions share a parent (a branch)"
+    engine.dispose()
+
+
+def test_migrated_schema_matches_the_models(tmp_path: Path) -> None:
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    engine = make_engine(f"sqlite:///{tmp_path / 'y.db'}")
+    migrate(engine)
+    with engine.connect() as conn:
+        diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+    assert diff == [], f"models and migrations disagree: {diff}"
+    engine.dispose()
+
+
+def test_sqlite_is_durable_and_enforces_foreign_keys(tmp_path: Path) -> None:
+    store = open_store(tmp_path / "s.db", create=True)
+    with store.engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # FULL
+    store.close()
+
+
+def _raw(study: StudyHandle, sql: str, **params: object) -> None:
+    with study.store.engine.begin() as conn:
+        conn.execute(text(sql), params)
+
+
+def _trial_of(study: StudyHandle, slot: int) -> int:
+    with study.store.engine.connect() as conn:
+        return conn.execute(
+            text(
+                "SELECT t.id FROM trials t JOIN conditions c ON c.id = t.condition_id "
+                "JOIN participant_slots s ON s.id = c.slot_id WHERE s.slot = :slot ORDER BY t.id LIMIT 1"
+            ),
+            {"slot": slot},
+        ).scalar_one()
+
+
+@pytest.mark.parametrize(
+    "sql",
+    [
+        "UPDATE attempts SET dressing_ratio = 1.2",
+        "UPDATE attempts SET dressing_ratio = -0.1",
+        "UPDATE ratings SET level = 6",
+        "UPDATE ratings SET score = 1.5",
+        "UPDATE participants SET sex = 'q'",
+        "UPDATE participants SET height_cm = 400",
+        "UPDATE trials SET status = 'done'",
+        "UPDATE participants SET withdrawn_at = '2026-01-01'",  # a withdrawal without a reason
+    ],
+)
+def test_schema_rejects_impossible_values(enrolled_study: StudyHandle, sql: str) -> None:
+    attempt = start_attempt(enrolled_study, _trial_of(enrolled_study, 1), backend="real", actor="t")
+    finish_attempt(enrolled_study, attempt, termination_reason="dressing_complete", actor="t")
+    enter_outcome(
+        enrolled_study,
+        attempt,
+        covered_arm_length_cm=35,
+        insertion_success=True,
+        ratings={"freedom_of_movement": 1, "comfort": 2},
+        actor="t",
+    )
+    with pytest.raises(IntegrityError):
+        _raw(enrolled_study, sql)
+
+
+def test_schema_refuses_an_attempt_for_a_withdrawn_participant(enrolled_study: StudyHandle) -> None:
+    trial = _trial_of(enrolled_study, 2)
+    withdraw(enrolled_study, "P02", "felt unwell", actor="t")
+    with pytest.raises(IntegrityError, match="withdrawn or unenrolled"):
+        _raw(
+            enrolled_study,
+            "INSERT INTO attempts (trial_id, number, status, accepted, backend, simulated, started_at) "
+            "VALUES (:t, 1, 'running', 0, 'real', 0, '2026-01-01')",
+            t=trial,
+        )
+
+
+def test_schema_refuses_an_attempt_for_an_unenrolled_slot(enrolled_study: StudyHandle) -> None:
+    with pytest.raises(IntegrityError, match="withdrawn or unenrolled"):
+        _raw(
+            enrolled_study,
+            "INSERT INTO attempts (trial_id, number, status, accepted, backend, simulated, started_at) "
+            "VALUES (:t, 1, 'running', 0, 'real', 0, '2026-01-01')",
+            t=_trial_of(enrolled_study, 5),
+        )
+
+
+def test_audit_log_is_append_only(enrolled_study: StudyHandle) -> None:
+    with pytest.raises(IntegrityError, match="append-only"):
+        _raw(enrolled_study, "UPDATE audit_log SET actor = 'someone else'")
+    with pytest.raises(IntegrityError, match="append-only"):
+        _raw(enrolled_study, "DELETE FROM audit_log")
+
+
+def test_a_change_without_an_actor_is_refused(enrolled_study: StudyHandle) -> None:
+    from studyapp.store.models import Participant
+
+    with pytest.raises(PermissionError, match="actor"), enrolled_study.store.session(actor=None) as s:
+        p = s.query(Participant).first()
+        p.height_cm = 170.0

@@ -1,0 +1,75 @@
+"""DESIGN.md's dependency direction, checked in fresh interpreters: what each package may not load."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+HEAVY = ["torch", "pybullet", "open3d", "sqlalchemy", "textual", "pandas", "matplotlib", "statsmodels"]
+
+# package -> modules that importing it (and all its submodules) must never load
+FORBIDDEN = {
+    "protocols": ["studyapp", "policies", "hardware", "analysis", *HEAVY, "numpy"],
+    "policies": [
+        "studyapp",
+        "hardware",
+        "analysis",
+        "textual",
+        "sqlalchemy",
+        "pybullet",
+        "rtde_control",
+        "pyrealsense2",
+        "pyspacemouse",
+    ],
+    "hardware": ["studyapp", "policies", "analysis", "textual", "sqlalchemy", "torch"],
+    "analysis": [
+        "studyapp",
+        "policies",
+        "hardware",
+        "protocols",
+        "torch",
+        "pybullet",
+        "sqlalchemy",
+        "textual",
+    ],
+    "studyapp.study": ["textual", "torch", "pybullet"],
+    "studyapp.cli": ["textual", "torch", "pybullet", "open3d", "pandas"],
+}
+
+PROBE = r"""
+import importlib, json, pkgutil, sys
+name = sys.argv[1]
+pkg = importlib.import_module(name)
+failed = []
+if hasattr(pkg, "__path__") and name.count(".") == 0:
+    for info in pkgutil.walk_packages(pkg.__path__, prefix=name + "."):
+        if ".migrations" in info.name:
+            continue
+        try:
+            importlib.import_module(info.name)
+        except ImportError as exc:  # optional device libraries may be absent; the direction still counts
+            failed.append(f"{info.name}: {exc}")
+print(json.dumps({"modules": sorted(sys.modules), "failed": failed}))
+"""
+
+
+@pytest.mark.parametrize("package", sorted(FORBIDDEN))
+def test_package_does_not_load_what_it_must_not(package: str) -> None:
+    res = subprocess.run([sys.executable, "-c", PROBE, package], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    loaded = set(json.loads(res.stdout.strip().splitlines()[-1])["modules"])
+    bad = sorted(m for m in FORBIDDEN[package] if m in loaded)
+    assert not bad, f"importing {package} (and its submodules) loaded {bad}"
+
+
+def test_real_device_libraries_are_not_loaded_by_the_simulation_path() -> None:
+    code = (
+        "import hardware, sys; import importlib; importlib.import_module('hardware.sim'); "
+        "print([m for m in ('rtde_control', 'rtde_receive', 'pyrealsense2', 'pyspacemouse') if m in sys.modules])"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]"
