@@ -179,7 +179,7 @@ def test_bad_input_exits_2_with_one_message_and_no_change(
         str(study_dir),
         *argv[2 if argv[0] in ("participant", "outcome") else 1 :],
     ]
-    code, out, err = run(capsys, *argv)
+    code, _out, err = run(capsys, *argv)
     assert code == 2
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
     assert dump_store(study_dir) == before
