@@ -379,9 +379,14 @@ def start_attempt(
     backend: str,
     tier: str | None = None,
     simulated: bool = False,
+    rerun: bool = False,
     actor: str | None = None,
 ) -> int:
-    """Open a new attempt of a trial (the runner calls this); returns the attempt id."""
+    """Open a new attempt of a trial (the runner calls this); returns the attempt id.
+
+    A completed trial (or one still waiting for its outcome) is only run again with ``rerun=True``; every
+    earlier attempt is kept, and one left waiting for an outcome is marked aborted.
+    """
     with study.session(actor=actor, reason="attempt started") as s:
         t = _trial(s, study, trial_id)
         participant = t.condition.slot.participant
@@ -391,8 +396,16 @@ def start_attempt(
             )
         if participant.withdrawn_at is not None:
             raise StateError(f"{participant.pseudonym} is withdrawn; no new attempts")
-        if t.status in ("completed", "running", "awaiting_outcome"):
-            raise StateError(f"trial {trial_id} is {t.status}; start a rerun with --rerun to add an attempt")
+        if t.status == "running":
+            raise StateError(f"trial {trial_id} is running right now")
+        if t.status in ("completed", "awaiting_outcome"):
+            if not rerun:
+                raise StateError(
+                    f"trial {trial_id} is {t.status}; start a rerun with --rerun to add an attempt"
+                )
+            for other in t.attempts:
+                if other.status == "awaiting_outcome":
+                    other.status = "aborted"
         number = 1 + max((a.number for a in t.attempts), default=0)
         a = Attempt(
             trial_id=t.id,
@@ -429,6 +442,56 @@ def finish_attempt(
         a.recording_path = recording_path
         a.recording_sha256 = recording_sha256
         a.trial.status = "awaiting_outcome"
+
+
+def attempt_lock_path(study: StudyHandle, attempt_id: int) -> Path:
+    """The file a live runner holds an exclusive lock on while its attempt runs (the kernel drops it on death)."""
+    return study.path / "recordings" / f".a{attempt_id:06d}.lock"
+
+
+def hold_attempt_lock(study: StudyHandle, attempt_id: int):  # -> file object; keep it open while running
+    import fcntl
+
+    f = open(attempt_lock_path(study, attempt_id), "a+")  # noqa: SIM115 - the caller owns the lock's lifetime
+    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return f
+
+
+def recover_interrupted(study: StudyHandle, *, actor: str | None = None) -> list[int]:
+    """Mark attempts whose runner died (killed, crashed, power lost) as interrupted; their trials are pending again.
+
+    An attempt is only taken for dead when nobody holds its lock, so a runner still at work elsewhere is left
+    alone. The interrupted attempt and its partial recording are kept. Returns the recovered attempt ids.
+    """
+    import fcntl
+
+    recovered = []
+    with study.session(actor=actor or "recovery", reason="runner died mid-attempt; marked interrupted") as s:
+        running = s.scalars(
+            select(Attempt)
+            .join(Trial)
+            .join(Condition)
+            .join(ParticipantSlot)
+            .where(ParticipantSlot.study_id == study.study_id, Attempt.status == "running")
+        ).all()
+        for a in running:
+            lock = attempt_lock_path(study, a.id)
+            lock.parent.mkdir(parents=True, exist_ok=True)
+            with open(lock, "a+") as f:
+                try:
+                    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    continue  # alive
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+            a.status = "interrupted"
+            a.ended_at = datetime.now(UTC)
+            a.termination_reason = "interrupted"
+            if a.trial.status == "running":
+                a.trial.status = "pending"
+            recovered.append(a.id)
+    for attempt_id in recovered:
+        attempt_lock_path(study, attempt_id).unlink(missing_ok=True)
+    return recovered
 
 
 def _attempt(s: Session, study: StudyHandle, attempt_id: int) -> Attempt:

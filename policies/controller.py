@@ -1,0 +1,152 @@
+"""The two-rate controller: action chunks from a policy (15 Hz) and the trajectory adaptation between them (>= 50 Hz).
+
+Pure computation with time passed in, so the same object runs in simulation lockstep, in the real-time loop and
+in tests. Every chunk is stamped with the time of the observation it was predicted from; action i of a chunk is
+the waypoint for ``t_obs + (i + 1) * dt_action_s`` and only the first ``execution_horizon`` actions are ever used.
+A chunk whose usable actions are all in the past is stale and gives no command (the loop holds and counts a miss).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class ChunkPolicy(Protocol):
+    """Anything that turns an observation into a chunk of end-effector target poses."""
+
+    def predict_poses(self, points_base: np.ndarray, T_base_tcp: np.ndarray) -> np.ndarray:
+        """points_base (N, 3), T_base_tcp (4, 4) -> target poses (T_p, 4, 4) in the base frame."""
+        ...
+
+
+class MotionAdapter(Protocol):
+    """The trajectory adaptation as the controller uses it (policies.adaptation.TrajectoryAdapter meets it)."""
+
+    def set_reference(self, points_base: np.ndarray) -> None:
+        """Take the reference region R_t from the cloud the chunk was predicted from."""
+        ...
+
+    def correction(self, points_base: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """The bounded correction T^lambda (4, 4) for the current cloud, and diagnostics."""
+        ...
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControllerConfig:
+    dt_action_s: float = 1.0 / 15.0  # spacing of actions inside a chunk (demonstrations at 15 Hz)
+    chunk_period_s: float = 1.0 / 15.0  # how often a new chunk is asked for
+    execution_horizon: int = 4  # T_a
+    prediction_horizon: int = 8  # T_p
+    use_adaptation: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0 < self.dt_action_s <= 1:
+            raise ValueError(f"ControllerConfig.dt_action_s must be in (0, 1] s, got {self.dt_action_s}")
+        if not 0 < self.chunk_period_s <= 5:
+            raise ValueError(
+                f"ControllerConfig.chunk_period_s must be in (0, 5] s, got {self.chunk_period_s}"
+            )
+        if not 1 <= self.execution_horizon <= self.prediction_horizon:
+            raise ValueError(
+                f"ControllerConfig.execution_horizon must be in [1, prediction_horizon={self.prediction_horizon}], "
+                f"got {self.execution_horizon}"
+            )
+
+
+@dataclass(frozen=True)
+class Command:
+    """What the controller wants the robot to do now."""
+
+    T_base_target: np.ndarray | None  # (4, 4); None: no fresh action (stale chunk) -> hold
+    t_obs_s: float | None  # the observation time the action came from
+    action_index: float  # fractional index into the chunk
+    correction: np.ndarray  # (4, 4) T^lambda applied to the position (identity without TA)
+    diagnostics: dict[str, Any]
+
+
+@dataclass
+class Controller:
+    config: ControllerConfig
+    adapter: MotionAdapter | None = None
+    _poses: np.ndarray | None = None  # (T_p, 4, 4)
+    _t_obs: float | None = None
+    _requested_at: float | None = None
+    stats: dict[str, int] = field(default_factory=lambda: {"chunks": 0, "stale_commands": 0, "commands": 0})
+
+    def __post_init__(self) -> None:
+        if self.config.use_adaptation and self.adapter is None:
+            raise ValueError("ControllerConfig.use_adaptation is on but no adapter was given")
+
+    def reset(self) -> None:
+        self._poses = self._t_obs = self._requested_at = None
+        self.stats = {"chunks": 0, "stale_commands": 0, "commands": 0}
+
+    def wants_chunk(self, now_s: float) -> bool:
+        if self._requested_at is None:
+            return True
+        return now_s - self._requested_at >= self.config.chunk_period_s - 1e-9
+
+    def mark_requested(self, now_s: float) -> None:
+        self._requested_at = now_s
+
+    def accept_chunk(self, t_obs_s: float, poses: np.ndarray, points_base: np.ndarray | None = None) -> bool:
+        """Install a chunk predicted from the observation at `t_obs_s`. An older chunk than the current is dropped."""
+        poses = np.asarray(poses, dtype=float)
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) < self.config.execution_horizon:
+            raise ValueError(
+                f"expected poses (T_p>={self.config.execution_horizon}, 4, 4), got {poses.shape}"
+            )
+        if self._t_obs is not None and t_obs_s <= self._t_obs:
+            return False
+        self._poses, self._t_obs = poses, t_obs_s
+        if self.config.use_adaptation and self.adapter is not None and points_base is not None:
+            self.adapter.set_reference(points_base)
+        self.stats["chunks"] += 1
+        return True
+
+    def command(self, now_s: float, points_base: np.ndarray | None = None) -> Command:
+        """The target for time `now_s`, adapted to the newest cloud when TA is on."""
+        eye = np.eye(4)
+        self.stats["commands"] += 1
+        if self._poses is None or self._t_obs is None:
+            self.stats["stale_commands"] += 1
+            return Command(None, None, -1.0, eye, {"stale": True})
+        cfg = self.config
+        k = (now_s - self._t_obs) / cfg.dt_action_s - 1.0  # fractional action index at now
+        if k > cfg.execution_horizon - 1 + 1e-9:
+            self.stats["stale_commands"] += 1
+            return Command(None, self._t_obs, k, eye, {"stale": True})
+        k_c = min(max(k, 0.0), cfg.execution_horizon - 1.0)
+        i0 = int(np.floor(k_c))
+        i1 = min(i0 + 1, cfg.execution_horizon - 1)
+        w = k_c - i0
+        target = _interpolate(self._poses[i0], self._poses[i1], w)
+        correction, diag = eye, {}
+        if cfg.use_adaptation and self.adapter is not None and points_base is not None:
+            correction, diag = self.adapter.correction(points_base)
+            # TA moves the position only; the predicted orientation is kept (paper, Eq. 12).
+            target = target.copy()
+            target[:3, 3] = correction[:3, :3] @ target[:3, 3] + correction[:3, 3]
+        return Command(target, self._t_obs, k, correction, {"stale": False, **diag})
+
+
+def _interpolate(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """Pose between a and b: linear in position, spherical-linear in rotation."""
+    if w <= 0:
+        return a.copy()
+    if w >= 1:
+        return b.copy()
+    from scipy.spatial.transform import Rotation, Slerp
+
+    out = np.eye(4)
+    out[:3, 3] = (1 - w) * a[:3, 3] + w * b[:3, 3]
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]])))
+    out[:3, :3] = slerp([w]).as_matrix()[0]
+    return out
+
+
+PolicyFactory = Callable[[], ChunkPolicy]

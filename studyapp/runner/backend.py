@@ -1,0 +1,97 @@
+"""What the trial runner needs from a backend (the pybullet world, the real rig, a test fake), and the scenario
+it hands over. Backends adapt the device contracts of ``hardware/`` to this one object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """Everything a backend needs to set up one trial (the condition, the participant, the caps)."""
+
+    garment: str
+    motion: str
+    motion_seed: int
+    height_cm: float
+    arm_length_cm: float
+    sex: str
+    body_model: str | None = None
+    speed_rad_s: float | None = None
+    amplitude_cm: float | None = None
+    frequency_hz: float | None = None
+    shoulder_deg: float | None = None
+    elbow_deg: float | None = None
+    max_duration_s: float | None = None  # simulation cap (500 execution steps)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotSample:
+    """The robot state the runner reads each control cycle."""
+
+    t_s: float
+    T_base_tcp: np.ndarray  # (4, 4)
+    joint_momentum_kgms: float
+    tool_force_n: np.ndarray  # (3,)
+    protective_stop: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
+class CameraSample:
+    t_s: float
+    points_base: np.ndarray  # (N, 3) float32, cropped, robot base frame
+    image: np.ndarray | None = None  # (H, W, 3) uint8, for image-conditioned methods
+
+
+@dataclass(frozen=True, kw_only=True)
+class GroundTruth:
+    """Simulation only: what really happened (never shown to a policy)."""
+
+    dressing_ratio: float
+    inserted: bool
+    invalid_contact: bool
+    fault: str | None = None  # simulator fault (explosion, deep penetration): not the method's failure
+
+
+class TrialBackend(Protocol):
+    name: str  # "sim" | "real"
+    tier: str | None
+    simulated: bool
+
+    def connect(self) -> None: ...
+
+    def prepare(self, scenario: Scenario) -> None:
+        """Reset to the start of a trial: participant posture, garment in the gripper, robot at its start pose."""
+        ...
+
+    def now_s(self) -> float:
+        """The backend's clock: simulated time in simulation, monotonic time on the rig."""
+        ...
+
+    def advance(self, dt_s: float) -> None:
+        """Let `dt_s` of the world pass (simulation: step the physics; rig: nothing, time passes by itself)."""
+        ...
+
+    def robot_state(self) -> RobotSample | None: ...
+
+    def camera_frame(self) -> CameraSample | None: ...
+
+    def send_target(self, T_base_tcp: np.ndarray) -> np.ndarray:
+        """Command a TCP target; returns what was really sent after the arm's own limits."""
+        ...
+
+    def stop_robot(self) -> None: ...
+
+    def insertion_detected(self) -> bool: ...
+
+    def start_motion(self) -> None:
+        """The participant may move from now on (simulation: the motion pattern starts)."""
+        ...
+
+    def ground_truth(self) -> GroundTruth | None: ...
+
+    def close(self) -> None: ...

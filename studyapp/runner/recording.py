@@ -1,0 +1,159 @@
+"""Per-attempt recordings, written incrementally while the trial runs and sealed with a checksum at the end.
+
+Layout of ``recordings/<attempt>/``: ``meta.json``; ``events.jsonl`` (one JSON object a line, fsynced each
+event); one folder per stream (``telemetry/``, ``clouds/``, ``adaptation/``, ...) of numbered ``.npz`` chunks,
+each written to a temporary name, fsynced and renamed, so a kill leaves only whole chunks; ``MANIFEST.json``
+(sha256 of every file and of the whole) written last. A recording without a manifest was interrupted; it is
+still readable up to its last whole chunk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MANIFEST = "MANIFEST.json"
+
+
+def _fsync_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Recorder:
+    """Append-only writer of one attempt's recording. Not thread-safe: one writer thread owns it."""
+
+    def __init__(self, path: Path, meta: Mapping[str, Any], *, chunk_rows: int = 64) -> None:
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=False)
+        self.chunk_rows = chunk_rows
+        self._buffers: dict[str, list[dict[str, np.ndarray]]] = {}
+        self._chunk_index: dict[str, int] = {}
+        self._events = open(self.path / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
+        self.closed = False
+        _fsync_write(
+            self.path / "meta.json", json.dumps(dict(meta), indent=2, sort_keys=True, default=str).encode()
+        )
+
+    def record(self, stream: str, **values: Any) -> None:
+        """Buffer one row of `stream`; every row of a stream must have the same keys and shapes."""
+        row = {k: np.asarray(v) for k, v in values.items()}
+        buf = self._buffers.setdefault(stream, [])
+        if buf and buf[0].keys() != row.keys():
+            raise ValueError(f"stream {stream!r}: row keys {sorted(row)} differ from {sorted(buf[0])}")
+        buf.append(row)
+        if len(buf) >= self.chunk_rows:
+            self._flush(stream)
+
+    def event(self, kind: str, t_s: float, **data: Any) -> None:
+        line = json.dumps({"kind": kind, "t_s": t_s, "wall_time": time.time(), **data}, default=_json_default)
+        self._events.write(line + "\n")
+        self._events.flush()
+        os.fsync(self._events.fileno())
+
+    def _flush(self, stream: str) -> None:
+        buf = self._buffers.get(stream)
+        if not buf:
+            return
+        arrays = {k: np.stack([r[k] for r in buf]) for k in buf[0]}
+        idx = self._chunk_index.get(stream, 0)
+        folder = self.path / stream
+        folder.mkdir(exist_ok=True)
+        import io
+
+        bio = io.BytesIO()
+        np.savez(bio, **arrays)
+        _fsync_write(folder / f"{idx:06d}.npz", bio.getvalue())
+        self._chunk_index[stream] = idx + 1
+        buf.clear()
+
+    def flush(self) -> None:
+        for stream in list(self._buffers):
+            self._flush(stream)
+
+    def close(self, summary: Mapping[str, Any]) -> str:
+        """Flush everything, write the summary and the manifest; return the recording's sha256."""
+        if self.closed:
+            raise RuntimeError("recording already closed")
+        self.flush()
+        self._events.close()
+        _fsync_write(
+            self.path / "summary.json",
+            json.dumps(dict(summary), indent=2, sort_keys=True, default=_json_default).encode(),
+        )
+        files = {
+            str(p.relative_to(self.path)): _sha256(p) for p in sorted(self.path.rglob("*")) if p.is_file()
+        }
+        total = hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()
+        _fsync_write(self.path / MANIFEST, json.dumps({"files": files, "sha256": total}, indent=2).encode())
+        self.closed = True
+        return total
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return str(o)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def verify_recording(path: Path) -> str:
+    """Check a sealed recording against its manifest; return its sha256 or raise ValueError saying what is wrong."""
+    path = Path(path)
+    mf = path / MANIFEST
+    if not mf.exists():
+        raise ValueError(f"{path}: no {MANIFEST} (the recording was interrupted before it was sealed)")
+    manifest = json.loads(mf.read_text())
+    for name, digest in manifest["files"].items():
+        p = path / name
+        if not p.exists():
+            raise ValueError(f"{path}: {name} is missing")
+        if _sha256(p) != digest:
+            raise ValueError(f"{path}: {name} does not match its checksum")
+    total = hashlib.sha256(json.dumps(manifest["files"], sort_keys=True).encode()).hexdigest()
+    if total != manifest["sha256"]:
+        raise ValueError(f"{path}: manifest checksum mismatch")
+    return total
+
+
+def read_recording(path: Path) -> dict[str, Any]:
+    """Everything in a recording (sealed or interrupted): meta, events, summary and each stream's arrays."""
+    path = Path(path)
+    out: dict[str, Any] = {"meta": json.loads((path / "meta.json").read_text()), "streams": {}}
+    events = []
+    ev = path / "events.jsonl"
+    if ev.exists():
+        for line in ev.read_text(encoding="utf-8").splitlines():
+            try:
+                events.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a kill mid-line: everything before it is whole
+    out["events"] = events
+    summary = path / "summary.json"
+    out["summary"] = json.loads(summary.read_text()) if summary.exists() else None
+    out["sealed"] = (path / MANIFEST).exists()
+    for folder in sorted(p for p in path.iterdir() if p.is_dir()):
+        chunks = [np.load(c) for c in sorted(folder.glob("*.npz"))]
+        if chunks:
+            out["streams"][folder.name] = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0].files}
+    return out

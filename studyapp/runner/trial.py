@@ -1,0 +1,607 @@
+"""The trial state machine: preflight -> static insertion -> motion -> end -> outcome -> committed.
+
+Headless: it drives a TrialBackend through the two-rate controller, lets the safety supervisor veto every cycle,
+records everything into the attempt's recording, and reports progress only through events (``on_event``), so
+the CLI and the TUI are faces that render what they are told.
+
+Two pacings share one loop. ``lockstep`` (simulation dry-runs): the world advances one control period per tick
+and waits for inference, so results do not depend on the machine's speed; the wall time each tick took is still
+measured and a tick slower than its period is counted as a deadline the real-time loop would have missed.
+``realtime`` (the rig, and ``bench loop``): ticks are paced by the wall clock and inference runs in a worker
+thread; a late tick or a chunk that is not ready in time is a real miss.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from sqlalchemy import select
+
+from policies.controller import ChunkPolicy, Controller, ControllerConfig, MotionAdapter
+from studyapp.runner.backend import Scenario, TrialBackend
+from studyapp.runner.recording import Recorder
+from studyapp.runner.safety import SafetyLimits, SafetySample, SafetySupervisor, SafetyVerdict
+from studyapp.runner.virtual_participant import TrialMeasures, rate
+from studyapp.store.models import Attempt, Condition, SafetyEvent, Trial
+from studyapp.study import (
+    StudyHandle,
+    _rating_score,
+    _ratio,
+    hold_attempt_lock,
+    start_attempt,
+)
+
+COMPLETE_RATIO = 0.98  # the sleeve has reached the shoulder
+END_REASONS = (
+    "dressing_complete",
+    "invalid_contact",
+    "stall",
+    "safety_force",
+    "safety_momentum",
+    "protective_stop",
+    "operator_stop",
+    "step_cap",
+    "device_fault",
+    "simulator_fault",
+)
+
+
+class PreflightError(RuntimeError):
+    """The trial cannot start (no checkpoint, device not connected, ...); nothing was written, it stays pending."""
+
+
+@dataclass(frozen=True)
+class LoadedMethod:
+    """A method ready to run: its policy, whether TA is on, and what it was loaded from."""
+
+    policy: ChunkPolicy
+    use_adaptation: bool
+    checkpoint_sha256: str | None
+    needs_image: bool = False
+
+
+MethodLoader = Callable[[str], LoadedMethod]  # raises PreflightError with a reason
+AdapterFactory = Callable[[Scenario], MotionAdapter]
+
+
+@dataclass(frozen=True)
+class RunnerEvent:
+    kind: str  # trial_started | phase | telemetry | safety | trial_finished | preflight_failed
+    trial_id: int
+    t_s: float
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+class StopRequest:
+    """Operator stop, available at every moment of a trial (set from any thread)."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.reason = "operator_stop"
+
+    def request(self, reason: str = "operator_stop") -> None:
+        self.reason = reason
+        self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def clear(self) -> None:
+        self._event.clear()
+
+
+@dataclass(frozen=True, kw_only=True)
+class AttemptResult:
+    trial_id: int
+    attempt_id: int
+    termination_reason: str
+    dressing_ratio: float | None
+    insertion_success: bool | None
+    committed: bool  # outcome entered (simulation) vs awaiting the experimenter's measurement
+    loop: dict[str, Any]  # achieved rates, latencies, deadline misses
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoopSettings:
+    control_rate_hz: float = 50.0
+    pacing: Literal["lockstep", "realtime"] = "lockstep"
+    telemetry_every: int = 5  # post a telemetry event to the faces every N ticks
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.control_rate_hz <= 1000:
+            raise ValueError(f"LoopSettings.control_rate_hz must be in [1, 1000], got {self.control_rate_hz}")
+
+
+def scenario_for_trial(study: StudyHandle, trial_id: int) -> tuple[Scenario, str]:
+    """The scenario (condition + participant + caps) and the method of a trial."""
+    spec = study.protocol.spec
+    with study.session() as s:
+        t = s.get(Trial, trial_id)
+        if t is None:
+            raise PreflightError(f"no trial {trial_id}")
+        cond: Condition = t.condition
+        p = cond.slot.participant
+        if p is None:
+            raise PreflightError(f"trial {trial_id}: slot {cond.slot.slot} has no participant enrolled")
+        params = json.loads(cond.params_json)
+        max_duration = spec.termination.sim_max_steps / spec.control.chunk_rate_hz
+        return (
+            Scenario(
+                garment=cond.garment,
+                motion=cond.motion,
+                motion_seed=cond.motion_seed,
+                height_cm=p.height_cm,
+                arm_length_cm=p.arm_length_cm,
+                sex=p.sex,
+                body_model=params.get("body_model") or cond.slot.body_model,
+                speed_rad_s=params.get("speed_rad_s"),
+                amplitude_cm=params.get("amplitude_cm"),
+                frequency_hz=params.get("frequency_hz"),
+                shoulder_deg=params.get("shoulder_deg"),
+                elbow_deg=params.get("elbow_deg"),
+                max_duration_s=max_duration,
+            ),
+            t.method,
+        )
+
+
+class TrialRunner:
+    def __init__(
+        self,
+        study: StudyHandle,
+        backend: TrialBackend,
+        load_method: MethodLoader,
+        adapter_factory: AdapterFactory | None,
+        *,
+        settings: LoopSettings | None = None,
+        on_event: Callable[[RunnerEvent], None] | None = None,
+        operator: str | None = None,
+    ) -> None:
+        self.study = study
+        self.backend = backend
+        self.load_method = load_method
+        self.adapter_factory = adapter_factory
+        self.settings = settings or LoopSettings()
+        self.on_event = on_event or (lambda e: None)
+        self.operator = operator
+        spec = study.protocol.spec
+        self.limits = SafetyLimits(
+            max_joint_momentum_kgms=spec.safety.max_joint_momentum_kgms,
+            max_tool_force_n=spec.safety.max_tool_force_n,
+            stall_timeout_s=spec.termination.stall_timeout_s,
+        )
+        self.control = spec.control
+
+    # -----------------------------------------------------------------------------------------------------------
+    def preflight(self, trial_id: int) -> tuple[Scenario, str, LoadedMethod]:
+        scenario, method = scenario_for_trial(self.study, trial_id)
+        loaded = self.load_method(method)  # raises PreflightError (e.g. checkpoint missing)
+        try:
+            self.backend.connect()
+        except Exception as exc:  # a device that does not answer: the trial stays pending
+            raise PreflightError(f"backend {self.backend.name} did not connect: {exc}") from exc
+        return scenario, method, loaded
+
+    def run_trial(
+        self, trial_id: int, stop: StopRequest | None = None, *, rerun: bool = False
+    ) -> AttemptResult:
+        """Run one attempt of a pending trial to its end. Preflight failures raise PreflightError, writing nothing."""
+        stop = stop or StopRequest()
+        try:
+            scenario, method, loaded = self.preflight(trial_id)
+        except PreflightError as exc:
+            self.on_event(RunnerEvent("preflight_failed", trial_id, 0.0, {"reason": str(exc)}))
+            raise
+        cfg = ControllerConfig(
+            dt_action_s=1.0 / self.control.chunk_rate_hz,
+            chunk_period_s=1.0 / self.control.chunk_rate_hz,
+            execution_horizon=self.control.execution_horizon,
+            prediction_horizon=self.control.prediction_horizon,
+            use_adaptation=loaded.use_adaptation,
+        )
+        adapter = None
+        if loaded.use_adaptation:
+            if self.adapter_factory is None:
+                raise PreflightError(f"{method} needs trajectory adaptation but no adapter is configured")
+            adapter = self.adapter_factory(scenario)
+        controller = Controller(cfg, adapter)
+        self.backend.prepare(scenario)
+
+        attempt_id = start_attempt(
+            self.study,
+            trial_id,
+            backend=self.backend.name,
+            tier=self.backend.tier,
+            simulated=self.backend.simulated,
+            rerun=rerun,
+            actor=self.operator,
+        )
+        lock = hold_attempt_lock(self.study, attempt_id)
+        try:
+            rec_rel = f"recordings/a{attempt_id:06d}"
+            recorder = Recorder(
+                self.study.path / rec_rel,
+                {
+                    "trial_id": trial_id,
+                    "attempt_id": attempt_id,
+                    "method": method,
+                    "use_adaptation": loaded.use_adaptation,
+                    "checkpoint_sha256": loaded.checkpoint_sha256,
+                    "scenario": scenario.__dict__,
+                    "backend": self.backend.name,
+                    "tier": self.backend.tier,
+                    "pacing": self.settings.pacing,
+                    "control_rate_hz": self.settings.control_rate_hz,
+                    "controller": cfg.__dict__,
+                    "limits": self.limits.__dict__,
+                    "protocol_sha256": self.study.protocol.sha256,
+                },
+            )
+            self.on_event(
+                RunnerEvent("trial_started", trial_id, 0.0, {"attempt_id": attempt_id, "method": method})
+            )
+            outcome = self._loop(trial_id, scenario, loaded, controller, recorder, stop)
+            sha = recorder.close(outcome["summary"])
+            return self._commit(trial_id, attempt_id, rec_rel, sha, scenario, outcome)
+        finally:
+            lock.close()
+
+    # -----------------------------------------------------------------------------------------------------------
+    def _loop(
+        self,
+        trial_id: int,
+        scenario: Scenario,
+        loaded: LoadedMethod,
+        controller: Controller,
+        rec: Recorder,
+        stop: StopRequest,
+    ) -> dict[str, Any]:
+        b = self.backend
+        period = 1.0 / self.settings.control_rate_hz
+        realtime = self.settings.pacing == "realtime"
+        supervisor = SafetySupervisor(self.limits)
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference") if realtime else None
+        pending: Future | None = None
+        pending_obs: tuple[float, np.ndarray] | None = None
+        phase = "static_insertion"
+        t0 = b.now_s()
+        t_motion = None
+        inserted = False
+        verdict: SafetyVerdict | None = None
+        reason: str | None = None
+        last_frame_s = last_state_s = None
+        tick = 0
+        peak_force = 0.0
+        force_motion: list[float] = []
+        tick_ms: list[float] = []
+        infer_ms: list[float] = []
+        ta_ms: list[float] = []
+        chunk_times: list[float] = []
+        late_ticks = 0
+        gt = None
+        frame = None
+        wall_next = time.perf_counter()
+        try:
+            while reason is None:
+                tick_start = time.perf_counter()
+                now = b.now_s() - t0
+                state = b.robot_state()
+                new_frame = b.camera_frame()
+                if new_frame is not None:
+                    frame, last_frame_s = new_frame, now
+                if state is not None:
+                    last_state_s = now
+                # A device that stops answering is a fault (the sim answers every tick; the rig may not).
+                verdict = supervisor.device_check(now, last_frame_s, last_state_s) if tick > 0 else None
+                if verdict is None and state is None:
+                    verdict = supervisor.device_check(now, last_frame_s, None) if tick > 0 else None
+                if verdict is None and state is not None:
+                    force = float(np.linalg.norm(state.tool_force_n))
+                    peak_force = max(peak_force, force)
+                    if phase == "motion":
+                        force_motion.append(force)
+                    verdict = supervisor.check(
+                        SafetySample(
+                            t_s=now,
+                            joint_momentum_kgms=state.joint_momentum_kgms,
+                            tool_force_n=force,
+                            tcp_position_m=state.T_base_tcp[:3, 3],
+                            protective_stop=state.protective_stop,
+                        )
+                    )
+                if verdict is not None:
+                    b.stop_robot()  # in this same cycle, before anything else
+                    reason = verdict.kind
+                    self._safety_event(rec, trial_id, verdict)
+                    break
+                if stop.is_set():
+                    b.stop_robot()
+                    reason = stop.reason
+                    rec.event("operator_stop", now)
+                    break
+
+                # -- chunks (15 Hz) ------------------------------------------------------------------------
+                if pending is not None and pending.done():
+                    poses, dt_ms = pending.result()
+                    infer_ms.append(dt_ms)
+                    assert pending_obs is not None
+                    if controller.accept_chunk(pending_obs[0], poses, pending_obs[1]):
+                        chunk_times.append(now)
+                        rec.record("clouds", t_obs_s=pending_obs[0], points_base=pending_obs[1])
+                    pending = None
+                if (
+                    pending is None
+                    and frame is not None
+                    and state is not None
+                    and controller.wants_chunk(now)
+                ):
+                    controller.mark_requested(now)
+                    obs_t, pts, T = now, frame.points_base, state.T_base_tcp
+                    if realtime:
+                        assert pool is not None
+                        pending_obs = (obs_t, pts)
+                        pending = pool.submit(_timed_predict, loaded.policy, pts, T)
+                    else:
+                        poses, dt_ms = _timed_predict(loaded.policy, pts, T)
+                        infer_ms.append(dt_ms)
+                        if controller.accept_chunk(obs_t, poses, pts):
+                            chunk_times.append(now)
+                            rec.record("clouds", t_obs_s=obs_t, points_base=pts)
+
+                # -- adaptation and command (50 Hz) ------------------------------------------------------
+                t_ta = time.perf_counter()
+                cmd = controller.command(now, frame.points_base if frame is not None else None)
+                if loaded.use_adaptation and cmd.T_base_target is not None:
+                    ta_ms.append((time.perf_counter() - t_ta) * 1000.0)
+                sent = None
+                if cmd.T_base_target is not None:
+                    sent = b.send_target(cmd.T_base_target)
+                if state is not None:
+                    rec.record(
+                        "telemetry",
+                        t_s=now,
+                        T_base_tcp=state.T_base_tcp,
+                        T_base_target=sent if sent is not None else np.full((4, 4), np.nan),
+                        correction=cmd.correction,
+                        tool_force_n=state.tool_force_n,
+                        joint_momentum_kgms=state.joint_momentum_kgms,
+                        stale=bool(cmd.T_base_target is None),
+                        phase=1 if phase == "motion" else 0,
+                    )
+                if loaded.use_adaptation and cmd.diagnostics and not cmd.diagnostics.get("stale", False):
+                    rec.record("adaptation", t_s=now, **_numeric(cmd.diagnostics))
+
+                # -- ground truth, phases and ends --------------------------------------------------------
+                gt = b.ground_truth()
+                if gt is not None:
+                    if gt.fault:
+                        reason = "simulator_fault"
+                        rec.event("simulator_fault", now, fault=gt.fault)
+                        b.stop_robot()
+                        break
+                    if gt.invalid_contact:
+                        reason = "invalid_contact"
+                        rec.event("invalid_contact", now)
+                        b.stop_robot()
+                        break
+                    if gt.dressing_ratio >= COMPLETE_RATIO:
+                        reason = "dressing_complete"
+                        break
+                if phase == "static_insertion" and b.insertion_detected():
+                    inserted = True
+                    phase, t_motion = "motion", now
+                    b.start_motion()
+                    rec.event("phase", now, phase="motion")
+                    self.on_event(RunnerEvent("phase", trial_id, now, {"phase": "motion"}))
+                if scenario.max_duration_s is not None and b.simulated and now >= scenario.max_duration_s:
+                    reason = "step_cap"
+                    break
+
+                if tick % self.settings.telemetry_every == 0 and state is not None:
+                    self.on_event(
+                        RunnerEvent(
+                            "telemetry",
+                            trial_id,
+                            now,
+                            {
+                                "phase": phase,
+                                "tool_force_n": float(np.linalg.norm(state.tool_force_n)),
+                                "joint_momentum_kgms": state.joint_momentum_kgms,
+                                "dressing_ratio": gt.dressing_ratio if gt else None,
+                                "tcp_m": state.T_base_tcp[:3, 3].tolist(),
+                            },
+                        )
+                    )
+                elapsed = time.perf_counter() - tick_start
+                tick_ms.append(elapsed * 1000.0)
+                tick += 1
+                if realtime:
+                    wall_next += period
+                    slack = wall_next - time.perf_counter()
+                    if slack > 0:
+                        time.sleep(slack)
+                    else:
+                        late_ticks += 1
+                        if slack < -period:  # far behind: re-anchor instead of bursting to catch up
+                            wall_next = time.perf_counter()
+                    b.advance(period)
+                else:
+                    if elapsed > period:
+                        late_ticks += 1
+                    b.advance(period)
+        finally:
+            b.stop_robot()
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+        duration = b.now_s() - t0
+        ratio = gt.dressing_ratio if gt is not None else None
+        loop = _loop_stats(tick_ms, infer_ms, ta_ms, chunk_times, duration, late_ticks, controller, period)
+        summary = {
+            "termination_reason": reason,
+            "duration_s": duration,
+            "ticks": tick,
+            "inserted": bool(inserted or (gt is not None and gt.inserted)),
+            "t_insertion_s": t_motion,
+            "dressing_ratio_gt": ratio,
+            "peak_force_n": peak_force,
+            "mean_force_motion_n": float(np.mean(force_motion)) if force_motion else 0.0,
+            "loop": loop,
+        }
+        rec.event("trial_finished", duration, reason=reason)
+        self.on_event(RunnerEvent("trial_finished", trial_id, duration, {"reason": reason, "loop": loop}))
+        return {"reason": reason, "summary": summary, "gt": gt}
+
+    def _safety_event(self, rec: Recorder, trial_id: int, v: SafetyVerdict) -> None:
+        rec.flush()  # the telemetry window around the event is on disk before anything else happens
+        rec.event("safety", v.t_s, safety_kind=v.kind, value=v.value, limit=v.limit, message=v.message)
+        self.on_event(RunnerEvent("safety", trial_id, v.t_s, {"kind": v.kind, "message": v.message}))
+        self._pending_safety = getattr(self, "_pending_safety", []) + [v]
+
+    # -----------------------------------------------------------------------------------------------------------
+    def _commit(
+        self,
+        trial_id: int,
+        attempt_id: int,
+        rec_rel: str,
+        sha: str,
+        scenario: Scenario,
+        outcome: dict[str, Any],
+    ) -> AttemptResult:
+        """Finish the attempt in one transaction; in simulation the measured outcome commits with it."""
+        from datetime import UTC, datetime
+
+        from studyapp.store.models import Rating
+
+        reason = outcome["reason"]
+        summary = outcome["summary"]
+        gt = outcome["gt"]
+        safety = getattr(self, "_pending_safety", [])
+        self._pending_safety = []
+        simulated = self.backend.simulated and gt is not None
+        ratio = covered = None
+        with self.study.session(actor=self.operator, reason=f"attempt ended: {reason}") as s:
+            a = s.scalars(select(Attempt).where(Attempt.id == attempt_id)).one()
+            a.ended_at = datetime.now(UTC)
+            a.termination_reason = reason
+            a.recording_path = rec_rel
+            a.recording_sha256 = sha
+            for v in safety:
+                s.add(
+                    SafetyEvent(
+                        attempt_id=a.id,
+                        t_s=v.t_s,
+                        kind=v.kind,
+                        value=v.value,
+                        limit_value=v.limit,
+                        details_json=json.dumps({"message": v.message}),
+                    )
+                )
+            if simulated:
+                ratio_gt = float(np.clip(gt.dressing_ratio, 0.0, 1.0))
+                covered = ratio_gt * scenario.arm_length_cm
+                ratio = _ratio(covered, scenario.arm_length_cm)
+                levels = rate(
+                    TrialMeasures(
+                        mean_force_motion_n=summary["mean_force_motion_n"],
+                        peak_force_n=summary["peak_force_n"],
+                        termination_reason=reason,
+                        dressing_ratio=ratio,
+                    )
+                )
+                a.covered_arm_length_cm = covered
+                a.dressing_ratio = ratio
+                a.insertion_success = bool(summary["inserted"])
+                for scale, level in levels.items():
+                    if any(r.key == scale for r in self.study.protocol.spec.ratings):
+                        a.ratings.append(
+                            Rating(
+                                scale=scale,
+                                level=level,
+                                score=_rating_score(self.study, scale, level),
+                                simulated=True,
+                            )
+                        )
+                a.status = "completed"
+                for other in a.trial.attempts:
+                    if other.accepted and other is not a:
+                        other.accepted = False
+                a.accepted = True
+                a.trial.status = "completed"
+            else:
+                a.status = "awaiting_outcome"
+                a.trial.status = "awaiting_outcome"
+        return AttemptResult(
+            trial_id=trial_id,
+            attempt_id=attempt_id,
+            termination_reason=reason,
+            dressing_ratio=ratio,
+            insertion_success=bool(summary["inserted"]) if simulated else None,
+            committed=simulated,
+            loop=summary["loop"],
+        )
+
+
+def _timed_predict(policy: ChunkPolicy, points: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, float]:
+    t = time.perf_counter()
+    poses = policy.predict_poses(points, T)
+    return poses, (time.perf_counter() - t) * 1000.0
+
+
+def _numeric(d: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, bool | int | float | np.ndarray | np.generic):
+            out[k] = v
+    return out
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def _loop_stats(
+    tick_ms: list[float],
+    infer_ms: list[float],
+    ta_ms: list[float],
+    chunk_times: list[float],
+    duration_s: float,
+    late_ticks: int,
+    controller: Controller,
+    period_s: float,
+) -> dict[str, Any]:
+    ticks = len(tick_ms)
+    intervals = np.diff(chunk_times) if len(chunk_times) > 1 else np.array([])
+    return {
+        "ticks": ticks,
+        "duration_s": duration_s,
+        "control_rate_hz": ticks / duration_s if duration_s > 0 else None,
+        "chunk_rate_hz": (len(intervals) / float(intervals.sum()))
+        if intervals.size and intervals.sum() > 0
+        else None,
+        "chunks": len(chunk_times),
+        "tick_ms_p50": _pct(tick_ms, 50),
+        "tick_ms_p95": _pct(tick_ms, 95),
+        "tick_ms_p99": _pct(tick_ms, 99),
+        "inference_ms_p50": _pct(infer_ms, 50),
+        "inference_ms_p95": _pct(infer_ms, 95),
+        "ta_ms_p50": _pct(ta_ms, 50),
+        "ta_ms_p95": _pct(ta_ms, 95),
+        "ta_ms_p99": _pct(ta_ms, 99),
+        "deadline_period_ms": period_s * 1000.0,
+        "late_ticks": late_ticks,
+        "late_tick_fraction": late_ticks / ticks if ticks else None,
+        "stale_commands": controller.stats["stale_commands"],
+        "stale_fraction": controller.stats["stale_commands"] / max(controller.stats["commands"], 1),
+    }
+
+
+def recording_dir(study: StudyHandle, attempt_id: int) -> Path:
+    return study.path / f"recordings/a{attempt_id:06d}"

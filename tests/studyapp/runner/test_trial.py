@@ -1,0 +1,175 @@
+"""The trial runner end to end through the real controller, store and recorder, on the fake backend."""
+
+from __future__ import annotations
+
+import pytest
+from sqlalchemy import select
+
+from studyapp.runner.recording import read_recording, verify_recording
+from studyapp.runner.trial import LoopSettings, PreflightError, StopRequest, TrialRunner
+from studyapp.store.models import Attempt, SafetyEvent
+from studyapp.study import StudyHandle, enrol, schedule_rows
+
+
+@pytest.fixture
+def study(canonical_study: StudyHandle) -> StudyHandle:
+    enrol(canonical_study, sex="x", height_cm=170, arm_length_cm=70, simulated=True, actor="dry-run")
+    return canonical_study
+
+
+def first_trial(study: StudyHandle, method: str | None = None) -> int:
+    rows = schedule_rows(study, "P01")
+    return next(r["trial_id"] for r in rows if method is None or r["method"] == method)
+
+
+def runner(study, world, fakes, policy=None, use_ta=True, **kw) -> TrialRunner:
+    policy = policy or fakes["TowardShoulder"]()
+    return TrialRunner(
+        study,
+        world,
+        fakes["loader_for"](policy, use_ta),
+        lambda scenario: fakes["MeanShiftAdapter"](),
+        operator="tester",
+        **kw,
+    )
+
+
+def test_a_good_trial_dresses_and_commits_with_a_sealed_recording(study, world, fakes) -> None:
+    res = runner(study, world, fakes).run_trial(first_trial(study, "ours"))
+    assert res.termination_reason == "dressing_complete" and res.committed
+    assert res.dressing_ratio >= 0.98 and res.insertion_success
+    with study.session() as s:
+        a = s.get(Attempt, res.attempt_id)
+        assert a.status == "completed" and a.accepted and a.recording_sha256
+        assert {r.scale for r in a.ratings} == {"freedom_of_movement", "comfort"} and all(
+            r.simulated for r in a.ratings
+        )
+        path = study.path / a.recording_path
+    assert verify_recording(path) == a.recording_sha256
+    data = read_recording(path)
+    assert data["summary"]["termination_reason"] == "dressing_complete"
+    # every completed tick is recorded, plus the tick the trial ended in
+    assert len(data["streams"]["telemetry"]["t_s"]) in (
+        data["summary"]["ticks"],
+        data["summary"]["ticks"] + 1,
+    )
+    assert "clouds" in data["streams"] and "adaptation" in data["streams"]
+    assert [e["kind"] for e in data["events"]][:1] == ["phase"]  # static insertion, then motion
+    loop = res.loop
+    assert loop["control_rate_hz"] == pytest.approx(50.0, rel=0.02)
+    assert loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.2)
+
+
+@pytest.mark.parametrize(
+    ("fault", "reason"),
+    [
+        ({"force_spike_at_s": 0.5}, "safety_force"),
+        ({"momentum_spike_at_s": 0.5}, "safety_momentum"),
+        ({"camera_freeze_at_s": 0.5}, "device_fault"),
+        ({"robot_disconnect_at_s": 0.5}, "device_fault"),
+        ({"invalid_contact_at_s": 0.5}, "invalid_contact"),
+        ({"sim_fault_at_s": 0.5}, "simulator_fault"),
+    ],
+)
+def test_each_fault_stops_the_robot_and_is_recorded(study, fakes, fault, reason) -> None:
+    world = fakes["FakeWorld"](faults=fakes["Faults"](**fault))
+    res = runner(study, world, fakes).run_trial(first_trial(study))
+    assert res.termination_reason == reason
+    at = next(iter(fault.values()))
+    # Stopped within one control cycle of the fault (device faults: within the device timeout).
+    limit = at + (0.5 + 0.02 if reason == "device_fault" else 0.02) + 1e-9
+    assert world.stopped_at and world.stopped_at[0] <= limit
+    with study.session() as s:
+        a = s.get(Attempt, res.attempt_id)
+        assert a.termination_reason == reason
+        events = s.scalars(select(SafetyEvent).where(SafetyEvent.attempt_id == a.id)).all()
+        if reason in ("safety_force", "safety_momentum", "device_fault"):
+            assert [e.kind for e in events] == [reason]
+        rec = read_recording(study.path / a.recording_path)
+    assert rec["sealed"]
+    assert any(e["kind"] in ("safety", reason) for e in rec["events"])
+
+
+def test_a_stalled_robot_ends_the_trial_after_the_stall_timeout(study, world, fakes) -> None:
+    res = runner(study, world, fakes, policy=fakes["TowardShoulder"](stuck=True)).run_trial(
+        first_trial(study)
+    )
+    assert res.termination_reason == "stall"
+    assert 5.0 < world.stopped_at[0] <= 5.0 + 0.05
+
+
+def test_operator_stop_at_any_moment(study, world, fakes) -> None:
+    stop = StopRequest()
+    events = []
+
+    def on_event(e):
+        events.append(e)
+        if e.kind == "telemetry" and e.t_s > 0.3:
+            stop.request()
+
+    res = runner(study, world, fakes, on_event=on_event).run_trial(first_trial(study), stop)
+    assert res.termination_reason == "operator_stop" and world.stopped_at[0] < 0.5
+    assert events[0].kind == "trial_started" and events[-1].kind == "trial_finished"
+
+
+def test_step_cap_in_simulation(study, fakes) -> None:
+    world = fakes["FakeWorld"](speed_mps=0.003)  # steady (no stall) but far too slow to finish
+    policy = fakes["TowardShoulder"](step_m=0.05)
+    res = runner(study, world, fakes, policy=policy).run_trial(first_trial(study))
+    assert res.termination_reason == "step_cap"
+    assert world.t == pytest.approx(500 / 15, abs=0.05)
+
+
+def test_missing_checkpoint_fails_preflight_and_writes_nothing(study, world, fakes, dump_store) -> None:
+    def load(method):
+        raise PreflightError(f"no checkpoint for {method}")
+
+    r = TrialRunner(study, world, load, None, operator="t")
+    before = dump_store(study.path)
+    with pytest.raises(PreflightError, match="no checkpoint"):
+        r.run_trial(first_trial(study))
+    assert dump_store(study.path) == before
+    assert not any(study.recordings_dir.iterdir())
+
+
+def test_unreachable_device_fails_preflight(study, fakes, dump_store) -> None:
+    world = fakes["FakeWorld"](faults=fakes["Faults"](connect_fails=True))
+    before = dump_store(study.path)
+    with pytest.raises(PreflightError, match="did not connect"):
+        runner(study, world, fakes).run_trial(first_trial(study))
+    assert dump_store(study.path) == before
+
+
+def test_adaptation_follows_a_moving_arm(study, fakes) -> None:
+    # After insertion the arm sways in y; with TA the opening follows it, without TA it lags behind.
+    results = {}
+    for use_ta in (True, False):
+        world = fakes["FakeWorld"](arm_motion_amplitude_m=0.15)
+        res = runner(study, world, fakes, use_ta=use_ta).run_trial(
+            first_trial(study, "ours"), rerun=not use_ta
+        )
+        with study.session() as s:
+            path = study.path / s.get(Attempt, res.attempt_id).recording_path
+        tel = read_recording(path)["streams"]["telemetry"]
+        moving = tel["phase"] == 1
+        results[use_ta] = tel
+        assert moving.any()
+    import numpy as np
+
+    def lag(tel):
+        t = tel["t_s"][tel["phase"] == 1]
+        target_y = tel["T_base_target"][tel["phase"] == 1][:, 1, 3]
+        ok = ~np.isnan(target_y)
+        arm_y = 0.15 * np.sin(2.0 * t[ok])  # the fake arm's sway, in the trial's clock
+        return float(np.sqrt(np.mean((target_y[ok] - arm_y) ** 2)))
+
+    assert lag(results[True]) < 0.5 * lag(results[False])
+
+
+def test_realtime_pacing_holds_its_rates(study, world, fakes) -> None:
+    r = runner(study, world, fakes, settings=LoopSettings(pacing="realtime"))
+    res = r.run_trial(first_trial(study, "ours"))
+    assert res.termination_reason == "dressing_complete"
+    assert res.loop["control_rate_hz"] == pytest.approx(50.0, rel=0.05)
+    assert res.loop["late_tick_fraction"] < 0.05
+    assert res.loop["chunks"] >= 10
