@@ -179,6 +179,7 @@ class TrialRunner:
             stall_timeout_s=spec.termination.stall_timeout_s,
         )
         self.control = spec.control
+        self._pending_safety: list[SafetyVerdict] = []  # safety events of the running attempt, stored at commit
 
     # -----------------------------------------------------------------------------------------------------------
     def preflight(self, trial_id: int) -> tuple[Scenario, str, LoadedMethod]:
@@ -463,7 +464,7 @@ class TrialRunner:
         rec.flush()  # the telemetry window around the event is on disk before anything else happens
         rec.event("safety", v.t_s, safety_kind=v.kind, value=v.value, limit=v.limit, message=v.message)
         self.on_event(RunnerEvent("safety", trial_id, v.t_s, {"kind": v.kind, "message": v.message}))
-        self._pending_safety = getattr(self, "_pending_safety", []) + [v]
+        self._pending_safety.append(v)
 
     # -----------------------------------------------------------------------------------------------------------
     def _commit(
@@ -483,8 +484,7 @@ class TrialRunner:
         reason = outcome["reason"]
         summary = outcome["summary"]
         gt = outcome["gt"]
-        safety = getattr(self, "_pending_safety", [])
-        self._pending_safety = []
+        safety, self._pending_safety = self._pending_safety, []
         simulated = self.backend.simulated and gt is not None
         ratio = covered = None
         with self.study.session(actor=self.operator, reason=f"attempt ended: {reason}") as s:

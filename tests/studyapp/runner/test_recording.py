@@ -32,7 +32,7 @@ def test_roundtrip_and_checksum(tmp_path: Path) -> None:
     )
     assert verify_recording(tmp_path / "a1") == sha
     (tmp_path / "a1" / "events.jsonl").write_text("tampered\n")
-    with pytest.raises(ValueError, match="events.jsonl does not match"):
+    with pytest.raises(ValueError, match=r"events\.jsonl does not match"):
         verify_recording(tmp_path / "a1")
 
 
