@@ -419,6 +419,8 @@ def start_attempt(
         s.add(a)
         t.status = "running"
         s.flush()
+        # Known before the first sample is written, so an interrupted attempt still points at its partial data.
+        a.recording_path = f"recordings/a{a.id:06d}"
         return a.id
 
 

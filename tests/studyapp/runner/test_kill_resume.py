@@ -1,0 +1,127 @@
+"""Never lose a trial: a runner killed with SIGKILL mid-attempt leaves every finished attempt intact, the store
+consistent, and the interrupted attempt kept, marked interrupted, with its trial pending again."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from sqlalchemy import select
+
+from studyapp.runner.recording import read_recording, verify_recording
+from studyapp.runner.trial import LoopSettings, TrialRunner
+from studyapp.store.models import Attempt
+from studyapp.study import enrol, open_study, recover_interrupted, schedule_rows
+
+CHILD = r"""
+import sys
+sys.path.insert(0, sys.argv[2])
+from conftest import FakeWorld, MeanShiftAdapter, TowardShoulder, loader_for
+from studyapp.runner.trial import LoopSettings, TrialRunner
+from studyapp.study import open_study
+
+study = open_study(sys.argv[1])
+trial = int(sys.argv[3])
+events = lambda e: print(e.kind, flush=True) if e.kind == "trial_started" else None
+# realtime pacing and a slow arm: the attempt takes many seconds, long enough to be killed in the middle
+runner = TrialRunner(study, FakeWorld(speed_mps=0.02), loader_for(TowardShoulder()), lambda s: MeanShiftAdapter(),
+                     settings=LoopSettings(pacing="realtime"), on_event=events, operator="child")
+runner.run_trial(trial)
+print("finished", flush=True)
+"""
+
+
+def test_kill_mid_trial_then_resume(canonical_study, fakes, tmp_path: Path) -> None:
+    study = canonical_study
+    enrol(study, sex="x", height_cm=170, arm_length_cm=70, simulated=True, actor="t")
+    rows = schedule_rows(study, "P01")
+    done_trial, killed_trial = rows[0]["trial_id"], rows[1]["trial_id"]
+
+    finished = TrialRunner(
+        study,
+        fakes["FakeWorld"](),
+        fakes["loader_for"](fakes["TowardShoulder"]()),
+        lambda s: fakes["MeanShiftAdapter"](),
+        operator="t",
+    ).run_trial(done_trial)
+    assert finished.committed
+
+    here = str(Path(__file__).parent)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(study.path), here, str(killed_trial)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline().strip()
+    assert line == "trial_started", proc.stderr.read() if proc.stderr else ""
+    time.sleep(1.5)  # well inside the attempt (which needs > 10 s)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+
+    # A fresh process (here: a fresh handle) finds the store consistent and the finished attempt untouched.
+    study2 = open_study(study.path)
+    with study2.session() as s:
+        running = s.scalars(select(Attempt).where(Attempt.status == "running")).all()
+        assert [a.trial_id for a in running] == [killed_trial]
+        done = s.scalars(select(Attempt).where(Attempt.trial_id == done_trial)).one()
+        assert done.status == "completed" and done.accepted
+        done_path, done_sha = study2.path / done.recording_path, done.recording_sha256
+    assert verify_recording(done_path) == done_sha
+
+    recovered = recover_interrupted(study2, actor="t")
+    assert len(recovered) == 1
+    assert recover_interrupted(study2, actor="t") == []  # idempotent
+    by_id = {r["trial_id"]: r for r in schedule_rows(study2, "P01")}
+    assert by_id[killed_trial]["status"] == "pending" and by_id[done_trial]["status"] == "completed"
+    with study2.session() as s:
+        a = s.get(Attempt, recovered[0])
+        assert a.status == "interrupted" and a.termination_reason == "interrupted"
+        partial = read_recording(study2.path / a.recording_path)
+    assert not partial["sealed"] and partial["meta"]["trial_id"] == killed_trial
+
+    # The rerun adds an attempt and keeps the interrupted one.
+    res = TrialRunner(
+        study2,
+        fakes["FakeWorld"](),
+        fakes["loader_for"](fakes["TowardShoulder"]()),
+        lambda s: fakes["MeanShiftAdapter"](),
+        operator="t",
+    ).run_trial(killed_trial)
+    assert res.committed
+    with study2.session() as s:
+        attempts = s.scalars(
+            select(Attempt).where(Attempt.trial_id == killed_trial).order_by(Attempt.number)
+        ).all()
+        assert [(a.number, a.status, a.accepted) for a in attempts] == [
+            (1, "interrupted", False),
+            (2, "completed", True),
+        ]
+    study2.close()
+
+
+def test_recovery_leaves_a_live_runner_alone(canonical_study, fakes) -> None:
+    study = canonical_study
+    enrol(study, sex="x", height_cm=170, arm_length_cm=70, simulated=True, actor="t")
+    trial = schedule_rows(study, "P01")[0]["trial_id"]
+    seen = []
+
+    def on_event(e):
+        if e.kind == "telemetry" and not seen:
+            seen.append(recover_interrupted(study, actor="t"))
+
+    TrialRunner(
+        study,
+        fakes["FakeWorld"](),
+        fakes["loader_for"](fakes["TowardShoulder"]()),
+        lambda s: fakes["MeanShiftAdapter"](),
+        on_event=on_event,
+        operator="t",
+        settings=LoopSettings(),
+    ).run_trial(trial)
+    assert seen == [[]]
