@@ -2,8 +2,10 @@
 
 Pure computation with time passed in, so the same object runs in simulation lockstep, in the real-time loop and
 in tests. Every chunk is stamped with the time of the observation it was predicted from; action i of a chunk is
-the waypoint for ``t_obs + (i + 1) * dt_action_s`` and only the first ``execution_horizon`` actions are ever used.
-A chunk whose usable actions are all in the past is stale and gives no command (the loop holds and counts a miss).
+the target commanded during ``[t_obs + i * dt_action_s, t_obs + (i + 1) * dt_action_s)`` — exactly how the
+demonstrations were recorded (a target per 15 Hz step) — and only the first ``execution_horizon`` actions are
+ever used. A chunk whose usable actions are all in the past is stale and gives no command (the loop holds and
+counts a miss). Between actions the trajectory adaptation re-projects the held target at the loop's own rate.
 """
 
 from __future__ import annotations
@@ -116,15 +118,12 @@ class Controller:
             self.stats["stale_commands"] += 1
             return Command(None, None, -1.0, eye, {"stale": True})
         cfg = self.config
-        k = (now_s - self._t_obs) / cfg.dt_action_s - 1.0  # fractional action index at now
-        if k > cfg.execution_horizon - 1 + 1e-9:
+        k = (now_s - self._t_obs) / cfg.dt_action_s  # fractional action index at now
+        i = max(int(np.floor(k + 1e-9)), 0)
+        if i >= cfg.execution_horizon:
             self.stats["stale_commands"] += 1
             return Command(None, self._t_obs, k, eye, {"stale": True})
-        k_c = min(max(k, 0.0), cfg.execution_horizon - 1.0)
-        i0 = int(np.floor(k_c))
-        i1 = min(i0 + 1, cfg.execution_horizon - 1)
-        w = k_c - i0
-        target = _interpolate(self._poses[i0], self._poses[i1], w)
+        target = self._poses[i]
         correction, diag = eye, {}
         if cfg.use_adaptation and self.adapter is not None and points_base is not None:
             correction, diag = self.adapter.correction(points_base)
@@ -132,21 +131,6 @@ class Controller:
             target = target.copy()
             target[:3, 3] = correction[:3, :3] @ target[:3, 3] + correction[:3, 3]
         return Command(target, self._t_obs, k, correction, {"stale": False, **diag})
-
-
-def _interpolate(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
-    """Pose between a and b: linear in position, spherical-linear in rotation."""
-    if w <= 0:
-        return a.copy()
-    if w >= 1:
-        return b.copy()
-    from scipy.spatial.transform import Rotation, Slerp
-
-    out = np.eye(4)
-    out[:3, 3] = (1 - w) * a[:3, 3] + w * b[:3, 3]
-    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]])))
-    out[:3, :3] = slerp([w]).as_matrix()[0]
-    return out
 
 
 PolicyFactory = Callable[[], ChunkPolicy]
