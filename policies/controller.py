@@ -20,8 +20,10 @@ import numpy as np
 class ChunkPolicy(Protocol):
     """Anything that turns an observation into a chunk of end-effector target poses."""
 
-    def predict_poses(self, points_base: np.ndarray, T_base_tcp: np.ndarray) -> np.ndarray:
-        """points_base (N, 3), T_base_tcp (4, 4) -> target poses (T_p, 4, 4) in the base frame."""
+    def predict_poses(
+        self, points_base: np.ndarray, T_base_tcp: np.ndarray, image: np.ndarray | None = None
+    ) -> np.ndarray:
+        """points_base (N, 3), T_base_tcp (4, 4), image (H, W, 3) for image methods -> (T_p, 4, 4) targets."""
         ...
 
 
@@ -99,6 +101,7 @@ class Controller:
         """Install a chunk predicted from the observation at `t_obs_s`. An older chunk than the current is dropped."""
         poses = np.asarray(poses, dtype=float)
         if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) < self.config.execution_horizon:
+            # a BC-LSTM step gives one action: its controller runs with execution_horizon = 1
             raise ValueError(
                 f"expected poses (T_p>={self.config.execution_horizon}, 4, 4), got {poses.shape}"
             )

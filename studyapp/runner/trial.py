@@ -66,6 +66,8 @@ class LoadedMethod:
     use_adaptation: bool
     checkpoint_sha256: str | None
     needs_image: bool = False
+    prediction_horizon: int | None = None  # the method's own T_p / T_a (BC-LSTM: one action per call)
+    execution_horizon: int | None = None
 
 
 MethodLoader = Callable[[str], LoadedMethod]  # raises PreflightError with a reason
@@ -179,7 +181,9 @@ class TrialRunner:
             stall_timeout_s=spec.termination.stall_timeout_s,
         )
         self.control = spec.control
-        self._pending_safety: list[SafetyVerdict] = []  # safety events of the running attempt, stored at commit
+        self._pending_safety: list[
+            SafetyVerdict
+        ] = []  # safety events of the running attempt, stored at commit
 
     # -----------------------------------------------------------------------------------------------------------
     def preflight(self, trial_id: int) -> tuple[Scenario, str, LoadedMethod]:
@@ -204,10 +208,13 @@ class TrialRunner:
         cfg = ControllerConfig(
             dt_action_s=1.0 / self.control.chunk_rate_hz,
             chunk_period_s=1.0 / self.control.chunk_rate_hz,
-            execution_horizon=self.control.execution_horizon,
-            prediction_horizon=self.control.prediction_horizon,
+            execution_horizon=loaded.execution_horizon or self.control.execution_horizon,
+            prediction_horizon=loaded.prediction_horizon or self.control.prediction_horizon,
             use_adaptation=loaded.use_adaptation,
         )
+        reset = getattr(loaded.policy, "reset", None)
+        if reset is not None:
+            reset(scenario.motion_seed)  # the sampler's noise is reproducible per condition
         adapter = None
         if loaded.use_adaptation:
             if self.adapter_factory is None:
@@ -345,13 +352,13 @@ class TrialRunner:
                     and controller.wants_chunk(now)
                 ):
                     controller.mark_requested(now)
-                    obs_t, pts, T = now, frame.points_base, state.T_base_tcp
+                    obs_t, pts, T, img = now, frame.points_base, state.T_base_tcp, frame.image
                     if realtime:
                         assert pool is not None
                         pending_obs = (obs_t, pts)
-                        pending = pool.submit(_timed_predict, loaded.policy, pts, T)
+                        pending = pool.submit(_timed_predict, loaded.policy, pts, T, img)
                     else:
-                        poses, dt_ms = _timed_predict(loaded.policy, pts, T)
+                        poses, dt_ms = _timed_predict(loaded.policy, pts, T, img)
                         infer_ms.append(dt_ms)
                         if controller.accept_chunk(obs_t, poses, pts):
                             chunk_times.append(now)
@@ -549,9 +556,11 @@ class TrialRunner:
         )
 
 
-def _timed_predict(policy: ChunkPolicy, points: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, float]:
+def _timed_predict(
+    policy: ChunkPolicy, points: np.ndarray, T: np.ndarray, image: np.ndarray | None
+) -> tuple[np.ndarray, float]:
     t = time.perf_counter()
-    poses = policy.predict_poses(points, T)
+    poses = policy.predict_poses(points, T, image) if image is not None else policy.predict_poses(points, T)
     return poses, (time.perf_counter() - t) * 1000.0
 
 

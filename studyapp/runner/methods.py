@@ -1,0 +1,95 @@
+"""Loading a method for a trial: the registered configuration, its checkpoint, and the adapter to the controller.
+
+Checkpoints are looked up in the study's own ``checkpoints/`` folder first, then in the bundled
+``policies/checkpoints/``. A missing checkpoint fails preflight with the paths that were tried; no method is
+ever run with a stand-in.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from studyapp.runner.trial import LoadedMethod, PreflightError
+
+BUNDLED_DIR = Path(__file__).resolve().parents[2] / "policies" / "checkpoints"
+
+
+class PolicyAdapter:
+    """policies.policy.Policy as the controller's ChunkPolicy (target poses from an observation)."""
+
+    def __init__(self, policy, clock=None) -> None:
+        self.policy = policy
+        self._t = 0.0
+
+    def reset(self, seed: int | None = None) -> None:
+        self.policy.reset(seed)
+
+    def predict_poses(self, points_base: np.ndarray, T_base_tcp: np.ndarray, image: np.ndarray | None = None):
+        from policies.policy import Observation
+
+        chunk = self.policy.predict_chunk(
+            Observation(points_base=points_base, T_base_tcp=T_base_tcp, t_s=0.0, image_rgb=image)
+        )
+        return chunk.T_base_target
+
+
+def checkpoint_candidates(method_weights: str, study_dir: Path | None) -> list[Path]:
+    out = []
+    if study_dir is not None:
+        out.append(study_dir / "checkpoints" / f"{method_weights}.pt")
+    out.append(BUNDLED_DIR / f"{method_weights}.pt")
+    return out
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0):
+    """A MethodLoader for the runner: method key -> LoadedMethod, or PreflightError saying why not."""
+    cache: dict[str, LoadedMethod] = {}
+
+    def load(method: str) -> LoadedMethod:
+        if method in cache:
+            return cache[method]
+        from policies.methods import method_config
+        from policies.policy import Policy
+
+        try:
+            config = method_config(method)
+        except KeyError as exc:
+            raise PreflightError(str(exc)) from None
+        if not config.available:
+            raise PreflightError(f"{method} is not available yet: {config.unavailable_reason}")
+        paths = checkpoint_candidates(config.weights_of, study_dir)
+        path = next((p for p in paths if p.is_file()), None)
+        if path is None:
+            raise PreflightError(
+                f"no checkpoint for {method} (runs {config.weights_of}'s weights); looked in "
+                + ", ".join(str(p) for p in paths)
+            )
+        try:
+            policy = Policy.load(path, method=method, device=device, seed=seed)
+        except Exception as exc:
+            raise PreflightError(f"checkpoint {path} for {method} does not load: {exc}") from exc
+        if policy.config.key != method:
+            raise PreflightError(f"checkpoint {path} is for {policy.config.key}, not {method}")
+        loaded = LoadedMethod(
+            policy=PolicyAdapter(policy),
+            use_adaptation=bool(policy.adaptation),
+            checkpoint_sha256=_sha256(path),
+            needs_image=policy.config.modality == "image",
+            prediction_horizon=policy.config.horizon,
+            execution_horizon=min(policy.config.n_action_steps, policy.config.horizon),
+        )
+        cache[method] = loaded
+        return loaded
+
+    return load
