@@ -87,7 +87,7 @@ def _iso(dt: datetime | None) -> str | None:
 
 def trial_table(study: StudyHandle, *, deidentified: bool = True) -> tuple[pd.DataFrame, dict[str, Any]]:
     """The tidy trial table and its provenance for an open study."""
-    with study.session() as s:
+    with study.read() as s:
         st = s.get(Study, study.study_id)
         assert st is not None
         codes = {m.method: m.code for m in s.scalars(select(MethodCode).where(MethodCode.study_id == st.id))}

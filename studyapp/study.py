@@ -67,6 +67,11 @@ class StudyHandle:
         with self.store.session(actor=actor or default_actor(), reason=reason) as s:
             yield s
 
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        with self.store.read() as s:
+            yield s
+
     def close(self) -> None:
         self.store.close()
 
@@ -153,7 +158,7 @@ def open_study(path: Path) -> StudyHandle:
     if not db.is_file():
         raise UserError(f"{path} is not a study folder (no {DB_NAME}); create one with `studyapp init`")
     store = open_store(db)
-    with store.session() as s:
+    with store.read() as s:
         study = s.scalars(select(Study)).one_or_none()
         if study is None:
             store.close()
@@ -293,7 +298,7 @@ def _participant(s: Session, study: StudyHandle, pseudonym: str) -> Participant:
 
 
 def list_participants(study: StudyHandle) -> list[ParticipantInfo]:
-    with study.session() as s:
+    with study.read() as s:
         ps = s.scalars(
             select(Participant).where(Participant.study_id == study.study_id).order_by(Participant.pseudonym)
         ).all()
@@ -320,7 +325,7 @@ def withdraw(study: StudyHandle, pseudonym: str, reason: str, *, actor: str | No
 
 def schedule_rows(study: StudyHandle, participant: str | None = None) -> list[dict[str, Any]]:
     """The frozen schedule as rows, one per trial, in slot, block and order order."""
-    with study.session() as s:
+    with study.read() as s:
         codes = dict(
             s.execute(
                 select(MethodCode.method, MethodCode.code).where(MethodCode.study_id == study.study_id)

@@ -20,6 +20,8 @@ COMMAND_MODULES = [
     "studyapp.cli.participant",
     "studyapp.cli.schedule",
     "studyapp.cli.outcome",
+    "studyapp.cli.run",
+    "studyapp.cli.status",
     "studyapp.cli.export",
     "studyapp.cli.report",
     "studyapp.cli.protocol",

@@ -67,7 +67,7 @@ def _history(args: argparse.Namespace) -> int:
 
     from studyapp.store.models import AuditEntry
 
-    with open_from(args) as study, study.session() as s:
+    with open_from(args) as study, study.read() as s:
         entries = s.scalars(select(AuditEntry).order_by(AuditEntry.id.desc()).limit(args.limit)).all()
         rows = [
             [

@@ -125,7 +125,7 @@ class LoopSettings:
 def scenario_for_trial(study: StudyHandle, trial_id: int) -> tuple[Scenario, str]:
     """The scenario (condition + participant + caps) and the method of a trial."""
     spec = study.protocol.spec
-    with study.session() as s:
+    with study.read() as s:
         t = s.get(Trial, trial_id)
         if t is None:
             raise PreflightError(f"no trial {trial_id}")

@@ -40,8 +40,10 @@ def make_engine(url: str) -> Engine:
 
         @event.listens_for(engine, "begin")
         def _begin(conn: Any) -> None:
-            # IMMEDIATE: take the write lock up front, so two writers queue instead of failing half-way.
-            conn.exec_driver_sql("BEGIN IMMEDIATE")
+            # Writers take the write lock up front (IMMEDIATE), so two writers queue on the busy timeout instead
+            # of one failing half-way when it upgrades; readers use a plain deferred BEGIN and never block.
+            readonly = conn.get_execution_options().get("studyapp_readonly", False)
+            conn.exec_driver_sql("BEGIN" if readonly else "BEGIN IMMEDIATE")
 
     return engine
 
@@ -187,6 +189,17 @@ class Store:
             except BaseException:
                 session.rollback()
                 raise
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        """A read-only unit of work: a deferred transaction that never takes the write lock; nothing is committed."""
+        with Session(bind=self.engine.execution_options(studyapp_readonly=True), expire_on_commit=False) as session:
+            try:
+                yield session
+                if session.new or session.dirty or session.deleted:
+                    raise RuntimeError("a read-only session was used to change the store")
+            finally:
+                session.rollback()
 
     def close(self) -> None:
         self.engine.dispose()

@@ -1,0 +1,121 @@
+"""`studyapp run` (a participant's pending trials) and `studyapp dryrun` (a whole protocol in simulation)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+from studyapp.cli._common import add_study_arg, open_from
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run a participant's pending trials in schedule order")
+    add_study_arg(p)
+    p.add_argument("--participant", required=True, metavar="ID")
+    p.add_argument("--backend", default="sim", help="sim (the real rig adapter comes with the rig issue)")
+    p.add_argument("--tier", choices=["fast", "cloth"], default="fast", help="simulation fidelity")
+    p.add_argument("--limit", type=int, default=None, metavar="K", help="at most K trials")
+    p.set_defaults(func=_run)
+
+    d = sub.add_parser(
+        "dryrun", help="run every pending trial of the study in simulation (virtual participants)"
+    )
+    add_study_arg(d)
+    d.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes (default 1)")
+    d.add_argument("--limit", type=int, default=None, metavar="K", help="at most K trials this run")
+    d.add_argument("--tier", choices=["fast", "cloth"], default="fast")
+    d.set_defaults(func=_dryrun)
+
+
+def _check_positive(name: str, value: int | None) -> None:
+    from studyapp.errors import UserError
+
+    if value is not None and value < 1:
+        raise UserError(f"{name} must be at least 1, got {value}")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from studyapp.runner.session import run_participant
+    from studyapp.runner.trial import StopRequest
+
+    _check_positive("--limit", args.limit)
+    stop = StopRequest()
+    signal.signal(
+        signal.SIGINT, lambda *_: stop.request()
+    )  # Ctrl-C is the operator stop: the robot halts first
+
+    def on_event(e) -> None:
+        if e.kind == "trial_started":
+            print(f"trial {e.trial_id}: {e.data['method']} (attempt {e.data['attempt_id']}) ...", flush=True)
+        elif e.kind == "safety":
+            print(f"  SAFETY {e.data['kind']}: {e.data['message']}", flush=True)
+        elif e.kind == "trial_finished":
+            print(f"  ended: {e.data['reason']} after {e.t_s:.1f} s", flush=True)
+
+    with open_from(args) as study:
+        s = run_participant(
+            study,
+            args.participant,
+            backend_name=args.backend,
+            tier=args.tier,
+            on_event=on_event,
+            stop=stop,
+            limit=args.limit,
+        )
+    _print_summary(s)
+    return 0 if not s.errors else 1
+
+
+def _dryrun(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from studyapp.runner.session import dry_run
+
+    _check_positive("--workers", args.workers)
+    _check_positive("--limit", args.limit)
+    bar = None
+
+    def progress(n: int, total: int, trial: int, what: str) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, unit="trial", file=sys.stderr, dynamic_ncols=True)
+        bar.set_postfix_str(f"trial {trial}: {what}")
+        bar.update(1)
+
+    with open_from(args) as study:
+        s = dry_run(study, workers=args.workers, limit=args.limit, tier=args.tier, progress=progress)
+    if bar is not None:
+        bar.close()
+    _print_summary(s)
+    return 0 if not s.errors else 1
+
+
+def _print_summary(s) -> None:
+    done = len(s.completed) + len(s.awaiting_outcome)
+    print(
+        f"\n{done} trials run in {s.wall_s:.1f} s" + (f" ({s.wall_s / done:.2f} s per trial)" if done else "")
+    )
+    if s.recovered:
+        print(
+            f"  {len(s.recovered)} interrupted attempt(s) from an earlier run were marked interrupted and kept"
+        )
+    if s.reasons():
+        print("  ends: " + ", ".join(f"{k} {v}" for k, v in sorted(s.reasons().items())))
+    if s.completed:
+        ratios = [r.dressing_ratio for r in s.completed if r.dressing_ratio is not None]
+        if ratios:
+            print(
+                f"  mean dressing ratio {sum(ratios) / len(ratios):.3f} over {len(ratios)} committed trials"
+            )
+    if s.awaiting_outcome:
+        print(f"  {len(s.awaiting_outcome)} trial(s) await the measured outcome: studyapp outcome enter ...")
+    if s.skipped:
+        reasons: dict[str, int] = {}
+        for why in s.skipped.values():
+            reasons[why] = reasons.get(why, 0) + 1
+        print(f"  {len(s.skipped)} trial(s) skipped at preflight and left pending:")
+        for why, n in sorted(reasons.items(), key=lambda kv: -kv[1]):
+            print(f"    {n} x {why}")
+    for trial, err in s.errors.items():
+        print(f"  trial {trial} FAILED: {err}")

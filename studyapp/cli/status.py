@@ -1,0 +1,56 @@
+"""`studyapp status`: progress, attempts and safety events of a study."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from studyapp.cli._common import add_study_arg, open_from, table
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("status", help="show progress, attempts and safety events")
+    add_study_arg(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from studyapp.status import study_status
+
+    with open_from(args) as study:
+        st = study_status(study)
+    if args.json:
+        print(json.dumps(st, indent=2))
+        return 0
+    by = st["trials_by_status"]
+    print(f"{st['study']}: protocol {st['protocol']} ({st['protocol_sha256'][:12]})")
+    print(f"  trials {st['trials']}: " + ", ".join(f"{k} {v}" for k, v in sorted(by.items())))
+    print(
+        f"  attempts {st['attempts']}: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(st["attempts_by_status"].items()))
+    )
+    if st["termination_reasons"]:
+        print("  ends: " + ", ".join(f"{k} {v}" for k, v in sorted(st["termination_reasons"].items())))
+    if st["participants"]:
+        rows = [
+            [
+                p["id"],
+                str(p["slot"]),
+                "yes" if p["simulated"] else "",
+                "yes" if p["withdrawn"] else "",
+                str(p["trials"].get("completed", 0)),
+                str(sum(p["trials"].values())),
+            ]
+            for p in st["participants"]
+        ]
+        print()
+        print(table(rows, ["id", "slot", "virtual", "withdrawn", "done", "trials"]))
+    if st["safety_events"]:
+        print(f"\nsafety events ({len(st['safety_events'])}):")
+        for e in st["safety_events"][-10:]:
+            print(
+                f"  trial {e['trial_id']} attempt {e['attempt_id']}: {e['kind']} at {e['t_s']:.2f} s "
+                f"(value {e['value']}, limit {e['limit']})"
+            )
+    return 0
