@@ -1,0 +1,745 @@
+"""The study report: tables, figures, headline numbers and statistics from one trial table, in one folder.
+
+``build_report(trials, provenance, out_dir=...)`` writes table_*.{csv,md,tex}, fig*.{png,pdf},
+results.json, report.md and a self-contained report.html. It works on any tidy trial table (an export's
+CSV in a notebook included) and on partial studies, which it says are partial.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from analysis import stats as st
+from analysis.document import Document
+from analysis.schema import (
+    RATINGS,
+    StudyLayout,
+    read_tau_sweep_csv,
+    read_trials_csv,
+    study_layout,
+    validate_tau_sweep,
+    validate_trials,
+)
+from analysis.subsets import TrialSubsets, split_trials
+from analysis.tables import CellTable, cell_table, to_latex, to_markdown, write_csv
+
+# Provenance keys shown first, in this order; any others follow alphabetically.
+_PROVENANCE_ORDER = (
+    "study",
+    "protocol",
+    "protocol_kind",
+    "protocol_sha256",
+    "seed",
+    "software_version",
+    "exported_at",
+    "deidentified",
+    "n_planned_trials",
+)
+_PROVENANCE_PER_METHOD = ("methods", "method_labels", "method_codes", "checkpoints")
+
+STATISTICS_METHODS = (
+    "Dressing ratio: a linear mixed model (statsmodels MixedLM, REML) with method as a fixed effect, "
+    "treatment-coded against {ref}, and a random intercept per participant, because each participant "
+    "contributes repeated trials of every method. Coefficients are differences in mean dressing ratio from "
+    "{ref} with Wald 95% intervals; their p-values are Holm-corrected over the contrasts. As a check that "
+    "does not assume normal residuals (dressing ratios pile up at 1.0), the Friedman/Wilcoxon procedure "
+    "below is also run on the dressing ratio.",
+    "Ratings (freedom of movement, comfort; six ordinal levels scored 1.0 to 0.0): each participant's mean "
+    "score per method, then a Friedman test over participants with complete data (effect size Kendall's W), "
+    "then planned Wilcoxon signed-rank contrasts of {ref} against each other method (zero differences "
+    "dropped; p-values from the exact permutation distribution, which stays exact with tied ranks), "
+    "Holm-corrected (multipletests method='holm', passed explicitly), with the matched-pairs rank-biserial "
+    "correlation as effect size (positive: {ref} rated higher). Only ratings given by people enter these "
+    "tests; ratings from the virtual-participant model are described apart.",
+    "Insertion success: Wilson 95% intervals per method. When every trial belongs to a participant x "
+    "condition block that each method ran once (the canonical protocol), trials of two methods form "
+    "matched pairs and the test is McNemar's exact test (two-sided binomial on the discordant pairs); "
+    "otherwise (independent randomised trials, e.g. the simulation benchmark) Fisher's exact test. Exact "
+    "tests because a logistic model has no finite estimate when a method succeeds in every trial. Effect "
+    "size: the difference in success rate ({ref} minus the other; paired for McNemar), odds ratio in "
+    "results.json. Holm-corrected over the contrasts. McNemar treats the pairs as independent, although "
+    "each participant contributes several; read its p-values as approximate for this clustering.",
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Report:
+    """What ``build_report`` made: the folder, the files written, and the numbers behind them."""
+
+    out_dir: Path
+    files: tuple[Path, ...]
+    layout: StudyLayout
+    subsets: TrialSubsets
+    tables: Mapping[str, CellTable]
+    headline: Mapping[str, Any]
+    statistics: Mapping[str, Any]
+    partial: tuple[str, ...] = field(default=())  # empty when every planned trial has an outcome
+    notes: tuple[str, ...] = field(default=())
+
+
+# ------------------------------------------------------------------------------------------------ formatting
+
+
+def _num(value: float | None, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "—" if value is None or math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return f"{value:.{digits}f}"
+
+
+def _p(value: float | None) -> str:
+    if value is None:
+        return "—"
+    return "< 0.0001" if value < 1e-4 else f"{value:.4f}"
+
+
+def _p_eq(value: float | None) -> str:
+    text = _p(value)
+    return f"p {text}" if text.startswith("<") else f"p = {text}"
+
+
+def _mean_sd(d: Mapping[str, Any], digits: int = 3) -> str:
+    if not d["n"]:
+        return "—"
+    sd = "—" if d["sd"] is None else f"{d['sd']:.{digits}f}"
+    return f"{d['mean']:.{digits}f} ± {sd}"
+
+
+def _rate(s: Mapping[str, Any]) -> str:
+    if not s["n"]:
+        return "—"
+    return f"{100 * s['rate']:.1f}%"
+
+
+def _wilson(s: Mapping[str, Any]) -> str:
+    if not s["n"]:
+        return "—"
+    return f"{100 * s['wilson_low']:.1f}–{100 * s['wilson_high']:.1f}%"
+
+
+def _pct_sd(value: float | None) -> str:
+    return "—" if value is None else f"{100 * value:.1f}%"
+
+
+# ------------------------------------------------------------------------------------------------ sections
+
+
+def _provenance_section(doc: Document, provenance: Mapping[str, Any], layout: StudyLayout) -> None:
+    doc.heading(1, "Provenance")
+    if not provenance:
+        doc.paragraph(
+            "No provenance was given (a trial table read without its .meta.json): protocol hash, seed, "
+            "software version and checkpoint hashes are unknown for these numbers."
+        )
+        return
+    keys = [k for k in _PROVENANCE_ORDER if k in provenance]
+    keys += sorted(k for k in provenance if k not in _PROVENANCE_ORDER and k not in _PROVENANCE_PER_METHOD)
+    rows = []
+    for k in keys:
+        v = provenance[k]
+        rows.append([k, v if isinstance(v, str) else json.dumps(v, sort_keys=True)])
+    doc.table(["Field", "Value"], rows)
+    codes = provenance.get("method_codes") or {}
+    checkpoints = provenance.get("checkpoints") or {}
+    doc.table(
+        ["Method", "Key", "Blinded code", "Checkpoint sha256"],
+        [
+            [layout.label(m), m, str(codes.get(m) or "—"), str(checkpoints.get(m) or "none recorded")]
+            for m in layout.methods
+        ],
+    )
+
+
+def _count_by(rows: pd.DataFrame, methods) -> dict[str, int]:
+    return {m: int((rows["method"] == m).sum()) for m in methods} if len(rows) else dict.fromkeys(methods, 0)
+
+
+def _trials_section(
+    doc: Document, subsets: TrialSubsets, layout: StudyLayout, tables, provenance
+) -> list[str]:
+    """Trial counts and the partial-study statement; returns the partial-study lines (for results.json)."""
+    doc.heading(1, "Trials")
+    planned, outcomes = subsets.planned, subsets.outcomes
+    n_planned = len(planned)
+    n_counted = len(outcomes) + len(subsets.simulated_outcomes)
+    declared = provenance.get("n_planned_trials")
+    source_text = {
+        "real": "Trials ran on the real rig (simulated = False).",
+        "simulated": "ALL TRIALS RAN IN SIMULATION (simulated = True): these are dry-run or benchmark numbers, "
+        "not outcomes of people.",
+        "real (simulated trials set apart)": "The table mixes real and simulated trials: every table, figure "
+        "and test uses the real trials only; the simulated ones are summarised apart at the end.",
+    }[subsets.source]
+    doc.paragraph(source_text)
+    partial: list[str] = []
+    if n_counted < n_planned or (declared is not None and int(declared) != n_planned):
+        partial.append(f"{n_counted} of {n_planned} planned trials have outcomes.")
+        if declared is not None and int(declared) != n_planned:
+            partial.append(f"The provenance plans {declared} trials but the table has {n_planned} rows.")
+        if "participant" in planned.columns:
+            not_enrolled = int(planned["participant"].isna().sum())
+            if not_enrolled:
+                partial.append(f"{not_enrolled} planned trials belong to participant slots not yet enrolled.")
+        for name, table in tables.items():
+            missing = [
+                f"{table.row_labels[r]} x {table.col_labels[c]}"
+                for r in table.rows
+                for c in table.cols
+                if table.n.loc[r, c] == 0 and table.planned.loc[r, c] > 0
+            ]
+            n_short = sum(
+                1 for r in table.rows for c in table.cols if 0 < table.n.loc[r, c] < table.planned.loc[r, c]
+            )
+            if missing:
+                partial.append(f"{name}: cells with no outcome yet (shown as —): {'; '.join(missing)}.")
+            if n_short:
+                partial.append(
+                    f"{name}: {n_short} cells have only some of their planned trials (counts under the table)."
+                )
+        if "participant" in planned.columns:
+            counted_index = set(outcomes.index) | set(subsets.simulated_outcomes.index)
+            waiting = planned.loc[~planned.index.isin(counted_index) & planned["participant"].notna()]
+            if len(waiting):
+                per = waiting.groupby("participant").size().sort_index()
+                partial.append(
+                    "Enrolled participants with trials still without outcome: "
+                    + ", ".join(f"{p} ({n})" for p, n in per.items())
+                    + "."
+                )
+        doc.paragraph("THIS STUDY IS PARTIAL. Every number below rests only on the trials with outcomes.")
+        doc.bullets(partial)
+    else:
+        doc.paragraph(f"The study is complete: all {n_planned} planned trials have outcomes.")
+    if "status" in planned.columns:
+        status = planned["status"].fillna("(empty)").value_counts().sort_index()
+        doc.table(["Status", "Trials"], [[s, str(int(n))] for s, n in status.items()])
+    rated = _count_by(subsets.human_ratings, layout.methods)
+    sim_rated = _count_by(subsets.simulated_ratings, layout.methods)
+    success_n = {
+        m: int(outcomes.loc[outcomes["method"] == m, "insertion_success"].notna().sum())
+        for m in layout.methods
+    }
+    doc.table(
+        ["Method", "Planned", "With outcome", "With success flag", "Human ratings", "Simulated ratings"],
+        [
+            [
+                layout.label(m),
+                str(int((planned["method"] == m).sum())),
+                str(int((outcomes["method"] == m).sum())),
+                str(success_n[m]),
+                str(rated[m]),
+                str(sim_rated[m]),
+            ]
+            for m in layout.methods
+        ],
+    )
+    if "termination_reason" in outcomes.columns and outcomes["termination_reason"].notna().any():
+        reasons = sorted(outcomes["termination_reason"].dropna().unique())
+        doc.paragraph("Termination reasons of the trials with outcomes:")
+        doc.table(
+            ["Method", *reasons],
+            [
+                [layout.label(m)]
+                + [
+                    str(int(((outcomes["method"] == m) & (outcomes["termination_reason"] == r)).sum()))
+                    for r in reasons
+                ]
+                for m in layout.methods
+            ],
+        )
+    notes = [*layout.notes, *subsets.notes]
+    if notes:
+        doc.paragraph("Notes on the data:")
+        doc.bullets(notes)
+    return partial
+
+
+def _headline_section(doc: Document, headline: Mapping[str, Any], layout: StudyLayout, label: str) -> None:
+    overall = headline["overall"]
+    dr, succ = overall["dressing_ratio"], overall["success"]
+    doc.paragraph(
+        f"{label}: dressing ratio {_mean_sd(dr)} (mean ± sd over {dr['n']} trials); insertion success "
+        f"{_rate(succ)} ({succ['successes']}/{succ['n']}; Wilson 95% CI {_wilson(succ)}; sd over "
+        f"{succ['n_participants']} participants' success rates {_pct_sd(succ['sd_participants'])}; "
+        f"trial-level sd {_pct_sd(succ['sd_trials'])})."
+    )
+    rows = []
+    for m in layout.methods:
+        d = headline["per_method"][m]
+        s = d["success"]
+        rows.append(
+            [
+                layout.label(m),
+                str(d["dressing_ratio"]["n"]),
+                _mean_sd(d["dressing_ratio"]),
+                f"{s['successes']}/{s['n']}" if s["n"] else "—",
+                _rate(s),
+                _wilson(s),
+                _pct_sd(s["sd_participants"]),
+            ]
+        )
+    doc.table(
+        [
+            "Method",
+            "n",
+            "Dressing ratio mean ± sd",
+            "Successes",
+            "Success rate",
+            "Wilson 95% CI",
+            "Success sd over participants",
+        ],
+        rows,
+    )
+
+
+def _table_block(doc: Document, table: CellTable, title: str, stem: str) -> None:
+    doc.heading(2, title)
+    header = ["Method", *(table.col_labels[c] for c in table.cols)]
+    rows, bold = [], set()
+    for i, r in enumerate(table.rows):
+        row = [table.row_labels[r]]
+        for j, c in enumerate(table.cols, start=1):
+            row.append(table.cell_text(r, c))
+            if table.best.loc[r, c]:
+                bold.add((i, j))
+        rows.append(row)
+    doc.table(header, rows, bold)
+    doc.paragraph(
+        f"Mean dressing ratio per cell, best of each column in bold (ties all bold), — where a cell has no "
+        f"trials. Files: {stem}.csv, {stem}.md, {stem}.tex. Trials per cell (with outcome/planned):"
+    )
+    doc.table(
+        header,
+        [
+            [table.row_labels[r]] + [f"{table.n.loc[r, c]}/{table.planned.loc[r, c]}" for c in table.cols]
+            for r in table.rows
+        ],
+    )
+
+
+def _result_rows(results) -> list[list[str]]:
+    rows = []
+    for r in results:
+        if r.computed:
+            rows.append(
+                [
+                    r.comparison,
+                    str(r.n),
+                    _num(r.statistic, 2),
+                    _p(r.p_value),
+                    _p(r.p_holm),
+                    f"{r.effect_name} = {_num(r.effect_size)}",
+                    "",
+                ]
+            )
+        else:
+            effect = (
+                f"{r.effect_name} = {_num(r.effect_size)}"
+                if r.effect_name and r.effect_size is not None
+                else "—"
+            )
+            rows.append([r.comparison, str(r.n), "—", "—", "—", effect, f"not computed: {r.reason}"])
+    return rows
+
+
+_RESULT_HEADER = ["Comparison", "n", "Statistic", "p", "p (Holm)", "Effect size", "Note"]
+
+
+def _repeated_block(doc: Document, title: str, result: Mapping[str, Any]) -> None:
+    doc.heading(3, title)
+    if result.get("reason"):
+        doc.paragraph(f"Not computed: {result['reason']}.")
+        return
+    f = result["friedman"]
+    if f.computed:
+        doc.paragraph(
+            f"Friedman over {f.n} participants with every method: chi2({f.detail['df']}) = {f.statistic:.2f}, "
+            f"{_p_eq(f.p_value)}, Kendall's W = {f.effect_size:.3f}."
+        )
+    else:
+        doc.paragraph(f"Friedman not computed: {f.reason}.")
+    dropped = f.detail.get("participants_dropped_incomplete") or []
+    if dropped:
+        doc.paragraph(
+            f"Participants left out of the Friedman test (a method without data): {', '.join(dropped)}."
+        )
+    if result["contrasts"]:
+        doc.table(_RESULT_HEADER, _result_rows(result["contrasts"]))
+    else:
+        doc.paragraph("No contrasts: no other method with data.")
+
+
+def _statistics_section(
+    doc: Document, statistics: Mapping[str, Any], layout: StudyLayout, source: str
+) -> None:
+    ref = layout.label(layout.reference_method)
+    doc.heading(1, "Statistics")
+    if source == "simulated":
+        doc.paragraph(
+            "All trials ran in simulation: the tests below describe simulated outcomes, not people."
+        )
+    doc.heading(2, "Methods")
+    for text in STATISTICS_METHODS:
+        doc.paragraph(text.format(ref=ref))
+    doc.heading(2, "Dressing ratio: linear mixed model")
+    lmm = statistics["mixed_model"]
+    if lmm["reason"]:
+        doc.paragraph(f"Not computed: {lmm['reason']}.")
+    else:
+        v = lmm["variance"]
+        doc.paragraph(
+            f"{lmm['model']}; {lmm['n']} trials, {lmm['n_participants']} participants; intercept ({ref} mean) "
+            f"{lmm['intercept']['estimate']:.3f} [{lmm['intercept']['ci_low']:.3f}, {lmm['intercept']['ci_high']:.3f}]; "
+            f"participant variance {v['participant']:.4f}, residual variance {v['residual']:.4f}, ICC "
+            f"{_num(v['icc'])}; converged: {'yes' if lmm['converged'] else 'NO'}."
+        )
+        rows = []
+        for c in lmm["coefficients"]:
+            rows.append(
+                [
+                    c.comparison,
+                    str(c.n),
+                    _num(c.effect_size),
+                    f"[{_num(c.detail['ci_low'])}, {_num(c.detail['ci_high'])}]",
+                    _num(c.detail["se"]),
+                    _num(c.statistic, 2),
+                    _p(c.p_value),
+                    _p(c.p_holm),
+                    "" if c.computed else f"not computed: {c.reason}",
+                ]
+            )
+        doc.table(["Contrast", "n", "Difference", "95% CI", "SE", "z", "p", "p (Holm)", "Note"], rows)
+        if lmm["warnings"]:
+            doc.paragraph("Fitting warnings (read the estimates with care):")
+            doc.bullets(lmm["warnings"])
+    doc.heading(2, "Ratings and dressing ratio: Friedman and planned Wilcoxon contrasts")
+    for column, label in RATINGS.items():
+        doc_result = statistics["ratings"].get(column)
+        if doc_result is None:
+            doc.heading(3, f"{label} (human ratings)")
+            doc.paragraph("Not computed: no human ratings of this kind in the table.")
+        else:
+            _repeated_block(doc, f"{label} (human ratings)", doc_result)
+    _repeated_block(doc, "Dressing ratio (nonparametric check)", statistics["dressing_ratio_nonparametric"])
+    doc.heading(2, "Insertion success: exact tests")
+    success = statistics["success"]
+    doc.paragraph(
+        f"Design: {success['design']}. Per-method rates and Wilson 95% intervals are in the headline table."
+    )
+    if success["contrasts"]:
+        doc.table(_RESULT_HEADER, _result_rows(success["contrasts"]))
+    else:
+        doc.paragraph("No contrasts: no other method with success data.")
+
+
+def _simulated_ratings_section(
+    doc: Document, rows: pd.DataFrame, layout: StudyLayout, figure: str | None
+) -> dict:
+    doc.heading(1, "Simulated ratings (virtual-participant model) — NOT HUMAN DATA")
+    doc.paragraph(
+        "These ratings came from the documented virtual-participant model of a dry run, not from people. They "
+        "are described here only, never pooled with human ratings and never tested."
+    )
+    summary: dict[str, Any] = {}
+    table_rows = []
+    for m in layout.methods:
+        sel = rows.loc[rows["method"] == m]
+        summary[m] = {c: st.describe(sel[c]) for c in RATINGS if c in sel.columns}
+        table_rows.append(
+            [layout.label(m)] + [_mean_sd(summary[m][c]) if c in summary[m] else "—" for c in RATINGS]
+        )
+    doc.table(["Method", *(f"{label} mean ± sd" for label in RATINGS.values())], table_rows)
+    if figure:
+        doc.image(figure, "Fig. 10 (SIMULATED ratings): box plots and full rating distributions per method.")
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------ entry points
+
+
+def _stat_json(value: Any) -> Any:
+    if isinstance(value, st.StatResult):
+        return value.to_dict()
+    if isinstance(value, pd.DataFrame):
+        return {
+            str(i): {str(c): (None if pd.isna(v) else float(v)) for c, v in row.items()}
+            for i, row in value.iterrows()
+        }
+    if isinstance(value, Mapping):
+        return {str(k): _stat_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_stat_json(v) for v in value]
+    return st._jsonable(value)
+
+
+def compute_statistics(subsets: TrialSubsets, layout: StudyLayout) -> dict[str, Any]:
+    """Every test of the report on the primary outcomes; ratings tests on human ratings only."""
+    outcomes = subsets.outcomes
+    common = {"methods": layout.methods, "reference": layout.reference_method, "labels": layout.method_labels}
+    ratings = {}
+    for column in RATINGS:
+        if column in subsets.human_ratings.columns and subsets.human_ratings[column].notna().any():
+            ratings[column] = st.repeated_measures_tests(subsets.human_ratings, value=column, **common)
+    return {
+        "source": subsets.source,
+        "mixed_model": st.mixed_model(outcomes, **common),
+        "ratings": ratings,
+        "dressing_ratio_nonparametric": st.repeated_measures_tests(
+            outcomes, value="dressing_ratio", **common
+        ),
+        "success": st.success_tests(outcomes, **common),
+    }
+
+
+def build_report(
+    trials: pd.DataFrame,
+    provenance: Mapping[str, Any] | None = None,
+    *,
+    out_dir: Path | str,
+    tau_sweep: pd.DataFrame | None = None,
+) -> Report:
+    """Write the whole report for one trial table into ``out_dir`` (created); return what was made."""
+    from analysis import figures as fg
+
+    provenance = dict(provenance or {})
+    trials = validate_trials(trials)
+    if tau_sweep is not None:
+        tau_sweep = validate_tau_sweep(tau_sweep)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    layout = study_layout(trials, provenance)
+    subsets = split_trials(trials)
+    outcomes = subsets.outcomes
+    files: list[Path] = []
+    notes: list[str] = []
+
+    # Tables I and II.
+    tables: dict[str, CellTable] = {}
+    specs = [
+        (
+            "Table I",
+            "table_garments",
+            "garment",
+            layout.garments,
+            layout.garment_label,
+            "Dressing ratio across garments",
+        ),
+        (
+            "Table II",
+            "table_motions",
+            "motion",
+            layout.motions,
+            layout.motion_label,
+            "Dressing ratio across motion patterns",
+        ),
+    ]
+    written_tables = []
+    for name, stem, factor, levels, label_fn, caption in specs:
+        if factor not in trials.columns or not levels:
+            notes.append(f"{name} not made: the table has no {factor} levels")
+            continue
+        table = cell_table(
+            outcomes,
+            row="method",
+            col=factor,
+            rows=layout.methods,
+            cols=levels,
+            row_labels=layout.method_labels,
+            col_labels=label_fn,
+            planned=trials,
+        )
+        tables[name] = table
+        write_csv(table, out / f"{stem}.csv")
+        (out / f"{stem}.md").write_text(to_markdown(table), encoding="utf-8")
+        (out / f"{stem}.tex").write_text(
+            to_latex(table, caption=caption, label=f"tab:{factor}s"), encoding="utf-8"
+        )
+        files += [out / f"{stem}.{ext}" for ext in ("csv", "md", "tex")]
+        written_tables.append((name, stem, caption, table))
+
+    # Headline numbers and statistics.
+    headline = st.headline(outcomes, layout.methods)
+    statistics = compute_statistics(subsets, layout)
+
+    # Figures.
+    figures: list[tuple[str, str]] = []  # (png name, caption)
+    suffix = " (SIMULATION)" if subsets.source == "simulated" else ""
+
+    def save(fig, stem: str, caption: str) -> None:
+        files.extend(fg.save_figure(fig, out / stem))
+        figures.append((f"{stem}.png", caption))
+
+    labels = layout.method_labels
+    if len(outcomes):
+        save(
+            fg.fig9_outcomes(
+                outcomes, methods=layout.methods, labels=labels, title=f"Dressing outcomes{suffix}"
+            ),
+            "fig9_outcomes",
+            f"Fig. 9{suffix}: dressing ratio (left) and sleeve insertion success rate (right) per method.",
+        )
+    else:
+        notes.append("Fig. 9 not made: no trial has an outcome yet")
+    if len(subsets.human_ratings):
+        save(
+            fg.fig10_ratings(
+                subsets.human_ratings,
+                methods=layout.methods,
+                labels=labels,
+                title=f"Subjective ratings (human){suffix}",
+            ),
+            "fig10_ratings",
+            "Fig. 10: freedom of movement (top) and comfort (bottom): box plots (left) and full "
+            "distributions of the six levels (right), human ratings only.",
+        )
+    else:
+        notes.append("Fig. 10 (human ratings) not made: no human ratings in the table")
+    sim_ratings_figure = None
+    if len(subsets.simulated_ratings):
+        fig = fg.fig10_ratings(
+            subsets.simulated_ratings,
+            methods=layout.methods,
+            labels=labels,
+            title="SIMULATED ratings (virtual-participant model), not human data",
+        )
+        files.extend(fg.save_figure(fig, out / "fig10_ratings_simulated"))
+        sim_ratings_figure = "fig10_ratings_simulated.png"
+    capability = outcomes.dropna(
+        subset=[c for c in ("amplitude_cm", "frequency_hz") if c in outcomes.columns]
+    )
+    if {"amplitude_cm", "frequency_hz", "motion"} <= set(outcomes.columns) and len(capability):
+        planes = [m for m in layout.motions if m in set(capability["motion"].dropna())]
+        save(
+            fg.fig11_capability(capability, planes=planes, title=f"Capability test{suffix}"),
+            "fig11_capability",
+            f"Fig. 11{suffix}: mean dressing ratio by arm-swing amplitude and frequency, per motion plane "
+            "(grey: no trials).",
+        )
+    if "speed_rad_s" in outcomes.columns and outcomes["speed_rad_s"].notna().any():
+        save(
+            fg.fig5_sim_speed(
+                outcomes, methods=layout.methods, labels=labels, title=f"Arm-motion speed{suffix}"
+            ),
+            "fig5_sim_speed",
+            f"Fig. 5{suffix}: dressing ratio (top, mean ± sd) and insertion success rate "
+            "(bottom, Wilson 95% CI) per method against arm-motion speed.",
+        )
+    tau_summary = None
+    if tau_sweep is not None and len(tau_sweep):
+        save(
+            fg.fig6_tau(tau_sweep),
+            "fig6_tau",
+            "Fig. 6: scalar RMSE and registration RMSE against diffusion time tau (mean ± sd over trials).",
+        )
+        tau_summary = (
+            tau_sweep.groupby("tau")[["scalar_rmse", "registration_rmse"]]
+            .agg(["mean", "std", "count"])
+            .round(6)
+        )
+
+    # The document.
+    title = f"Study report: {provenance.get('study') or 'trial table'}"
+    if provenance.get("protocol"):
+        title += f" ({provenance['protocol']})"
+    doc = Document(title=title)
+    _provenance_section(doc, provenance, layout)
+    partial = _trials_section(doc, subsets, layout, {n: t for n, _, _, t in written_tables}, provenance)
+    doc.heading(1, "Headline numbers")
+    _headline_section(doc, headline, layout, "All methods" + suffix)
+    if written_tables:
+        doc.heading(1, "Tables")
+    for name, stem, caption, table in written_tables:
+        _table_block(doc, table, f"{name}: {caption}", stem)
+    doc.heading(1, "Figures")
+    for png, caption in figures:
+        doc.image(png, caption)
+    if tau_summary is not None:
+        doc.paragraph("Tau sweep (mean, sd, trials per tau):")
+        doc.table(
+            ["tau", "Scalar RMSE", "Registration RMSE", "Trials"],
+            [
+                [
+                    f"{tau:g}",
+                    f"{r[('scalar_rmse', 'mean')]:.4f} ± {_num(r[('scalar_rmse', 'std')], 4)}",
+                    f"{r[('registration_rmse', 'mean')]:.4f} ± {_num(r[('registration_rmse', 'std')], 4)}",
+                    str(int(r[("scalar_rmse", "count")])),
+                ]
+                for tau, r in tau_summary.iterrows()
+            ],
+        )
+    if notes:
+        doc.bullets(notes)
+    _statistics_section(doc, statistics, layout, subsets.source)
+    simulated_summary = None
+    if len(subsets.simulated_ratings):
+        simulated_summary = _simulated_ratings_section(
+            doc, subsets.simulated_ratings, layout, sim_ratings_figure
+        )
+    simulated_headline = None
+    if len(subsets.simulated_outcomes):
+        doc.heading(1, "Simulated trials (set apart from the real ones)")
+        simulated_headline = st.headline(subsets.simulated_outcomes, layout.methods)
+        _headline_section(doc, simulated_headline, layout, "Simulated trials")
+
+    results = {
+        "provenance": provenance,
+        "source": subsets.source,
+        "partial": partial,
+        "n_planned": len(trials),
+        "n_outcomes": len(outcomes),
+        "headline": headline,
+        "tables": {
+            name: {
+                "means": {
+                    r: {
+                        c: (None if np.isnan(t.shown.loc[r, c]) else float(t.shown.loc[r, c])) for c in t.cols
+                    }
+                    for r in t.rows
+                },
+                "n": {r: {c: int(t.n.loc[r, c]) for c in t.cols} for r in t.rows},
+                "best": {c: [r for r in t.rows if t.best.loc[r, c]] for c in t.cols},
+            }
+            for name, t in tables.items()
+        },
+        "statistics": _stat_json(statistics),
+        "simulated_ratings": simulated_summary,
+        "simulated_trials_headline": simulated_headline,
+        "notes": notes,
+    }
+    (out / "results.json").write_text(
+        json.dumps(_stat_json(results), indent=2, sort_keys=True) + "\n", encoding="utf-8"
+    )
+    (out / "report.md").write_text(doc.to_markdown(), encoding="utf-8")
+    (out / "report.html").write_text(doc.to_html(out), encoding="utf-8")
+    files += [out / "results.json", out / "report.md", out / "report.html"]
+    return Report(
+        out_dir=out,
+        files=tuple(files),
+        layout=layout,
+        subsets=subsets,
+        tables=tables,
+        headline=headline,
+        statistics=statistics,
+        partial=tuple(partial),
+        notes=tuple(notes),
+    )
+
+
+def report_from_csv(
+    trials_csv: Path | str,
+    *,
+    out_dir: Path | str,
+    meta: Path | str | None = None,
+    tau_sweep_csv: Path | str | None = None,
+) -> Report:
+    """``build_report`` on an exported CSV (its .meta.json beside it gives the provenance)."""
+    trials, provenance = read_trials_csv(trials_csv, meta)
+    tau = read_tau_sweep_csv(tau_sweep_csv) if tau_sweep_csv is not None else None
+    return build_report(trials, provenance, out_dir=out_dir, tau_sweep=tau)

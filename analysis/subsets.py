@@ -1,0 +1,111 @@
+"""Which trials each analysis rests on: completed outcomes, real vs simulated trials, human vs simulated ratings.
+
+Kept in one place so the tables, figures and statistics cannot disagree about what counts, and so
+simulated ratings can never slip into the human statistics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pandas as pd
+
+from analysis.schema import RATINGS
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrialSubsets:
+    """The trial table cut into the sets the report uses (every frame keeps the table's columns)."""
+
+    planned: pd.DataFrame  # every row of the export: one per planned trial, pending ones included
+    outcomes: pd.DataFrame  # completed trials with a dressing ratio, from the primary source
+    source: str  # "real", "simulated" (every trial ran in simulation) or "real (simulated trials set apart)"
+    simulated_outcomes: pd.DataFrame  # simulated trials of a mixed study, reported apart; else empty
+    human_ratings: pd.DataFrame  # primary outcomes whose ratings came from people
+    simulated_ratings: pd.DataFrame  # trials whose ratings came from the virtual-participant model
+    notes: tuple[str, ...]
+
+
+def _flag(trials: pd.DataFrame, column: str) -> pd.Series:
+    if column not in trials.columns:
+        return pd.Series(pd.NA, index=trials.index, dtype="boolean")
+    return trials[column].astype("boolean")
+
+
+def split_trials(trials: pd.DataFrame) -> TrialSubsets:
+    """Cut a validated trial table (see :func:`analysis.schema.validate_trials`) into the analysis sets.
+
+    A trial counts when its status is ``completed`` (when the table has a status column) and it has a
+    dressing ratio. If real and simulated trials are mixed, the real ones are analysed and the simulated
+    ones set apart. Ratings count as human only where ``ratings_simulated`` is False; where that flag is
+    missing, a simulated trial's ratings are taken as simulated.
+    """
+    notes: list[str] = []
+    has_ratio = trials["dressing_ratio"].notna()
+    if "status" in trials.columns:
+        completed = trials["status"].eq("completed").fillna(False).astype(bool)
+        stray = has_ratio & ~completed
+        if stray.any():
+            by_status = trials.loc[stray, "status"].fillna("(empty)").value_counts().sort_index()
+            notes.append(
+                "excluded "
+                + ", ".join(f"{n} trial(s) with status {s!r}" for s, n in by_status.items())
+                + " that carry a dressing ratio: only completed trials count"
+            )
+        no_ratio = completed & ~has_ratio
+        if no_ratio.any():
+            notes.append(f"{int(no_ratio.sum())} completed trial(s) have no dressing ratio and are left out")
+        counted = completed & has_ratio
+    else:
+        notes.append("no status column: every trial with a dressing ratio counts as completed")
+        counted = has_ratio
+    done = trials.loc[counted]
+    simulated = _flag(done, "simulated").fillna(False).astype(bool)
+    if simulated.any() and not simulated.all():
+        source = "real (simulated trials set apart)"
+        outcomes = done.loc[~simulated]
+        simulated_outcomes = done.loc[simulated]
+        notes.append(
+            f"{int(simulated.sum())} simulated trial(s) are reported apart and never pooled with the "
+            f"{int((~simulated).sum())} real ones"
+        )
+    elif simulated.any():
+        source = "simulated"
+        outcomes = done
+        simulated_outcomes = done.iloc[0:0]
+    else:
+        source = "real"
+        outcomes = done
+        simulated_outcomes = done.iloc[0:0]
+
+    rating_columns = [c for c in RATINGS if c in trials.columns]
+    if rating_columns:
+        has_rating = outcomes[rating_columns].notna().any(axis=1)
+        ratings_flag = _flag(outcomes, "ratings_simulated")
+        trial_flag = _flag(outcomes, "simulated").fillna(False).astype(bool)
+        rated_by_model = ratings_flag.fillna(trial_flag).astype(bool)
+        human_ratings = outcomes.loc[has_rating & ~rated_by_model]
+        simulated_ratings = outcomes.loc[has_rating & rated_by_model]
+        if len(simulated_outcomes):
+            sim_has = simulated_outcomes[rating_columns].notna().any(axis=1)
+            sim_flag = _flag(simulated_outcomes, "ratings_simulated").fillna(True).astype(bool)
+            extra_model = simulated_outcomes.loc[sim_has & sim_flag]
+            simulated_ratings = pd.concat([simulated_ratings, extra_model])
+        if len(simulated_ratings):
+            notes.append(
+                f"{len(simulated_ratings)} trial(s) carry simulated ratings (virtual-participant model): "
+                "described apart, never in the human rating statistics"
+            )
+    else:
+        human_ratings = outcomes.iloc[0:0]
+        simulated_ratings = outcomes.iloc[0:0]
+        notes.append("no rating columns in the table")
+    return TrialSubsets(
+        planned=trials,
+        outcomes=outcomes,
+        source=source,
+        simulated_outcomes=simulated_outcomes,
+        human_ratings=human_ratings,
+        simulated_ratings=simulated_ratings,
+        notes=tuple(notes),
+    )

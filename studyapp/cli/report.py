@@ -1,0 +1,96 @@
+"""`studyapp report`: the paper's tables, figures and statistics for a study folder or an exported CSV.
+
+Two spellings, one result: ``--study DIR`` reads the store through the exporter's ``load_trial_table``;
+``--trials FILE.csv`` reads an export (with FILE.meta.json beside it for the provenance).
+"""
+
+from __future__ import annotations
+
+import argparse
+from datetime import UTC, datetime
+from pathlib import Path
+
+from studyapp.errors import StateError, UserError
+
+TAU_SWEEP_NAME = "tau_sweep.csv"  # looked for in DIR/reports/ when --tau-sweep is not given
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "report",
+        help="write the tables, figures, statistics and report.md/.html of a study",
+        description="Write table_garments/table_motions (.csv/.md/.tex), the figures (PNG+PDF), "
+        "results.json, report.md and a self-contained report.html.",
+    )
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--study", type=Path, metavar="DIR", help="the study folder")
+    source.add_argument("--trials", type=Path, metavar="FILE.csv", help="an exported trial table")
+    p.add_argument(
+        "--meta",
+        type=Path,
+        metavar="FILE.meta.json",
+        help="provenance of --trials (default: FILE.meta.json beside the CSV, when present)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        metavar="DIR",
+        help="report folder (required with --trials; default with --study: DIR/reports/<UTC timestamp>)",
+    )
+    p.add_argument(
+        "--tau-sweep",
+        type=Path,
+        metavar="FILE.csv",
+        help=f"diffusion-time sweep for Fig. 6 (tau, trial, scalar_rmse, registration_rmse); "
+        f"default with --study: DIR/reports/{TAU_SWEEP_NAME} when present",
+    )
+    p.set_defaults(func=run)
+
+
+def _timestamp() -> str:
+    return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+
+
+def run(args: argparse.Namespace) -> int:
+    from analysis.report import build_report
+    from analysis.schema import SchemaError, read_tau_sweep_csv, read_trials_csv
+
+    if args.meta is not None and args.trials is None:
+        raise UserError("--meta goes with --trials (a study folder carries its own provenance)")
+    tau_path: Path | None = args.tau_sweep
+    try:
+        if args.study is not None:
+            study_dir = Path(args.study)
+            if not study_dir.is_dir():
+                raise UserError(f"--study {study_dir}: no such folder")
+            try:
+                from studyapp.export import load_trial_table
+            except ImportError as exc:
+                raise StateError(
+                    f"the study exporter is not available ({exc}); export the trials with `studyapp export` "
+                    "and use `studyapp report --trials FILE.csv --out DIR`"
+                ) from None
+            trials, provenance = load_trial_table(study_dir)
+            out = args.out if args.out is not None else study_dir / "reports" / _timestamp()
+            if tau_path is None and (study_dir / "reports" / TAU_SWEEP_NAME).is_file():
+                tau_path = study_dir / "reports" / TAU_SWEEP_NAME
+        else:
+            if args.out is None:
+                raise UserError("--out DIR is required with --trials")
+            trials, provenance = read_trials_csv(args.trials, args.meta)
+            out = args.out
+        tau = read_tau_sweep_csv(tau_path) if tau_path is not None else None
+        if out.exists() and not out.is_dir():
+            raise UserError(f"--out {out} exists and is not a folder")
+        report = build_report(trials, provenance, out_dir=out, tau_sweep=tau)
+    except SchemaError as exc:
+        raise UserError(str(exc)) from None
+    n_figures = sum(1 for f in report.files if f.suffix == ".png")
+    print(f"wrote the report to {report.out_dir} ({len(report.files)} files, {n_figures} figures)")
+    print(
+        f"  PARTIAL study: {report.partial[0]}"
+        if report.partial
+        else "  study complete: every planned trial has an outcome"
+    )
+    print(f"  open {report.out_dir / 'report.html'}")
+    return 0
