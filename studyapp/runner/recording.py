@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 MANIFEST = "MANIFEST.json"
+RAGGED = "__lengths"  # suffix of the per-row lengths of a ragged array in a chunk
 
 
 def _fsync_write(path: Path, data: bytes) -> None:
@@ -66,7 +67,16 @@ class Recorder:
         buf = self._buffers.get(stream)
         if not buf:
             return
-        arrays = {k: np.stack([r[k] for r in buf]) for k in buf[0]}
+        arrays: dict[str, np.ndarray] = {}
+        for k in buf[0]:
+            values = [r[k] for r in buf]
+            if len({v.shape for v in values}) == 1:
+                arrays[k] = np.stack(values)
+            else:  # ragged rows (a cropped cloud's point count varies): concatenated, with each row's length
+                arrays[k] = np.concatenate(
+                    [v.reshape(-1, *v.shape[1:]) if v.ndim else v[None] for v in values]
+                )
+                arrays[f"{k}{RAGGED}"] = np.array([len(v) for v in values], dtype=np.int64)
         idx = self._chunk_index.get(stream, 0)
         folder = self.path / stream
         folder.mkdir(exist_ok=True)
@@ -153,7 +163,21 @@ def read_recording(path: Path) -> dict[str, Any]:
     out["summary"] = json.loads(summary.read_text()) if summary.exists() else None
     out["sealed"] = (path / MANIFEST).exists()
     for folder in sorted(p for p in path.iterdir() if p.is_dir()):
-        chunks = [np.load(c) for c in sorted(folder.glob("*.npz"))]
-        if chunks:
-            out["streams"][folder.name] = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0].files}
+        chunks = [dict(np.load(c)) for c in sorted(folder.glob("*.npz"))]
+        if not chunks:
+            continue
+        keys = [k for k in chunks[0] if not k.endswith(RAGGED)]
+        stream: dict[str, Any] = {}
+        for k in keys:
+            if any(f"{k}{RAGGED}" in c for c in chunks):
+                rows: list[np.ndarray] = []  # a list of arrays of different lengths
+                for c in chunks:
+                    if f"{k}{RAGGED}" in c:
+                        rows.extend(np.split(c[k], np.cumsum(c[f"{k}{RAGGED}"])[:-1]))
+                    else:
+                        rows.extend(list(c[k]))
+                stream[k] = rows
+            else:
+                stream[k] = np.concatenate([c[k] for c in chunks])
+        out["streams"][folder.name] = stream
     return out

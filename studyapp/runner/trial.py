@@ -26,6 +26,7 @@ import numpy as np
 from sqlalchemy import select
 
 from policies.controller import ChunkPolicy, Controller, ControllerConfig, MotionAdapter
+from policies.preprocess import farthest_point_sample
 from studyapp.runner.backend import Scenario, TrialBackend
 from studyapp.runner.recording import Recorder
 from studyapp.runner.safety import SafetyLimits, SafetySample, SafetySupervisor, SafetyVerdict
@@ -39,7 +40,9 @@ from studyapp.study import (
     start_attempt,
 )
 
-COMPLETE_RATIO = 0.98  # the sleeve has reached the shoulder
+# Dressing is complete when the opening is within this distance of the shoulder joint (the shoulder cap and the
+# gripper leave no room to go further): a ratio of 1 - 0.05 / arm length, 0.93-0.94 for adult arms.
+COMPLETE_MARGIN_M = 0.05
 END_REASONS = (
     "dressing_complete",
     "invalid_contact",
@@ -71,7 +74,7 @@ class LoadedMethod:
 
 
 MethodLoader = Callable[[str], LoadedMethod]  # raises PreflightError with a reason
-AdapterFactory = Callable[[Scenario], MotionAdapter]
+AdapterFactory = Callable[[Scenario, TrialBackend], MotionAdapter]  # called after the backend is prepared
 
 
 @dataclass(frozen=True)
@@ -113,9 +116,12 @@ class AttemptResult:
 
 @dataclass(frozen=True, kw_only=True)
 class LoopSettings:
-    control_rate_hz: float = 50.0
+    # 60 Hz: >= the paper's 50 Hz adaptation, and a whole number of ticks (4) per 15 Hz chunk, so chunks really
+    # come at 15 Hz (at 50 Hz they would come every 4 ticks = 80 ms, i.e. 12.5 Hz).
+    control_rate_hz: float = 60.0
     pacing: Literal["lockstep", "realtime"] = "lockstep"
-    telemetry_every: int = 5  # post a telemetry event to the faces every N ticks
+    telemetry_every: int = 6  # post a telemetry event to the faces every N ticks
+    observation_points: int = 1024  # the adaptation's (and the recording's) cloud: FPS of the cropped frame
 
     def __post_init__(self) -> None:
         if not 1 <= self.control_rate_hz <= 1000:
@@ -215,13 +221,13 @@ class TrialRunner:
         reset = getattr(loaded.policy, "reset", None)
         if reset is not None:
             reset(scenario.motion_seed)  # the sampler's noise is reproducible per condition
+        self.backend.prepare(scenario)
         adapter = None
         if loaded.use_adaptation:
             if self.adapter_factory is None:
                 raise PreflightError(f"{method} needs trajectory adaptation but no adapter is configured")
-            adapter = self.adapter_factory(scenario)
+            adapter = self.adapter_factory(scenario, self.backend)
         controller = Controller(cfg, adapter)
-        self.backend.prepare(scenario)
 
         attempt_id = start_attempt(
             self.study,
@@ -296,6 +302,8 @@ class TrialRunner:
         late_ticks = 0
         gt = None
         frame = None
+        sampled: np.ndarray | None = None
+        complete_ratio = 1.0 - COMPLETE_MARGIN_M / (scenario.arm_length_cm / 100.0)
         wall_next = time.perf_counter()
         try:
             while reason is None:
@@ -303,8 +311,15 @@ class TrialRunner:
                 now = b.now_s() - t0
                 state = b.robot_state()
                 new_frame = b.camera_frame()
-                if new_frame is not None:
+                if new_frame is not None and new_frame is not frame:
                     frame, last_frame_s = new_frame, now
+                    # One FPS per new frame, by the one preprocessing path; the policy still gets the raw frame
+                    # and crops/samples it itself exactly as in training.
+                    sampled = farthest_point_sample(
+                        frame.points_base, self.settings.observation_points
+                    ).astype(np.float32)
+                elif new_frame is not None:
+                    last_frame_s = now
                 if state is not None:
                     last_state_s = now
                 # A device that stops answering is a fault (the sim answers every tick; the rig may not).
@@ -355,18 +370,18 @@ class TrialRunner:
                     obs_t, pts, T, img = now, frame.points_base, state.T_base_tcp, frame.image
                     if realtime:
                         assert pool is not None
-                        pending_obs = (obs_t, pts)
+                        pending_obs = (obs_t, sampled)
                         pending = pool.submit(_timed_predict, loaded.policy, pts, T, img)
                     else:
                         poses, dt_ms = _timed_predict(loaded.policy, pts, T, img)
                         infer_ms.append(dt_ms)
-                        if controller.accept_chunk(obs_t, poses, pts):
+                        if controller.accept_chunk(obs_t, poses, sampled):
                             chunk_times.append(now)
-                            rec.record("clouds", t_obs_s=obs_t, points_base=pts)
+                            rec.record("clouds", t_obs_s=obs_t, points_base=sampled)
 
                 # -- adaptation and command (50 Hz) ------------------------------------------------------
                 t_ta = time.perf_counter()
-                cmd = controller.command(now, frame.points_base if frame is not None else None)
+                cmd = controller.command(now, sampled)
                 if loaded.use_adaptation and cmd.T_base_target is not None:
                     ta_ms.append((time.perf_counter() - t_ta) * 1000.0)
                 sent = None
@@ -400,7 +415,7 @@ class TrialRunner:
                         rec.event("invalid_contact", now)
                         b.stop_robot()
                         break
-                    if gt.dressing_ratio >= COMPLETE_RATIO:
+                    if gt.dressing_ratio >= complete_ratio:
                         reason = "dressing_complete"
                         break
                 if phase == "static_insertion" and b.insertion_detected():

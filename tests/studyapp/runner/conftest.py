@@ -113,6 +113,9 @@ class FakeWorld:
     def start_motion(self) -> None:
         self.moving = True
 
+    def shoulder_estimate_base(self) -> np.ndarray:
+        return np.array([SHOULDER_X, self.arm_offset_y(), 0.0])
+
     def ground_truth(self) -> GroundTruth:
         ratio = (
             float(np.clip((HAND_X - self.tcp[0, 3]) / (HAND_X - SHOULDER_X), 0, 1)) if self.inserted else 0.0

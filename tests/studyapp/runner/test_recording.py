@@ -36,6 +36,19 @@ def test_roundtrip_and_checksum(tmp_path: Path) -> None:
         verify_recording(tmp_path / "a1")
 
 
+def test_ragged_rows_round_trip(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "r", {}, chunk_rows=3)
+    clouds = [np.random.default_rng(i).normal(size=(10 + 7 * i, 3)).astype(np.float32) for i in range(7)]
+    for i, c in enumerate(clouds):
+        rec.record("clouds", t_s=float(i), points_base=c)
+    rec.close({})
+    got = read_recording(tmp_path / "r")["streams"]["clouds"]
+    assert len(got["points_base"]) == 7
+    for a, b in zip(got["points_base"], clouds, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(got["t_s"], np.arange(7.0))
+
+
 def test_rows_must_keep_their_keys(tmp_path: Path) -> None:
     rec = Recorder(tmp_path / "a", {})
     rec.record("s", a=1)

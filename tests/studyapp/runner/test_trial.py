@@ -28,7 +28,7 @@ def runner(study, world, fakes, policy=None, use_ta=True, **kw) -> TrialRunner:
         study,
         world,
         fakes["loader_for"](policy, use_ta),
-        lambda scenario: fakes["MeanShiftAdapter"](),
+        lambda scenario, backend: fakes["MeanShiftAdapter"](),
         operator="tester",
         **kw,
     )
@@ -37,7 +37,9 @@ def runner(study, world, fakes, policy=None, use_ta=True, **kw) -> TrialRunner:
 def test_a_good_trial_dresses_and_commits_with_a_sealed_recording(study, world, fakes) -> None:
     res = runner(study, world, fakes).run_trial(first_trial(study, "ours"))
     assert res.termination_reason == "dressing_complete" and res.committed
-    assert res.dressing_ratio >= 0.98 and res.insertion_success
+    assert (
+        res.dressing_ratio >= 1 - 0.05 / 0.70 and res.insertion_success
+    )  # within 5 cm of a 70 cm arm's shoulder
     with study.session() as s:
         a = s.get(Attempt, res.attempt_id)
         assert a.status == "completed" and a.accepted and a.recording_sha256
@@ -56,8 +58,8 @@ def test_a_good_trial_dresses_and_commits_with_a_sealed_recording(study, world, 
     assert "clouds" in data["streams"] and "adaptation" in data["streams"]
     assert [e["kind"] for e in data["events"]][:1] == ["phase"]  # static insertion, then motion
     loop = res.loop
-    assert loop["control_rate_hz"] == pytest.approx(50.0, rel=0.02)
-    assert loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.2)
+    assert loop["control_rate_hz"] == pytest.approx(60.0, rel=0.02)  # adaptation >= 50 Hz
+    assert loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)
 
 
 @pytest.mark.parametrize(
@@ -77,7 +79,7 @@ def test_each_fault_stops_the_robot_and_is_recorded(study, fakes, fault, reason)
     assert res.termination_reason == reason
     at = next(iter(fault.values()))
     # Stopped within one control cycle of the fault (device faults: within the device timeout).
-    limit = at + (0.5 + 0.02 if reason == "device_fault" else 0.02) + 1e-9
+    limit = at + (0.5 + 1 / 60 if reason == "device_fault" else 1 / 60) + 1e-9
     assert world.stopped_at and world.stopped_at[0] <= limit
     with study.session() as s:
         a = s.get(Attempt, res.attempt_id)
@@ -170,6 +172,6 @@ def test_realtime_pacing_holds_its_rates(study, world, fakes) -> None:
     r = runner(study, world, fakes, settings=LoopSettings(pacing="realtime"))
     res = r.run_trial(first_trial(study, "ours"))
     assert res.termination_reason == "dressing_complete"
-    assert res.loop["control_rate_hz"] == pytest.approx(50.0, rel=0.05)
+    assert res.loop["control_rate_hz"] == pytest.approx(60.0, rel=0.05)
     assert res.loop["late_tick_fraction"] < 0.05
     assert res.loop["chunks"] >= 10

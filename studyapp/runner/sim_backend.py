@@ -1,0 +1,131 @@
+"""The pybullet world (hardware.sim) as the runner's TrialBackend, and the trajectory adapter it is run with.
+
+This is composition only: the world meets the device contracts of hardware/, the runner wants one backend
+object; nothing here simulates anything. Ground-truth labels never leave this module: the camera sample the
+runner (and so the policy) gets is ``DepthFrame.without_ground_truth()``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, Scenario
+
+
+class SimBackend:
+    name = "sim"
+    simulated = True
+
+    def __init__(self, tier: str = "fast", *, camera_every: int = 1) -> None:
+        from hardware.sim.world import PyBulletWorld, WorldConfig
+
+        self.tier = tier
+        self.world = PyBulletWorld(WorldConfig(tier=tier))
+        self.camera_every = max(1, int(camera_every))
+        self._tick = 0
+        self._fault: str | None = None
+        self._frame: CameraSample | None = None
+
+    # -- lifecycle
+    def connect(self) -> None:
+        # The world is built by prepare(); the simulated arm connects there too.
+        pass
+
+    def prepare(self, scenario: Scenario) -> None:
+        from hardware.sim.anthropometry import body_model_for_participant
+        from hardware.sim.motions import MotionSpec
+        from hardware.sim.world import Scenario as WorldScenario
+
+        if scenario.body_model is not None:
+            body = scenario.body_model
+        else:  # a canonical-protocol participant: the slim body model scaled to their sex and height
+            body = body_model_for_participant("f" if scenario.sex == "f" else "m", scenario.height_cm)
+        motion = MotionSpec(
+            pattern=scenario.motion,
+            speed_rad_s=scenario.speed_rad_s if scenario.speed_rad_s is not None else 1.0,
+            amplitude_cm=scenario.amplitude_cm,
+            frequency_hz=scenario.frequency_hz,
+            seed=scenario.motion_seed,
+        )
+        ws = WorldScenario(
+            garment=scenario.garment,
+            body_model=body,
+            motion=motion,
+            shoulder_rad=None if scenario.shoulder_deg is None else math.radians(scenario.shoulder_deg),
+            elbow_rad=None if scenario.elbow_deg is None else math.radians(scenario.elbow_deg),
+            start_motion_on_insertion=False,  # the runner starts the motion phase itself
+        )
+        self.world.reset(scenario.motion_seed, ws)
+        self.world.robot.connect()
+        self._tick, self._fault, self._frame = 0, None, None
+
+    def close(self) -> None:
+        self.world.close()
+
+    # -- time
+    def now_s(self) -> float:
+        return self.world.now_s()
+
+    def advance(self, dt_s: float) -> None:
+        fault = self.world.advance(dt_s)
+        if fault:
+            self._fault = fault
+        self._tick += 1
+
+    # -- devices
+    def robot_state(self) -> RobotSample | None:
+        st = self.world.robot.get_state()
+        return RobotSample(
+            t_s=st.timestamp_s,
+            T_base_tcp=st.T_base_tcp,
+            joint_momentum_kgms=st.joint_momentum_kgms,
+            tool_force_n=st.tool_force_n,
+            protective_stop=st.is_stopped,
+        )
+
+    def camera_frame(self) -> CameraSample | None:
+        if self._frame is None or self._tick % self.camera_every == 0:
+            frame = self.world.camera.get_frame().without_ground_truth()
+            self._frame = CameraSample(t_s=frame.timestamp_s, points_base=frame.points_base, image=frame.rgb)
+        return self._frame
+
+    def send_target(self, T_base_tcp: np.ndarray) -> np.ndarray:
+        return self.world.robot.send_pose_target(T_base_tcp)
+
+    def stop_robot(self) -> None:
+        if self.world.robot.is_connected:
+            self.world.robot.stop()
+
+    # -- participant and truth
+    def insertion_detected(self) -> bool:
+        # In simulation the hand-through-opening event comes from the ground truth (the rig: the operator).
+        return self.world.ground_truth.get().inserted
+
+    def start_motion(self) -> None:
+        self.world.participant.start_motion()
+
+    def shoulder_estimate_base(self) -> np.ndarray:
+        """Where the adaptation's shoulder source starts: the simulator's landmark (the rig: its calibration)."""
+        return self.world.participant.landmarks().shoulder
+
+    def ground_truth(self) -> GroundTruth:
+        gt = self.world.ground_truth.get()
+        return GroundTruth(
+            dressing_ratio=float(gt.dressing_ratio),
+            inserted=bool(gt.insertion_success),
+            invalid_contact=bool(gt.invalid_contact),
+            fault=self._fault or gt.simulator_fault,
+        )
+
+
+def make_sim_backend(tier: str = "fast", **kwargs) -> SimBackend:
+    return SimBackend(tier, **kwargs)
+
+
+def adapter_for_scenario(scenario: Scenario, backend) -> object:
+    """The trajectory adapter for one trial, its shoulder source taken from the backend's estimate."""
+    from policies.adaptation import TrajectoryAdapter
+
+    return TrajectoryAdapter(shoulder_base_m=backend.shoulder_estimate_base())
