@@ -12,5 +12,9 @@ BENCHES: dict[str, tuple[str, str]] = {
         "trajectory adaptation step (field, U, R, GICP) vs the straightforward reference",
     ),
     "policy": ("studyapp.bench.policy", "action-chunk latency per method (observation to 8 actions)"),
+    "loop": (
+        "studyapp.bench.loop",
+        "one simulated trial through the runner: achieved rates, latencies, misses",
+    ),
     "sim": ("studyapp.bench.sim", "one 500-step simulated trial: physics, rendering and point-cloud time"),
 }

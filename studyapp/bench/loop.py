@@ -1,0 +1,145 @@
+"""`studyapp bench loop`: one simulated trial through the real runner, controller, adaptation and recorder,
+paced by the wall clock, and the rates, latencies and deadline misses it achieved.
+
+The policy is the method's bundled checkpoint when there is one. Without one, a freshly initialised network of
+the method's registered architecture is evaluated at every chunk (its latency is the real one) while the targets
+actually sent come from the simulator's scripted expert, so the trial runs its full length instead of ending in a
+protective stop after the first random chunk. The output says which was used; in the second case the trial's
+outcome is the expert's and is never reported as the method's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tier", choices=["fast", "cloth"], default="fast")
+    parser.add_argument("--method", default="ours", help="method key (default ours: policy + TA)")
+    parser.add_argument("--pacing", choices=["realtime", "lockstep"], default="realtime")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    parser.add_argument("--seed", type=int, default=1)
+
+
+def _loaded(method: str, study_dir: Path):  # -> LoadedMethod, weights description
+    from studyapp.runner.methods import PolicyAdapter, make_loader
+    from studyapp.runner.trial import LoadedMethod, PreflightError
+
+    try:
+        return make_loader(study_dir)(method), "bundled checkpoint"
+    except PreflightError:
+        pass
+    import dataclasses
+
+    from hardware.sim.camera import CropBox
+    from policies.methods import method_config
+    from studyapp.bench.policy import _fresh_policy
+
+    config = method_config(method)
+    policy = _fresh_policy(config.weights_of, "cpu", "cpu", config.num_points)
+    crop = CropBox()  # the simulated camera's crop box, as the demonstrations will be recorded with
+    policy.preprocess = dataclasses.replace(
+        policy.preprocess, crop_min_m=tuple(crop.min_base), crop_max_m=tuple(crop.max_base)
+    )
+    loaded = LoadedMethod(
+        policy=PolicyAdapter(policy),
+        use_adaptation=config.adaptation,
+        checkpoint_sha256=None,
+        needs_image=config.modality == "image",
+        prediction_horizon=config.horizon,
+        execution_horizon=min(config.n_action_steps, config.horizon),
+    )
+    return loaded, "freshly initialised weights (timing only; no checkpoint bundled yet)"
+
+
+class _TimedExpert:
+    """Timing harness only: runs the network for its latency, sends the scripted expert's target."""
+
+    def __init__(self, network, backend) -> None:
+        from hardware.sim.expert import ScriptedExpert
+
+        self.network, self.backend, self.expert = network, backend, ScriptedExpert()
+
+    def reset(self, seed: int | None = None) -> None:
+        self.network.reset(seed)
+        self.expert.reset()
+
+    def predict_poses(self, points_base, T_base_tcp, image=None):
+        import numpy as np
+
+        poses = self.network.predict_poses(points_base, T_base_tcp, image)
+        world = self.backend.world
+        target = self.expert.act(world.robot.get_state(), world.participant.landmarks())
+        return np.stack([target] * len(poses))
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    import torch
+
+    from studyapp.runner.session import enrol_virtual_participants, make_adapter_factory, make_backend
+    from studyapp.runner.trial import LoopSettings, TrialRunner
+    from studyapp.study import create_study, schedule_rows
+
+    torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
+        study = create_study(Path(tmp) / "study", "canonical_motion", args.seed, actor="bench")
+        with study:
+            enrol_virtual_participants(study, actor="bench")
+            trial = next(r for r in schedule_rows(study, "P01") if r["method"] == args.method)
+            loaded, weights = _loaded(args.method, study.path)
+            backend = make_backend("sim", tier=args.tier)
+            if loaded.checkpoint_sha256 is None:
+                import dataclasses
+
+                loaded = dataclasses.replace(loaded, policy=_TimedExpert(loaded.policy, backend))
+                weights += "; targets from the scripted expert"
+            try:
+                runner = TrialRunner(
+                    study,
+                    backend,
+                    lambda m: loaded,
+                    make_adapter_factory(),
+                    settings=LoopSettings(pacing=args.pacing),
+                    operator="bench",
+                )
+                res = runner.run_trial(trial["trial_id"])
+            finally:
+                backend.close()
+    loop = res.loop
+    return {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": args.threads},
+        "method": args.method,
+        "weights": weights,
+        "tier": args.tier,
+        "pacing": args.pacing,
+        "termination_reason": res.termination_reason,
+        "targets": {"chunk_rate_hz": 15.0, "adaptation_rate_hz_min": 50.0, "missed_deadlines_max": 0.01},
+        **loop,
+    }
+
+
+def _f(v: Any, fmt: str = ".1f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def format_text(r: dict[str, Any]) -> str:
+    lines = [
+        f"bench loop: one {r['tier']} simulated trial of {r['method']}, {r['pacing']} pacing, weights: {r['weights']}",
+        f"  machine: {r['machine']['platform']}, {r['machine']['cpus']} CPUs, torch threads {r['machine']['torch_threads']}",
+        f"  trial ended: {r['termination_reason']} after {_f(r['duration_s'])} s, {r['ticks']} control ticks",
+        f"  control (adaptation) rate  {_f(r['control_rate_hz'])} Hz   (target >= 50)",
+        f"  chunk rate                 {_f(r['chunk_rate_hz'])} Hz   (target 15), {r['chunks']} chunks",
+        f"  tick latency   p50 {_f(r['tick_ms_p50'], '.2f')} ms  p95 {_f(r['tick_ms_p95'], '.2f')} ms  "
+        f"p99 {_f(r['tick_ms_p99'], '.2f')} ms  (period {_f(r['deadline_period_ms'], '.2f')} ms)",
+        f"  inference      p50 {_f(r['inference_ms_p50'], '.2f')} ms  p95 {_f(r['inference_ms_p95'], '.2f')} ms",
+        f"  adaptation     p50 {_f(r['ta_ms_p50'], '.2f')} ms  p95 {_f(r['ta_ms_p95'], '.2f')} ms  "
+        f"p99 {_f(r['ta_ms_p99'], '.2f')} ms",
+        f"  missed deadlines: {r['late_ticks']} late ticks ({_f(100 * (r['late_tick_fraction'] or 0), '.2f')} %), "
+        f"{r['stale_commands']} stale commands ({_f(100 * r['stale_fraction'], '.2f')} %)   (target < 1 %)",
+    ]
+    return "\n".join(lines)
