@@ -1,0 +1,75 @@
+"""The runner on the real pybullet world (fast tier): a good and a bad approach, through store and recorder.
+
+The 'policy' here is the simulator's scripted expert wrapped for the controller: a test double that exercises
+the whole runner + backend + adaptation stack, never a method.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from studyapp.runner.recording import read_recording
+from studyapp.runner.sim_backend import SimBackend, adapter_for_scenario
+from studyapp.runner.trial import LoadedMethod, TrialRunner
+from studyapp.store.models import Attempt
+from studyapp.study import enrol, schedule_rows
+
+pytest.importorskip("pybullet")
+
+
+class ExpertAsPolicy:
+    def __init__(self, backend: SimBackend, **expert_kw) -> None:
+        from hardware.sim.expert import ExpertConfig, ScriptedExpert
+
+        self.backend, self.expert = backend, ScriptedExpert(ExpertConfig(**expert_kw))
+
+    def reset(self, seed=None) -> None:
+        self.expert.reset()
+
+    def predict_poses(self, points_base, T_base_tcp, image=None):
+        w = self.backend.world
+        return np.stack([self.expert.act(w.robot.get_state(), w.participant.landmarks())] * 8)
+
+
+@pytest.fixture
+def sim():
+    backend = SimBackend("fast")
+    yield backend
+    backend.close()
+
+
+def _run(study, sim, method: str, **expert_kw):
+    policy = ExpertAsPolicy(sim, **expert_kw)
+    runner = TrialRunner(
+        study,
+        sim,
+        lambda m: LoadedMethod(
+            policy=policy, use_adaptation=m == "ours", checkpoint_sha256=None, execution_horizon=1
+        ),
+        adapter_for_scenario,
+        operator="t",
+    )
+    trial = next(r["trial_id"] for r in schedule_rows(study, "P01") if r["method"] == method)
+    return runner.run_trial(trial)
+
+
+def test_a_good_approach_dresses_through_the_whole_stack(canonical_study, sim) -> None:
+    enrol(canonical_study, sex="m", height_cm=178, arm_length_cm=77, simulated=True, actor="t")
+    res = _run(canonical_study, sim, "ours")
+    assert res.termination_reason == "dressing_complete" and res.insertion_success
+    assert res.dressing_ratio > 0.9
+    with canonical_study.read() as s:
+        path = canonical_study.path / s.get(Attempt, res.attempt_id).recording_path
+    rec = read_recording(path)
+    assert rec["sealed"] and rec["meta"]["tier"] == "fast"
+    assert len(rec["streams"]["adaptation"]["t_s"]) > 10  # TA ran between chunks
+    assert rec["streams"]["clouds"]["points_base"].shape[1:] == (1024, 3)
+    assert res.loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)
+
+
+def test_a_misaligned_approach_does_not_dress(canonical_study, sim) -> None:
+    enrol(canonical_study, sex="m", height_cm=178, arm_length_cm=77, simulated=True, actor="t")
+    res = _run(canonical_study, sim, "dp3", lateral_offset_m=0.12)
+    assert res.termination_reason != "dressing_complete"
+    assert res.dressing_ratio is not None and res.dressing_ratio < 0.3
