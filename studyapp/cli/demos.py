@@ -1,0 +1,78 @@
+"""`studyapp demos record|info`: demonstration episode stores."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demos", help="record and inspect demonstration datasets")
+    dsub = p.add_subparsers(dest="demos_cmd", metavar="ACTION", parser_class=type(p))
+    dsub.required = True
+    rec = dsub.add_parser("record", help="record demonstrations into an episode store (created or appended)")
+    rec.add_argument(
+        "--backend", choices=["sim"], default="sim", help="sim (the rig's SpaceMouse comes later)"
+    )
+    rec.add_argument(
+        "--teleop", choices=["scripted"], default="scripted", help="scripted: the simulator's expert"
+    )
+    rec.add_argument("--episodes", type=int, required=True, metavar="N", help="successful episodes to keep")
+    rec.add_argument("--out", type=Path, required=True, metavar="PATH")
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--tier", choices=["fast", "cloth"], default="fast")
+    rec.add_argument("--no-images", action="store_true", help="do not store RGB images (DP-image needs them)")
+    rec.set_defaults(func=_record)
+    info = dsub.add_parser("info", help="episodes, outcomes and the data hash of a store")
+    info.add_argument("path", type=Path)
+    info.set_defaults(func=_info)
+
+
+def _record(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from studyapp.demos import record_sim_demos
+
+    bar = tqdm(total=args.episodes, unit="episode", file=sys.stderr, dynamic_ncols=True)
+
+    def progress(s) -> None:
+        bar.n = s.kept
+        bar.set_postfix_str(f"discarded {s.discarded}")
+        bar.refresh()
+
+    s = record_sim_demos(
+        args.out,
+        args.episodes,
+        seed=args.seed,
+        tier=args.tier,
+        store_images=not args.no_images,
+        progress=progress,
+    )
+    bar.close()
+    print(
+        f"kept {s.kept} episodes ({s.steps} steps), discarded {s.discarded} ({s.reasons}) in {s.wall_s:.0f} s "
+        f"({s.wall_s / max(s.kept, 1):.1f} s per kept episode)"
+    )
+    print(f"data hash {s.data_hash}")
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    from policies.dataset import DemoStore
+    from studyapp.errors import UserError
+
+    try:
+        store = DemoStore.open(args.path)
+    except (FileNotFoundError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    with store:
+        eps = store.episodes
+        print(f"{args.path}: {len(eps)} episodes, data hash {store.data_hash()}")
+        by: dict[tuple[str, str], int] = {}
+        for e in eps:
+            key = (e["garment"], e["body_model"])
+            by[key] = by.get(key, 0) + 1
+        for (g, b), n in sorted(by.items()):
+            print(f"  {g:<12} {b:<13} {n}")
+    return 0

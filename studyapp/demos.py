@@ -1,0 +1,166 @@
+"""Recording demonstrations into an episode store: simulated episodes driven by the scripted expert now; the
+SpaceMouse on the real rig plugs in as another teleoperator with the same loop.
+
+Each episode is a static arm in a varied posture (the paper's demonstrations contain no arm motion), a garment
+and a body model cycled so every combination is covered; only successful episodes are kept (a failed one is
+discarded and counted), and each is flushed as it ends, so a crash never costs an earlier episode.
+"""
+
+from __future__ import annotations
+
+import getpass
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from protocols import vocabulary as V
+from studyapp.errors import UserError
+
+MAX_STEPS = 500  # the protocol's simulation cap, in 15 Hz steps
+COMPLETE_MARGIN_M = 0.05  # as the runner's dressing_complete
+
+
+@dataclass
+class DemoSummary:
+    kept: int = 0
+    discarded: int = 0
+    faults: int = 0
+    steps: int = 0
+    wall_s: float = 0.0
+    reasons: dict[str, int] = field(default_factory=dict)
+    data_hash: str = ""
+
+
+def store_settings(world: Any, *, store_images: bool):  # -> policies.dataset.StoreSettings
+    """The crop box, extrinsics and preprocessing the episodes are recorded with (a reset world's camera)."""
+    from policies.dataset import StoreSettings
+    from policies.preprocess import PreprocessConfig
+
+    cam = world.config.camera
+    crop = cam.crop
+    T_base_camera = world.camera.get_frame().T_base_camera
+    return StoreSettings(
+        preprocess=PreprocessConfig(
+            crop_min_m=tuple(crop.min_base), crop_max_m=tuple(crop.max_base), num_points=1024
+        ),
+        T_base_camera=tuple(map(tuple, T_base_camera)),
+        control_hz=world.config.control_rate_hz,
+        camera={
+            "width": cam.width,
+            "height": cam.height,
+            "renderer": "ER_TINY_RENDERER",
+            "images": store_images,
+        },
+    )
+
+
+def record_sim_demos(
+    out: Path,
+    episodes: int,
+    *,
+    seed: int = 0,
+    tier: str = "fast",
+    store_images: bool = True,
+    operator: str | None = None,
+    progress: Callable[[DemoSummary], None] | None = None,
+) -> DemoSummary:
+    """Record `episodes` successful scripted-expert episodes into the store at `out` (created or appended)."""
+    from hardware.sim.expert import ScriptedExpert
+    from hardware.sim.motions import MotionSpec
+    from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
+    from policies.dataset import DemoStore, EpisodeInfo
+
+    if episodes < 1:
+        raise UserError(f"--episodes must be at least 1, got {episodes}")
+    out = Path(out)
+    operator = operator or f"scripted-expert ({getpass.getuser()})"
+    summary = DemoSummary()
+    t0 = time.perf_counter()
+    with PyBulletWorld(WorldConfig(tier=tier)) as world:
+        world.reset(seed, Scenario())
+        if (out / "index.json").exists():
+            store = DemoStore.open(out, mode="a")
+        elif out.exists() and any(out.iterdir()):
+            raise UserError(f"{out} exists and is not a demonstration store; choose a new --out")
+        else:
+            store = DemoStore.create(out, store_settings(world, store_images=store_images))
+        with store:
+            attempt = 0
+            while summary.kept < episodes:
+                ep_seed = seed * 100_003 + attempt
+                k = attempt
+                attempt += 1
+                garment = V.GARMENTS[k % len(V.GARMENTS)]
+                body = V.BODY_MODELS[(k // len(V.GARMENTS)) % len(V.BODY_MODELS)]
+                # posture left to the seed: uniformly within the 45 degree shoulder and elbow ranges
+                world.reset(
+                    ep_seed, Scenario(garment=garment, body_model=body, motion=MotionSpec(pattern="static"))
+                )
+                expert = ScriptedExpert()
+                lm = world.participant.landmarks()
+                info = EpisodeInfo(
+                    garment=garment,
+                    body_model=body,
+                    arm_config={
+                        "shoulder_rad": float(lm.joint_positions_rad[0]),
+                        "elbow_rad": float(lm.joint_positions_rad[1]),
+                        "seed": float(ep_seed),
+                    },
+                    source="sim",
+                    operator=operator,
+                )
+                writer = store.begin_episode(info)
+                reason, gt = "step_cap", None
+                complete = 1.0 - COMPLETE_MARGIN_M / lm.arm_length_m
+                for _ in range(MAX_STEPS):
+                    frame = world.camera.get_frame()
+                    state = world.robot.get_state()
+                    target = expert.act(state, world.participant.landmarks())
+                    writer.add_step(
+                        points_base=frame.points_base,
+                        T_base_tcp=state.T_base_tcp,
+                        T_base_target=target,
+                        t_s=frame.timestamp_s,
+                        image=frame.rgb if store_images else None,
+                    )
+                    world.robot.send_pose_target(target)
+                    fault = world.step()
+                    gt = world.ground_truth.get()
+                    if fault:
+                        reason = "simulator_fault"
+                        break
+                    if gt.invalid_contact:
+                        reason = "invalid_contact"
+                        break
+                    if gt.dressing_ratio >= complete:
+                        reason = "dressing_complete"
+                        break
+                summary.reasons[reason] = summary.reasons.get(reason, 0) + 1
+                if reason == "dressing_complete" and gt is not None and gt.insertion_success:
+                    summary.steps += writer.n_steps
+                    writer.end(
+                        {
+                            "dressing_ratio": float(gt.dressing_ratio),
+                            "insertion_success": True,
+                            "termination_reason": reason,
+                            "seed": ep_seed,
+                            "tier": tier,
+                        }
+                    )
+                    summary.kept += 1
+                else:
+                    writer.discard()
+                    summary.discarded += 1
+                    summary.faults += reason == "simulator_fault"
+                    if summary.discarded > 3 * episodes + 10:
+                        raise RuntimeError(
+                            f"the scripted expert failed {summary.discarded} times for {summary.kept} kept "
+                            f"episodes ({summary.reasons}); the simulator or the expert is broken"
+                        )
+                if progress is not None:
+                    progress(summary)
+            summary.data_hash = store.data_hash()
+    summary.wall_s = time.perf_counter() - t0
+    return summary
