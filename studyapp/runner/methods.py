@@ -28,6 +28,8 @@ class PolicyAdapter:
         self.policy.reset(seed)
 
     def predict_poses(self, points_base: np.ndarray, T_base_tcp: np.ndarray, image: np.ndarray | None = None):
+        # Only the poses are taken: the runner stamps the chunk with the time of the observation it handed in
+        # and the controller applies the same convention as ActionChunk.times_s (action i at t_obs + i / 15 Hz).
         from policies.policy import Observation
 
         chunk = self.policy.predict_chunk(
