@@ -1,0 +1,251 @@
+"""Registration, bounded correction and the trajectory adapter, on seeded synthetic arms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hardware.sim.synthetic_arm import (
+    SensorConfig,
+    SyntheticArmScene,
+    random_garment,
+    random_pose,
+    random_rigid_motion,
+    rigid_motion,
+)
+from policies import se3
+from policies.adaptation import (
+    AdapterConfig,
+    RegistrationConfig,
+    TrajectoryAdapter,
+    bounded_correction,
+    correction_fraction,
+    register,
+)
+
+
+def _errors(T_est: np.ndarray, T_true: np.ndarray, at: np.ndarray) -> tuple[float, float]:
+    """Translation error (m) at the point ``at`` and rotation error (deg) of an estimated transform."""
+    t = float(np.linalg.norm(se3.transform_points(T_est, at[None]) - se3.transform_points(T_true, at[None])))
+    return t, float(np.degrees(se3.rotation_angle_rad(se3.inverse(T_est) @ T_true)))
+
+
+def _pair(i: int, noise_m: float = 0.0, occluder_m: float = 0.0):
+    """A labelled frame, the same scene moved by a random motion (<= 5 cm, 10 deg), and both regions."""
+    rng = np.random.default_rng(100 + i)
+    scene = SyntheticArmScene(
+        garment=random_garment(rng),
+        sensor=SensorConfig(noise_m=noise_m, occluder_radius_m=occluder_m),
+        torso=bool(i % 2),
+        seed=i,
+    )
+    pose = random_pose(rng)
+    f1 = scene.render(pose, seed=10 + i)
+    adapter = TrajectoryAdapter(shoulder_base_m=f1.landmarks_base["shoulder"])
+    e1 = adapter.estimate_regions(f1.points_base)
+    pivot = f1.points_base[e1.regions.roi_indices].mean(axis=0)
+    T = random_rigid_motion(rng, max_translation_m=0.05, max_rotation_rad=np.deg2rad(10), pivot_base_m=pivot)
+    f2 = scene.render(pose, T_base_motion=T, seed=50 + i)
+    adapter.shoulder_base_m = f2.landmarks_base["shoulder"]
+    e2 = adapter.estimate_regions(f2.points_base)
+    return f1, f2, e1, e2, T, pivot
+
+
+@pytest.fixture(scope="module")
+def clean_pairs():
+    return [_pair(i) for i in range(8)]
+
+
+def test_known_motion_of_a_region_is_recovered_exactly(clean_pairs):
+    for _, _, e1, _, T, pivot in clean_pairs:
+        reg = register(e1.roi_points, se3.transform_points(T, e1.roi_points))
+        assert reg.trusted and reg.converged and reg.inliers == len(e1.roi_points)
+        t_err, r_err = _errors(reg.T_current_reference, T, pivot)
+        assert t_err < 0.003 and r_err < 1.0
+        assert reg.rmse_m < 1e-3
+
+
+def test_library_defaults_would_not_do(clean_pairs):
+    # small_gicp.align's numpy defaults voxelise at 0.25 m: a ~100-point arm region collapses and the
+    # estimate is useless; register() sets the resolution for centimetre clouds.
+    import small_gicp
+
+    _, _, e1, _, T, pivot = clean_pairs[0]
+    moved = se3.transform_points(T, e1.roi_points)
+    naive = small_gicp.align(moved, e1.roi_points)
+    t_naive, _ = _errors(np.asarray(naive.T_target_source), T, pivot)
+    t_ours, _ = _errors(register(e1.roi_points, moved).T_current_reference, T, pivot)
+    assert t_naive > 10 * max(t_ours, 1e-4)
+
+
+def test_known_motion_of_the_arm_is_recovered_from_resampled_clean_frames(clean_pairs):
+    # Two camera frames never share points. The whole uncovered arm (shoulder cap to boundary) pins all six
+    # degrees of freedom: within 3 mm and 1 degree (median over the trials).
+    errors = []
+    for f1, f2, e1, e2, T, pivot in clean_pairs:
+        reg = register(f1.points_base[e1.regions.uncovered_mask], f2.points_base[e2.regions.uncovered_mask])
+        assert reg.trusted, reg.reason
+        errors.append(_errors(reg.T_current_reference, T, pivot))
+    t_med, r_med = np.median(np.asarray(errors), axis=0)
+    assert t_med < 0.003 and r_med < 1.0
+
+
+def _roi_errors(pairs):
+    out = []
+    for _, _, e1, e2, T, pivot in pairs:
+        reg = register(e1.roi_points, e2.roi_points)
+        out.append((*_errors(reg.T_estimate, T, pivot), reg.trusted))
+    return np.asarray(out, dtype=float)
+
+
+def test_roi_registration_degrades_gracefully_with_noise_and_occlusion(clean_pairs):
+    # R_t -> R_{t+l} (96 points each, a short band of a near-tube, each frame cutting its own) is what the
+    # adaptation registers: far looser than the whole arm (it slides along itself; between frames 5 cm and
+    # 10 degrees apart the two cuts differ), worse with noise and occlusion, but bounded, and gross errors
+    # do not pass as trusted.
+    clean = _roi_errors(clean_pairs)
+    noisy = _roi_errors([_pair(i, noise_m=0.002) for i in range(8)])
+    occluded = _roi_errors([_pair(i, noise_m=0.002, occluder_m=0.03) for i in range(8)])
+    med = [np.median(x[:, 0]) for x in (clean, noisy, occluded)]
+    assert med[0] < 0.008
+    assert med[1] < 0.010
+    assert med[2] < 0.025
+    assert med[0] <= med[2]
+    for errs in (clean, noisy, occluded):
+        trusted = errs[:, 2] > 0
+        assert trusted.mean() >= 0.5
+        assert np.all(errs[trusted, 0] < 0.03)
+
+
+def test_registration_flags_what_it_cannot_trust():
+    rng = np.random.default_rng(0)
+    ref = rng.normal(scale=0.03, size=(96, 3))
+    reg = register(ref, ref[:5])
+    assert not reg.trusted and "too few points" in reg.reason
+    np.testing.assert_array_equal(reg.T_current_reference, np.eye(4))
+    far = register(ref, rng.normal(scale=0.03, size=(96, 3)) + np.array([0.5, 0.0, 0.0]))
+    assert not far.trusted
+    np.testing.assert_array_equal(far.T_current_reference, np.eye(4))
+    with pytest.raises(ValueError, match=r"expected \(N, 3\)"):
+        register(ref[:, :2], ref)
+    with pytest.raises(ValueError, match="max_correspondence_distance_m"):
+        RegistrationConfig(max_correspondence_distance_m=0.0)
+
+
+def test_bounded_correction_bounds_the_step_and_keeps_its_direction():
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        xi = np.concatenate([rng.normal(scale=0.05, size=3), rng.normal(scale=0.2, size=3)])
+        T = se3.exp(xi)
+        rho, eps = 0.03, 1e-6
+        lam = correction_fraction(T, rho, eps)
+        Tl = bounded_correction(T, rho, eps)
+        assert 0 < lam <= 1
+        assert se3.norm(Tl) <= rho + 1e-9
+        if se3.norm(T) + eps <= rho:
+            np.testing.assert_allclose(Tl, T, atol=1e-12)
+        # Same screw, shorter: Log T^lambda is lambda Log T.
+        np.testing.assert_allclose(se3.log(Tl), lam * se3.log(T), atol=1e-9)
+    np.testing.assert_allclose(bounded_correction(np.eye(4), 0.05, 1e-6), np.eye(4), atol=1e-15)
+    small = rigid_motion([0, 0, 0.001], [0.002, 0, 0])
+    np.testing.assert_allclose(bounded_correction(small, 0.05, 1e-6), small, atol=1e-12)
+    with pytest.raises(ValueError, match="eps"):
+        correction_fraction(np.eye(4), 0.1, 0.0)
+
+
+def test_adapter_moves_pending_targets_with_the_arm_and_keeps_orientation():
+    scene = SyntheticArmScene(seed=7, torso=False)
+    f0 = scene.render(seed=1)
+    shift = rigid_motion([0, 0, 0], [0.0, 0.0, 0.012])  # the arm rises 12 mm
+    f1 = scene.render(T_base_motion=shift, seed=2)
+    f2 = scene.render(T_base_motion=rigid_motion([0, 0, 0], [0.0, 0.0, 0.07]), seed=3)  # a leap: capped
+    adapter = TrajectoryAdapter(shoulder_base_m=f0.landmarks_base["shoulder"], config=AdapterConfig(rho=0.05))
+    targets = f0.landmarks_base["elbow"] + np.outer(np.arange(4), [0.0, -0.01, 0.05])
+    orientations = np.tile(np.eye(3), (4, 1, 1))
+    with pytest.raises(RuntimeError, match="new_chunk"):
+        adapter.step(f0.points_base)
+    adapter.new_chunk(targets, orientations)
+    first = adapter.step(f0.points_base)  # takes the reference: no correction
+    np.testing.assert_allclose(first.positions_base, targets)
+    assert first.registration is None and first.roi_size == 96
+    second = adapter.step(f1.points_base)
+    assert second.registration is not None and second.registration.trusted
+    assert second.positions_base.shape == (3, 3)
+    moved = (second.positions_base - targets[1:]).mean(axis=0)
+    # Across the arm (up) the band pins the motion; along the arm it slides a little (a near-tube).
+    assert moved[2] == pytest.approx(0.012, abs=0.003)
+    assert np.linalg.norm(moved - [0.0, 0.0, 0.012]) < 0.009
+    assert se3.rotation_angle_rad(second.T_applied) < np.deg2rad(2.0)
+    assert second.orientations is not None
+    np.testing.assert_array_equal(second.orientations, orientations[1:])
+    assert set(second.timings_ms) == {"field", "region", "registration", "projection", "total"}
+    # The shoulder estimate rides along with the registration.
+    assert adapter.shoulder_base_m[2] - f0.landmarks_base["shoulder"][2] == pytest.approx(0.012, abs=0.006)
+    third = adapter.step(f2.points_base)
+    # The bound holds in the arm-centric frame (origin at the reference region's centroid).
+    shift = np.eye(4)
+    shift[:3, 3] = adapter.reference.roi_points.mean(axis=0)
+    assert se3.norm(se3.inverse(shift) @ third.T_applied @ shift) <= 0.05 + 1e-9
+    assert third.lambda_ < 1.0
+    adapter.step(f1.points_base)
+    with pytest.raises(RuntimeError, match="steps"):
+        adapter.step(f1.points_base)
+
+
+def test_an_empty_view_gives_no_correction():
+    scene = SyntheticArmScene(seed=7, torso=False)
+    f0 = scene.render(seed=1)
+    adapter = TrajectoryAdapter(shoulder_base_m=f0.landmarks_base["shoulder"])
+    adapter.set_reference(f0.points_base)
+    T, diag = adapter.correction(np.zeros((0, 3)))
+    np.testing.assert_array_equal(T, np.eye(4))
+    assert not diag["trusted"] and diag["roi_size"] == 0
+
+
+def test_adapter_meets_the_controllers_protocol():
+    scene = SyntheticArmScene(seed=8, torso=False)
+    f0, f1 = scene.render(seed=1), scene.render(T_base_motion=rigid_motion([0, 0, 0], [0.01, 0, 0]), seed=2)
+    adapter = TrajectoryAdapter(shoulder_base_m=f0.landmarks_base["shoulder"])
+    adapter.set_reference(f0.points_base)
+    T, diag = adapter.correction(f1.points_base)
+    assert T.shape == (4, 4) and diag["trusted"]
+    assert 0.0 < diag["lambda_"] <= 1.0
+    assert (
+        np.linalg.norm(T[:3, 3] + T[:3, :3] @ f0.landmarks_base["elbow"] - f0.landmarks_base["elbow"]) < 0.02
+    )
+
+
+def test_adapter_config_is_checked():
+    with pytest.raises(ValueError, match="field_method"):
+        AdapterConfig(field_method="magic")
+    with pytest.raises(ValueError, match="tau_m2"):
+        AdapterConfig(tau_m2=-1.0)
+    with pytest.raises(ValueError, match="shoulder_base_m"):
+        TrajectoryAdapter(shoulder_base_m=[0.0, 1.0])
+
+
+def test_remove_roll_keeps_the_swing_and_the_pivot():
+    from scipy.spatial.transform import Rotation
+
+    from policies.adaptation import remove_roll
+
+    rng = np.random.default_rng(9)
+    for _ in range(10):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.4, size=3)).as_matrix()
+        T[:3, 3] = rng.normal(scale=0.02, size=3)
+        pivot = rng.normal(scale=0.5, size=3)
+        out = remove_roll(T, axis, pivot)
+        np.testing.assert_allclose(
+            out[:3, :3] @ axis, T[:3, :3] @ axis, atol=1e-12
+        )  # the axis moves as before
+        np.testing.assert_allclose(
+            se3.transform_points(out, pivot[None]), se3.transform_points(T, pivot[None])
+        )
+        twist = Rotation.from_matrix(out[:3, :3].T @ T[:3, :3]).as_rotvec()  # what was removed
+        np.testing.assert_allclose(np.cross(twist, axis), 0.0, atol=1e-9)
+    # A pure roll about the axis is removed entirely.
+    roll = rigid_motion(0.3 * np.array([0.0, 0.0, 1.0]), [0.0, 0.0, 0.0], np.array([0.1, 0.2, 0.0]))
+    np.testing.assert_allclose(remove_roll(roll, [0.0, 0.0, 1.0], [0.1, 0.2, 0.0]), np.eye(4), atol=1e-12)
