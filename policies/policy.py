@@ -1,0 +1,235 @@
+"""The run-time policy: load a checkpoint, turn one observation into a timestamped action chunk.
+
+:func:`prepare_step` is the single observation-to-network-input function; training builds its samples
+with it too, so a cloud is cropped, sampled, normalised and neighboured identically in both.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from policies.methods import EdgeConvConfig, MethodConfig, build_model, method_config
+from policies.normalizer import LinearNormalizer, normalizers_from_state
+from policies.preprocess import (
+    POSE_DIM,
+    PreprocessConfig,
+    knn_indices,
+    matrix_to_rot6d,
+    pose_to_vec9,
+    preprocess_image,
+    preprocess_points,
+    rot6d_to_matrix,
+    sample_points_base,
+    vec9_to_pose,
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Observation:
+    """What the policy sees at one instant. ``points_base``: raw cloud (M, 3) in the robot base frame,
+    any M (cropped and sampled here); ``T_base_tcp``: measured end-effector pose (4, 4); ``t_s``: the
+    observation's timestamp; ``image_rgb``: (H, W, 3) uint8, needed by image methods only."""
+
+    points_base: np.ndarray | None
+    T_base_tcp: np.ndarray
+    t_s: float
+    image_rgb: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class ActionChunk:
+    """``actions`` (T_p, 9): end-effector targets [x, y, z, rot6d] in the base frame (the rotation part
+    projected onto SO(3)); action i is to be
+    commanded at ``times_s[i] = t_obs_s + i / control_hz``; the first ``n_action_steps`` are meant to run."""
+
+    actions: np.ndarray
+    t_obs_s: float
+    times_s: np.ndarray
+    n_action_steps: int
+
+    @property
+    def T_base_target(self) -> np.ndarray:
+        """(T_p, 4, 4) target poses."""
+        return vec9_to_pose(self.actions)
+
+
+def prepare_pose(ee_pose9: np.ndarray, normalizers: dict[str, LinearNormalizer]) -> np.ndarray:
+    """(9,) [x, y, z, rot6d] -> normalised float32 (9,)."""
+    ee_pose9 = np.asarray(ee_pose9, dtype=np.float32)
+    if ee_pose9.shape != (POSE_DIM,):
+        raise ValueError(f"ee_pose9: expected ({POSE_DIM},), got {ee_pose9.shape}")
+    return normalizers["ee_pose"].normalize(ee_pose9)
+
+
+def prepare_points(
+    points_base: np.ndarray, *, config: MethodConfig, preprocess: PreprocessConfig
+) -> dict[str, np.ndarray]:
+    """Raw or stored cloud (M, 3) -> ``points`` (N, 3) normalised and, for EdgeConv, ``knn`` (N, K).
+
+    Two stages, identical at recording and run time: crop + FPS to the store's size (what a store keeps;
+    a no-op on a stored cloud), then FPS to the method's ``num_points`` and normalise.
+    """
+    stored = sample_points_base(points_base, preprocess)
+    points = preprocess_points(stored, preprocess.with_num_points(config.num_points))
+    out = {"points": points}
+    if isinstance(config.encoder, EdgeConvConfig):
+        out["knn"] = knn_indices(points, config.encoder.k)
+    return out
+
+
+def prepare_step(
+    *,
+    config: MethodConfig,
+    preprocess: PreprocessConfig,
+    normalizers: dict[str, LinearNormalizer],
+    points_base: np.ndarray | None,
+    ee_pose9: np.ndarray,
+    image: np.ndarray | None,
+) -> dict[str, np.ndarray]:
+    """One step's network inputs: ``pose`` (9,) normalised, and ``points`` (N, 3) + ``knn`` (N, K) for
+    point methods or ``image`` (3, h, w) for image methods. ``preprocess`` is the store's configuration."""
+    out = {"pose": prepare_pose(ee_pose9, normalizers)}
+    if config.modality == "points":
+        if points_base is None:
+            raise ValueError(f"{config.key} needs a point cloud")
+        out.update(prepare_points(points_base, config=config, preprocess=preprocess))
+    else:
+        if image is None:
+            raise ValueError(f"{config.key} needs an RGB image")
+        out["image"] = preprocess_image(image, preprocess)
+    return out
+
+
+class Policy:
+    """A loaded method. ``predict_chunk`` is stateless for the diffusion methods with T_o = 1; with
+    T_o > 1 it keeps the last observations, and BC-LSTM keeps its recurrent state: call :meth:`reset`
+    at the start of every trial."""
+
+    def __init__(
+        self,
+        *,
+        config: MethodConfig,
+        model: Any,
+        normalizers: dict[str, LinearNormalizer],
+        preprocess: PreprocessConfig,
+        device: str = "cpu",
+        seed: int = 0,
+        checkpoint_info: dict[str, Any] | None = None,
+        accelerate: bool = True,
+    ) -> None:
+        import torch
+
+        self.config, self.model, self.normalizers, self.preprocess = config, model, normalizers, preprocess
+        self.device = torch.device(device)
+        self.model.to(self.device).eval()
+        # A frozen TorchScript copy of the noise predictor (checked against the eager one) where offered.
+        freeze = getattr(self.model, "freeze_for_inference", None)
+        self.accelerated = bool(accelerate and freeze is not None and freeze(1))
+        self.checkpoint_info = checkpoint_info or {}
+        self._seed = seed
+        self.reset(seed)
+
+    @property
+    def adaptation(self) -> bool:
+        return self.config.adaptation
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        method: str | None = None,
+        device: str = "cpu",
+        seed: int = 0,
+        accelerate: bool = True,
+    ) -> Policy:
+        """Load ``path``; ``method`` may name a variant that runs these weights (``ours_no_ta`` on an
+        ``ours`` checkpoint). The configuration is the one saved in the checkpoint, with the variant's
+        key, label and adaptation switch."""
+        import dataclasses
+
+        from policies.checkpoint import load_checkpoint
+
+        payload = load_checkpoint(path)
+        saved = MethodConfig.from_dict(payload["method_config"])
+        config = saved
+        if method is not None and method != saved.key:
+            variant = method_config(method)
+            if variant.weights_of != saved.key:
+                raise ValueError(
+                    f"{path} holds {saved.key!r} weights; {method!r} runs {variant.weights_of!r}'s"
+                )
+            config = dataclasses.replace(
+                saved, key=variant.key, label=variant.label, adaptation=variant.adaptation
+            )
+        model = build_model(saved)
+        model.load_state_dict(payload["ema_state_dict"])
+        return cls(
+            config=config,
+            model=model,
+            normalizers=normalizers_from_state(payload["normalizers"]),
+            preprocess=PreprocessConfig.from_dict(payload["preprocess"]),
+            device=device,
+            seed=seed,
+            checkpoint_info={k: payload.get(k) for k in ("data", "inference", "train", "method")},
+            accelerate=accelerate,
+        )
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget observation history and recurrent state; reseed the sampler."""
+        import torch
+
+        self._generator = torch.Generator(device="cpu").manual_seed(self._seed if seed is None else seed)
+        self._history: collections.deque[dict[str, np.ndarray]] = collections.deque(
+            maxlen=self.config.n_obs_steps
+        )
+        self._rnn_state: Any = None
+        self._rnn_steps = 0
+
+    def _batch(self, steps: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+        import torch
+
+        out = {}
+        for key in steps[0]:
+            stacked = np.stack([s[key] for s in steps])[None]  # (1, T_o, ...)
+            out[key] = torch.from_numpy(stacked).to(self.device)
+        return out
+
+    def predict_chunk(self, obs: Observation) -> ActionChunk:
+        import torch
+
+        step = prepare_step(
+            config=self.config,
+            preprocess=self.preprocess,
+            normalizers=self.normalizers,
+            points_base=obs.points_base,
+            ee_pose9=pose_to_vec9(np.asarray(obs.T_base_tcp)),
+            image=obs.image_rgb,
+        )
+        with torch.inference_mode():
+            if self.config.family == "bc_rnn":
+                if self._rnn_steps % self.config.bc.seq_length == 0:  # type: ignore[union-attr]
+                    self._rnn_state = None  # robomimic resets every rnn_horizon steps
+                action, self._rnn_state = self.model.step(
+                    self._batch([step]), self._rnn_state, self._generator
+                )
+                self._rnn_steps += 1
+                action = action[:, None]  # (1, 1, D_a)
+            else:
+                if not self._history:
+                    self._history.extend([step] * self.config.n_obs_steps)  # pad with the first frame
+                else:
+                    self._history.append(step)
+                action = self.model.sample(self._batch(list(self._history)), self._generator)  # (1, T_p, D_a)
+        actions = self.normalizers["action"].unnormalize(action[0].float().cpu().numpy()).astype(np.float64)
+        # The network's 6-D rotation is only near-orthonormal; hand out its projection onto SO(3).
+        actions[:, 3:] = matrix_to_rot6d(rot6d_to_matrix(actions[:, 3:]))
+        times = obs.t_s + np.arange(actions.shape[0]) / self.config.control_hz
+        return ActionChunk(
+            actions=actions, t_obs_s=float(obs.t_s), times_s=times, n_action_steps=self.config.n_action_steps
+        )

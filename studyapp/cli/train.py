@@ -1,0 +1,92 @@
+"""`studyapp train --method NAME --demos PATH --out CKPT`: train a policy on a demonstration store."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from studyapp.errors import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "train",
+        help="train a policy on a demonstration store",
+        description="Train one method on a demonstration store. The checkpoint holds the EMA weights, the "
+        "normaliser, the configuration, every inference setting and the data hash; the loss curve is "
+        "written beside it as CKPT.loss.csv and CKPT.loss.png.",
+    )
+    parser.add_argument("--method", required=True, help="method key (ours, dp3, dp_image, bc_lstm)")
+    parser.add_argument("--demos", required=True, type=Path, help="demonstration store folder")
+    parser.add_argument("--out", required=True, type=Path, help="checkpoint file to write")
+    parser.add_argument("--epochs", type=int, default=None, help="epochs in total (default: the method's)")
+    parser.add_argument("--seed", type=int, default=0, help="seed for weights, batches and noise (default 0)")
+    parser.add_argument("--device", default="auto", help="cpu, cuda or auto (cuda when present; default)")
+    parser.add_argument(
+        "--profile", default="cpu", choices=("cpu", "field"), help="network sizes (default cpu)"
+    )
+    parser.add_argument(
+        "--num-points", type=int, default=None, help="points per cloud (default: the method's)"
+    )
+    parser.add_argument("--batch-size", type=int, default=None, help="batch size (default: the method's)")
+    parser.add_argument("--resume", action="store_true", help="continue from --out to --epochs in total")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    parser.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from policies.methods import METHOD_CONFIGS, trainable_methods
+
+    if args.method not in METHOD_CONFIGS:
+        raise UserError(
+            f"--method: unknown method {args.method!r}; trainable: {', '.join(trainable_methods())}"
+        )
+    config = METHOD_CONFIGS[args.method]
+    if not config.available:
+        raise UserError(f"--method {args.method}: not available yet ({config.unavailable_reason})")
+    if not config.owns_weights:
+        raise UserError(
+            f"--method {args.method} runs {config.weights_of!r}'s weights "
+            f"(TA {'on' if config.adaptation else 'off'}); train --method {config.weights_of}"
+        )
+    if not (args.demos / "index.json").is_file():
+        raise UserError(f"--demos: {args.demos} is not a demonstration store (no index.json)")
+    if args.out.exists() and not (args.resume or args.force):
+        raise UserError(f"--out: {args.out} exists; pass --resume to continue it or --force to overwrite")
+    if args.resume and not args.out.is_file():
+        raise UserError(f"--resume: no checkpoint at {args.out}")
+    if args.epochs is not None and args.epochs < 1:
+        raise UserError(f"--epochs: expected >= 1, got {args.epochs}")
+    for flag, value in (("--num-points", args.num_points), ("--batch-size", args.batch_size)):
+        if value is not None and value < 1:
+            raise UserError(f"{flag}: expected >= 1, got {value}")
+    if args.device not in ("auto", "cpu") and not args.device.startswith("cuda"):
+        raise UserError(f"--device: expected cpu, cuda or auto, got {args.device!r}")
+
+    from policies.train import TrainingError, train
+
+    try:
+        result = train(
+            method=args.method,
+            demos=args.demos,
+            out=args.out,
+            epochs=args.epochs,
+            seed=args.seed,
+            device=args.device,
+            resume=args.resume,
+            profile=args.profile,
+            num_points=args.num_points,
+            batch_size=args.batch_size,
+            show_progress=True,
+            log=lambda msg: print(msg, file=sys.stderr),
+        )
+    except TrainingError as exc:
+        raise UserError(str(exc)) from exc
+    last = f"{result.epoch_losses[-1]:.5f}" if result.epoch_losses else "-"
+    print(f"{result.method}: {result.epochs_done} epochs, {result.global_step} steps, last epoch loss {last}")
+    print(f"  checkpoint  {result.out}")
+    print(f"  loss curve  {result.curve_csv}  {result.curve_png}")
+    print(f"  data hash   {result.data_hash}")
+    print(f"  wall time   {result.wall_s:.1f} s")
+    return 0
