@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _single_thread() -> dict[str, Any]:
     """Pin the loaded BLAS libraries and torch to one thread."""
-    from studyapp.experiments import single_threaded_blas
+    from studyapp.runtime import single_threaded_blas
 
     info: dict[str, Any] = {"blas_single_threaded": single_threaded_blas()}
     try:

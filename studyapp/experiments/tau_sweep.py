@@ -142,7 +142,7 @@ def trial_rows(trial: _Trial, taus: Sequence[float], field_method: str, seed: in
 
 def _run_trial(args: tuple[int, int, tuple[float, ...], str]) -> list[dict[str, Any]]:
     seed, index, taus, field_method = args
-    from studyapp.experiments import single_threaded_blas
+    from studyapp.runtime import single_threaded_blas
 
     single_threaded_blas()
     return trial_rows(make_trial(seed, index), taus, field_method, seed)
@@ -170,7 +170,7 @@ def run_tau_sweep(
     jobs = [(int(seed), i, taus, field_method) for i in range(int(trials))]
     rows: list[dict[str, Any]] = []
     if workers <= 1:
-        from studyapp.experiments import single_threaded_blas
+        from studyapp.runtime import single_threaded_blas
 
         single_threaded_blas()
         for done, job in enumerate(jobs, start=1):

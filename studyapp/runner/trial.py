@@ -278,6 +278,9 @@ class TrialRunner:
         rec: Recorder,
         stop: StopRequest,
     ) -> dict[str, Any]:
+        from studyapp.runtime import single_threaded_blas
+
+        single_threaded_blas()  # the adaptation's factorisations are several times slower multi-threaded
         b = self.backend
         period = 1.0 / self.settings.control_rate_hz
         realtime = self.settings.pacing == "realtime"
