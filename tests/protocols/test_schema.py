@@ -87,3 +87,11 @@ def test_toml_syntax_error_names_the_file(tmp_path: Path) -> None:
 def test_unknown_protocol_lists_the_builtins() -> None:
     with pytest.raises(ProtocolError, match="built-ins: canonical_motion, capability, sim_benchmark"):
         load_protocol("canonical")
+
+
+def test_example_protocols_validate() -> None:
+    examples = sorted((CANONICAL.parents[1] / "examples").glob("*.toml"))
+    assert examples, "protocols/examples/ should hold at least one example"
+    for path in examples:
+        proto = load_protocol(path)
+        assert proto.name == path.stem
