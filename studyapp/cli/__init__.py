@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "studyapp.cli.adaptation",
     "studyapp.cli.demos",
     "studyapp.cli.train",
+    "studyapp.cli.checkpoint",
     "studyapp.cli.bench",
 ]
 
