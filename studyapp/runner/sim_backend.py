@@ -35,6 +35,7 @@ class SimBackend:
 
     def prepare(self, scenario: Scenario) -> None:
         from hardware.sim.anthropometry import body_model_for_participant
+        from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
         from hardware.sim.motions import MotionSpec
         from hardware.sim.world import Scenario as WorldScenario
 
@@ -53,8 +54,9 @@ class SimBackend:
             garment=scenario.garment,
             body_model=body,
             motion=motion,
-            shoulder_rad=None if scenario.shoulder_deg is None else math.radians(scenario.shoulder_deg),
-            elbow_rad=None if scenario.elbow_deg is None else math.radians(scenario.elbow_deg),
+            # The protocol draws each posture as a position within the joint's 45 degree range.
+            shoulder_rad=None if scenario.shoulder_deg is None else _in_range(scenario.shoulder_deg, SHOULDER_RANGE_RAD),
+            elbow_rad=None if scenario.elbow_deg is None else _in_range(scenario.elbow_deg, ELBOW_RANGE_RAD),
             start_motion_on_insertion=False,  # the runner starts the motion phase itself
         )
         self.world.reset(scenario.motion_seed, ws)
@@ -118,6 +120,11 @@ class SimBackend:
             invalid_contact=bool(gt.invalid_contact),
             fault=self._fault or gt.simulator_fault,
         )
+
+
+def _in_range(offset_deg: float, range_rad: tuple[float, float]) -> float:
+    lo, hi = range_rad
+    return min(max(lo + math.radians(offset_deg), lo), hi)
 
 
 def make_sim_backend(tier: str = "fast", **kwargs) -> SimBackend:
