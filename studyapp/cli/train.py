@@ -30,6 +30,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--num-points", type=int, default=None, help="points per cloud (default: the method's)"
     )
     parser.add_argument("--batch-size", type=int, default=None, help="batch size (default: the method's)")
+    parser.add_argument(
+        "--prediction-type",
+        choices=("epsilon", "sample"),
+        default=None,
+        help="diffusion target: epsilon (noise) or sample (x0); default: the method's. Recorded in the checkpoint.",
+    )
     parser.add_argument("--resume", action="store_true", help="continue from --out to --epochs in total")
     parser.add_argument("--force", action="store_true", help="overwrite an existing --out")
     parser.set_defaults(func=_run)
@@ -66,8 +72,24 @@ def _run(args: argparse.Namespace) -> int:
 
     from policies.train import TrainingError, train
 
+    config = None
+    if args.prediction_type is not None:
+        import dataclasses
+
+        from policies.methods import method_config
+
+        try:
+            base = method_config(args.method, args.profile)
+        except KeyError as exc:
+            raise UserError(str(exc)) from None
+        if base.diffusion is None:
+            raise UserError(f"--prediction-type: {args.method} is not a diffusion method")
+        config = dataclasses.replace(
+            base, diffusion=dataclasses.replace(base.diffusion, prediction_type=args.prediction_type)
+        )
     try:
         result = train(
+            config=config,
             method=args.method,
             demos=args.demos,
             out=args.out,
