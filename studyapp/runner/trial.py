@@ -14,6 +14,7 @@ thread; a late tick or a chunk that is not ready in time is a real miss.
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -122,6 +123,9 @@ class LoopSettings:
     pacing: Literal["lockstep", "realtime"] = "lockstep"
     telemetry_every: int = 6  # post a telemetry event to the faces every N ticks
     observation_points: int = 1024  # the adaptation's (and the recording's) cloud: FPS of the cropped frame
+    # One torch thread for inference: the control loop needs the other core, and OpenMP threads that spin
+    # against a busy core made a 30 ms chunk take 300-1200 ms (measured on this 2-core machine).
+    inference_threads: int = 1
 
     def __post_init__(self) -> None:
         if not 1 <= self.control_rate_hz <= 1000:
@@ -281,6 +285,8 @@ class TrialRunner:
         from studyapp.runtime import single_threaded_blas
 
         single_threaded_blas()  # the adaptation's factorisations are several times slower multi-threaded
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(self.settings.inference_threads)
         b = self.backend
         period = 1.0 / self.settings.control_rate_hz
         realtime = self.settings.pacing == "realtime"
