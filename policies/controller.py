@@ -42,7 +42,7 @@ class MotionAdapter(Protocol):
 @dataclass(frozen=True, kw_only=True)
 class ControllerConfig:
     dt_action_s: float = 1.0 / 15.0  # spacing of actions inside a chunk (demonstrations at 15 Hz)
-    chunk_period_s: float = 1.0 / 15.0  # how often a new chunk is asked for
+    chunk_period_s: float = 4.0 / 15.0  # how often a new chunk is asked for: after its T_a actions ran
     execution_horizon: int = 4  # T_a
     prediction_horizon: int = 8  # T_p
     use_adaptation: bool = True

@@ -118,7 +118,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "tier": args.tier,
         "pacing": args.pacing,
         "termination_reason": res.termination_reason,
-        "targets": {"chunk_rate_hz": 15.0, "adaptation_rate_hz_min": 50.0, "missed_deadlines_max": 0.01},
+        # actions at 15 Hz, a chunk every T_a = 4 actions, TA at every control tick in between
+        "targets": {"action_rate_hz": 15.0, "chunk_rate_hz": 15.0 / 4, "adaptation_rate_hz_min": 50.0,
+                    "missed_deadlines_max": 0.01},
         **loop,
     }
 
@@ -133,7 +135,8 @@ def format_text(r: dict[str, Any]) -> str:
         f"  machine: {r['machine']['platform']}, {r['machine']['cpus']} CPUs, torch threads {r['machine']['torch_threads']}",
         f"  trial ended: {r['termination_reason']} after {_f(r['duration_s'])} s, {r['ticks']} control ticks",
         f"  control (adaptation) rate  {_f(r['control_rate_hz'])} Hz   (target >= 50)",
-        f"  chunk rate                 {_f(r['chunk_rate_hz'])} Hz   (target 15), {r['chunks']} chunks",
+        f"  chunk rate                 {_f(r['chunk_rate_hz'], '.2f')} Hz   (target 3.75: a chunk per T_a = 4 actions "
+        f"at 15 Hz), {r['chunks']} chunks",
         f"  tick latency   p50 {_f(r['tick_ms_p50'], '.2f')} ms  p95 {_f(r['tick_ms_p95'], '.2f')} ms  "
         f"p99 {_f(r['tick_ms_p99'], '.2f')} ms  (period {_f(r['deadline_period_ms'], '.2f')} ms)",
         f"  inference      p50 {_f(r['inference_ms_p50'], '.2f')} ms  p95 {_f(r['inference_ms_p95'], '.2f')} ms",

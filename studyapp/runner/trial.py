@@ -215,10 +215,16 @@ class TrialRunner:
         except PreflightError as exc:
             self.on_event(RunnerEvent("preflight_failed", trial_id, 0.0, {"reason": str(exc)}))
             raise
+        dt_action = 1.0 / self.control.chunk_rate_hz
+        t_a = loaded.execution_horizon or self.control.execution_horizon
+        # A chunk is predicted, then its first T_a actions run (the paper's execution horizon) while TA registers
+        # each step's region to the region of the chunk's own observation (Sec. IV-C, l = 0..T_a-1); only then
+        # is the next chunk due. Real time asks one action early so the next chunk is ready when this one ends.
+        lead = 1 if self.settings.pacing == "realtime" and t_a > 1 else 0
         cfg = ControllerConfig(
-            dt_action_s=1.0 / self.control.chunk_rate_hz,
-            chunk_period_s=1.0 / self.control.chunk_rate_hz,
-            execution_horizon=loaded.execution_horizon or self.control.execution_horizon,
+            dt_action_s=dt_action,
+            chunk_period_s=(t_a - lead) * dt_action,
+            execution_horizon=t_a,
             prediction_horizon=loaded.prediction_horizon or self.control.prediction_horizon,
             use_adaptation=loaded.use_adaptation,
         )

@@ -65,7 +65,7 @@ def test_a_good_approach_dresses_through_the_whole_stack(canonical_study, sim) -
     assert rec["sealed"] and rec["meta"]["tier"] == "fast"
     assert len(rec["streams"]["adaptation"]["t_s"]) > 10  # TA ran between chunks
     assert rec["streams"]["clouds"]["points_base"].shape[1:] == (1024, 3)
-    assert res.loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)
+    assert res.loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # T_a = 1 here: a chunk every action
 
 
 def test_a_misaligned_approach_does_not_dress(canonical_study, sim) -> None:

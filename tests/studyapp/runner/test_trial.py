@@ -59,7 +59,7 @@ def test_a_good_trial_dresses_and_commits_with_a_sealed_recording(study, world, 
     assert [e["kind"] for e in data["events"]][:1] == ["phase"]  # static insertion, then motion
     loop = res.loop
     assert loop["control_rate_hz"] == pytest.approx(60.0, rel=0.02)  # adaptation >= 50 Hz
-    assert loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)
+    assert loop["chunk_rate_hz"] == pytest.approx(15.0 / 4, rel=0.02)  # a chunk per T_a = 4 actions at 15 Hz
 
 
 @pytest.mark.parametrize(
