@@ -173,13 +173,23 @@ def trial_table(study: StudyHandle, *, deidentified: bool = True) -> tuple[pd.Da
             "method_codes": codes,
             "garments": list(getattr(design, "garments", None) or [getattr(design, "garment", "")]),
             "motions": list(design.motions),
-            "checkpoints": {m: checkpoints.get(m) for m in spec.methods},
+            "checkpoints": {m: checkpoints.get(_weights_of(m)) for m in spec.methods},
             "deidentified": deidentified,
             "n_planned_trials": len(records),
         }
     columns = [c for c in COLUMNS if not (deidentified and c in IDENTIFYING)]
     df = pd.DataFrame.from_records(records, columns=list(COLUMNS))[columns]
     return _typed(df), provenance
+
+
+def _weights_of(method: str) -> str:
+    """The method whose checkpoint `method` runs (Ours w/o TA runs Ours' weights)."""
+    try:
+        from policies.methods import method_config
+
+        return method_config(method).weights_of
+    except (KeyError, ImportError):
+        return method
 
 
 def _typed(df: pd.DataFrame) -> pd.DataFrame:

@@ -87,6 +87,8 @@ def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0):
             policy=PolicyAdapter(policy),
             use_adaptation=bool(policy.adaptation),
             checkpoint_sha256=_sha256(path),
+            checkpoint_path=str(path),
+            weights_of=config.weights_of,
             needs_image=policy.config.modality == "image",
             prediction_horizon=policy.config.horizon,
             execution_horizon=min(policy.config.n_action_steps, policy.config.horizon),

@@ -70,6 +70,8 @@ class LoadedMethod:
     use_adaptation: bool
     checkpoint_sha256: str | None
     needs_image: bool = False
+    checkpoint_path: str | None = None
+    weights_of: str | None = None  # the method whose checkpoint this is (ours for ours_no_ta)
     prediction_horizon: int | None = None  # the method's own T_p / T_a (BC-LSTM: one action per call)
     execution_horizon: int | None = None
 
@@ -273,6 +275,7 @@ class TrialRunner:
                 RunnerEvent("trial_started", trial_id, 0.0, {"attempt_id": attempt_id, "method": method})
             )
             outcome = self._loop(trial_id, scenario, loaded, controller, recorder, stop)
+            outcome["loaded"] = loaded
             sha = recorder.close(outcome["summary"])
             return self._commit(trial_id, attempt_id, rec_rel, sha, scenario, outcome)
         finally:
@@ -516,7 +519,7 @@ class TrialRunner:
         """Finish the attempt in one transaction; in simulation the measured outcome commits with it."""
         from datetime import UTC, datetime
 
-        from studyapp.store.models import Rating
+        from studyapp.store.models import PolicyCheckpoint, Rating
 
         reason = outcome["reason"]
         summary = outcome["summary"]
@@ -530,6 +533,17 @@ class TrialRunner:
             a.termination_reason = reason
             a.recording_path = rec_rel
             a.recording_sha256 = sha
+            loaded = outcome["loaded"]
+            if loaded.checkpoint_sha256 and s.scalar(
+                select(PolicyCheckpoint.id).where(PolicyCheckpoint.sha256 == loaded.checkpoint_sha256)
+            ) is None:  # the store knows every checkpoint any of its trials ran (reports list them)
+                s.add(
+                    PolicyCheckpoint(
+                        method=loaded.weights_of or a.trial.method,
+                        path=loaded.checkpoint_path or "",
+                        sha256=loaded.checkpoint_sha256,
+                    )
+                )
             for v in safety:
                 s.add(
                     SafetyEvent(

@@ -57,6 +57,10 @@ def test_a_good_trial_dresses_and_commits_with_a_sealed_recording(study, world, 
     )
     assert "clouds" in data["streams"] and "adaptation" in data["streams"]
     assert [e["kind"] for e in data["events"]][:1] == ["phase"]  # static insertion, then motion
+    from studyapp.export import trial_table
+
+    _, provenance = trial_table(study)
+    assert provenance["checkpoints"]["ours"] == "f" * 64  # the store knows what each trial ran
     loop = res.loop
     assert loop["control_rate_hz"] == pytest.approx(60.0, rel=0.02)  # adaptation >= 50 Hz
     assert loop["chunk_rate_hz"] == pytest.approx(15.0 / 4, rel=0.02)  # a chunk per T_a = 4 actions at 15 Hz
