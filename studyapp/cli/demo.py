@@ -1,8 +1,9 @@
 """`studyapp demo`: the main job on a fresh machine — the embedded default study, in simulation.
 
 It creates (once) a canonical-protocol study under ./studies/demo, enrols a virtual participant and walks the
-headless flow a session follows: schedule, status and export. The simulated trial runner and the TUI are
-faces that later issues add on top of this same study.
+headless flow a session follows: the schedule, the participant's next pending trial run in the pybullet
+simulation through the real controller with the bundled checkpoint, progress, and the export. The TUI is the
+face a later issue puts over this same study.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--study", type=Path, default=DEFAULT_STUDY, metavar="DIR", help=f"default: {DEFAULT_STUDY}"
     )
+    p.add_argument("--trials", type=int, default=1, metavar="K", help="pending trials to run now (default 1)")
     p.set_defaults(func=run)
 
 
@@ -47,6 +49,28 @@ def run(args: argparse.Namespace) -> int:
             b = [r for r in mine if r["block"] == block]
             codes = " ".join(r["method_code"] for r in b)
             print(f"  block {block}: {b[0]['garment']:<11} x {b[0]['motion']:<16} methods (blinded) {codes}")
+        if args.trials > 0:
+            from studyapp.runner.session import run_participant
+
+            def on_event(e) -> None:
+                if e.kind == "trial_started":
+                    print(f"\nrunning trial {e.trial_id} in simulation ({e.data['method']}) ...", flush=True)
+                elif e.kind == "phase":
+                    print(f"  {e.t_s:5.2f} s  sleeve inserted; the arm starts its motion", flush=True)
+                elif e.kind == "safety":
+                    print(f"  {e.t_s:5.2f} s  SAFETY {e.data['kind']}: {e.data['message']}", flush=True)
+                elif e.kind == "trial_finished":
+                    print(f"  {e.t_s:5.2f} s  ended: {e.data['reason']}", flush=True)
+
+            summary = run_participant(study, "P01", on_event=on_event, limit=args.trials)
+            for res in summary.completed:
+                print(
+                    f"  dressing ratio {res.dressing_ratio:.2f}, insertion {'yes' if res.insertion_success else 'no'}"
+                    f" (simulated outcome and virtual-participant ratings, flagged as such)"
+                )
+            for trial, why in summary.skipped.items():
+                print(f"  trial {trial} skipped at preflight: {why}")
+            rows = schedule_rows(study)
         done = sum(r["status"] == "completed" for r in rows)
         print(f"\nprogress: {done}/{len(rows)} trials completed")
         out = study.reports_dir / "trials.csv"

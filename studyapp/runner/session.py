@@ -125,9 +125,11 @@ def run_participant(
         study, backend, make_loader(study.path), make_adapter_factory(), settings=settings, on_event=on_event
     )
     try:
-        for trial in pending_trials(study, participant)[:limit]:
+        for trial in pending_trials(study, participant):
             if stop is not None and stop.is_set():
                 break
+            if limit is not None and len(summary.completed) + len(summary.awaiting_outcome) >= limit:
+                break  # `limit` counts trials that ran; ones skipped at preflight stay pending and do not count
             try:
                 res = runner.run_trial(trial, stop)
             except PreflightError as exc:
