@@ -17,6 +17,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+STATIC_PROTOCOL = Path(__file__).resolve().parents[2] / "protocols" / "examples" / "sim_static_eval.toml"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tier", choices=["fast", "cloth"], default="fast")
@@ -24,14 +26,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pacing", choices=["realtime", "lockstep"], default="realtime")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument(
+        "--inference",
+        choices=["process", "thread", "both"],
+        default="both",
+        help="where the network runs in realtime pacing (default both: thread as the baseline, then process)",
+    )
 
 
-def _loaded(method: str, study_dir: Path):  # -> LoadedMethod, weights description
+def _loaded(method: str, study_dir: Path, isolate: bool = False):  # -> LoadedMethod, weights description
     from studyapp.runner.methods import PolicyAdapter, make_loader
     from studyapp.runner.trial import LoadedMethod, PreflightError
 
     try:
-        return make_loader(study_dir)(method), "bundled checkpoint"
+        return make_loader(study_dir, isolate=isolate)(method), "bundled checkpoint"
     except PreflightError:
         pass
     import dataclasses
@@ -79,6 +87,16 @@ class _TimedExpert:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    modes = ["thread", "process"] if args.inference == "both" else [args.inference]
+    runs = {mode: _one(args, isolate=mode == "process") for mode in modes}
+    out = dict(runs[modes[-1]])
+    out["inference_in"] = modes[-1]
+    if len(runs) > 1:
+        out["baseline_thread"] = runs["thread"]
+    return out
+
+
+def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
     import torch
 
     from studyapp.runner.session import enrol_virtual_participants, make_adapter_factory, make_backend
@@ -87,11 +105,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
-        study = create_study(Path(tmp) / "study", "canonical_motion", args.seed, actor="bench")
+        # A static-arm scenario: the trial then runs until the sleeve is on (several seconds) instead of ending at
+        # the first jam of a moving arm, so there are enough ticks to measure.
+        study = create_study(Path(tmp) / "study", STATIC_PROTOCOL, args.seed, actor="bench")
         with study:
             enrol_virtual_participants(study, actor="bench")
             trial = next(r for r in schedule_rows(study, "P01") if r["method"] == args.method)
-            loaded, weights = _loaded(args.method, study.path)
+            loaded, weights = _loaded(args.method, study.path, isolate=isolate and args.pacing == "realtime")
             backend = make_backend("sim", tier=args.tier)
             if loaded.checkpoint_sha256 is None:
                 import dataclasses
@@ -110,6 +130,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 res = runner.run_trial(trial["trial_id"])
             finally:
                 backend.close()
+                close = getattr(loaded.policy, "close", None)
+                if close is not None:
+                    close()
     loop = res.loop
     return {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": args.threads},
@@ -117,10 +140,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "weights": weights,
         "tier": args.tier,
         "pacing": args.pacing,
+        "inference_in": "process" if isolate and args.pacing == "realtime" else "thread",
         "termination_reason": res.termination_reason,
         # actions at 15 Hz, a chunk every T_a = 4 actions, TA at every control tick in between
-        "targets": {"action_rate_hz": 15.0, "chunk_rate_hz": 15.0 / 4, "adaptation_rate_hz_min": 50.0,
-                    "missed_deadlines_max": 0.01},
+        "targets": {
+            "action_rate_hz": 15.0,
+            "chunk_rate_hz": 15.0 / 4,
+            "adaptation_rate_hz_min": 50.0,
+            "missed_deadlines_max": 0.01,
+        },
         **loop,
     }
 
@@ -133,16 +161,21 @@ def format_text(r: dict[str, Any]) -> str:
     lines = [
         f"bench loop: one {r['tier']} simulated trial of {r['method']}, {r['pacing']} pacing, weights: {r['weights']}",
         f"  machine: {r['machine']['platform']}, {r['machine']['cpus']} CPUs, torch threads {r['machine']['torch_threads']}",
-        f"  trial ended: {r['termination_reason']} after {_f(r['duration_s'])} s, {r['ticks']} control ticks",
-        f"  control (adaptation) rate  {_f(r['control_rate_hz'])} Hz   (target >= 50)",
-        f"  chunk rate                 {_f(r['chunk_rate_hz'], '.2f')} Hz   (target 3.75: a chunk per T_a = 4 actions "
-        f"at 15 Hz), {r['chunks']} chunks",
-        f"  tick latency   p50 {_f(r['tick_ms_p50'], '.2f')} ms  p95 {_f(r['tick_ms_p95'], '.2f')} ms  "
-        f"p99 {_f(r['tick_ms_p99'], '.2f')} ms  (period {_f(r['deadline_period_ms'], '.2f')} ms)",
-        f"  inference      p50 {_f(r['inference_ms_p50'], '.2f')} ms  p95 {_f(r['inference_ms_p95'], '.2f')} ms",
-        f"  adaptation     p50 {_f(r['ta_ms_p50'], '.2f')} ms  p95 {_f(r['ta_ms_p95'], '.2f')} ms  "
-        f"p99 {_f(r['ta_ms_p99'], '.2f')} ms",
-        f"  missed deadlines: {r['late_ticks']} late ticks ({_f(100 * (r['late_tick_fraction'] or 0), '.2f')} %), "
-        f"{r['stale_commands']} stale commands ({_f(100 * r['stale_fraction'], '.2f')} %)   (target < 1 %)",
     ]
+    runs = [r["baseline_thread"], r] if "baseline_thread" in r else [r]
+    for run in runs:
+        lines += [
+            f"  -- inference in a {run['inference_in']}: trial ended {run['termination_reason']} after "
+            f"{_f(run['duration_s'])} s, {run['ticks']} control ticks",
+            f"  control (adaptation) rate  {_f(run['control_rate_hz'])} Hz   (target >= 50)",
+            f"  chunk rate                 {_f(run['chunk_rate_hz'], '.2f')} Hz   (a chunk per T_a = 4 actions at "
+            f"15 Hz: 3.75), {run['chunks']} chunks",
+            f"  tick latency   p50 {_f(run['tick_ms_p50'], '.2f')} ms  p95 {_f(run['tick_ms_p95'], '.2f')} ms  "
+            f"p99 {_f(run['tick_ms_p99'], '.2f')} ms  (period {_f(run['deadline_period_ms'], '.2f')} ms)",
+            f"  inference      p50 {_f(run['inference_ms_p50'], '.2f')} ms  p95 {_f(run['inference_ms_p95'], '.2f')} ms",
+            f"  adaptation     p50 {_f(run['ta_ms_p50'], '.2f')} ms  p95 {_f(run['ta_ms_p95'], '.2f')} ms  "
+            f"p99 {_f(run['ta_ms_p99'], '.2f')} ms",
+            f"  missed deadlines: {run['late_ticks']} late ticks ({_f(100 * (run['late_tick_fraction'] or 0), '.2f')} %), "
+            f"{run['stale_commands']} stale commands ({_f(100 * run['stale_fraction'], '.2f')} %)   (target < 1 %)",
+        ]
     return "\n".join(lines)

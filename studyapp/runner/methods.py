@@ -54,8 +54,11 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0):
-    """A MethodLoader for the runner: method key -> LoadedMethod, or PreflightError saying why not."""
+def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, isolate: bool = False):
+    """A MethodLoader for the runner: method key -> LoadedMethod, or PreflightError saying why not.
+
+    ``isolate``: run the network in its own process (studyapp.runner.isolated), for the real-time loop.
+    """
     cache: dict[str, LoadedMethod] = {}
 
     def load(method: str) -> LoadedMethod:
@@ -83,8 +86,13 @@ def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0):
             raise PreflightError(f"checkpoint {path} for {method} does not load: {exc}") from exc
         if policy.config.key != method:
             raise PreflightError(f"checkpoint {path} is for {policy.config.key}, not {method}")
+        runner_policy = PolicyAdapter(policy)
+        if isolate:
+            from studyapp.runner.isolated import ProcessPolicy
+
+            runner_policy = ProcessPolicy(str(path), method, seed=seed)
         loaded = LoadedMethod(
-            policy=PolicyAdapter(policy),
+            policy=runner_policy,
             use_adaptation=bool(policy.adaptation),
             checkpoint_sha256=_sha256(path),
             checkpoint_path=str(path),

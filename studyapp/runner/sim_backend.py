@@ -55,7 +55,9 @@ class SimBackend:
             body_model=body,
             motion=motion,
             # The protocol draws each posture as a position within the joint's 45 degree range.
-            shoulder_rad=None if scenario.shoulder_deg is None else _in_range(scenario.shoulder_deg, SHOULDER_RANGE_RAD),
+            shoulder_rad=None
+            if scenario.shoulder_deg is None
+            else _in_range(scenario.shoulder_deg, SHOULDER_RANGE_RAD),
             elbow_rad=None if scenario.elbow_deg is None else _in_range(scenario.elbow_deg, ELBOW_RANGE_RAD),
             start_motion_on_insertion=False,  # the runner starts the motion phase itself
         )

@@ -534,9 +534,13 @@ class TrialRunner:
             a.recording_path = rec_rel
             a.recording_sha256 = sha
             loaded = outcome["loaded"]
-            if loaded.checkpoint_sha256 and s.scalar(
-                select(PolicyCheckpoint.id).where(PolicyCheckpoint.sha256 == loaded.checkpoint_sha256)
-            ) is None:  # the store knows every checkpoint any of its trials ran (reports list them)
+            if (
+                loaded.checkpoint_sha256
+                and s.scalar(
+                    select(PolicyCheckpoint.id).where(PolicyCheckpoint.sha256 == loaded.checkpoint_sha256)
+                )
+                is None
+            ):  # the store knows every checkpoint any of its trials ran (reports list them)
                 s.add(
                     PolicyCheckpoint(
                         method=loaded.weights_of or a.trial.method,
