@@ -22,3 +22,15 @@ def table(rows: list[list[str]], header: list[str]) -> str:
     lines.append("  ".join("-" * w for w in widths))
     lines += ["  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
     return "\n".join(lines)
+
+
+def print_runner_event(e) -> None:
+    """How the command line shows a trial as it runs (the TUI renders the same events its own way)."""
+    if e.kind == "trial_started":
+        print(f"\ntrial {e.trial_id}: {e.data['method']} (attempt id {e.data['attempt_id']}) ...", flush=True)
+    elif e.kind == "phase":
+        print(f"  {e.t_s:5.2f} s  sleeve inserted; the arm starts its motion", flush=True)
+    elif e.kind == "safety":
+        print(f"  {e.t_s:5.2f} s  SAFETY {e.data['kind']}: {e.data['message']}", flush=True)
+    elif e.kind == "trial_finished":
+        print(f"  {e.t_s:5.2f} s  ended: {e.data['reason']}", flush=True)

@@ -50,19 +50,10 @@ def run(args: argparse.Namespace) -> int:
             codes = " ".join(r["method_code"] for r in b)
             print(f"  block {block}: {b[0]['garment']:<11} x {b[0]['motion']:<16} methods (blinded) {codes}")
         if args.trials > 0:
+            from studyapp.cli._common import print_runner_event
             from studyapp.runner.session import run_participant
 
-            def on_event(e) -> None:
-                if e.kind == "trial_started":
-                    print(f"\nrunning trial {e.trial_id} in simulation ({e.data['method']}) ...", flush=True)
-                elif e.kind == "phase":
-                    print(f"  {e.t_s:5.2f} s  sleeve inserted; the arm starts its motion", flush=True)
-                elif e.kind == "safety":
-                    print(f"  {e.t_s:5.2f} s  SAFETY {e.data['kind']}: {e.data['message']}", flush=True)
-                elif e.kind == "trial_finished":
-                    print(f"  {e.t_s:5.2f} s  ended: {e.data['reason']}", flush=True)
-
-            summary = run_participant(study, "P01", on_event=on_event, limit=args.trials)
+            summary = run_participant(study, "P01", on_event=print_runner_event, limit=args.trials)
             for res in summary.completed:
                 print(
                     f"  dressing ratio {res.dressing_ratio:.2f}, insertion {'yes' if res.insertion_success else 'no'}"

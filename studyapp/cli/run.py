@@ -6,7 +6,7 @@ import argparse
 import signal
 import sys
 
-from studyapp.cli._common import add_study_arg, open_from
+from studyapp.cli._common import add_study_arg, open_from, print_runner_event
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,21 +45,13 @@ def _run(args: argparse.Namespace) -> int:
         signal.SIGINT, lambda *_: stop.request()
     )  # Ctrl-C is the operator stop: the robot halts first
 
-    def on_event(e) -> None:
-        if e.kind == "trial_started":
-            print(f"trial {e.trial_id}: {e.data['method']} (attempt {e.data['attempt_id']}) ...", flush=True)
-        elif e.kind == "safety":
-            print(f"  SAFETY {e.data['kind']}: {e.data['message']}", flush=True)
-        elif e.kind == "trial_finished":
-            print(f"  ended: {e.data['reason']} after {e.t_s:.1f} s", flush=True)
-
     with open_from(args) as study:
         s = run_participant(
             study,
             args.participant,
             backend_name=args.backend,
             tier=args.tier,
-            on_event=on_event,
+            on_event=print_runner_event,
             stop=stop,
             limit=args.limit,
         )
