@@ -33,14 +33,26 @@ def _fsync_write(path: Path, data: bytes) -> None:
 
 
 class Recorder:
-    """Append-only writer of one attempt's recording. Not thread-safe: one writer thread owns it."""
+    """Append-only writer of one attempt's recording, called from one thread (the control loop).
+
+    Full chunks are stacked, compressed and fsynced by a background writer thread, so a disk that stalls for a
+    few milliseconds never delays a control tick; ``flush()`` waits until everything handed over is on disk.
+    Events are written and fsynced at once (they are rare and must survive whatever comes next).
+    """
 
     def __init__(self, path: Path, meta: Mapping[str, Any], *, chunk_rows: int = 64) -> None:
+        import queue
+        import threading
+
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=False)
         self.chunk_rows = chunk_rows
         self._buffers: dict[str, list[dict[str, np.ndarray]]] = {}
         self._chunk_index: dict[str, int] = {}
+        self._queue: queue.Queue[tuple[str, list[dict[str, np.ndarray]]] | None] = queue.Queue()
+        self._writer_error: BaseException | None = None
+        self._writer = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
+        self._writer.start()
         self._events = open(self.path / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
         self.closed = False
         _fsync_write(
@@ -49,7 +61,8 @@ class Recorder:
 
     def record(self, stream: str, **values: Any) -> None:
         """Buffer one row of `stream`; every row of a stream must have the same keys and shapes."""
-        row = {k: np.asarray(v) for k, v in values.items()}
+        self._raise_writer_error()
+        row = {k: np.array(v) for k, v in values.items()}  # a copy: the caller may reuse its arrays
         buf = self._buffers.setdefault(stream, [])
         if buf and buf[0].keys() != row.keys():
             raise ValueError(f"stream {stream!r}: row keys {sorted(row)} differ from {sorted(buf[0])}")
@@ -67,6 +80,27 @@ class Recorder:
         buf = self._buffers.get(stream)
         if not buf:
             return
+        self._buffers[stream] = []
+        self._queue.put((stream, buf))
+
+    def _write_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self._writer_error is None:
+                    self._write_chunk(*item)
+            except BaseException as exc:  # reported to the control thread at its next call
+                self._writer_error = exc
+            finally:
+                self._queue.task_done()
+
+    def _raise_writer_error(self) -> None:
+        if self._writer_error is not None:
+            raise RuntimeError(f"recording {self.path}: writing failed: {self._writer_error}") from self._writer_error
+
+    def _write_chunk(self, stream: str, buf: list[dict[str, np.ndarray]]) -> None:
         arrays: dict[str, np.ndarray] = {}
         for k in buf[0]:
             values = [r[k] for r in buf]
@@ -86,17 +120,21 @@ class Recorder:
         np.savez(bio, **arrays)
         _fsync_write(folder / f"{idx:06d}.npz", bio.getvalue())
         self._chunk_index[stream] = idx + 1
-        buf.clear()
 
     def flush(self) -> None:
+        """Hand over every buffered row and wait until all of it is on disk."""
         for stream in list(self._buffers):
             self._flush(stream)
+        self._queue.join()
+        self._raise_writer_error()
 
     def close(self, summary: Mapping[str, Any]) -> str:
         """Flush everything, write the summary and the manifest; return the recording's sha256."""
         if self.closed:
             raise RuntimeError("recording already closed")
         self.flush()
+        self._queue.put(None)
+        self._writer.join()
         self._events.close()
         _fsync_write(
             self.path / "summary.json",
