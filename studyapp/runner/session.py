@@ -209,7 +209,7 @@ def dry_run(
                 "spawn"
             ),  # a fresh interpreter per worker: no forked pybullet/torch state
             initializer=_init_worker,
-            initargs=(str(study.path), tier, threads),
+            initargs=(str(study.path), tier, threads, os.getpid()),
         ) as pool:
             futures = [pool.submit(_run_in_worker, t) for t in trials]
             _collect((f.result() for f in as_completed(futures)), summary, len(trials), progress)
