@@ -1,0 +1,38 @@
+"""Dry-runs through the real simulator, bundled checkpoints and store: virtual participants, skips, outcomes."""
+
+from __future__ import annotations
+
+import pytest
+
+from studyapp.runner.methods import BUNDLED_DIR
+from studyapp.runner.session import dry_run, pending_trials
+from studyapp.store.models import Attempt
+from studyapp.study import list_participants, schedule_rows
+
+pytest.importorskip("pybullet")
+
+
+@pytest.mark.skipif(not (BUNDLED_DIR / "dp3.pt").is_file(), reason="no bundled checkpoints")
+def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_study) -> None:
+    study = canonical_study
+    before = len(pending_trials(study))  # nobody enrolled yet: nothing is runnable
+    assert before == 0
+    summary = dry_run(study, workers=1, limit=8, tier="fast")
+    people = list_participants(study)
+    assert len(people) == 9 and all(p.simulated for p in people)
+    ran = summary.completed + summary.awaiting_outcome
+    assert len(ran) + len(summary.skipped) + len(summary.errors) == 8 and not summary.errors
+    rows = {r["trial_id"]: r for r in schedule_rows(study)}
+    for (
+        trial,
+        why,
+    ) in summary.skipped.items():  # a method without a checkpoint: left pending, never a stand-in
+        assert rows[trial]["status"] == "pending" and rows[trial]["method"] in ("diff_mpc", "bc_lstm")
+        assert "no checkpoint" in why or "not available" in why
+    with study.read() as s:
+        for res in summary.completed:
+            a = s.get(Attempt, res.attempt_id)
+            assert a.simulated and a.status == "completed" and a.dressing_ratio is not None
+            assert {r.scale for r in a.ratings} == {"freedom_of_movement", "comfort"}
+            assert all(r.simulated for r in a.ratings)
+            assert rows[a.trial_id]["status"] == "completed"
