@@ -17,9 +17,9 @@ from typing import Any
 
 from protocols import vocabulary as V
 from studyapp.errors import UserError
+from studyapp.runner.trial import COMPLETE_MARGIN_M  # a demonstration ends where a trial counts as dressed
 
 MAX_STEPS = 500  # the protocol's simulation cap, in 15 Hz steps
-COMPLETE_MARGIN_M = 0.05  # as the runner's dressing_complete
 
 
 @dataclass

@@ -538,27 +538,49 @@ def enter_outcome(
             raise StateError(
                 f"attempt {attempt_id} is {a.status}; use `studyapp outcome edit` to change an outcome"
             )
-        arm = a.trial.condition.slot.participant.arm_length_cm  # type: ignore[union-attr]
-        ratio = _ratio(covered_arm_length_cm, arm)
-        missing = [r.key for r in study.protocol.spec.ratings if r.key not in ratings]
-        if missing:
-            raise UserError(f"missing rating(s): {', '.join(missing)}")
-        scores = {scale: _rating_score(study, scale, level) for scale, level in ratings.items()}
-        a.covered_arm_length_cm = float(covered_arm_length_cm)
-        a.dressing_ratio = ratio
-        a.insertion_success = bool(insertion_success)
-        for scale, level in ratings.items():
-            a.ratings.append(
-                Rating(scale=scale, level=level, score=scores[scale], simulated=simulated_ratings)
-            )
-        a.status = "completed"
-        # The newest completed attempt is the accepted one; earlier ones stay, unaccepted.
-        for other in a.trial.attempts:
-            if other.accepted and other is not a:
-                other.accepted = False
-        a.accepted = True
-        a.trial.status = "completed"
-        return ratio
+        return record_outcome(
+            study,
+            a,
+            covered_arm_length_cm=covered_arm_length_cm,
+            insertion_success=insertion_success,
+            ratings=ratings,
+            simulated_ratings=simulated_ratings,
+        )
+
+
+def record_outcome(
+    study: StudyHandle,
+    a: Attempt,
+    *,
+    covered_arm_length_cm: float,
+    insertion_success: bool,
+    ratings: dict[str, int],
+    simulated_ratings: bool,
+) -> float:
+    """Set an attempt's outcome and ratings and make it the trial's accepted attempt, inside the caller's session.
+
+    The one place outcomes are written: the experimenter's entry and the simulator's automatic commit both use it.
+    Everything is validated before anything is set. Returns the dressing ratio.
+    """
+    arm = a.trial.condition.slot.participant.arm_length_cm  # type: ignore[union-attr]
+    ratio = _ratio(covered_arm_length_cm, arm)
+    missing = [r.key for r in study.protocol.spec.ratings if r.key not in ratings]
+    if missing:
+        raise UserError(f"missing rating(s): {', '.join(missing)}")
+    scores = {scale: _rating_score(study, scale, level) for scale, level in ratings.items()}
+    a.covered_arm_length_cm = float(covered_arm_length_cm)
+    a.dressing_ratio = ratio
+    a.insertion_success = bool(insertion_success)
+    for scale, level in ratings.items():
+        a.ratings.append(Rating(scale=scale, level=level, score=scores[scale], simulated=simulated_ratings))
+    a.status = "completed"
+    # The newest completed attempt is the accepted one; earlier ones stay, unaccepted.
+    for other in a.trial.attempts:
+        if other.accepted and other is not a:
+            other.accepted = False
+    a.accepted = True
+    a.trial.status = "completed"
+    return ratio
 
 
 def _ratio(covered_cm: float, arm_cm: float) -> float:

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 
 from studyapp.runner.methods import BUNDLED_DIR
+from studyapp.runner.recording import sha256_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,7 +41,7 @@ def _bundle(args: argparse.Namespace) -> int:
     method = payload["method"]
     out = args.to / f"{method}.pt"
     save_checkpoint(out, strip_for_inference(payload))
-    sha = hashlib.sha256(out.read_bytes()).hexdigest()
+    sha = sha256_file(out)
     train = payload.get("train", {})
     meta = {
         "method": method,

@@ -7,11 +7,11 @@ ever run with a stand-in.
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 
+from studyapp.runner.recording import sha256_file
 from studyapp.runner.trial import LoadedMethod, PreflightError
 
 BUNDLED_DIR = Path(__file__).resolve().parents[2] / "policies" / "checkpoints"
@@ -44,14 +44,6 @@ def checkpoint_candidates(method_weights: str, study_dir: Path | None) -> list[P
         out.append(study_dir / "checkpoints" / f"{method_weights}.pt")
     out.append(BUNDLED_DIR / f"{method_weights}.pt")
     return out
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, isolate: bool = False):
@@ -94,7 +86,7 @@ def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, i
         loaded = LoadedMethod(
             policy=runner_policy,
             use_adaptation=bool(policy.adaptation),
-            checkpoint_sha256=_sha256(path),
+            checkpoint_sha256=sha256_file(path),
             checkpoint_path=str(path),
             weights_of=config.weights_of,
             needs_image=policy.config.modality == "image",

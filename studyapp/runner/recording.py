@@ -98,7 +98,9 @@ class Recorder:
 
     def _raise_writer_error(self) -> None:
         if self._writer_error is not None:
-            raise RuntimeError(f"recording {self.path}: writing failed: {self._writer_error}") from self._writer_error
+            raise RuntimeError(
+                f"recording {self.path}: writing failed: {self._writer_error}"
+            ) from self._writer_error
 
     def _write_chunk(self, stream: str, buf: list[dict[str, np.ndarray]]) -> None:
         arrays: dict[str, np.ndarray] = {}
@@ -141,7 +143,7 @@ class Recorder:
             json.dumps(dict(summary), indent=2, sort_keys=True, default=_json_default).encode(),
         )
         files = {
-            str(p.relative_to(self.path)): _sha256(p) for p in sorted(self.path.rglob("*")) if p.is_file()
+            str(p.relative_to(self.path)): sha256_file(p) for p in sorted(self.path.rglob("*")) if p.is_file()
         }
         total = hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()
         _fsync_write(self.path / MANIFEST, json.dumps({"files": files, "sha256": total}, indent=2).encode())
@@ -157,7 +159,8 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
+    """The sha256 of a file's bytes, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -176,7 +179,7 @@ def verify_recording(path: Path) -> str:
         p = path / name
         if not p.exists():
             raise ValueError(f"{path}: {name} is missing")
-        if _sha256(p) != digest:
+        if sha256_file(p) != digest:
             raise ValueError(f"{path}: {name} does not match its checksum")
     total = hashlib.sha256(json.dumps(manifest["files"], sort_keys=True).encode()).hexdigest()
     if total != manifest["sha256"]:

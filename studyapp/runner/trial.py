@@ -33,13 +33,7 @@ from studyapp.runner.recording import Recorder
 from studyapp.runner.safety import SafetyLimits, SafetySample, SafetySupervisor, SafetyVerdict
 from studyapp.runner.virtual_participant import TrialMeasures, rate
 from studyapp.store.models import Attempt, Condition, SafetyEvent, Trial
-from studyapp.study import (
-    StudyHandle,
-    _rating_score,
-    _ratio,
-    hold_attempt_lock,
-    start_attempt,
-)
+from studyapp.study import StudyHandle, hold_attempt_lock, record_outcome, start_attempt
 
 # Dressing is complete when the opening is within this distance of the shoulder joint (the shoulder cap and the
 # gripper leave no room to go further): a ratio of 1 - 0.05 / arm length, 0.93-0.94 for adult arms.
@@ -519,7 +513,7 @@ class TrialRunner:
         """Finish the attempt in one transaction; in simulation the measured outcome commits with it."""
         from datetime import UTC, datetime
 
-        from studyapp.store.models import PolicyCheckpoint, Rating
+        from studyapp.store.models import PolicyCheckpoint
 
         reason = outcome["reason"]
         summary = outcome["summary"]
@@ -560,36 +554,24 @@ class TrialRunner:
                     )
                 )
             if simulated:
-                ratio_gt = float(np.clip(gt.dressing_ratio, 0.0, 1.0))
-                covered = ratio_gt * scenario.arm_length_cm
-                ratio = _ratio(covered, scenario.arm_length_cm)
+                covered = float(np.clip(gt.dressing_ratio, 0.0, 1.0)) * scenario.arm_length_cm
                 levels = rate(
                     TrialMeasures(
                         mean_force_motion_n=summary["mean_force_motion_n"],
                         peak_force_n=summary["peak_force_n"],
                         termination_reason=reason,
-                        dressing_ratio=ratio,
+                        dressing_ratio=covered / scenario.arm_length_cm,
                     )
                 )
-                a.covered_arm_length_cm = covered
-                a.dressing_ratio = ratio
-                a.insertion_success = bool(summary["inserted"])
-                for scale, level in levels.items():
-                    if any(r.key == scale for r in self.study.protocol.spec.ratings):
-                        a.ratings.append(
-                            Rating(
-                                scale=scale,
-                                level=level,
-                                score=_rating_score(self.study, scale, level),
-                                simulated=True,
-                            )
-                        )
-                a.status = "completed"
-                for other in a.trial.attempts:
-                    if other.accepted and other is not a:
-                        other.accepted = False
-                a.accepted = True
-                a.trial.status = "completed"
+                protocol_scales = {r.key for r in self.study.protocol.spec.ratings}
+                ratio = record_outcome(
+                    self.study,
+                    a,
+                    covered_arm_length_cm=covered,
+                    insertion_success=bool(summary["inserted"]),
+                    ratings={k: v for k, v in levels.items() if k in protocol_scales},
+                    simulated_ratings=True,
+                )
             else:
                 a.status = "awaiting_outcome"
                 a.trial.status = "awaiting_outcome"
