@@ -334,10 +334,13 @@ class TrialRunner:
                     last_frame_s = now
                 if state is not None:
                     last_state_s = now
-                # A device that stops answering is a fault (the sim answers every tick; the rig may not).
-                verdict = supervisor.device_check(now, last_frame_s, last_state_s) if tick > 0 else None
-                if verdict is None and state is None:
-                    verdict = supervisor.device_check(now, last_frame_s, None) if tick > 0 else None
+                # A camera silent past its timeout is a fault; without robot state there is nothing to watch
+                # the safety limits on, so a missing state is a fault at once.
+                verdict = None
+                if tick > 0:
+                    verdict = supervisor.device_check(
+                        now, last_frame_s, last_state_s if state is not None else None
+                    )
                 if verdict is None and state is not None:
                     force = float(np.linalg.norm(state.tool_force_n))
                     peak_force = max(peak_force, force)
