@@ -30,7 +30,7 @@ import os
 import shutil
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +42,9 @@ from policies.preprocess import POSE_DIM, PreprocessConfig, pose_to_vec9, sample
 STORE_FORMAT = "studyapp.demos/1"
 SOURCES = ("sim", "real")
 STEP_ARRAYS = ("cloud_base", "ee_pose", "action", "timestamp_s")
+# Optional per-step scalars (the simulator's progress, contact and force for model-based training) are stored
+# as arrays named SIGNAL_PREFIX + name; an episode gives the same signals at every step or none.
+SIGNAL_PREFIX = "signal_"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -108,6 +111,7 @@ class Episode:
     action: np.ndarray  # (T, 9)
     timestamp_s: np.ndarray  # (T,)
     image: np.ndarray | None  # (T, H, W, 3) uint8
+    signals: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (T,) float32
 
     @property
     def n_steps(self) -> int:
@@ -272,6 +276,9 @@ class DemoStore:
             action=arrays["action"],
             timestamp_s=arrays["timestamp_s"],
             image=arrays.get("image"),
+            signals={
+                name[len(SIGNAL_PREFIX) :]: a for name, a in arrays.items() if name.startswith(SIGNAL_PREFIX)
+            },
         )
 
     def iter_episodes(self) -> Iterator[Episode]:
@@ -308,6 +315,8 @@ class DemoStore:
         out = {name: np.concatenate([getattr(e, name) for e in episodes]) for name in STEP_ARRAYS}
         if all(e.image is not None for e in episodes):
             out["image"] = np.concatenate([e.image for e in episodes])  # type: ignore[misc]
+        for name in set.intersection(*(set(e.signals) for e in episodes)):
+            out[SIGNAL_PREFIX + name] = np.concatenate([e.signals[name] for e in episodes])
         out["episode_ends"] = np.cumsum([e.n_steps for e in episodes])
         return out
 
@@ -379,6 +388,7 @@ def _episode_arrays(ep: Episode) -> dict[str, np.ndarray]:
     arrays = {name: getattr(ep, name) for name in STEP_ARRAYS}
     if ep.image is not None:
         arrays["image"] = ep.image
+    arrays.update({SIGNAL_PREFIX + name: a for name, a in ep.signals.items()})
     return arrays
 
 
@@ -389,6 +399,7 @@ class EpisodeWriter:
     def __init__(self, store: DemoStore, info: EpisodeInfo, replaces: str | None) -> None:
         self.store, self.info, self.replaces = store, info, replaces
         self._steps: dict[str, list[np.ndarray]] = {name: [] for name in (*STEP_ARRAYS, "image")}
+        self._signals: dict[str, list[float]] | None = None  # fixed by the first step
         self._open = True
 
     @property
@@ -403,9 +414,11 @@ class EpisodeWriter:
         T_base_target: np.ndarray,
         t_s: float,
         image: np.ndarray | None = None,
+        signals: Mapping[str, float] | None = None,
     ) -> None:
         """One control step: the observed cloud (any size, base frame), the measured end-effector pose and
-        the target commanded after seeing them (4x4 each), the observation time, optionally the RGB image."""
+        the target commanded after seeing them (4x4 each), the observation time, optionally the RGB image
+        and named scalar ``signals`` (e.g. the simulator's dressing ratio), the same names at every step."""
         if not self._open:
             raise RuntimeError("episode already ended or discarded")
         T_base_tcp, T_base_target = np.asarray(T_base_tcp), np.asarray(T_base_target)
@@ -415,6 +428,17 @@ class EpisodeWriter:
             raise ValueError(f"t_s must increase: {t_s} after {float(self._steps['timestamp_s'][-1])}")
         if self.n_steps > 0 and (image is not None) != bool(self._steps["image"]):
             raise ValueError("image: give one at every step of an episode or at none")
+        names = sorted(signals) if signals else []
+        if self.n_steps > 0 and names != sorted(self._signals or {}):
+            raise ValueError(f"signals: expected {sorted(self._signals or {})} at every step, got {names}")
+        values = {}
+        for name in names:
+            if not name.isidentifier():
+                raise ValueError(f"signals: {name!r} is not a valid name")
+            value = float(signals[name])  # type: ignore[index]
+            if not np.isfinite(value):
+                raise ValueError(f"signals: {name} is {value}")
+            values[name] = value
         self._steps["cloud_base"].append(sample_points_base(points_base, self.store.settings.preprocess))
         self._steps["ee_pose"].append(pose_to_vec9(T_base_tcp).astype(np.float32))
         self._steps["action"].append(pose_to_vec9(T_base_target).astype(np.float32))
@@ -424,6 +448,10 @@ class EpisodeWriter:
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(f"image: expected (H, W, 3) uint8, got {image.shape} {image.dtype}")
             self._steps["image"].append(image)
+        if self.n_steps == 1:
+            self._signals = {name: [] for name in names}
+        for name, value in values.items():
+            self._signals[name].append(value)  # type: ignore[index]
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {
@@ -434,6 +462,8 @@ class EpisodeWriter:
         }
         if self._steps["image"]:
             out["image"] = np.stack(self._steps["image"])
+        for name, values in (self._signals or {}).items():
+            out[SIGNAL_PREFIX + name] = np.asarray(values, dtype=np.float32)
         return out
 
     def end(self, outcome: dict[str, Any]) -> dict[str, Any]:
@@ -449,6 +479,7 @@ class EpisodeWriter:
     def discard(self) -> None:
         self._open = False
         self._steps = {name: [] for name in self._steps}
+        self._signals = None
 
     def __enter__(self) -> EpisodeWriter:
         return self

@@ -4,6 +4,12 @@ SpaceMouse on the real rig plugs in as another teleoperator with the same loop.
 Each episode is a static arm in a varied posture (the paper's demonstrations contain no arm motion), a garment
 and a body model cycled so every combination is covered; only successful episodes are kept (a failed one is
 discarded and counted), and each is flushed as it ends, so a crash never costs an earlier episode.
+
+``teleop="exploratory"`` records model-based training data instead (Diff-MPC's 750 trajectories): the expert
+with perturbations and exploratory excursions (:class:`hardware.sim.expert.ExploratoryExpert`), a share of
+episodes with the arm moving, at most ``max_steps`` steps each, and *every* episode kept whatever its end
+(misses and contacts are what a dynamics model must learn). Every step carries the simulator's signals
+(``progress_ratio``, ``invalid_contact``, ``tool_force_n``) observed at the same instant as the cloud.
 """
 
 from __future__ import annotations
@@ -20,6 +26,9 @@ from studyapp.errors import UserError
 from studyapp.runner.trial import COMPLETE_MARGIN_M  # a demonstration ends where a trial counts as dressed
 
 MAX_STEPS = 500  # the protocol's simulation cap, in 15 Hz steps
+TELEOPS = ("scripted", "exploratory")
+EXPLORATORY_MAX_STEPS = 200  # a clean demonstration takes ~130 steps; beyond this an episode teaches little
+EXPLORATORY_MOTION_SHARE = 0.25  # share of exploratory episodes with the arm moving (canonical motions)
 
 
 @dataclass
@@ -33,7 +42,7 @@ class DemoSummary:
     data_hash: str = ""
 
 
-def store_settings(world: Any, *, store_images: bool):  # -> policies.dataset.StoreSettings
+def store_settings(world: Any, *, store_images: bool, num_points: int = 1024):  # -> StoreSettings
     """The crop box, extrinsics and preprocessing the episodes are recorded with (a reset world's camera)."""
     from policies.dataset import StoreSettings
     from policies.preprocess import PreprocessConfig
@@ -43,7 +52,7 @@ def store_settings(world: Any, *, store_images: bool):  # -> policies.dataset.St
     T_base_camera = world.camera.get_frame().T_base_camera
     return StoreSettings(
         preprocess=PreprocessConfig(
-            crop_min_m=tuple(crop.min_base), crop_max_m=tuple(crop.max_base), num_points=1024
+            crop_min_m=tuple(crop.min_base), crop_max_m=tuple(crop.max_base), num_points=num_points
         ),
         T_base_camera=tuple(map(tuple, T_base_camera)),
         control_hz=world.config.control_rate_hz,
@@ -64,18 +73,33 @@ def record_sim_demos(
     tier: str = "fast",
     store_images: bool = True,
     operator: str | None = None,
+    teleop: str = "scripted",
+    max_steps: int | None = None,
+    num_points: int = 1024,
     progress: Callable[[DemoSummary], None] | None = None,
 ) -> DemoSummary:
-    """Record `episodes` successful scripted-expert episodes into the store at `out` (created or appended)."""
-    from hardware.sim.expert import ScriptedExpert
+    """Record `episodes` episodes into the store at `out` (created or appended): successful scripted-expert
+    demonstrations (``teleop="scripted"``) or exploratory trajectories, every one kept (``"exploratory"``).
+    ``num_points``: the cloud size the store keeps (after crop + FPS)."""
+    import numpy as np
+
+    from hardware.sim.expert import ExploratoryExpert, ScriptedExpert
     from hardware.sim.motions import MotionSpec
     from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
     from policies.dataset import DemoStore, EpisodeInfo
 
     if episodes < 1:
         raise UserError(f"--episodes must be at least 1, got {episodes}")
+    if teleop not in TELEOPS:
+        raise UserError(f"--teleop: expected one of {TELEOPS}, got {teleop!r}")
+    exploratory = teleop == "exploratory"
+    max_steps = max_steps or (EXPLORATORY_MAX_STEPS if exploratory else MAX_STEPS)
+    if not 1 <= max_steps <= MAX_STEPS:
+        raise UserError(f"--max-steps: expected 1..{MAX_STEPS}, got {max_steps}")
+    if num_points < 16:
+        raise UserError(f"--num-points: expected at least 16, got {num_points}")
     out = Path(out)
-    operator = operator or f"scripted-expert ({getpass.getuser()})"
+    operator = operator or f"{teleop}-expert ({getpass.getuser()})"
     summary = DemoSummary()
     t0 = time.perf_counter()
     with PyBulletWorld(WorldConfig(tier=tier)) as world:
@@ -85,7 +109,9 @@ def record_sim_demos(
         elif out.exists() and any(out.iterdir()):
             raise UserError(f"{out} exists and is not a demonstration store; choose a new --out")
         else:
-            store = DemoStore.create(out, store_settings(world, store_images=store_images))
+            store = DemoStore.create(
+                out, store_settings(world, store_images=store_images, num_points=num_points)
+            )
         with store:
             attempt = 0
             while summary.kept < episodes:
@@ -94,11 +120,14 @@ def record_sim_demos(
                 attempt += 1
                 garment = V.GARMENTS[k % len(V.GARMENTS)]
                 body = V.BODY_MODELS[(k // len(V.GARMENTS)) % len(V.BODY_MODELS)]
+                rng = np.random.default_rng(ep_seed)
+                motion = MotionSpec(pattern="static")
+                if exploratory and rng.random() < EXPLORATORY_MOTION_SHARE:
+                    pattern = V.CANONICAL_MOTIONS[int(rng.integers(len(V.CANONICAL_MOTIONS)))]
+                    motion = MotionSpec(pattern=pattern, speed_rad_s=1.0, seed=int(rng.integers(1 << 30)))
                 # posture left to the seed: uniformly within the 45 degree shoulder and elbow ranges
-                world.reset(
-                    ep_seed, Scenario(garment=garment, body_model=body, motion=MotionSpec(pattern="static"))
-                )
-                expert = ScriptedExpert()
+                world.reset(ep_seed, Scenario(garment=garment, body_model=body, motion=motion))
+                expert = ExploratoryExpert(rng) if exploratory else ScriptedExpert()
                 lm = world.participant.landmarks()
                 info = EpisodeInfo(
                     garment=garment,
@@ -112,9 +141,11 @@ def record_sim_demos(
                     operator=operator,
                 )
                 writer = store.begin_episode(info)
-                reason, gt = "step_cap", None
+                reason = "step_cap"
+                gt = world.ground_truth.get()
                 complete = 1.0 - COMPLETE_MARGIN_M / lm.arm_length_m
-                for _ in range(MAX_STEPS):
+                peak_ratio = 0.0
+                for _ in range(max_steps):
                     frame = world.camera.get_frame()
                     state = world.robot.get_state()
                     target = expert.act(state, world.participant.landmarks())
@@ -124,10 +155,16 @@ def record_sim_demos(
                         T_base_target=target,
                         t_s=frame.timestamp_s,
                         image=frame.rgb if store_images else None,
+                        signals={  # what the simulator knew at the observation's instant
+                            "progress_ratio": gt.dressing_ratio,
+                            "invalid_contact": float(gt.invalid_contact),
+                            "tool_force_n": float(np.linalg.norm(state.tool_force_n)),
+                        },
                     )
                     world.robot.send_pose_target(target)
                     fault = world.step()
                     gt = world.ground_truth.get()
+                    peak_ratio = max(peak_ratio, gt.dressing_ratio)
                     if fault:
                         reason = "simulator_fault"
                         break
@@ -138,15 +175,20 @@ def record_sim_demos(
                         reason = "dressing_complete"
                         break
                 summary.reasons[reason] = summary.reasons.get(reason, 0) + 1
-                if reason == "dressing_complete" and gt is not None and gt.insertion_success:
+                keep = reason != "simulator_fault" if exploratory else reason == "dressing_complete"
+                if keep and (exploratory or gt.insertion_success):
                     summary.steps += writer.n_steps
                     writer.end(
                         {
                             "dressing_ratio": float(gt.dressing_ratio),
-                            "insertion_success": True,
+                            "max_dressing_ratio": float(peak_ratio),
+                            "insertion_success": bool(gt.insertion_success),
                             "termination_reason": reason,
                             "seed": ep_seed,
                             "tier": tier,
+                            "teleop": teleop,
+                            "motion": motion.pattern,
+                            "misaligned": bool(getattr(expert, "misaligned", False)),
                         }
                     )
                     summary.kept += 1

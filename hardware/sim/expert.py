@@ -181,6 +181,90 @@ def _step_toward(T: np.ndarray, target: np.ndarray, max_m: float, max_rad: float
 
 
 @dataclass(frozen=True, kw_only=True)
+class ExplorationConfig:
+    """How far :class:`ExploratoryExpert` strays from the clean expert (model-based training data needs
+    actions the clean expert never takes, and their consequences: misses, contact, stalls)."""
+
+    misalign_prob: float = 0.4  # per episode: approach with a deliberate offset and tilt
+    max_lateral_offset_m: float = 0.03
+    max_vertical_offset_m: float = 0.025
+    max_tilt_rad: float = math.radians(12.0)
+    advance_speed_range_mps: tuple[float, float] = (0.05, 0.16)
+    noise_std_m: float = 0.004  # stationary std of an Ornstein-Uhlenbeck offset on the target position
+    noise_std_rad: float = 0.03  # ... and on its orientation
+    noise_tau_s: float = 0.6
+    excursion_prob: float = 0.02  # per step: start a straight exploratory excursion
+    excursion_steps: tuple[int, int] = (3, 12)
+    excursion_step_m: float = 0.008  # per control step
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.misalign_prob <= 1.0 or not 0.0 <= self.excursion_prob <= 1.0:
+            raise ValueError("misalign_prob/excursion_prob: expected probabilities in [0, 1]")
+        lo, hi = self.advance_speed_range_mps
+        if not 0 < lo <= hi:
+            raise ValueError(f"advance_speed_range_mps: expected 0 < lo <= hi, got {lo, hi}")
+        if self.noise_tau_s <= 0 or self.noise_std_m < 0 or self.noise_std_rad < 0:
+            raise ValueError("noise_tau_s > 0 and noise stds >= 0 expected")
+        if not 1 <= self.excursion_steps[0] <= self.excursion_steps[1]:
+            raise ValueError(f"excursion_steps: expected 1 <= lo <= hi, got {self.excursion_steps}")
+
+
+class ExploratoryExpert:
+    """The scripted expert with perturbations and exploratory actions (Diff-MPC's training data).
+
+    Per episode: a random advance speed and, with ``misalign_prob``, a random approach offset and tilt. Per
+    step: an Ornstein-Uhlenbeck offset on the expert's target (position and orientation) and, now and then,
+    a straight excursion of a few steps in a random direction from where the TCP is. ``excursion`` tells
+    whether the current action is exploratory. Reproducible from the generator it is given.
+    """
+
+    def __init__(self, rng: np.random.Generator, config: ExplorationConfig | None = None) -> None:
+        self.rng = rng
+        self.config = c = config or ExplorationConfig()
+        misaligned = rng.random() < c.misalign_prob
+        u = rng.uniform(-1.0, 1.0, size=3) if misaligned else np.zeros(3)
+        self.expert = ScriptedExpert(
+            ExpertConfig(
+                advance_speed_mps=float(rng.uniform(*c.advance_speed_range_mps)),
+                lateral_offset_m=float(u[0] * c.max_lateral_offset_m),
+                vertical_offset_m=float(u[1] * c.max_vertical_offset_m),
+                tilt_rad=float(u[2] * c.max_tilt_rad),
+            )
+        )
+        self.misaligned = bool(misaligned)
+        self._offset = np.zeros(6)
+        self._excursion_left = 0
+        self._excursion_dir = np.zeros(3)
+        self._last_t: float | None = None
+
+    @property
+    def phase(self) -> str:
+        return self.expert.phase
+
+    @property
+    def excursion(self) -> bool:
+        return self._excursion_left > 0
+
+    def act(self, state: RobotState, lm: ArmLandmarks) -> np.ndarray:
+        c = self.config
+        dt = 1.0 / 15.0 if self._last_t is None else max(1e-3, state.timestamp_s - self._last_t)
+        self._last_t = state.timestamp_s
+        target = self.expert.act(state, lm)  # always called: the expert keeps its own progress
+        a = min(1.0, dt / c.noise_tau_s)  # OU: x <- (1 - a) x + sqrt(2a) sigma n keeps std sigma
+        sigma = np.array([c.noise_std_m] * 3 + [c.noise_std_rad] * 3)
+        self._offset = (1.0 - a) * self._offset + math.sqrt(2.0 * a) * sigma * self.rng.standard_normal(6)
+        if self._excursion_left == 0 and self.rng.random() < c.excursion_prob:
+            lo, hi = c.excursion_steps
+            self._excursion_left = int(self.rng.integers(lo, hi + 1))
+            self._excursion_dir = normalize(self.rng.standard_normal(3))
+        if self._excursion_left > 0:
+            self._excursion_left -= 1
+            T = state.T_base_tcp
+            return pose(T[:3, :3], T[:3, 3] + c.excursion_step_m * self._excursion_dir)
+        return pose(rotation_exp(self._offset[3:]) @ target[:3, :3], target[:3, 3] + self._offset[:3])
+
+
+@dataclass(frozen=True, kw_only=True)
 class ExpertOutcome:
     """How a scripted trial ended (ground truth)."""
 

@@ -16,9 +16,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--backend", choices=["sim"], default="sim", help="sim (the rig's SpaceMouse comes later)"
     )
     rec.add_argument(
-        "--teleop", choices=["scripted"], default="scripted", help="scripted: the simulator's expert"
+        "--teleop",
+        choices=["scripted", "exploratory"],
+        default="scripted",
+        help="scripted: the simulator's expert, successes only; exploratory: the expert with perturbations "
+        "and excursions, every episode kept (Diff-MPC's model-based data)",
     )
-    rec.add_argument("--episodes", type=int, required=True, metavar="N", help="successful episodes to keep")
+    rec.add_argument("--episodes", type=int, required=True, metavar="N", help="episodes to keep")
+    rec.add_argument(
+        "--max-steps", type=int, default=None, help="step cap per episode (default 500; exploratory 200)"
+    )
+    rec.add_argument("--num-points", type=int, default=1024, help="points per stored cloud (default 1024)")
     rec.add_argument("--out", type=Path, required=True, metavar="PATH")
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--tier", choices=["fast", "cloth"], default="fast")
@@ -47,6 +55,9 @@ def _record(args: argparse.Namespace) -> int:
         seed=args.seed,
         tier=args.tier,
         store_images=not args.no_images,
+        teleop=args.teleop,
+        max_steps=args.max_steps,
+        num_points=args.num_points,
         progress=progress,
     )
     bar.close()
