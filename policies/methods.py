@@ -2,8 +2,10 @@
 is built from it by looking its family and encoder up in dicts (no per-method code paths).
 
 ``ours_no_ta`` and ``dp3_ta`` own no weights: they run ``ours``' and ``dp3``' checkpoints with the
-trajectory adaptation switched off and on. ``diff_mpc`` is declared so protocols can name it, but its
-model lands in a later issue: building it raises :class:`MethodNotAvailableError`, never a stand-in.
+trajectory adaptation switched off and on. ``diff_mpc`` is the model-based baseline: a garment-dynamics
+diffusion model in a learned cloud latent (:mod:`policies.diff_mpc`) planned through by CEM
+(:mod:`policies.mpc`), re-planning every control step. A method marked unavailable raises
+:class:`MethodNotAvailableError` when built, never a stand-in.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from policies.mpc import MPCConfig
 from policies.preprocess import POSE_DIM
 
 PROFILES = ("cpu", "field")
@@ -98,6 +101,26 @@ class BCRNNConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class DynamicsConfig:
+    """Diff-MPC's garment-dynamics model (see policies.diff_mpc)."""
+
+    latent_dim: int = 32
+    width: int = 128
+    depth: int = 3
+    decoder_points: int = 128
+    step_embed_dim: int = 32
+    w_reconstruction: float = 1.0
+    w_signals: float = 1.0
+    w_dynamics: float = 1.0
+
+    def __post_init__(self) -> None:
+        if min(self.latent_dim, self.width, self.depth, self.decoder_points, self.step_embed_dim) < 1:
+            raise ValueError("latent_dim, width, depth, decoder_points and step_embed_dim must be positive")
+        if self.step_embed_dim % 2:
+            raise ValueError(f"step_embed_dim: expected an even number, got {self.step_embed_dim}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     batch_size: int = 64
     lr: float = 1e-4
@@ -136,6 +159,8 @@ class MethodConfig:
     num_points: int = 1024
     diffusion: DiffusionConfig | None = field(default_factory=DiffusionConfig)
     bc: BCRNNConfig | None = None
+    dynamics: DynamicsConfig | None = None
+    mpc: MPCConfig | None = None
     train: TrainConfig = field(default_factory=TrainConfig)
     notes: str = ""
 
@@ -160,6 +185,13 @@ class MethodConfig:
             raise ValueError("diffusion: a diffusion method needs a DiffusionConfig")
         if self.family == "bc_rnn" and (self.bc is None or self.horizon != 1):
             raise ValueError("bc: a bc_rnn method needs a BCRNNConfig and horizon 1")
+        if self.family == "diff_mpc":
+            if self.diffusion is None or self.dynamics is None or self.mpc is None:
+                raise ValueError("diff_mpc: needs DiffusionConfig, DynamicsConfig and MPCConfig")
+            if self.encoder_name != "pointnet" or self.n_obs_steps != 1 or self.n_action_steps != 1:
+                raise ValueError("diff_mpc: needs the pointnet encoder, T_o = 1 and T_a = 1 (re-planning)")
+            if self.horizon != self.mpc.horizon:
+                raise ValueError(f"diff_mpc: horizon {self.horizon} != mpc.horizon {self.mpc.horizon}")
 
     @property
     def modality(self) -> str:
@@ -183,7 +215,7 @@ class MethodConfig:
         }
         if isinstance(self.encoder, EdgeConvConfig):
             out["knn_k"] = self.encoder.k
-        if self.diffusion is not None and self.family == "diffusion":
+        if self.diffusion is not None and self.family in ("diffusion", "diff_mpc"):
             d = self.diffusion
             out.update(
                 sampler="ddim",
@@ -200,6 +232,12 @@ class MethodConfig:
                 gmm_modes=self.bc.num_modes,
                 low_noise_eval=self.bc.low_noise_eval,
             )
+        if self.family == "diff_mpc" and self.mpc is not None and self.dynamics is not None:
+            out.update(
+                latent_dim=self.dynamics.latent_dim,
+                planner="cem",
+                **{f"mpc_{k}": v for k, v in dataclasses.asdict(self.mpc).items()},
+            )
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -211,6 +249,8 @@ class MethodConfig:
         data["encoder"] = _build(ENCODER_CONFIGS[data["encoder_name"]], data["encoder"])
         data["diffusion"] = _build(DiffusionConfig, data["diffusion"]) if data.get("diffusion") else None
         data["bc"] = _build(BCRNNConfig, data["bc"]) if data.get("bc") else None
+        data["dynamics"] = _build(DynamicsConfig, data["dynamics"]) if data.get("dynamics") else None
+        data["mpc"] = _build(MPCConfig, data["mpc"]) if data.get("mpc") else None
         data["train"] = _build(TrainConfig, data["train"])
         return cls(**data)
 
@@ -231,8 +271,12 @@ def _build(kind: type, data: dict[str, Any]) -> Any:
 
 # ---------------------------------------------------------------------------------------------- registry
 
-# The families a model can be built from; diff_mpc's family is absent on purpose until its issue lands.
-MODEL_FAMILIES: dict[str, str] = {"diffusion": "build_diffusion", "bc_rnn": "build_bc_lstm"}
+# The families a model can be built from.
+MODEL_FAMILIES: dict[str, str] = {
+    "diffusion": "build_diffusion",
+    "bc_rnn": "build_bc_lstm",
+    "diff_mpc": "build_diff_mpc",
+}
 
 _OURS = MethodConfig(
     key="ours",
@@ -299,9 +343,22 @@ METHOD_CONFIGS: dict[str, MethodConfig] = {
         family="diff_mpc",
         weights_of="diff_mpc",
         adaptation=False,
-        available=False,
-        unavailable_reason="Diff-MPC's garment-dynamics model and MPC land in a later issue",
-        diffusion=None,
+        encoder_name="pointnet",
+        # a lighter DP3 encoder over 256 points: the latent must encode ~100k training clouds on 2 cores
+        encoder=PointNetConfig(channels=(32, 64, 128), out_dim=32),
+        n_obs_steps=1,
+        horizon=3,  # the planning horizon
+        n_action_steps=1,  # execute the first planned target, re-plan every control step
+        num_points=256,
+        diffusion=DiffusionConfig(
+            num_train_timesteps=50, num_inference_steps=4, prediction_type="epsilon", clip_sample=6.0
+        ),
+        dynamics=DynamicsConfig(),
+        # 2 CEM iterations x 32 sequences x 3 steps x 4 DDIM steps: 24 denoiser passes per control step
+        mpc=MPCConfig(horizon=3, samples=32, iterations=2, elites=6),
+        train=TrainConfig(batch_size=64, lr=3e-4, warmup_steps=200, epochs=10),
+        notes="Garment-dynamics diffusion in a 32-d learned cloud latent (DP3 encoder, Chamfer decoder, "
+        "progress/value/contact heads) + CEM over end-effector increments; re-plans at 15 Hz.",
     ),
     "bc_lstm": _BC_LSTM,
 }
@@ -314,6 +371,7 @@ _FIELD_SIZES: dict[str, dict[str, Any]] = {
     "dp3": {"down_dims": (512, 1024, 2048), "step_embed_dim": 128},
     "dp_image": {"down_dims": (256, 512, 1024), "step_embed_dim": 128},
     "bc_lstm": {"hidden": 400},
+    "diff_mpc": {"width": 512},  # and the planner's budget unchanged
 }
 
 
@@ -329,7 +387,9 @@ def method_config(key: str, profile: str = "cpu") -> MethodConfig:
         return config
     sizes = _FIELD_SIZES[config.weights_of]
     changes: dict[str, Any] = {"profile": profile}
-    if config.diffusion is not None:
+    if config.dynamics is not None:
+        changes["dynamics"] = dataclasses.replace(config.dynamics, **sizes)
+    elif config.diffusion is not None:
         changes["diffusion"] = dataclasses.replace(config.diffusion, **sizes)
     if config.bc is not None:
         changes["bc"] = dataclasses.replace(config.bc, **sizes)
@@ -395,7 +455,36 @@ def build_bc_lstm(config: MethodConfig) -> Any:
     )
 
 
-_BUILDERS = {"build_diffusion": build_diffusion, "build_bc_lstm": build_bc_lstm}
+def build_diff_mpc(config: MethodConfig) -> Any:
+    from policies.diff_mpc import GarmentDynamicsModel
+
+    assert config.diffusion is not None and config.dynamics is not None
+    d, m = config.diffusion, config.dynamics
+    return GarmentDynamicsModel(
+        encoder_kwargs={"channels": tuple(config.encoder.channels)},  # type: ignore[union-attr]
+        pose_dim=POSE_DIM,
+        action_dim=POSE_DIM,
+        latent_dim=m.latent_dim,
+        width=m.width,
+        depth=m.depth,
+        decoder_points=m.decoder_points,
+        step_embed_dim=m.step_embed_dim,
+        beta_schedule=d.beta_schedule,
+        num_train_timesteps=d.num_train_timesteps,
+        num_inference_steps=d.num_inference_steps,
+        prediction_type=d.prediction_type,
+        clip_sample=d.clip_sample,
+        w_reconstruction=m.w_reconstruction,
+        w_signals=m.w_signals,
+        w_dynamics=m.w_dynamics,
+    )
+
+
+_BUILDERS = {
+    "build_diffusion": build_diffusion,
+    "build_bc_lstm": build_bc_lstm,
+    "build_diff_mpc": build_diff_mpc,
+}
 
 
 def build_model(config: MethodConfig) -> Any:

@@ -190,6 +190,13 @@ class Policy:
         )
         self._rnn_state: Any = None
         self._rnn_steps = 0
+        self._planner: Any = None
+        if self.config.family == "diff_mpc":
+            from policies.mpc import CEMPlanner
+
+            assert self.config.mpc is not None
+            self._planner = CEMPlanner(model=None, config=self.config.mpc)  # type: ignore[arg-type]
+            self._plan_rng = np.random.default_rng(self._seed if seed is None else seed)
 
     def _batch(self, steps: list[dict[str, np.ndarray]]) -> dict[str, Any]:
         import torch
@@ -211,6 +218,8 @@ class Policy:
             ee_pose9=pose_to_vec9(np.asarray(obs.T_base_tcp)),
             image=obs.image_rgb,
         )
+        if self.config.family == "diff_mpc":
+            return self._plan(step, obs)
         with torch.inference_mode():
             if self.config.family == "bc_rnn":
                 if self._rnn_steps % self.config.bc.seq_length == 0:  # type: ignore[union-attr]
@@ -229,6 +238,27 @@ class Policy:
         actions = self.normalizers["action"].unnormalize(action[0].float().cpu().numpy()).astype(np.float64)
         # The network's 6-D rotation is only near-orthonormal; hand out its projection onto SO(3).
         actions[:, 3:] = matrix_to_rot6d(rot6d_to_matrix(actions[:, 3:]))
+        times = obs.t_s + np.arange(actions.shape[0]) / self.config.control_hz
+        return ActionChunk(
+            actions=actions, t_obs_s=float(obs.t_s), times_s=times, n_action_steps=self.config.n_action_steps
+        )
+
+    def _plan(self, step: dict[str, np.ndarray], obs: Observation) -> ActionChunk:
+        """Diff-MPC: encode the cloud once, then CEM through the learned dynamics from the measured pose."""
+        import torch
+
+        from policies.diff_mpc import LatentWorldModel
+
+        with torch.inference_mode():
+            z0 = self.model.encode(torch.from_numpy(step["points"])[None].to(self.device))
+            self._planner.model = LatentWorldModel(
+                model=self.model,
+                z0=z0,
+                normalize_pose=self.normalizers["ee_pose"].normalize,
+                normalize_action=self.normalizers["action"].normalize,
+                generator=self._generator,
+            )
+            actions = self._planner.plan_vec9(np.asarray(obs.T_base_tcp, dtype=np.float64), self._plan_rng)
         times = obs.t_s + np.arange(actions.shape[0]) / self.config.control_hz
         return ActionChunk(
             actions=actions, t_obs_s=float(obs.t_s), times_s=times, n_action_steps=self.config.n_action_steps

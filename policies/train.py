@@ -114,17 +114,23 @@ def build_samples(
         if any(e.image is None for e in episodes):
             raise TrainingError(f"{config.key} needs images; {store.path} has episodes without them")
         steps["image"] = torch.from_numpy(np.concatenate([e.image for e in episodes]))  # type: ignore[misc]
+    if config.family == "diff_mpc":
+        steps.update(_dynamics_targets(store, episodes))
     # (before, after) windows: diffusion sees T_o steps up to t and predicts t .. t+T_p-1; BC-RNN
-    # walks L steps from t with one action per step.
-    if config.family == "bc_rnn":
+    # walks L steps from t with one action per step; the dynamics model sees t and t+1 and the action at t.
+    if config.family == "diff_mpc":
+        obs_w, act_w = (1, 1), (1, 0)
+    elif config.family == "bc_rnn":
         length = config.bc.seq_length  # type: ignore[union-attr]
         obs_w, act_w = (1, length - 1), (1, length - 1)
     else:
         obs_w, act_w = (config.n_obs_steps, 0), (1, config.horizon - 1)
     obs_index, action_index, start = [], [], 0
     for episode in episodes:
-        obs_index.append(_windows(episode.n_steps, *obs_w) + start)
-        action_index.append(_windows(episode.n_steps, *act_w) + start)
+        # a transition needs a next observation: the dynamics model skips each episode's last step
+        n = episode.n_steps - 1 if config.family == "diff_mpc" else episode.n_steps
+        obs_index.append(_windows(episode.n_steps, *obs_w)[:n] + start)
+        action_index.append(_windows(episode.n_steps, *act_w)[:n] + start)
         start += episode.n_steps
     return TrainingSamples(
         steps=steps,
@@ -133,6 +139,31 @@ def build_samples(
         normalizers=normalizers,
         image_config=preprocess,
     )
+
+
+def _dynamics_targets(store: DemoStore, episodes: list[Any]) -> dict[str, Any]:
+    """Diff-MPC's per-step signal targets (progress now, value later, contact soon) from each episode's
+    recorded simulator signals and outcome; a store recorded without signals cannot train it."""
+    import torch
+
+    from policies.diff_mpc import signal_targets
+
+    out: dict[str, list[np.ndarray]] = {"progress": [], "value": [], "contact": []}
+    for episode in episodes:
+        if "progress_ratio" not in episode.signals:
+            raise TrainingError(
+                f"{store.path}: episode {episode.id} has no simulator signals; Diff-MPC trains on "
+                "'studyapp demos record --teleop exploratory' data"
+            )
+        targets = signal_targets(
+            episode.signals["progress_ratio"],
+            episode.signals.get("invalid_contact", np.zeros(episode.n_steps)),
+            final_ratio=float(episode.outcome.get("dressing_ratio", episode.signals["progress_ratio"][-1])),
+            ended_in_contact=episode.outcome.get("termination_reason") == "invalid_contact",
+        )
+        for key, value in targets.items():
+            out[key].append(value)
+    return {key: torch.from_numpy(np.concatenate(values)) for key, values in out.items()}
 
 
 # ---------------------------------------------------------------------------------------------- EMA

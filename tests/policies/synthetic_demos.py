@@ -64,7 +64,9 @@ def arm_image(angle_rad: float, hw: tuple[int, int] = (48, 64)) -> np.ndarray:
     return img
 
 
-def record_episode(store: DemoStore, rng: np.random.Generator, n_steps: int, images: bool) -> dict:
+def record_episode(
+    store: DemoStore, rng: np.random.Generator, n_steps: int, images: bool, signals: bool = False
+) -> dict:
     angle = float(rng.uniform(-0.6, 0.6))
     info = EpisodeInfo(
         garment="vest",
@@ -82,6 +84,9 @@ def record_episode(store: DemoStore, rng: np.random.Generator, n_steps: int, ima
             T_base_target=ee_pose(angle, min(1.0, progress + 1.0 / max(1, n_steps - 1))),
             t_s=t / 15.0,
             image=arm_image(angle) if images else None,
+            signals={"progress_ratio": progress, "invalid_contact": 0.0, "tool_force_n": 1.0}
+            if signals
+            else None,
         )
     return writer.end({"dressing_ratio": 1.0, "insertion_success": True})
 
@@ -93,13 +98,15 @@ def make_store(
     n_steps: int = 12,
     num_points: int = 128,
     images: bool = True,
+    signals: bool = False,
     seed: int = 0,
 ) -> Path:
+    """``signals``: every step carries the simulator signals Diff-MPC trains on (progress = t / n)."""
     rng = np.random.default_rng(seed)
     store = DemoStore.create(path, settings(num_points))
     with store:
         for _ in range(n_episodes):
-            record_episode(store, rng, n_steps, images)
+            record_episode(store, rng, n_steps, images, signals)
     return path
 
 
@@ -133,5 +140,9 @@ def tiny_config(key: str, **overrides: object):  # -> MethodConfig
         changes["encoder"] = ImageCNNConfig(channels=(8, 16), num_keypoints=8, groups=4, out_dim=16)
     if config.bc is not None:
         changes["bc"] = dataclasses.replace(config.bc, hidden=32, seq_length=4)
+    if config.dynamics is not None:
+        changes["dynamics"] = dataclasses.replace(
+            config.dynamics, latent_dim=8, width=32, depth=2, decoder_points=32, step_embed_dim=8
+        )
     changes.update(overrides)
     return dataclasses.replace(config, **changes)

@@ -39,7 +39,7 @@ def test_variants_run_their_owners_weights_with_ta_flipped() -> None:
             k: x for k, x in o.to_dict().items() if k not in strip
         }
     assert METHOD_CONFIGS["ours"].adaptation and not METHOD_CONFIGS["dp3"].adaptation
-    assert trainable_methods() == ["ours", "dp3", "dp_image", "bc_lstm"]
+    assert trainable_methods() == ["ours", "dp3", "dp_image", "diff_mpc", "bc_lstm"]
 
 
 def test_the_paper_settings_are_what_is_registered() -> None:
@@ -58,12 +58,21 @@ def test_the_paper_settings_are_what_is_registered() -> None:
     assert bc.family == "bc_rnn" and bc.bc is not None and bc.bc.num_layers == 2 and bc.bc.num_modes > 1
 
 
-def test_diff_mpc_is_declared_but_not_a_stand_in() -> None:
+def test_diff_mpc_is_a_real_method_and_unavailable_ones_refuse_to_build() -> None:
     config = METHOD_CONFIGS["diff_mpc"]
-    assert not config.available and "later issue" in config.unavailable_reason
-    with pytest.raises(MethodNotAvailableError, match="not available"):
-        build_model(config)
-    assert "diff_mpc" not in trainable_methods()
+    assert config.available and config.family == "diff_mpc" and "diff_mpc" in trainable_methods()
+    assert config.n_action_steps == 1 and config.horizon == config.mpc.horizon  # re-plans every step
+    inference = config.inference_settings()
+    assert inference["planner"] == "cem" and inference["mpc_samples"] == config.mpc.samples
+    assert inference["sampler"] == "ddim" and inference["latent_dim"] == config.dynamics.latent_dim
+    model = build_model(config)
+    assert model.encode(torch.zeros(2, config.num_points, 3)).shape == (2, config.dynamics.latent_dim)
+    assert MethodConfig.from_dict(config.to_dict()) == config
+    unavailable = dataclasses.replace(config, available=False, unavailable_reason="its rig is not built")
+    with pytest.raises(MethodNotAvailableError, match="not available yet: its rig is not built"):
+        build_model(unavailable)
+    with pytest.raises(ValueError, match="T_a = 1"):
+        dataclasses.replace(config, n_action_steps=2)
 
 
 def test_configs_are_frozen_validated_and_round_trip() -> None:

@@ -94,7 +94,7 @@ def test_resume_continues_exactly_where_it_stopped(demos: Path, tmp_path: Path) 
 
 
 def test_training_refuses_what_it_cannot_do(demos: Path, tmp_path: Path) -> None:
-    with pytest.raises(TrainingError, match="later issue"):
+    with pytest.raises(TrainingError, match="no simulator signals"):  # clean demos cannot train a model
         train(method="diff_mpc", demos=demos, out=tmp_path / "x.pt")
     with pytest.raises(TrainingError, match="train 'ours'"):
         train(method="ours_no_ta", demos=demos, out=tmp_path / "x.pt")
@@ -124,7 +124,7 @@ def test_cli_trains_and_reports_user_errors(
     err = capsys.readouterr().err
     assert (
         "--out" in err
-        and "not available yet" in err
+        and "no simulator signals" in err
         and "unknown method" in err
         and "not a demonstration store" in err
     )
