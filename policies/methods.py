@@ -323,11 +323,15 @@ _BC_LSTM = MethodConfig(
     weights_of="bc_lstm",
     adaptation=False,
     encoder_name="pointnet",
-    encoder=PointNetConfig(channels=(64, 128, 256), out_dim=64),
+    # DP3's point encoder at half width over 256 points: BC-RNN encodes L = 10 clouds per sample, which at
+    # DP3's widths and 512 points costs ~10 s per batch on this 2-core CPU ('field' restores the widths).
+    encoder=PointNetConfig(channels=(32, 64, 128), out_dim=64),
+    num_points=256,
     horizon=1,
     n_action_steps=1,
     diffusion=None,
     bc=BCRNNConfig(hidden=256),
+    train=TrainConfig(batch_size=32, lr=1e-4, warmup_steps=100, epochs=3),
     notes="robomimic BC-RNN-GMM over the same cloud (DP3's point encoder): 2-layer LSTM, 5 modes, L = 10.",
 )
 
@@ -370,7 +374,7 @@ _FIELD_SIZES: dict[str, dict[str, Any]] = {
     "ours": {"down_dims": (256, 512, 1024), "step_embed_dim": 128},
     "dp3": {"down_dims": (512, 1024, 2048), "step_embed_dim": 128},
     "dp_image": {"down_dims": (256, 512, 1024), "step_embed_dim": 128},
-    "bc_lstm": {"hidden": 400},
+    "bc_lstm": {"hidden": 400, "channels": (64, 128, 256)},
     "diff_mpc": {"width": 512},  # and the planner's budget unchanged
 }
 
@@ -387,6 +391,9 @@ def method_config(key: str, profile: str = "cpu") -> MethodConfig:
         return config
     sizes = _FIELD_SIZES[config.weights_of]
     changes: dict[str, Any] = {"profile": profile}
+    sizes = dict(sizes)
+    if "channels" in sizes:
+        changes["encoder"] = dataclasses.replace(config.encoder, channels=sizes.pop("channels"))
     if config.dynamics is not None:
         changes["dynamics"] = dataclasses.replace(config.dynamics, **sizes)
     elif config.diffusion is not None:

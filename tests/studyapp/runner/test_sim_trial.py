@@ -73,3 +73,28 @@ def test_a_misaligned_approach_does_not_dress(canonical_study, sim) -> None:
     res = _run(canonical_study, sim, "dp3", lateral_offset_m=0.12)
     assert res.termination_reason != "dressing_complete"
     assert res.dressing_ratio is not None and res.dressing_ratio < 0.3
+
+
+@pytest.mark.skipif(
+    not (__import__("studyapp.runner.methods", fromlist=["BUNDLED_DIR"]).BUNDLED_DIR / "diff_mpc.pt").is_file(),
+    reason="no bundled Diff-MPC checkpoint",
+)
+def test_diff_mpc_runs_a_simulated_trial_through_the_runner(canonical_study, sim) -> None:
+    from studyapp.runner.methods import make_loader
+    from studyapp.runner.trial import END_REASONS
+
+    enrol(canonical_study, sex="f", height_cm=165, arm_length_cm=70, simulated=True, actor="t")
+    loader = make_loader(canonical_study.path)
+    loaded = loader("diff_mpc")
+    assert loaded.execution_horizon == 1 and not loaded.use_adaptation  # re-plans every control step
+    runner = TrialRunner(canonical_study, sim, loader, adapter_for_scenario, operator="t")
+    trial = next(r["trial_id"] for r in schedule_rows(canonical_study, "P01") if r["method"] == "diff_mpc")
+    res = runner.run_trial(trial)
+    assert res.termination_reason in END_REASONS and res.termination_reason != "simulator_fault"
+    assert res.loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # a plan every 15 Hz action
+    with canonical_study.read() as s:
+        a = s.get(Attempt, res.attempt_id)
+        assert a.dressing_ratio is not None
+        rec = read_recording(canonical_study.path / a.recording_path)
+    assert rec["sealed"] and rec["meta"]["checkpoint_sha256"] == loaded.checkpoint_sha256
+    assert rec["meta"]["method"] == "diff_mpc" and len(rec["streams"]["clouds"]["t_obs_s"]) > 10
