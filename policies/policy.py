@@ -180,6 +180,33 @@ class Policy:
             accelerate=accelerate,
         )
 
+    @classmethod
+    def untrained(
+        cls,
+        config: MethodConfig,
+        *,
+        preprocess: PreprocessConfig,
+        device: str = "cpu",
+        seed: int = 0,
+    ) -> Policy:
+        """The registered architecture with freshly initialised weights (seeded) and normalisers spanning
+        [-1, 1]: for latency benchmarks, whose figures do not depend on what the weights learned. Never a
+        stand-in for a trial; the runner only loads checkpoints."""
+        import torch
+
+        from policies.normalizer import LinearNormalizer
+
+        torch.manual_seed(seed)
+        model = build_model(config)
+        rng = np.random.default_rng(seed)
+        normalizers = {
+            "ee_pose": LinearNormalizer.fit(rng.uniform(-1, 1, (256, POSE_DIM))),
+            "action": LinearNormalizer.fit(rng.uniform(-1, 1, (256, POSE_DIM))),
+        }
+        return cls(
+            config=config, model=model, normalizers=normalizers, preprocess=preprocess, device=device, seed=seed
+        )
+
     def reset(self, seed: int | None = None) -> None:
         """Forget observation history and recurrent state; reseed the sampler."""
         import torch

@@ -46,10 +46,10 @@ def _loaded(method: str, study_dir: Path, isolate: bool = False):  # -> LoadedMe
 
     from hardware.sim.camera import CropBox
     from policies.methods import method_config
-    from studyapp.bench.policy import _fresh_policy
+    from studyapp.bench.policy import fresh_policy
 
     config = method_config(method)
-    policy = _fresh_policy(config.weights_of, "cpu", "cpu", config.num_points)
+    policy = fresh_policy(config.weights_of, "cpu", "cpu", config.num_points)
     crop = CropBox()  # the simulated camera's crop box, as the demonstrations will be recorded with
     policy.preprocess = dataclasses.replace(
         policy.preprocess, crop_min_m=tuple(crop.min_base), crop_max_m=tuple(crop.max_base)

@@ -63,24 +63,15 @@ def _synthetic_observation(rng: np.random.Generator, num_points: int) -> Any:
     return Observation(points_base=points, T_base_tcp=T, t_s=0.0, image_rgb=image)
 
 
-def _fresh_policy(key: str, profile: str, device: str, num_points: int) -> Any:
-    import torch
-
-    from policies.methods import build_model, method_config
-    from policies.normalizer import LinearNormalizer
+def fresh_policy(key: str, profile: str, device: str, num_points: int) -> Any:
+    """``key``'s registered network at ``profile``, untrained, over ``num_points`` points (timing only)."""
+    from policies.methods import method_config
     from policies.policy import Policy
     from policies.preprocess import PreprocessConfig
 
     config = dataclasses.replace(method_config(key, profile), num_points=num_points)
-    torch.manual_seed(0)
-    model = build_model(config)
-    rng = np.random.default_rng(0)
-    normalizers = {
-        "ee_pose": LinearNormalizer.fit(rng.uniform(-1, 1, (256, 9))),
-        "action": LinearNormalizer.fit(rng.uniform(-1, 1, (256, 9))),
-    }
     preprocess = PreprocessConfig(crop_min_m=CROP_MIN_M, crop_max_m=CROP_MAX_M, num_points=num_points)
-    return Policy(config=config, model=model, normalizers=normalizers, preprocess=preprocess, device=device)
+    return Policy.untrained(config, preprocess=preprocess, device=device)
 
 
 def _time_policy(policy: Any, obs: Any, reps: int, device: str) -> dict[str, Any]:
@@ -198,7 +189,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         entry["inference"] = config.inference_settings()
         for device in devices:
             if (owner, device) not in timed:
-                policy = _fresh_policy(owner, args.profile, device, args.points)
+                policy = fresh_policy(owner, args.profile, device, args.points)
                 timed[(owner, device)] = _time_policy(policy, obs, args.reps, device)
             entry[device] = timed[(owner, device)]
         if owner != key:
