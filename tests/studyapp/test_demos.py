@@ -1,0 +1,62 @@
+"""Recording episodes in the simulator: clean scripted demonstrations (successes only) and exploratory
+trajectories for Diff-MPC (every episode kept, with the simulator's signals at each observation)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from policies.dataset import DemoStore
+from studyapp.cli import main
+from studyapp.demos import record_sim_demos
+
+pytest.importorskip("pybullet")
+
+
+def test_scripted_demonstrations_keep_only_successes_with_signals(tmp_path: Path) -> None:
+    out = tmp_path / "demos"
+    summary = record_sim_demos(out, 2, seed=5, store_images=False, num_points=128)
+    assert summary.kept == 2 and summary.reasons.get("dressing_complete", 0) >= 2
+    store = DemoStore.open(out)
+    assert store.settings.preprocess.num_points == 128 and summary.data_hash == store.data_hash()
+    for record in store.episodes:
+        assert record["outcome"]["termination_reason"] == "dressing_complete"
+        assert record["outcome"]["teleop"] == "scripted" and record["outcome"]["motion"] == "static"
+        ep = store.read_episode(record["id"])
+        assert ep.cloud_base.shape == (ep.n_steps, 128, 3) and ep.image is None
+        assert set(ep.signals) == {"progress_ratio", "invalid_contact", "tool_force_n"}
+        ratio = ep.signals["progress_ratio"]
+        assert ratio.shape == (ep.n_steps,) and ratio[0] == 0.0 and ratio[-1] > 0.8  # observed, not after
+    assert store.verify() == []
+
+
+def test_exploratory_trajectories_are_all_kept_and_capped(tmp_path: Path) -> None:
+    out = tmp_path / "rollouts"
+    summary = record_sim_demos(
+        out, 3, seed=2, teleop="exploratory", max_steps=25, store_images=False, num_points=64
+    )
+    assert summary.kept == 3 and summary.discarded == summary.faults  # nothing dropped but faults
+    store = DemoStore.open(out)
+    for record in store.episodes:
+        assert record["n_steps"] <= 25 and record["outcome"]["teleop"] == "exploratory"
+        ep = store.read_episode(record["id"])
+        assert np.all(np.isfinite(ep.signals["tool_force_n"]))
+        assert set(np.unique(ep.signals["invalid_contact"])) <= {0.0, 1.0}
+    # appending to the same store continues it
+    record_sim_demos(out, 1, seed=3, teleop="exploratory", max_steps=10, store_images=False)
+    assert len(DemoStore.open(out)) == 4
+
+
+def test_cli_refuses_bad_input_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["demos", "record", "--backend", "sim", "--no-images"]
+    assert main([*base, "--episodes", "0", "--out", str(tmp_path / "a")]) == 2
+    assert main([*base, "--episodes", "1", "--max-steps", "900", "--out", str(tmp_path / "b")]) == 2
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "notes.txt").write_text("mine")
+    assert main([*base, "--episodes", "1", "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert "--episodes" in err and "--max-steps" in err and "not a demonstration store" in err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["notes.txt"]
