@@ -227,11 +227,17 @@ class GarmentDynamicsModel(nn.Module):
     # ---- prediction
     @torch.no_grad()
     def step(
-        self, z: torch.Tensor, pose: torch.Tensor, action: torch.Tensor, generator: torch.Generator | None
+        self,
+        z: torch.Tensor,
+        pose: torch.Tensor,
+        action: torch.Tensor,
+        generator: torch.Generator | None,
+        x_T: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """One sampled transition: latent (K, D), normalised pose (K, 9) and action (K, 9) -> next latent."""
+        """One sampled transition: latent (K, D), normalised pose (K, 9) and action (K, 9) -> next latent.
+        ``x_T`` (K or 1, D): the initial noise (drawn here if not given)."""
         films = self.denoiser.condition(self._cond(z, pose, action))
-        x_T = randn_like_on(z, generator)
+        x_T = randn_like_on(z, generator) if x_T is None else x_T.expand_as(z)
         delta = ddim_sample(
             lambda x, k: self.denoiser(x, k, films),
             x_T,
@@ -266,7 +272,10 @@ class LatentWorldModel:
         z = self.z0.expand(k, -1)
         contact = []
         for i in range(h):
-            z = self.model.step(z, pose, actions[:, i], self.generator)
+            # common random numbers: every candidate's transition starts from the same noise, so their
+            # costs differ by their actions, not by their draws
+            x_T = randn_like_on(self.z0, self.generator)
+            z = self.model.step(z, pose, actions[:, i], self.generator, x_T=x_T)
             pose = poses_next[:, i]
             contact.append(torch.sigmoid(self.model.signal_heads(z, pose)["contact"]))
         heads = self.model.signal_heads(z, pose)
