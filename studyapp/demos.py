@@ -113,7 +113,15 @@ def record_sim_demos(
                 out, store_settings(world, store_images=store_images, num_points=num_points)
             )
         with store:
-            attempt = 0
+            # Appending with the same seed continues its sequence of episode seeds instead of repeating it.
+            attempt = 1 + max(
+                (
+                    int(e["outcome"]["seed"]) - seed * 100_003
+                    for e in store.episodes
+                    if 0 <= int(e["outcome"].get("seed", -1)) - seed * 100_003 < 100_003
+                ),
+                default=-1,
+            )
             while summary.kept < episodes:
                 ep_seed = seed * 100_003 + attempt
                 k = attempt
@@ -126,7 +134,15 @@ def record_sim_demos(
                     pattern = V.CANONICAL_MOTIONS[int(rng.integers(len(V.CANONICAL_MOTIONS)))]
                     motion = MotionSpec(pattern=pattern, speed_rad_s=1.0, seed=int(rng.integers(1 << 30)))
                 # posture left to the seed: uniformly within the 45 degree shoulder and elbow ranges
-                world.reset(ep_seed, Scenario(garment=garment, body_model=body, motion=motion))
+                try:
+                    world.reset(ep_seed, Scenario(garment=garment, body_model=body, motion=motion))
+                except RuntimeError as exc:  # e.g. no IK solution for this posture's start pose
+                    summary.reasons["scenario_unreachable"] = summary.reasons.get("scenario_unreachable", 0) + 1
+                    summary.discarded += 1
+                    summary.faults += 1
+                    if summary.faults > episodes // 10 + 5:
+                        raise RuntimeError(f"{summary.faults} scenarios failed to build; last: {exc}") from exc
+                    continue
                 expert = ExploratoryExpert(rng) if exploratory else ScriptedExpert()
                 lm = world.participant.landmarks()
                 info = EpisodeInfo(
