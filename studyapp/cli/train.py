@@ -24,6 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed for weights, batches and noise (default 0)")
     parser.add_argument("--device", default="auto", help="cpu, cuda or auto (cuda when present; default)")
     parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default: torch's, one per core); give 1 to each of several trainings run "
+        "side by side, or their threads fight over the cores and all of them slow down several-fold",
+    )
+    parser.add_argument(
         "--profile", default="cpu", choices=("cpu", "field"), help="network sizes (default cpu)"
     )
     parser.add_argument(
@@ -67,11 +74,17 @@ def _run(args: argparse.Namespace) -> int:
     for flag, value in (("--num-points", args.num_points), ("--batch-size", args.batch_size)):
         if value is not None and value < 1:
             raise UserError(f"{flag}: expected >= 1, got {value}")
+    if args.threads is not None and args.threads < 1:
+        raise UserError(f"--threads: expected >= 1, got {args.threads}")
     if args.device not in ("auto", "cpu") and not args.device.startswith("cuda"):
         raise UserError(f"--device: expected cpu, cuda or auto, got {args.device!r}")
 
     from policies.train import TrainingError, train
 
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     config = None
     if args.prediction_type is not None:
         import dataclasses
