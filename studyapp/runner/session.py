@@ -157,7 +157,24 @@ def run_participant(
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(study_dir: str, tier: str, threads: int) -> None:
+def _watch_parent(parent_pid: int, poll_s: float = 1.0) -> None:
+    """In a pool worker: exit as soon as the dry-run that spawned it is gone (killed, or its terminal closed),
+    instead of lingering with the study open. An attempt in flight is left 'running' under its flock, so the
+    next start marks it interrupted and keeps it, as for any killed runner."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:  # re-parented: the parent died
+                os._exit(3)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _init_worker(study_dir: str, tier: str, threads: int, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        _watch_parent(parent_pid)
     import torch
 
     torch.set_num_threads(threads)

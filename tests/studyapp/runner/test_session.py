@@ -36,3 +36,34 @@ def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_s
             assert {r.scale for r in a.ratings} == {"freedom_of_movement", "comfort"}
             assert all(r.simulated for r in a.ratings)
             assert rows[a.trial_id]["status"] == "completed"
+
+
+@pytest.mark.skipif(not (BUNDLED_DIR / "dp3.pt").is_file(), reason="no bundled checkpoints")
+def test_dry_run_on_a_process_pool_commits_like_in_process(canonical_study) -> None:
+    # two spawned workers, each with its own simulator and store connection (the path `dryrun --workers 2` takes)
+    summary = dry_run(canonical_study, workers=2, limit=2, tier="fast")
+    assert not summary.errors and len(summary.completed) + len(summary.skipped) == 2
+    with canonical_study.read() as s:
+        for res in summary.completed:
+            a = s.get(Attempt, res.attempt_id)
+            assert a.status == "completed" and a.simulated and a.dressing_ratio is not None
+
+
+def test_pool_workers_leave_when_their_parent_is_gone(tmp_path) -> None:
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    # a child that watches a parent pid which is not its parent exits at its first check
+    code = textwrap.dedent(
+        """
+        import time
+        from studyapp.runner.session import _watch_parent
+        _watch_parent(parent_pid=-1, poll_s=0.05)
+        time.sleep(30)
+        """
+    )
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], timeout=25)
+    assert done.returncode == 3 and time.monotonic() - t0 < 20
