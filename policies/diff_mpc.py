@@ -144,7 +144,11 @@ class GarmentDynamicsModel(nn.Module):
         self.latent_dim, self.decoder_points = latent_dim, decoder_points
         self.encoder = PointNetEncoder(**{**encoder_kwargs, "out_dim": latent_dim})
         self.decoder = nn.Sequential(
-            nn.Linear(latent_dim, 256), nn.SiLU(), nn.Linear(256, 512), nn.SiLU(), nn.Linear(512, decoder_points * 3)
+            nn.Linear(latent_dim, 256),
+            nn.SiLU(),
+            nn.Linear(256, 512),
+            nn.SiLU(),
+            nn.Linear(512, decoder_points * 3),
         )
         self.pose = PoseEncoder(pose_dim=pose_dim, out_dim=64)
         self.heads = nn.Sequential(nn.Linear(latent_dim + 64, 128), nn.SiLU(), nn.Linear(128, len(SIGNALS)))

@@ -204,7 +204,12 @@ class Policy:
             "action": LinearNormalizer.fit(rng.uniform(-1, 1, (256, POSE_DIM))),
         }
         return cls(
-            config=config, model=model, normalizers=normalizers, preprocess=preprocess, device=device, seed=seed
+            config=config,
+            model=model,
+            normalizers=normalizers,
+            preprocess=preprocess,
+            device=device,
+            seed=seed,
         )
 
     def reset(self, seed: int | None = None) -> None:

@@ -137,11 +137,15 @@ def record_sim_demos(
                 try:
                     world.reset(ep_seed, Scenario(garment=garment, body_model=body, motion=motion))
                 except RuntimeError as exc:  # e.g. no IK solution for this posture's start pose
-                    summary.reasons["scenario_unreachable"] = summary.reasons.get("scenario_unreachable", 0) + 1
+                    summary.reasons["scenario_unreachable"] = (
+                        summary.reasons.get("scenario_unreachable", 0) + 1
+                    )
                     summary.discarded += 1
                     summary.faults += 1
                     if summary.faults > episodes // 10 + 5:
-                        raise RuntimeError(f"{summary.faults} scenarios failed to build; last: {exc}") from exc
+                        raise RuntimeError(
+                            f"{summary.faults} scenarios failed to build; last: {exc}"
+                        ) from exc
                     continue
                 expert = ExploratoryExpert(rng) if exploratory else ScriptedExpert()
                 lm = world.participant.landmarks()

@@ -17,7 +17,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "normaliser, the configuration, every inference setting and the data hash; the loss curve is "
         "written beside it as CKPT.loss.csv and CKPT.loss.png.",
     )
-    parser.add_argument("--method", required=True, help="method key (ours, dp3, dp_image, diff_mpc, bc_lstm); diff_mpc trains on exploratory data")
+    parser.add_argument(
+        "--method",
+        required=True,
+        help="method key (ours, dp3, dp_image, diff_mpc, bc_lstm); diff_mpc trains on exploratory data",
+    )
     parser.add_argument("--demos", required=True, type=Path, help="demonstration store folder")
     parser.add_argument("--out", required=True, type=Path, help="checkpoint file to write")
     parser.add_argument("--epochs", type=int, default=None, help="epochs in total (default: the method's)")

@@ -193,7 +193,9 @@ class Store:
     @contextmanager
     def read(self) -> Iterator[Session]:
         """A read-only unit of work: a deferred transaction that never takes the write lock; nothing is committed."""
-        with Session(bind=self.engine.execution_options(studyapp_readonly=True), expire_on_commit=False) as session:
+        with Session(
+            bind=self.engine.execution_options(studyapp_readonly=True), expire_on_commit=False
+        ) as session:
             try:
                 yield session
                 if session.new or session.dirty or session.deleted:

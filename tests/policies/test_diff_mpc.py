@@ -35,7 +35,7 @@ def test_signal_targets_look_ahead_and_flag_contact_before_it_happens() -> None:
     assert t["value"][0] == pytest.approx(progress[VALUE_HORIZON_STEPS])
     assert t["value"][-1] == pytest.approx(0.55)  # past the end: the end's ratio
     # the episode ended in contact right after its last step: the last few steps see it coming
-    assert t["contact"][-CONTACT_HORIZON_STEPS:].all() and not t["contact"][: -CONTACT_HORIZON_STEPS].any()
+    assert t["contact"][-CONTACT_HORIZON_STEPS:].all() and not t["contact"][:-CONTACT_HORIZON_STEPS].any()
     contact[10] = 1.0
     t = signal_targets(progress, contact, final_ratio=0.5, ended_in_contact=False)
     assert t["contact"][10 - CONTACT_HORIZON_STEPS : 10].all() and not t["contact"][10:].any()
@@ -144,6 +144,6 @@ def test_dynamics_model_learns_and_its_checkpoint_plans_reproducibly(rollouts: P
 
 def test_training_refuses_a_store_without_simulator_signals(tmp_path: Path) -> None:
     demos = make_store(tmp_path / "demos", n_episodes=2, n_steps=6, images=False, signals=False)
-    with pytest.raises(TrainingError, match="no simulator signals.*--teleop exploratory"):
+    with pytest.raises(TrainingError, match=r"no simulator signals.*--teleop exploratory"):
         train(method="diff_mpc", demos=demos, out=tmp_path / "x.pt", config=tiny_config("diff_mpc"), epochs=1)
     assert not (tmp_path / "x.pt").exists()

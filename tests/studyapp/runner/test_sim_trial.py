@@ -76,7 +76,9 @@ def test_a_misaligned_approach_does_not_dress(canonical_study, sim) -> None:
 
 
 @pytest.mark.skipif(
-    not (__import__("studyapp.runner.methods", fromlist=["BUNDLED_DIR"]).BUNDLED_DIR / "diff_mpc.pt").is_file(),
+    not (
+        __import__("studyapp.runner.methods", fromlist=["BUNDLED_DIR"]).BUNDLED_DIR / "diff_mpc.pt"
+    ).is_file(),
     reason="no bundled Diff-MPC checkpoint",
 )
 def test_diff_mpc_runs_a_simulated_trial_through_the_runner(canonical_study, sim) -> None:
