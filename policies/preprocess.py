@@ -103,6 +103,10 @@ def farthest_point_sample(points: np.ndarray, num_points: int) -> np.ndarray:
 
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     sampled = np.asarray(cloud.farthest_point_down_sample(int(num_points)).points)
+    if 0 < sampled.shape[0] < num_points:
+        # open3d stops early once only duplicates remain (a stored cloud padded by cycling, re-cropped):
+        # pad the distinct points it found the same way as a small cloud
+        sampled = np.resize(sampled, (num_points, 3))
     if sampled.shape != (num_points, 3):  # open3d contract; guards against an API change
         raise RuntimeError(f"open3d FPS returned {sampled.shape}, expected ({num_points}, 3)")
     return sampled

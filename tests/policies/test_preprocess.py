@@ -75,6 +75,15 @@ def test_fps_pads_small_clouds_and_rejects_empty_ones() -> None:
         farthest_point_sample(np.zeros((0, 3)), 4)
 
 
+def test_fps_of_a_padded_cloud_with_fewer_distinct_points_than_asked() -> None:
+    # a stored cloud padded by cycling (60 distinct points in 100), re-sampled to 80: open3d stops at the
+    # 60 distinct ones; the result is padded the same way instead of failing the trial
+    distinct = np.random.default_rng(4).uniform(0, 1, (60, 3))
+    out = farthest_point_sample(np.resize(distinct, (100, 3)), 80)
+    assert out.shape == (80, 3)
+    assert {tuple(p) for p in out} == {tuple(p) for p in distinct}
+
+
 def test_normalisation_is_isotropic_and_invertible() -> None:
     rng = np.random.default_rng(3)
     pts = crop_points(_cloud(rng), CFG.crop_min_m, CFG.crop_max_m)
