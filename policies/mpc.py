@@ -87,9 +87,10 @@ def increments_to_targets(T_base_tcp: np.ndarray, increments: np.ndarray) -> np.
 
 
 class CEMPlanner:
-    """Stateful between steps of one trial (the warm start); call :meth:`reset` at its start."""
+    """Stateful between steps of one trial (the warm start); call :meth:`reset` at its start. ``model`` is
+    the world model to plan through, or given per call (a learned one is built around each observation)."""
 
-    def __init__(self, model: WorldModel, config: MPCConfig | None = None) -> None:
+    def __init__(self, model: WorldModel | None = None, config: MPCConfig | None = None) -> None:
         self.model = model
         self.config = config or MPCConfig()
         c = self.config
@@ -113,9 +114,14 @@ class CEMPlanner:
             + c.w_effort * effort
         )
 
-    def plan(self, T_base_tcp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def plan(
+        self, T_base_tcp: np.ndarray, rng: np.random.Generator, model: WorldModel | None = None
+    ) -> np.ndarray:
         """(H, 4, 4) planned targets from the measured pose; the first is to be executed now."""
         c = self.config
+        model = model or self.model
+        if model is None:
+            raise ValueError("CEMPlanner.plan: no world model given")
         T_base_tcp = np.asarray(T_base_tcp, dtype=np.float64)
         mean, std = self._mean.copy(), np.broadcast_to(self._init_std, (c.horizon, 6)).copy()
         best_cost = np.inf
@@ -124,7 +130,7 @@ class CEMPlanner:
             noise[0] = 0.0  # the current mean is always a candidate
             increments = np.clip(mean + std * noise, -self._limit, self._limit)
             targets = increments_to_targets(T_base_tcp, increments)
-            costs = self.cost(increments, self.model.rollout(T_base_tcp, targets))
+            costs = self.cost(increments, model.rollout(T_base_tcp, targets))
             elite = np.argsort(costs)[: c.elites]
             mean = increments[elite].mean(axis=0)
             std = np.maximum(increments[elite].std(axis=0), self._min_std)
@@ -133,6 +139,8 @@ class CEMPlanner:
         self._mean = np.concatenate([mean[1:], mean[-1:]])  # warm start: shift by one step
         return increments_to_targets(T_base_tcp, mean[None])[0]
 
-    def plan_vec9(self, T_base_tcp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def plan_vec9(
+        self, T_base_tcp: np.ndarray, rng: np.random.Generator, model: WorldModel | None = None
+    ) -> np.ndarray:
         """(H, 9) [x, y, z, rot6d] planned targets, the policies' action representation."""
-        return pose_to_vec9(self.plan(T_base_tcp, rng))
+        return pose_to_vec9(self.plan(T_base_tcp, rng, model))

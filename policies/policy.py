@@ -227,7 +227,7 @@ class Policy:
             from policies.mpc import CEMPlanner
 
             assert self.config.mpc is not None
-            self._planner = CEMPlanner(model=None, config=self.config.mpc)  # type: ignore[arg-type]
+            self._planner = CEMPlanner(config=self.config.mpc)  # its world model is built per observation
             self._plan_rng = np.random.default_rng(self._seed if seed is None else seed)
 
     def _batch(self, steps: list[dict[str, np.ndarray]]) -> dict[str, Any]:
@@ -283,14 +283,15 @@ class Policy:
 
         with torch.inference_mode():
             z0 = self.model.encode(torch.from_numpy(step["points"])[None].to(self.device))
-            self._planner.model = LatentWorldModel(
+            world = LatentWorldModel(
                 model=self.model,
                 z0=z0,
                 normalize_pose=self.normalizers["ee_pose"].normalize,
                 normalize_action=self.normalizers["action"].normalize,
                 generator=self._generator,
             )
-            actions = self._planner.plan_vec9(np.asarray(obs.T_base_tcp, dtype=np.float64), self._plan_rng)
+            T = np.asarray(obs.T_base_tcp, dtype=np.float64)
+            actions = self._planner.plan_vec9(T, self._plan_rng, world)
         times = obs.t_s + np.arange(actions.shape[0]) / self.config.control_hz
         return ActionChunk(
             actions=actions, t_obs_s=float(obs.t_s), times_s=times, n_action_steps=self.config.n_action_steps
