@@ -281,18 +281,13 @@ class LatentWorldModel:
             x_T = randn_like_on(self.z0, self.generator)
             z = self.model.step(z, pose, actions[:, i], self.generator, x_T=x_T)
             pose = poses_next[:, i]
-            contact.append(torch.sigmoid(self.model.signal_heads(z, pose)["contact"]))
-        heads = self.model.signal_heads(z, pose)
+            heads = self.model.signal_heads(z, pose)  # the last step's heads also score the horizon
+            contact.append(torch.sigmoid(heads["contact"]))
         return Prediction(
             progress=heads["progress"].numpy().astype(np.float64),
             value=heads["value"].numpy().astype(np.float64),
             contact=torch.stack(contact, dim=1).numpy().astype(np.float64),
         )
-
-
-def seed_from(generator: torch.Generator) -> int:
-    """A numpy seed drawn from a torch generator (the planner's candidates follow the policy's seed)."""
-    return int(torch.randint(0, 2**31 - 1, (1,), generator=generator).item())
 
 
 __all__ = [
@@ -302,6 +297,5 @@ __all__ = [
     "LatentDenoiser",
     "LatentWorldModel",
     "chamfer",
-    "seed_from",
     "signal_targets",
 ]

@@ -101,7 +101,6 @@ class CEMPlanner:
 
     def reset(self) -> None:
         self._mean = np.zeros((self.config.horizon, 6))
-        self.last_cost: float = float("nan")
 
     def cost(self, increments: np.ndarray, prediction: Prediction) -> np.ndarray:
         """(K,) cost of each candidate: effort and contact against predicted progress."""
@@ -124,7 +123,6 @@ class CEMPlanner:
             raise ValueError("CEMPlanner.plan: no world model given")
         T_base_tcp = np.asarray(T_base_tcp, dtype=np.float64)
         mean, std = self._mean.copy(), np.broadcast_to(self._init_std, (c.horizon, 6)).copy()
-        best_cost = np.inf
         for _ in range(c.iterations):
             noise = rng.standard_normal((c.samples, c.horizon, 6))
             noise[0] = 0.0  # the current mean is always a candidate
@@ -134,8 +132,6 @@ class CEMPlanner:
             elite = np.argsort(costs)[: c.elites]
             mean = increments[elite].mean(axis=0)
             std = np.maximum(increments[elite].std(axis=0), self._min_std)
-            best_cost = float(costs[elite[0]])
-        self.last_cost = best_cost
         self._mean = np.concatenate([mean[1:], mean[-1:]])  # warm start: shift by one step
         return increments_to_targets(T_base_tcp, mean[None])[0]
 

@@ -27,6 +27,7 @@ from studyapp.runner.trial import COMPLETE_MARGIN_M  # a demonstration ends wher
 
 MAX_STEPS = 500  # the protocol's simulation cap, in 15 Hz steps
 TELEOPS = ("scripted", "exploratory")
+SEED_STRIDE = 100_003  # episode seeds of recording seed s are s * SEED_STRIDE + attempt
 EXPLORATORY_MAX_STEPS = 200  # a clean demonstration takes ~130 steps; beyond this an episode teaches little
 EXPLORATORY_MOTION_SHARE = 0.25  # share of exploratory episodes with the arm moving (canonical motions)
 
@@ -114,16 +115,11 @@ def record_sim_demos(
             )
         with store:
             # Appending with the same seed continues its sequence of episode seeds instead of repeating it.
-            attempt = 1 + max(
-                (
-                    int(e["outcome"]["seed"]) - seed * 100_003
-                    for e in store.episodes
-                    if 0 <= int(e["outcome"].get("seed", -1)) - seed * 100_003 < 100_003
-                ),
-                default=-1,
-            )
+            base = seed * SEED_STRIDE
+            offsets = (int(e["outcome"].get("seed", -1)) - base for e in store.episodes)
+            attempt = 1 + max((o for o in offsets if 0 <= o < SEED_STRIDE), default=-1)
             while summary.kept < episodes:
-                ep_seed = seed * 100_003 + attempt
+                ep_seed = base + attempt
                 k = attempt
                 attempt += 1
                 garment = V.GARMENTS[k % len(V.GARMENTS)]

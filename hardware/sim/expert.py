@@ -214,8 +214,8 @@ class ExploratoryExpert:
 
     Per episode: a random advance speed and, with ``misalign_prob``, a random approach offset and tilt. Per
     step: an Ornstein-Uhlenbeck offset on the expert's target (position and orientation) and, now and then,
-    a straight excursion of a few steps in a random direction from where the TCP is. ``excursion`` tells
-    whether the current action is exploratory. Reproducible from the generator it is given.
+    a straight excursion of a few steps in a random direction from where the TCP is. Reproducible from the
+    generator it is given.
     """
 
     def __init__(self, rng: np.random.Generator, config: ExplorationConfig | None = None) -> None:
@@ -240,10 +240,6 @@ class ExploratoryExpert:
     @property
     def phase(self) -> str:
         return self.expert.phase
-
-    @property
-    def excursion(self) -> bool:
-        return self._excursion_left > 0
 
     def act(self, state: RobotState, lm: ArmLandmarks) -> np.ndarray:
         c = self.config

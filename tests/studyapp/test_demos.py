@@ -47,6 +47,10 @@ def test_exploratory_trajectories_are_all_kept_and_capped(tmp_path: Path) -> Non
     # appending to the same store continues it
     record_sim_demos(out, 1, seed=3, teleop="exploratory", max_steps=10, store_images=False)
     assert len(DemoStore.open(out)) == 4
+    # appending with a seed already used continues its episode seeds instead of repeating them
+    record_sim_demos(out, 1, seed=2, teleop="exploratory", max_steps=10, store_images=False)
+    seeds = [e["outcome"]["seed"] for e in DemoStore.open(out).episodes]
+    assert len(seeds) == 5 and len(set(seeds)) == 5
 
 
 def test_cli_refuses_bad_input_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
