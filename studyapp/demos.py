@@ -5,6 +5,11 @@ Each episode is a static arm in a varied posture (the paper's demonstrations con
 and a body model cycled so every combination is covered; only successful episodes are kept (a failed one is
 discarded and counted), and each is flushed as it ends, so a crash never costs an earlier episode.
 
+``teleop="dart"`` records the scripted expert with DART noise injection
+(:class:`hardware.sim.expert.DARTExpert`): each step executes the expert's target plus correlated noise and is
+labelled with the clean target, so the demonstrations also show how to get back onto the arm's line from
+where a policy drifts; successes only, like ``scripted``.
+
 ``teleop="exploratory"`` records model-based training data instead (Diff-MPC's 750 trajectories): the expert
 with perturbations and exploratory excursions (:class:`hardware.sim.expert.ExploratoryExpert`), a share of
 episodes with the arm moving, at most ``max_steps`` steps each, and *every* episode kept whatever its end
@@ -26,7 +31,7 @@ from studyapp.errors import UserError
 from studyapp.runner.trial import COMPLETE_MARGIN_M  # a demonstration ends where a trial counts as dressed
 
 MAX_STEPS = 500  # the protocol's simulation cap, in 15 Hz steps
-TELEOPS = ("scripted", "exploratory")
+TELEOPS = ("scripted", "dart", "exploratory")
 SEED_STRIDE = 100_003  # episode seeds of recording seed s are s * SEED_STRIDE + attempt
 EXPLORATORY_MAX_STEPS = 200  # a clean demonstration takes ~130 steps; beyond this an episode teaches little
 EXPLORATORY_MOTION_SHARE = 0.25  # share of exploratory episodes with the arm moving (canonical motions)
@@ -84,7 +89,7 @@ def record_sim_demos(
     ``num_points``: the cloud size the store keeps (after crop + FPS)."""
     import numpy as np
 
-    from hardware.sim.expert import ExploratoryExpert, ScriptedExpert
+    from hardware.sim.expert import DARTExpert, ExploratoryExpert, ScriptedExpert
     from hardware.sim.motions import MotionSpec
     from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
     from policies.dataset import DemoStore, EpisodeInfo
@@ -143,7 +148,13 @@ def record_sim_demos(
                             f"{summary.faults} scenarios failed to build; last: {exc}"
                         ) from exc
                     continue
-                expert = ExploratoryExpert(rng) if exploratory else ScriptedExpert()
+                expert = (
+                    ExploratoryExpert(rng)
+                    if exploratory
+                    else DARTExpert(rng)
+                    if teleop == "dart"
+                    else ScriptedExpert()
+                )
                 lm = world.participant.landmarks()
                 info = EpisodeInfo(
                     garment=garment,
@@ -164,11 +175,13 @@ def record_sim_demos(
                 for _ in range(max_steps):
                     frame = world.camera.get_frame()
                     state = world.robot.get_state()
-                    target = expert.act(state, world.participant.landmarks())
+                    action = expert.act(state, world.participant.landmarks())
+                    # DART executes a noisy target and labels the step with the clean one
+                    target, label = action if isinstance(action, tuple) else (action, action)
                     writer.add_step(
                         points_base=frame.points_base,
                         T_base_tcp=state.T_base_tcp,
-                        T_base_target=target,
+                        T_base_target=label,
                         t_s=frame.timestamp_s,
                         image=frame.rgb if store_images else None,
                         signals={  # what the simulator knew at the observation's instant

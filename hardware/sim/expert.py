@@ -232,10 +232,9 @@ class ExploratoryExpert:
             )
         )
         self.misaligned = bool(misaligned)
-        self._offset = np.zeros(6)
+        self._noise = OUPoseNoise(rng, c.noise_std_m, c.noise_std_rad, c.noise_tau_s)
         self._excursion_left = 0
         self._excursion_dir = np.zeros(3)
-        self._last_t: float | None = None
 
     @property
     def phase(self) -> str:
@@ -243,12 +242,8 @@ class ExploratoryExpert:
 
     def act(self, state: RobotState, lm: ArmLandmarks) -> np.ndarray:
         c = self.config
-        dt = 1.0 / 15.0 if self._last_t is None else max(1e-3, state.timestamp_s - self._last_t)
-        self._last_t = state.timestamp_s
         target = self.expert.act(state, lm)  # always called: the expert keeps its own progress
-        a = min(1.0, dt / c.noise_tau_s)  # OU: x <- (1 - a) x + sqrt(2a) sigma n keeps std sigma
-        sigma = np.array([c.noise_std_m] * 3 + [c.noise_std_rad] * 3)
-        self._offset = (1.0 - a) * self._offset + math.sqrt(2.0 * a) * sigma * self.rng.standard_normal(6)
+        noisy = self._noise.apply(target, state.timestamp_s)
         if self._excursion_left == 0 and self.rng.random() < c.excursion_prob:
             lo, hi = c.excursion_steps
             self._excursion_left = int(self.rng.integers(lo, hi + 1))
@@ -257,7 +252,65 @@ class ExploratoryExpert:
             self._excursion_left -= 1
             T = state.T_base_tcp
             return pose(T[:3, :3], T[:3, 3] + c.excursion_step_m * self._excursion_dir)
-        return pose(rotation_exp(self._offset[3:]) @ target[:3, :3], target[:3, 3] + self._offset[:3])
+        return noisy
+
+
+class OUPoseNoise:
+    """A temporally correlated (Ornstein-Uhlenbeck) offset on a pose target: position and rotation-vector
+    components each with stationary std ``std_m`` / ``std_rad`` and time constant ``tau_s``."""
+
+    def __init__(self, rng: np.random.Generator, std_m: float, std_rad: float, tau_s: float) -> None:
+        if tau_s <= 0 or std_m < 0 or std_rad < 0:
+            raise ValueError("tau_s > 0 and stds >= 0 expected")
+        self.rng = rng
+        self.sigma = np.array([std_m] * 3 + [std_rad] * 3)
+        self.tau_s = tau_s
+        self.offset = np.zeros(6)
+        self._last_t: float | None = None
+
+    def apply(self, target: np.ndarray, t_s: float) -> np.ndarray:
+        """Advance the offset to time ``t_s`` and return ``target`` (4, 4) displaced by it."""
+        dt = 1.0 / 15.0 if self._last_t is None else max(1e-3, t_s - self._last_t)
+        self._last_t = t_s
+        a = min(1.0, dt / self.tau_s)  # x <- (1 - a) x + sqrt(2a) sigma n keeps the std at sigma
+        self.offset = (1.0 - a) * self.offset + math.sqrt(2.0 * a) * self.sigma * self.rng.standard_normal(6)
+        return pose(rotation_exp(self.offset[3:]) @ target[:3, :3], target[:3, 3] + self.offset[:3])
+
+
+@dataclass(frozen=True, kw_only=True)
+class DARTConfig:
+    """The noise :class:`DARTExpert` injects into the executed actions. The default is about the size of the
+    learned policies' own open-loop error on held-out postures (1.6-3 cm over a chunk)."""
+
+    noise_std_m: float = 0.008
+    noise_std_rad: float = 0.05
+    noise_tau_s: float = 0.6
+    align_tolerance_m: float = 0.025
+    align_tolerance_rad: float = math.radians(12.0)
+
+
+class DARTExpert:
+    """DART (Laskey et al., 2017, "DART: Noise Injection for Robust Imitation Learning"): the scripted expert's
+    targets are *executed* with injected correlated noise, so the demonstrations visit the states a policy
+    drifts into, while each step is *labelled* with the clean expert's target from the state actually
+    reached, which teaches the way back. :meth:`act` returns ``(executed, label)``."""
+
+    def __init__(self, rng: np.random.Generator, config: DARTConfig | None = None) -> None:
+        self.config = c = config or DARTConfig()
+        # alignment judged loosely: the executed pose jitters by about the noise, which would otherwise keep
+        # the expert aligning for many seconds; its labels pull the opening onto the arm's line while advancing
+        self.expert = ScriptedExpert(
+            ExpertConfig(align_tolerance_m=c.align_tolerance_m, align_tolerance_rad=c.align_tolerance_rad)
+        )
+        self._noise = OUPoseNoise(rng, c.noise_std_m, c.noise_std_rad, c.noise_tau_s)
+
+    @property
+    def phase(self) -> str:
+        return self.expert.phase
+
+    def act(self, state: RobotState, lm: ArmLandmarks) -> tuple[np.ndarray, np.ndarray]:
+        label = self.expert.act(state, lm)
+        return self._noise.apply(label, state.timestamp_s), label
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -17,9 +17,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     rec.add_argument(
         "--teleop",
-        choices=["scripted", "exploratory"],
+        choices=["scripted", "dart", "exploratory"],
         default="scripted",
-        help="scripted: the simulator's expert, successes only; exploratory: the expert with perturbations "
+        help="scripted: the simulator's expert, successes only; dart: the expert executed with injected "
+        "noise and labelled with its clean targets (recovery data, DART), successes only; exploratory: the expert with perturbations "
         "and excursions, every episode kept (Diff-MPC's model-based data)",
     )
     rec.add_argument("--episodes", type=int, required=True, metavar="N", help="episodes to keep")

@@ -32,6 +32,33 @@ def test_scripted_demonstrations_keep_only_successes_with_signals(tmp_path: Path
     assert store.verify() == []
 
 
+def test_dart_demonstrations_store_the_clean_labels_not_the_executed_noise(tmp_path: Path) -> None:
+    out = tmp_path / "dart"
+    summary = record_sim_demos(out, 1, seed=4, teleop="dart", store_images=False, num_points=64)
+    assert summary.kept == 1
+    store = DemoStore.open(out)
+    (record,) = store.episodes
+    assert (
+        record["outcome"]["teleop"] == "dart"
+        and record["outcome"]["termination_reason"] == "dressing_complete"
+    )
+    ep = store.read_episode(record["id"])
+    # Executed targets are reached within a step (the simulated arm tracks its target), so the next measured
+    # pose is ~ the executed target; with DART the stored label differs from it by the injected noise, where
+    # the clean scripted recorder's labels are the next poses to within tracking error.
+    gap = np.linalg.norm(ep.action[:-1, :3] - ep.ee_pose[1:, :3], axis=1)
+    clean = DemoStore.open(_scripted(tmp_path))
+    ep_clean = clean.read_episode(clean.episodes[0]["id"])
+    gap_clean = np.linalg.norm(ep_clean.action[:-1, :3] - ep_clean.ee_pose[1:, :3], axis=1)
+    assert np.median(gap) > 2.0 * np.median(gap_clean) and np.median(gap) > 0.003
+
+
+def _scripted(tmp_path: Path) -> Path:
+    out = tmp_path / "clean"
+    record_sim_demos(out, 1, seed=4, store_images=False, num_points=64)
+    return out
+
+
 def test_exploratory_trajectories_are_all_kept_and_capped(tmp_path: Path) -> None:
     out = tmp_path / "rollouts"
     summary = record_sim_demos(
