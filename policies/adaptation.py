@@ -360,7 +360,8 @@ class AdapterConfig:
 
 @dataclass(frozen=True)
 class RegionEstimate:
-    """The field and regions of one cloud: source index, phi (N,), the regions, and the ROI's points (K, 3)."""
+    """The field and regions of one cloud: source index, phi (N,), the regions, the ROI's points (K, 3), and
+    the shoulder estimate the field's source was taken from."""
 
     source_index: int
     phi: np.ndarray
@@ -368,6 +369,7 @@ class RegionEstimate:
     roi_points: np.ndarray
     field_ms: float
     region_ms: float
+    shoulder_base_m: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -471,7 +473,13 @@ class TrajectoryAdapter:
                 complete=False,
             )
             return RegionEstimate(
-                -1, np.zeros(n), regions, np.zeros((0, 3)), (time.perf_counter() - t0) * 1e3, 0.0
+                -1,
+                np.zeros(n),
+                regions,
+                np.zeros((0, 3)),
+                (time.perf_counter() - t0) * 1e3,
+                0.0,
+                self.shoulder_base_m.copy(),
             )
         dist = np.linalg.norm(points - self.shoulder_base_m, axis=1)
         source = int(np.argmin(dist))
@@ -497,14 +505,22 @@ class TrajectoryAdapter:
             roi_points=points[regions.roi_indices],
             field_ms=(t1 - t0) * 1e3,
             region_ms=(t2 - t1) * 1e3,
+            shoulder_base_m=self.shoulder_base_m.copy(),
         )
 
     # ------------------------------------------------------------------------------ the loop
 
-    def set_reference(self, points_base: np.ndarray) -> RegionEstimate:
-        """Take the reference region R_t from the cloud the chunk was predicted from (the controller's hook)."""
-        self._reference = self.estimate_regions(points_base)
-        self._reference_shoulder = self.shoulder_base_m.copy()
+    def set_reference(
+        self, points_base: np.ndarray | None = None, *, estimate: RegionEstimate | None = None
+    ) -> RegionEstimate:
+        """Take the reference region R_t from the cloud the chunk was predicted from (the controller's hook),
+        or install ``estimate``, that cloud's regions computed earlier (an asynchronous adapter estimates them
+        while the chunk is being predicted)."""
+        if (points_base is None) == (estimate is None):
+            raise ValueError("set_reference: expected exactly one of points_base and estimate")
+        self._reference = estimate if estimate is not None else self.estimate_regions(points_base)
+        shoulder = self._reference.shoulder_base_m
+        self._reference_shoulder = (self.shoulder_base_m if shoulder is None else shoulder).copy()
         self._prepared_reference = None
         return self._reference
 
@@ -515,11 +531,19 @@ class TrajectoryAdapter:
         Diagnostics: T (the registration's transform, identity if untrusted), lambda, trusted, reason,
         converged, inliers, rmse_m, fitness, roi_size, region_complete, roi_indices and timings_ms.
         """
+        return self.correction_for(self.estimate_regions(points_base))
+
+    def correction_for(self, estimate: RegionEstimate) -> tuple[np.ndarray, dict[str, object]]:
+        """:meth:`correction` of a cloud whose regions are already estimated (the estimate of the newest cloud
+        can so be registered again against a new chunk's reference without estimating it twice)."""
         cfg = self.config
         t_start = time.perf_counter()
-        timings = {"field": 0.0, "region": 0.0, "registration": 0.0, "projection": 0.0}
-        estimate = self.estimate_regions(points_base)
-        timings["field"], timings["region"] = estimate.field_ms, estimate.region_ms
+        timings = {
+            "field": estimate.field_ms,
+            "region": estimate.region_ms,
+            "registration": 0.0,
+            "projection": 0.0,
+        }
         diag: dict[str, object] = {
             "roi_size": len(estimate.regions.roi_indices),
             "region_complete": estimate.regions.complete,
@@ -559,7 +583,8 @@ class TrajectoryAdapter:
                 fitness=reg.fitness,
                 registration=reg,
             )
-        timings["total"] = (time.perf_counter() - t_start) * 1e3
+        # the estimate's own time counts (it was spent on this cloud, now or when it was first estimated)
+        timings["total"] = (time.perf_counter() - t_start) * 1e3 + estimate.field_ms + estimate.region_ms
         diag["timings_ms"] = timings
         return T_lambda, diag
 
