@@ -28,7 +28,12 @@ class ChunkPolicy(Protocol):
 
 
 class MotionAdapter(Protocol):
-    """The trajectory adaptation as the controller uses it (policies.adaptation.TrajectoryAdapter meets it)."""
+    """The trajectory adaptation as the controller uses it (policies.adaptation.TrajectoryAdapter meets it).
+
+    An adapter that computes off the control thread (studyapp.runner.isolated.ProcessAdapter) says so with
+    ``asynchronous = True``; the real-time loop then also tells it, through ``observe(points)``, the cloud of
+    each chunk it requests, and hands it whole frames (it samples them itself).
+    """
 
     def set_reference(self, points_base: np.ndarray) -> None:
         """Take the reference region R_t from the cloud the chunk was predicted from."""

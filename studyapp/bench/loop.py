@@ -111,8 +111,10 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
         with study:
             enrol_virtual_participants(study, actor="bench")
             trial = next(r for r in schedule_rows(study, "P01") if r["method"] == args.method)
-            loaded, weights = _loaded(args.method, study.path, isolate=isolate and args.pacing == "realtime")
+            isolate = isolate and args.pacing == "realtime"
+            loaded, weights = _loaded(args.method, study.path, isolate=isolate)
             backend = make_backend("sim", tier=args.tier)
+            adapters = make_adapter_factory(isolate=isolate)
             if loaded.checkpoint_sha256 is None:
                 import dataclasses
 
@@ -123,16 +125,17 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
                     study,
                     backend,
                     lambda m: loaded,
-                    make_adapter_factory(),
+                    adapters,
                     settings=LoopSettings(pacing=args.pacing),
                     operator="bench",
                 )
                 res = runner.run_trial(trial["trial_id"])
             finally:
                 backend.close()
-                close = getattr(loaded.policy, "close", None)
-                if close is not None:
-                    close()
+                for owner in (loaded.policy, adapters):
+                    close = getattr(owner, "close", None)
+                    if close is not None:
+                        close()
     loop = res.loop
     return {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": args.threads},
@@ -140,7 +143,10 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
         "weights": weights,
         "tier": args.tier,
         "pacing": args.pacing,
-        "inference_in": "process" if isolate and args.pacing == "realtime" else "thread",
+        "inference_in": "process" if isolate else "thread",
+        "adaptation_in": ("a process" if isolate else "the control thread")
+        if loaded.use_adaptation
+        else None,
         "termination_reason": res.termination_reason,
         # actions at 15 Hz, a chunk every T_a = 4 actions, TA at every control tick in between
         "targets": {
@@ -167,14 +173,24 @@ def format_text(r: dict[str, Any]) -> str:
         lines += [
             f"  -- inference in a {run['inference_in']}: trial ended {run['termination_reason']} after "
             f"{_f(run['duration_s'])} s, {run['ticks']} control ticks",
-            f"  control (adaptation) rate  {_f(run['control_rate_hz'])} Hz   (target >= 50)",
+            f"  control rate               {_f(run['control_rate_hz'])} Hz",
+            f"  adaptation rate            {_f(run.get('adaptation_rate_hz'))} Hz   (fresh corrections; target >= 50)"
+            + (f", computed in {run['adaptation_in']}" if run.get("adaptation_in") else ""),
             f"  chunk rate                 {_f(run['chunk_rate_hz'], '.2f')} Hz   (a chunk per T_a = 4 actions at "
             f"15 Hz: 3.75), {run['chunks']} chunks",
             f"  tick latency   p50 {_f(run['tick_ms_p50'], '.2f')} ms  p95 {_f(run['tick_ms_p95'], '.2f')} ms  "
             f"p99 {_f(run['tick_ms_p99'], '.2f')} ms  (period {_f(run['deadline_period_ms'], '.2f')} ms)",
             f"  inference      p50 {_f(run['inference_ms_p50'], '.2f')} ms  p95 {_f(run['inference_ms_p95'], '.2f')} ms",
             f"  adaptation     p50 {_f(run['ta_ms_p50'], '.2f')} ms  p95 {_f(run['ta_ms_p95'], '.2f')} ms  "
-            f"p99 {_f(run['ta_ms_p99'], '.2f')} ms",
+            f"p99 {_f(run['ta_ms_p99'], '.2f')} ms"
+            + (
+                f"; cloud to correction in use p50 {_f(run['ta_age_ms_p50'], '.2f')} ms  "
+                f"p95 {_f(run['ta_age_ms_p95'], '.2f')} ms"
+                if run.get("ta_age_ms_p50") is not None
+                else ""
+            ),
+            "  tick parts, mean ms: "
+            + ", ".join(f"{k} {_f(v['mean'], '.2f')}" for k, v in run.get("tick_parts_ms", {}).items()),
             f"  missed deadlines: {run['late_ticks']} late ticks ({_f(100 * (run['late_tick_fraction'] or 0), '.2f')} %), "
             f"{run['stale_commands']} stale commands ({_f(100 * run['stale_fraction'], '.2f')} %)   (target < 1 %)",
         ]

@@ -1,4 +1,5 @@
-"""Policy inference in its own process, so a chunk being sampled never holds the control loop's GIL.
+"""Policy inference and the trajectory adaptation in their own processes, so neither a chunk being sampled
+nor a cloud being registered ever holds the control loop's GIL or its core.
 
 The real-time loop hands each observation to a worker thread that only sends it down a pipe and waits
 (``recv`` releases the GIL); the network runs in a spawned child with its own interpreter and torch threads.
@@ -8,14 +9,17 @@ The child loads the checkpoint itself, so nothing but arrays crosses the pipe.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 from typing import Any
 
 import numpy as np
 
 
-def _serve(conn: Any, checkpoint: str, method: str, threads: int, seed: int) -> None:
+def _serve(conn: Any, checkpoint: str, method: str, threads: int, seed: int, niceness: int = 0) -> None:
     import torch
 
+    if niceness:
+        os.nice(niceness)
     torch.set_num_threads(threads)
     from policies.policy import Observation, Policy
 
@@ -56,13 +60,20 @@ class ProcessPolicy:
     """A ChunkPolicy whose network runs in a child process (see module docstring)."""
 
     def __init__(
-        self, checkpoint: str, method: str, *, threads: int = 1, seed: int = 0, timeout_s: float = 120.0
+        self,
+        checkpoint: str,
+        method: str,
+        *,
+        threads: int = 1,
+        seed: int = 0,
+        niceness: int = 0,
+        timeout_s: float = 120.0,
     ):
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
             target=_serve,
-            args=(child, checkpoint, method, threads, seed),
+            args=(child, checkpoint, method, threads, seed, niceness),
             daemon=True,
             name=f"policy-{method}",
         )
@@ -90,6 +101,238 @@ class ProcessPolicy:
         try:
             if self._proc.is_alive():
                 self._conn.send(("stop", None))
+                self._proc.join(timeout=5)
+        except (BrokenPipeError, OSError):
+            pass
+        if self._proc.is_alive():
+            self._proc.terminate()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The trajectory adaptation in its own process
+
+
+def _plain_diagnostics(diag: dict[str, Any]) -> dict[str, Any]:
+    """What of the adapter's diagnostics crosses the pipe: numbers, flags, arrays and strings."""
+    return {
+        k: v for k, v in diag.items() if isinstance(v, bool | int | float | str | np.ndarray | np.generic)
+    }
+
+
+def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> None:
+    """The adaptation child. Messages, answered in order, one reply each:
+
+    ("trial", shoulder)                   -> ("ok",)            a fresh adapter
+    ("observe", key, cloud)               -> ("observed", key)  a chunk's observation: its regions, kept
+    ("reference", generation, key)        -> ("correction", ...) or ("reference", generation)
+        the observation ``key`` becomes the reference; the newest frame's regions are registered to it at once
+    ("frame", generation, cloud, sent_at) -> ("correction", generation, T, diagnostics, compute_ms, sent_at)
+    """
+    import time
+
+    from studyapp.runtime import single_threaded_blas
+
+    if niceness:
+        os.nice(niceness)
+    single_threaded_blas()
+    from policies.adaptation import TrajectoryAdapter
+    from policies.preprocess import farthest_point_sample
+
+    def cloud(points: np.ndarray) -> np.ndarray:  # the loop's observation cloud, by the one FPS
+        if len(points) <= num_points:
+            return points
+        return farthest_point_sample(points, num_points).astype(np.float32)
+
+    adapter = None
+    observed: dict[int, Any] = {}  # key -> RegionEstimate of a chunk's observation
+    newest: tuple[Any, float] | None = None  # the newest frame's estimate and when it was sent
+
+    def correct(estimate: Any, generation: int, sent_at: float, t: float) -> None:
+        T, diag = adapter.correction_for(estimate)
+        compute_ms = (time.perf_counter() - t) * 1000.0
+        conn.send(("correction", generation, T, _plain_diagnostics(diag), compute_ms, sent_at))
+
+    conn.send(("ready", None))
+    while True:
+        msg = conn.recv()
+        kind = msg[0]
+        if kind == "stop":
+            break
+        t = time.perf_counter()
+        try:
+            if kind == "trial":
+                adapter = TrajectoryAdapter(shoulder_base_m=msg[1], config=config)
+                observed.clear()
+                newest = None
+                conn.send(("ok", None))
+                continue
+            if adapter is None:
+                raise RuntimeError(f"{kind!r} before a trial was started")
+            if kind == "observe":
+                observed[msg[1]] = adapter.estimate_regions(cloud(msg[2]))
+                conn.send(("observed", msg[1]))
+            elif kind == "reference":
+                _, generation, key = msg
+                adapter.set_reference(estimate=observed.pop(key))
+                for old in [k for k in observed if k < key]:
+                    del observed[old]
+                if newest is not None:
+                    correct(newest[0], generation, newest[1], t)
+                else:
+                    conn.send(("reference", generation))
+            else:  # frame
+                _, generation, points, sent_at = msg
+                estimate = adapter.estimate_regions(cloud(points))
+                newest = (estimate, sent_at)
+                correct(estimate, generation, sent_at, t)
+        except Exception as exc:  # the runner sees the child's error as its own
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+class ProcessAdapter:
+    """The trajectory adaptation (a :class:`policies.adaptation.TrajectoryAdapter`) in a child process, used
+    asynchronously, so the region estimate and registration of each new cloud (~8 ms on this machine) never
+    sit inside a control tick.
+
+    The controller uses it like the in-process adapter, with one more hook: ``observe`` is called when a chunk
+    is requested, with the cloud the chunk is predicted from, so the child estimates that cloud's regions
+    while the network samples; ``set_reference`` (the chunk arrived) then only installs them, and the child
+    at once registers the newest frame's regions to the new reference. ``correction`` never waits: it hands
+    the newest cloud to the child when the child is free (a cloud arriving while the child is busy replaces
+    any cloud still waiting: the newest wins) and returns the newest correction the child has finished for
+    the *current* reference. Corrections against an older chunk's reference are dropped; until the first one
+    for a new chunk arrives the correction is the identity (exact at the chunk's own observation).
+    Diagnostics say whether a correction is ``fresh`` (first returned now), its ``compute_ms`` in the child
+    and its ``age_ms`` (from its cloud being handed over to its use).
+
+    The clouds it is handed may be whole camera frames: the child farthest-point-samples any cloud larger than
+    ``num_points`` (the loop's observation size) itself, so that sampling leaves the control thread too.
+
+    ``niceness``: the child runs at a lower priority than the control loop (a positive nice value needs no
+    privileges), so on a 2-core machine a busy child delays the next correction, never a control tick.
+    """
+
+    asynchronous = True  # the runner hands it whole frames and counts only fresh corrections
+
+    def __init__(
+        self, config: Any = None, *, num_points: int = 1024, niceness: int = 5, timeout_s: float = 60.0
+    ) -> None:
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_serve_adapter,
+            args=(child, config, niceness, num_points),
+            daemon=True,
+            name="adaptation",
+        )
+        self._proc.start()
+        child.close()
+        self.timeout_s = timeout_s
+        self._outstanding = 0
+        self._generation = 0
+        self._observed: list[tuple[int, np.ndarray]] = []  # (key, cloud) of requested chunks
+        self._next_key = 0
+        self._reset_state()
+        self._outstanding = 1  # the "ready"
+        self._expect("ready")
+
+    def _reset_state(self) -> None:
+        self._frame_in_flight = False  # a cloud is with the child (other messages queue behind it)
+        self._in_flight_sent_at = -1.0  # its stamp: its reply carries it
+        self._waiting: np.ndarray | None = None  # newest cloud not yet handed over
+        self._last_cloud: np.ndarray | None = None
+        self._T = np.eye(4)
+        self._diag: dict[str, Any] = {}
+        self._fresh = False
+        self._observed = []
+
+    def _receive(self) -> tuple:
+        if not self._conn.poll(self.timeout_s):
+            raise RuntimeError(f"the adaptation process did not answer within {self.timeout_s:g} s")
+        msg = self._conn.recv()
+        self._outstanding -= 1
+        if msg[0] == "error":
+            self._frame_in_flight = False
+            raise RuntimeError(f"adaptation process: {msg[1]}")
+        return msg
+
+    def _expect(self, kind: str) -> tuple:
+        msg = self._receive()
+        if msg[0] != kind:
+            raise RuntimeError(f"adaptation process: expected {kind!r}, got {msg[0]!r}")
+        return msg
+
+    def _send(self, *msg: Any) -> None:
+        self._conn.send(msg)
+        self._outstanding += 1
+
+    def start_trial(self, shoulder_base_m: np.ndarray) -> ProcessAdapter:
+        """A fresh adapter in the child for a new trial (its shoulder source); waits for what is in flight."""
+        self._drain(block=True)
+        self._send("trial", np.asarray(shoulder_base_m, dtype=float))
+        self._expect("ok")
+        self._generation += 1
+        self._reset_state()
+        return self
+
+    def _drain(self, block: bool = False) -> None:
+        """Take every reply that has arrived (all of them when ``block``)."""
+        import time
+
+        while self._outstanding and (block or self._conn.poll(0)):
+            msg = self._receive()
+            if msg[0] == "correction":
+                if msg[5] == self._in_flight_sent_at:  # (a reference's reply re-registers an older frame)
+                    self._frame_in_flight = False
+                if msg[1] == self._generation:
+                    _, _, T, diag, compute_ms, sent_at = msg
+                    self._T = T
+                    self._diag = {
+                        **diag,
+                        "compute_ms": compute_ms,
+                        "age_ms": (time.perf_counter() - sent_at) * 1000.0,
+                    }
+                    self._fresh = True
+
+    def _send_waiting(self) -> None:
+        import time
+
+        if not self._frame_in_flight and self._waiting is not None:
+            self._in_flight_sent_at = time.perf_counter()
+            self._send("frame", self._generation, self._waiting, self._in_flight_sent_at)
+            self._frame_in_flight = True
+            self._waiting = None
+
+    def observe(self, points_base: np.ndarray) -> None:
+        """A chunk is being predicted from this cloud: estimate its regions now (its reference to come)."""
+        key = self._next_key
+        self._next_key += 1
+        cloud = np.ascontiguousarray(points_base)
+        self._observed.append((key, cloud))
+        del self._observed[:-4]  # a chunk is accepted or dropped long before four more are requested
+        self._send("observe", key, cloud)
+
+    def set_reference(self, points_base: np.ndarray) -> None:
+        key = next((k for k, c in reversed(self._observed) if c is points_base), None)
+        if key is None:  # not announced by observe(): announce it now (the child estimates it first)
+            self.observe(points_base)
+            key = self._observed[-1][0]
+        self._generation += 1
+        self._send("reference", self._generation, key)
+        self._T, self._diag, self._fresh = np.eye(4), {}, False
+
+    def correction(self, points_base: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        self._drain()
+        if points_base is not self._last_cloud:  # a new cloud: it waits for the child (newest wins)
+            self._last_cloud = self._waiting = np.ascontiguousarray(points_base)
+        self._send_waiting()
+        fresh, self._fresh = self._fresh, False
+        return self._T, {**self._diag, "fresh": fresh, "async": True}
+
+    def close(self) -> None:
+        try:
+            if self._proc.is_alive():
+                self._conn.send(("stop",))
                 self._proc.join(timeout=5)
         except (BrokenPipeError, OSError):
             pass

@@ -47,10 +47,33 @@ def make_backend(name: str, **kwargs: Any):  # -> TrialBackend
     return getattr(importlib.import_module(module), factory)(**kwargs)
 
 
-def make_adapter_factory():  # -> AdapterFactory
+def make_adapter_factory(*, isolate: bool = False):  # -> AdapterFactory
+    """The trajectory adapter of each trial, its shoulder source from the backend. ``isolate`` (real time):
+    one adaptation process for the session, restarted for every trial (studyapp.runner.isolated); close the
+    factory when done."""
     from studyapp.runner.sim_backend import adapter_for_scenario
 
-    return adapter_for_scenario
+    return IsolatedAdapters() if isolate else adapter_for_scenario
+
+
+class IsolatedAdapters:
+    """An AdapterFactory whose adapters run in one child process (started on first use)."""
+
+    def __init__(self, num_points: int | None = None) -> None:
+        self._adapter = None
+        self.num_points = num_points or LoopSettings().observation_points
+
+    def __call__(self, scenario, backend):
+        from studyapp.runner.isolated import ProcessAdapter
+
+        if self._adapter is None:
+            self._adapter = ProcessAdapter(num_points=self.num_points)
+        return self._adapter.start_trial(backend.shoulder_estimate_base())
+
+    def close(self) -> None:
+        if self._adapter is not None:
+            self._adapter.close()
+            self._adapter = None
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -123,11 +146,12 @@ def run_participant(
     backend = make_backend(backend_name, tier=tier)
     # Real time: the network runs in its own process (bench loop: 0.2 % stale actions vs 1.7 % in a thread).
     isolate = settings is not None and settings.pacing == "realtime"
+    adapters = make_adapter_factory(isolate=isolate)
     runner = TrialRunner(
         study,
         backend,
         make_loader(study.path, isolate=isolate),
-        make_adapter_factory(),
+        adapters,
         settings=settings,
         on_event=on_event,
     )
@@ -147,6 +171,9 @@ def run_participant(
                 break
     finally:
         backend.close()
+        close = getattr(adapters, "close", None)
+        if close is not None:
+            close()
     summary.wall_s = time.perf_counter() - t0
     return summary
 

@@ -309,12 +309,25 @@ class TrialRunner:
         force_motion: list[float] = []
         tick_ms: list[float] = []
         infer_ms: list[float] = []
-        ta_ms: list[float] = []
+        ta_ms: list[float] = []  # compute time of each fresh correction
+        ta_age_ms: list[float] = []  # cloud handed over -> correction in use (adaptation process only)
+        ta_fresh = 0
+        # where each tick's time goes: sensing (+ FPS), safety checks, chunks + adaptation + command,
+        # recording, ground truth and events; and the simulator's advance between ticks
+        parts_ms: dict[str, list[float]] = {
+            k: [] for k in ("sense", "safety", "control", "record", "truth", "advance")
+        }
         chunk_times: list[float] = []
         late_ticks = 0
         gt = None
         frame = None
         sampled: np.ndarray | None = None
+        async_ta = bool(getattr(controller.adapter, "asynchronous", False))
+        n_obs = self.settings.observation_points
+
+        def observation_cloud(f) -> np.ndarray:
+            return farthest_point_sample(f.points_base, n_obs).astype(np.float32)
+
         complete_ratio = 1.0 - COMPLETE_MARGIN_M / (scenario.arm_length_cm / 100.0)
         wall_next = time.perf_counter()
         try:
@@ -325,15 +338,15 @@ class TrialRunner:
                 new_frame = b.camera_frame()
                 if new_frame is not None and new_frame is not frame:
                     frame, last_frame_s = new_frame, now
-                    # One FPS per new frame, by the one preprocessing path; the policy still gets the raw frame
-                    # and crops/samples it itself exactly as in training.
-                    sampled = farthest_point_sample(
-                        frame.points_base, self.settings.observation_points
-                    ).astype(np.float32)
+                    # One FPS per new frame, by the one preprocessing path (the policy still gets the raw frame
+                    # and crops/samples it itself exactly as in training). An asynchronous adapter samples the
+                    # frames it registers itself; here a frame is then sampled only for a chunk's reference.
+                    sampled = None if async_ta else observation_cloud(frame)
                 elif new_frame is not None:
                     last_frame_s = now
                 if state is not None:
                     last_state_s = now
+                t_sensed = time.perf_counter()
                 # A camera silent past its timeout is a fault; without robot state there is nothing to watch
                 # the safety limits on, so a missing state is a fault at once.
                 verdict = None
@@ -366,6 +379,7 @@ class TrialRunner:
                     rec.event("operator_stop", now)
                     break
 
+                t_checked = time.perf_counter()
                 # -- chunks (15 Hz) ------------------------------------------------------------------------
                 if pending is not None and pending.done():
                     poses, dt_ms = pending.result()
@@ -383,6 +397,10 @@ class TrialRunner:
                 ):
                     controller.mark_requested(now)
                     obs_t, pts, T, img = now, frame.points_base, state.T_base_tcp, frame.image
+                    if sampled is None:
+                        sampled = observation_cloud(frame)
+                    if async_ta:  # the adaptation process estimates the reference while the network samples
+                        controller.adapter.observe(sampled)
                     if realtime:
                         assert pool is not None
                         pending_obs = (obs_t, sampled)
@@ -396,12 +414,25 @@ class TrialRunner:
 
                 # -- adaptation and command (50 Hz) ------------------------------------------------------
                 t_ta = time.perf_counter()
-                cmd = controller.command(now, sampled)
+                cmd = controller.command(
+                    now, frame.points_base if async_ta and frame is not None else sampled
+                )
+                fresh_correction = False
                 if loaded.use_adaptation and cmd.T_base_target is not None:
-                    ta_ms.append((time.perf_counter() - t_ta) * 1000.0)
+                    d = cmd.diagnostics
+                    if d.get("async"):  # computed in the adaptation process: count each result once
+                        if d.get("fresh"):
+                            fresh_correction = True
+                            ta_ms.append(float(d["compute_ms"]))
+                            ta_age_ms.append(float(d["age_ms"]))
+                    else:
+                        fresh_correction = True
+                        ta_ms.append((time.perf_counter() - t_ta) * 1000.0)
+                    ta_fresh += fresh_correction
                 sent = None
                 if cmd.T_base_target is not None:
                     sent = b.send_target(cmd.T_base_target)
+                t_commanded = time.perf_counter()
                 if state is not None:
                     rec.record(
                         "telemetry",
@@ -414,9 +445,10 @@ class TrialRunner:
                         stale=bool(cmd.T_base_target is None),
                         phase=1 if phase == "motion" else 0,
                     )
-                if loaded.use_adaptation and cmd.diagnostics and not cmd.diagnostics.get("stale", False):
+                if fresh_correction:
                     rec.record("adaptation", t_s=now, **_numeric(cmd.diagnostics))
 
+                t_recorded = time.perf_counter()
                 # -- ground truth, phases and ends --------------------------------------------------------
                 gt = b.ground_truth()
                 if gt is not None:
@@ -458,8 +490,13 @@ class TrialRunner:
                             },
                         )
                     )
-                elapsed = time.perf_counter() - tick_start
+                t_end = time.perf_counter()
+                elapsed = t_end - tick_start
                 tick_ms.append(elapsed * 1000.0)
+                for part, a, z in (("sense", tick_start, t_sensed), ("safety", t_sensed, t_checked),
+                                   ("control", t_checked, t_commanded), ("record", t_commanded, t_recorded),
+                                   ("truth", t_recorded, t_end)):  # fmt: skip
+                    parts_ms[part].append((z - a) * 1000.0)
                 tick += 1
                 if realtime:
                     wall_next += period
@@ -470,11 +507,11 @@ class TrialRunner:
                         late_ticks += 1
                         if slack < -period:  # far behind: re-anchor instead of bursting to catch up
                             wall_next = time.perf_counter()
-                    b.advance(period)
-                else:
-                    if elapsed > period:
-                        late_ticks += 1
-                    b.advance(period)
+                t_advance = time.perf_counter()
+                if not realtime and elapsed > period:
+                    late_ticks += 1
+                b.advance(period)  # the simulator's physics (a no-op on the rig, where time just passes)
+                parts_ms["advance"].append((time.perf_counter() - t_advance) * 1000.0)
         finally:
             b.stop_robot()
             if pool is not None:
@@ -482,6 +519,12 @@ class TrialRunner:
         duration = b.now_s() - t0
         ratio = gt.dressing_ratio if gt is not None else None
         loop = _loop_stats(tick_ms, infer_ms, ta_ms, chunk_times, duration, late_ticks, controller, period)
+        loop["adaptation_rate_hz"] = ta_fresh / duration if loaded.use_adaptation and duration > 0 else None
+        loop["ta_age_ms_p50"], loop["ta_age_ms_p95"] = _pct(ta_age_ms, 50), _pct(ta_age_ms, 95)
+        loop["tick_parts_ms"] = {
+            k: {"p50": _pct(v, 50), "p95": _pct(v, 95), "mean": float(np.mean(v)) if v else None}
+            for k, v in parts_ms.items()
+        }
         summary = {
             "termination_reason": reason,
             "duration_s": duration,

@@ -39,3 +39,84 @@ def test_process_policy_matches_in_process_policy() -> None:
     finally:
         remote.close()
     assert not remote._proc.is_alive()
+
+
+def _wait_for_fresh(adapter, points, timeout_s: float = 20.0):
+    """Call ``correction`` like the control loop does, tick after tick, until a fresh result comes back."""
+    import time
+
+    end = time.perf_counter() + timeout_s
+    while time.perf_counter() < end:
+        T, diag = adapter.correction(points)
+        if diag["fresh"]:
+            return T, diag
+        time.sleep(0.002)
+    raise AssertionError("no fresh correction")
+
+
+def test_process_adapter_matches_the_in_process_adapter_and_never_mixes_references() -> None:
+    from hardware.sim.synthetic_arm import SyntheticArmScene, rigid_motion
+    from policies.adaptation import TrajectoryAdapter
+    from studyapp.runner.isolated import ProcessAdapter
+
+    scene = SyntheticArmScene(seed=8, torso=False)
+    f0 = scene.render(seed=1)
+    f1 = scene.render(T_base_motion=rigid_motion([0, 0, 0], [0.01, 0, 0]), seed=2)
+    f2 = scene.render(T_base_motion=rigid_motion([0, 0, 0], [0.0, 0.0, 0.015]), seed=3)
+    shoulder = f0.landmarks_base["shoulder"]
+    local = TrajectoryAdapter(shoulder_base_m=shoulder)
+    remote = ProcessAdapter(niceness=0).start_trial(shoulder)
+    try:
+        local.set_reference(f0.points_base)
+        remote.set_reference(f0.points_base)
+        # Before the child has answered, the correction is the identity and not fresh: it never blocks.
+        T, diag = remote.correction(f1.points_base)
+        assert not diag["fresh"] and diag["async"]
+        np.testing.assert_array_equal(T, np.eye(4))
+        T_remote, diag = _wait_for_fresh(remote, f1.points_base)
+        T_local, diag_local = local.correction(f1.points_base)
+        np.testing.assert_allclose(T_remote, T_local, atol=1e-9)
+        assert diag["trusted"] == diag_local["trusted"] and diag["compute_ms"] > 0 and diag["age_ms"] > 0
+        # the same result is returned again (not fresh) until a new cloud has been registered
+        T_again, diag_again = remote.correction(f1.points_base)
+        assert not diag_again["fresh"]
+        np.testing.assert_array_equal(T_again, T_remote)
+
+        # A new chunk's reference: a correction still in flight against the old one is dropped; the child
+        # registers the newest frame it has to the new reference at once, then each new frame to it.
+        remote.correction(f2.points_base)  # in flight against f0
+        remote.set_reference(f2.points_base)
+        T, diag = remote.correction(f2.points_base)
+        assert not diag["fresh"]
+        np.testing.assert_array_equal(T, np.eye(4))
+        T_switch, _ = _wait_for_fresh(remote, f2.points_base)
+        e2 = local.estimate_regions(f2.points_base)  # the child's steps, in the child's order
+        local.correction_for(e2)
+        local.set_reference(f2.points_base)
+        np.testing.assert_allclose(T_switch, local.correction_for(e2)[0], atol=1e-9)
+        T_new, _ = _wait_for_fresh(remote, f1.points_base)
+        e1 = local.estimate_regions(f1.points_base)
+        np.testing.assert_allclose(T_new, local.correction_for(e1)[0], atol=1e-9)
+        assert np.linalg.norm(T_new[:3, 3]) > 0.005  # f1 really moved against f2
+
+        # observe(): a chunk's observation estimated while the network samples, installed when it arrives
+        remote.observe(f0.points_base)
+        remote.set_reference(f0.points_base)
+        T_obs, _ = _wait_for_fresh(remote, f1.points_base)  # the newest frame (f1) against f0
+        local.set_reference(f0.points_base)
+        np.testing.assert_allclose(T_obs, local.correction_for(e1)[0], atol=1e-9)
+
+        # a fresh trial starts from a fresh adapter in the child
+        remote.start_trial(shoulder)
+        T, diag = remote.correction(f1.points_base)
+        np.testing.assert_array_equal(T, np.eye(4))
+        T, diag = _wait_for_fresh(remote, f1.points_base)  # no reference yet: this cloud becomes it
+        np.testing.assert_array_equal(T, np.eye(4))
+        assert diag["reason"] == "reference set"
+        # the child's errors surface as the runner's own
+        remote.set_reference(np.full((50, 3), np.nan))
+        with pytest.raises(RuntimeError, match="adaptation process"):
+            _wait_for_fresh(remote, f1.points_base)
+    finally:
+        remote.close()
+    assert not remote._proc.is_alive()

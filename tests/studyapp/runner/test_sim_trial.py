@@ -39,7 +39,7 @@ def sim():
     backend.close()
 
 
-def _run(study, sim, method: str, **expert_kw):
+def _run(study, sim, method: str, adapters=adapter_for_scenario, **expert_kw):
     policy = ExpertAsPolicy(sim, **expert_kw)
     runner = TrialRunner(
         study,
@@ -47,10 +47,14 @@ def _run(study, sim, method: str, **expert_kw):
         lambda m: LoadedMethod(
             policy=policy, use_adaptation=m == "ours", checkpoint_sha256=None, execution_horizon=1
         ),
-        adapter_for_scenario,
+        adapters,
         operator="t",
     )
-    trial = next(r["trial_id"] for r in schedule_rows(study, "P01") if r["method"] == method)
+    trial = next(
+        r["trial_id"]
+        for r in schedule_rows(study, "P01")
+        if r["method"] == method and r["status"] == "pending"
+    )
     return runner.run_trial(trial)
 
 
@@ -66,6 +70,29 @@ def test_a_good_approach_dresses_through_the_whole_stack(canonical_study, sim) -
     assert len(rec["streams"]["adaptation"]["t_s"]) > 10  # TA ran between chunks
     assert rec["streams"]["clouds"]["points_base"].shape[1:] == (1024, 3)
     assert res.loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # T_a = 1 here: a chunk every action
+
+
+def test_the_adaptation_in_its_own_process_adapts_every_trial(canonical_study, sim) -> None:
+    """The real-time loop's asynchronous adapter (studyapp.runner.isolated.ProcessAdapter) through the runner:
+    it is handed whole frames, its fresh corrections are recorded once each, and one child serves trials in
+    turn. (Run here at lockstep pacing: the world stays on one thread; timing is `bench loop`'s business.)"""
+    from studyapp.runner.session import make_adapter_factory
+
+    enrol(canonical_study, sex="m", height_cm=178, arm_length_cm=77, simulated=True, actor="t")
+    adapters = make_adapter_factory(isolate=True)
+    try:
+        for _ in range(2):  # two of the participant's trials, through the same child
+            res = _run(canonical_study, sim, "ours", adapters=adapters)
+            assert res.termination_reason == "dressing_complete"
+            assert res.loop["adaptation_rate_hz"] > 0 and res.loop["ta_age_ms_p50"] > 0
+            with canonical_study.read() as s:
+                path = canonical_study.path / s.get(Attempt, res.attempt_id).recording_path
+            ta = read_recording(path)["streams"]["adaptation"]
+            assert len(ta["t_s"]) > 10 and np.all(ta["fresh"]) and np.all(ta["async"])
+            assert np.all(np.diff(ta["t_s"]) > 0)  # each correction recorded once
+            assert np.all(ta["roi_size"] <= 96) and np.mean(ta["trusted"]) > 0.5
+    finally:
+        adapters.close()
 
 
 def test_a_misaligned_approach_does_not_dress(canonical_study, sim) -> None:
