@@ -84,6 +84,9 @@ class Controller:
     _poses: np.ndarray | None = None  # (T_p, 4, 4)
     _t_obs: float | None = None
     _requested_at: float | None = None
+    # How much earlier than ``chunk_period_s`` the next chunk is asked for, so it is ready when the current
+    # chunk's actions run out (the real-time loop sets it from the measured inference latency; 0 in lockstep).
+    request_lead_s: float = 0.0
     stats: dict[str, int] = field(default_factory=lambda: {"chunks": 0, "stale_commands": 0, "commands": 0})
 
     def __post_init__(self) -> None:
@@ -97,7 +100,7 @@ class Controller:
     def wants_chunk(self, now_s: float) -> bool:
         if self._requested_at is None:
             return True
-        return now_s - self._requested_at >= self.config.chunk_period_s - 1e-9
+        return now_s - self._requested_at >= self.config.chunk_period_s - self.request_lead_s - 1e-9
 
     def mark_requested(self, now_s: float) -> None:
         self._requested_at = now_s

@@ -25,6 +25,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes (default 1)")
     d.add_argument("--limit", type=int, default=None, metavar="K", help="at most K trials this run")
     d.add_argument("--tier", choices=["fast", "cloth"], default="fast")
+    d.add_argument(
+        "--method",
+        action="append",
+        default=None,
+        metavar="KEY",
+        help="only this method's pending trials (repeatable), e.g. after replacing its checkpoint",
+    )
     d.set_defaults(func=_dryrun)
 
 
@@ -76,7 +83,14 @@ def _dryrun(args: argparse.Namespace) -> int:
         bar.update(1)
 
     with open_from(args) as study:
-        s = dry_run(study, workers=args.workers, limit=args.limit, tier=args.tier, progress=progress)
+        s = dry_run(
+            study,
+            workers=args.workers,
+            limit=args.limit,
+            tier=args.tier,
+            methods=args.method,
+            progress=progress,
+        )
     if bar is not None:
         bar.close()
     _print_summary(s)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,11 +103,17 @@ def enrol_virtual_participants(study: StudyHandle, *, actor: str = "dry-run") ->
     return out
 
 
-def pending_trials(study: StudyHandle, participant: str | None = None) -> list[int]:
+def pending_trials(
+    study: StudyHandle, participant: str | None = None, methods: Collection[str] | None = None
+) -> list[int]:
+    """Pending trials of enrolled, active participants in schedule order (of ``methods`` only, if given)."""
     return [
         r["trial_id"]
         for r in schedule_rows(study, participant)
-        if r["status"] == "pending" and r["participant_id"] is not None and not r["withdrawn"]
+        if r["status"] == "pending"
+        and r["participant_id"] is not None
+        and not r["withdrawn"]
+        and (methods is None or r["method"] in methods)
     ]
 
 
@@ -229,12 +235,23 @@ def dry_run(
     workers: int = 1,
     limit: int | None = None,
     tier: str = "fast",
+    methods: Collection[str] | None = None,
     progress: Callable[[int, int, int, str], None] | None = None,
 ) -> RunSummary:
-    """Enrol virtual participants, then run every pending trial in simulation (at most `limit`)."""
+    """Enrol virtual participants, then run every pending trial in simulation (at most `limit`; of `methods`
+    only, if given: e.g. the trials of a method whose checkpoint was just replaced)."""
+    if methods is not None:
+        from studyapp.errors import UserError
+
+        unknown = sorted(set(methods) - set(study.protocol.spec.methods))
+        if unknown:
+            raise UserError(
+                f"--method: {', '.join(unknown)} not in this study's protocol "
+                f"(its methods: {', '.join(study.protocol.spec.methods)})"
+            )
     summary = RunSummary(recovered=recover_interrupted(study, actor="dry-run"))
     enrol_virtual_participants(study)
-    trials = pending_trials(study)[:limit]
+    trials = pending_trials(study, methods=methods)[:limit]
     t0 = time.perf_counter()
     threads = max(1, (os.cpu_count() or 1) // max(workers, 1))
     if workers <= 1:

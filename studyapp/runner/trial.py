@@ -215,11 +215,11 @@ class TrialRunner:
         t_a = loaded.execution_horizon or self.control.execution_horizon
         # A chunk is predicted, then its first T_a actions run (the paper's execution horizon) while TA registers
         # each step's region to the region of the chunk's own observation (Sec. IV-C, l = 0..T_a-1); only then
-        # is the next chunk due. Real time asks one action early so the next chunk is ready when this one ends.
-        lead = 1 if self.settings.pacing == "realtime" and t_a > 1 else 0
+        # is the next chunk due. Real time asks early, by the measured inference latency (see _loop), so the
+        # next chunk is ready when this one ends.
         cfg = ControllerConfig(
             dt_action_s=dt_action,
-            chunk_period_s=(t_a - lead) * dt_action,
+            chunk_period_s=t_a * dt_action,
             execution_horizon=t_a,
             prediction_horizon=loaded.prediction_horizon or self.control.prediction_horizon,
             use_adaptation=loaded.use_adaptation,
@@ -260,7 +260,10 @@ class TrialRunner:
                     "tier": self.backend.tier,
                     "pacing": self.settings.pacing,
                     "control_rate_hz": self.settings.control_rate_hz,
-                    "controller": cfg.__dict__,
+                    "controller": {
+                        **cfg.__dict__,
+                        "request_lead": "adaptive" if self.settings.pacing == "realtime" else 0.0,
+                    },
                     "limits": self.limits.__dict__,
                     "protocol_sha256": self.study.protocol.sha256,
                 },
@@ -323,6 +326,21 @@ class TrialRunner:
         frame = None
         sampled: np.ndarray | None = None
         async_ta = bool(getattr(controller.adapter, "asynchronous", False))
+        cc = controller.config
+        # Real time: ask for the next chunk the slowest of the last few inference latencies plus a tick before
+        # the current chunk's actions run out: at least one action early, at most half the chunk early (a
+        # slow network must not turn into ever more chunks and slower inference). A chunk of T_a = 1 action
+        # cannot be asked for early without re-planning every tick: such methods hold the last target while
+        # they plan.
+        max_lead = cc.chunk_period_s / 2 if cc.execution_horizon > 1 else 0.0
+
+        def request_lead(latencies_ms: list[float]) -> float:
+            recent = max(latencies_ms[-8:]) / 1000.0 if latencies_ms else cc.dt_action_s
+            return float(np.clip(recent + period, min(cc.dt_action_s, max_lead), max_lead))
+
+        leads_ms: list[float] = []
+        if realtime:
+            controller.request_lead_s = request_lead([])
         n_obs = self.settings.observation_points
 
         def observation_cloud(f) -> np.ndarray:
@@ -384,6 +402,9 @@ class TrialRunner:
                 if pending is not None and pending.done():
                     poses, dt_ms = pending.result()
                     infer_ms.append(dt_ms)
+                    if realtime:
+                        controller.request_lead_s = request_lead(infer_ms)
+                        leads_ms.append(controller.request_lead_s * 1000.0)
                     assert pending_obs is not None
                     if controller.accept_chunk(pending_obs[0], poses, pending_obs[1]):
                         chunk_times.append(now)
@@ -521,6 +542,7 @@ class TrialRunner:
         loop = _loop_stats(tick_ms, infer_ms, ta_ms, chunk_times, duration, late_ticks, controller, period)
         loop["adaptation_rate_hz"] = ta_fresh / duration if loaded.use_adaptation and duration > 0 else None
         loop["ta_age_ms_p50"], loop["ta_age_ms_p95"] = _pct(ta_age_ms, 50), _pct(ta_age_ms, 95)
+        loop["request_lead_ms_p50"] = _pct(leads_ms, 50)
         loop["tick_parts_ms"] = {
             k: {"p50": _pct(v, 50), "p95": _pct(v, 95), "mean": float(np.mean(v)) if v else None}
             for k, v in parts_ms.items()

@@ -64,6 +64,9 @@ def test_chunk_requests_follow_the_chunk_period() -> None:
     c.mark_requested(0.0)
     assert not c.wants_chunk(cfg.chunk_period_s * 0.9)
     assert c.wants_chunk(cfg.chunk_period_s)
+    # the real-time loop asks early by its lead (the measured inference latency)
+    c.request_lead_s = 0.1
+    assert c.wants_chunk(cfg.chunk_period_s - 0.1) and not c.wants_chunk(cfg.chunk_period_s - 0.11)
 
 
 def test_adaptation_moves_position_and_keeps_orientation() -> None:

@@ -67,3 +67,17 @@ def test_pool_workers_leave_when_their_parent_is_gone(tmp_path) -> None:
     t0 = time.monotonic()
     done = subprocess.run([sys.executable, "-c", code], timeout=25)
     assert done.returncode == 3 and time.monotonic() - t0 < 20
+
+
+@pytest.mark.skipif(not (BUNDLED_DIR / "bc_lstm.pt").is_file(), reason="no bundled checkpoints")
+def test_dry_run_of_one_method_runs_only_its_trials(canonical_study) -> None:
+    from studyapp.errors import UserError
+
+    with pytest.raises(UserError, match="not in this study's protocol"):
+        dry_run(canonical_study, limit=1, methods=["nope"])
+    summary = dry_run(canonical_study, workers=1, limit=2, tier="fast", methods=["bc_lstm"])
+    ran = summary.completed + summary.awaiting_outcome
+    assert len(ran) == 2 and not summary.errors
+    rows = {r["trial_id"]: r for r in schedule_rows(canonical_study)}
+    assert {rows[r.trial_id]["method"] for r in ran} == {"bc_lstm"}
+    assert {r["method"] for r in rows.values() if r["status"] != "pending"} == {"bc_lstm"}
