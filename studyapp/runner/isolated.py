@@ -39,7 +39,10 @@ def _serve(conn: Any, checkpoint: str, method: str, threads: int, seed: int, nic
     policy.reset(seed)
     conn.send(("ready", None))
     while True:
-        msg = conn.recv()
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):  # the parent went away without saying stop
+            break
         if msg[0] == "stop":
             break
         if msg[0] == "reset":
@@ -123,7 +126,8 @@ def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> No
     """The adaptation child. Messages, answered in order, one reply each:
 
     ("trial", shoulder)                   -> ("ok",)            a fresh adapter
-    ("observe", key, cloud)               -> ("observed", key)  a chunk's observation: its regions, kept
+    ("observe", generation, key, cloud, sent_at) -> ("correction", ...)
+        a chunk's observation, a frame like any other whose regions are also kept under ``key``
     ("reference", generation, key)        -> ("correction", ...) or ("reference", generation)
         the observation ``key`` becomes the reference; the newest frame's regions are registered to it at once
     ("frame", generation, cloud, sent_at) -> ("correction", generation, T, diagnostics, compute_ms, sent_at)
@@ -154,7 +158,10 @@ def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> No
 
     conn.send(("ready", None))
     while True:
-        msg = conn.recv()
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):  # the parent went away without saying stop
+            break
         kind = msg[0]
         if kind == "stop":
             break
@@ -169,8 +176,10 @@ def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> No
             if adapter is None:
                 raise RuntimeError(f"{kind!r} before a trial was started")
             if kind == "observe":
-                observed[msg[1]] = adapter.estimate_regions(cloud(msg[2]))
-                conn.send(("observed", msg[1]))
+                _, generation, key, points, sent_at = msg
+                estimate = observed[key] = adapter.estimate_regions(cloud(points))
+                newest = (estimate, sent_at)
+                correct(estimate, generation, sent_at, t)
             elif kind == "reference":
                 _, generation, key = msg
                 adapter.set_reference(estimate=observed.pop(key))
@@ -195,9 +204,10 @@ class ProcessAdapter:
     sit inside a control tick.
 
     The controller uses it like the in-process adapter, with one more hook: ``observe`` is called when a chunk
-    is requested, with the cloud the chunk is predicted from, so the child estimates that cloud's regions
-    while the network samples; ``set_reference`` (the chunk arrived) then only installs them, and the child
-    at once registers the newest frame's regions to the new reference. ``correction`` never waits: it hands
+    is requested, with the cloud the chunk is predicted from; the child registers it like any frame and keeps
+    its regions, so ``set_reference`` (the chunk arrived) only installs them, and the child at once registers
+    the newest frame's regions to the new reference: a chunk switch costs the child no extra region estimate
+    and the loop no fresh correction. ``correction`` never waits: it hands
     the newest cloud to the child when the child is free (a cloud arriving while the child is busy replaces
     any cloud still waiting: the newest wins) and returns the newest correction the child has finished for
     the *current* reference. Corrections against an older chunk's reference are dropped; until the first one
@@ -237,8 +247,7 @@ class ProcessAdapter:
         self._expect("ready")
 
     def _reset_state(self) -> None:
-        self._frame_in_flight = False  # a cloud is with the child (other messages queue behind it)
-        self._in_flight_sent_at = -1.0  # its stamp: its reply carries it
+        self._in_flight: set[float] = set()  # send stamps of the clouds with the child (replies carry them)
         self._waiting: np.ndarray | None = None  # newest cloud not yet handed over
         self._last_cloud: np.ndarray | None = None
         self._T = np.eye(4)
@@ -252,7 +261,7 @@ class ProcessAdapter:
         msg = self._conn.recv()
         self._outstanding -= 1
         if msg[0] == "error":
-            self._frame_in_flight = False
+            self._in_flight.clear()
             raise RuntimeError(f"adaptation process: {msg[1]}")
         return msg
 
@@ -282,8 +291,7 @@ class ProcessAdapter:
         while self._outstanding and (block or self._conn.poll(0)):
             msg = self._receive()
             if msg[0] == "correction":
-                if msg[5] == self._in_flight_sent_at:  # (a reference's reply re-registers an older frame)
-                    self._frame_in_flight = False
+                self._in_flight.discard(msg[5])  # (a reference's reply re-registers an older frame)
                 if msg[1] == self._generation:
                     _, _, T, diag, compute_ms, sent_at = msg
                     self._T = T
@@ -297,20 +305,30 @@ class ProcessAdapter:
     def _send_waiting(self) -> None:
         import time
 
-        if not self._frame_in_flight and self._waiting is not None:
-            self._in_flight_sent_at = time.perf_counter()
-            self._send("frame", self._generation, self._waiting, self._in_flight_sent_at)
-            self._frame_in_flight = True
+        if not self._in_flight and self._waiting is not None:
+            sent_at = time.perf_counter()
+            self._send("frame", self._generation, self._waiting, sent_at)
+            self._in_flight.add(sent_at)
             self._waiting = None
 
-    def observe(self, points_base: np.ndarray) -> None:
-        """A chunk is being predicted from this cloud: estimate its regions now (its reference to come)."""
+    def observe(self, points_base: np.ndarray, *, frame: np.ndarray | None = None) -> None:
+        """A chunk is being predicted from this cloud: the child registers it like a frame (a correction comes
+        back) and keeps its regions for the chunk's reference. ``frame``: the camera frame the cloud was
+        sampled from, which is then not handed over a second time."""
+        import time
+
         key = self._next_key
         self._next_key += 1
         cloud = np.ascontiguousarray(points_base)
         self._observed.append((key, cloud))
         del self._observed[:-4]  # a chunk is accepted or dropped long before four more are requested
-        self._send("observe", key, cloud)
+        sent_at = time.perf_counter()
+        self._send("observe", self._generation, key, cloud, sent_at)
+        self._in_flight.add(sent_at)
+        if frame is not None:
+            self._last_cloud = frame
+            if self._waiting is frame:
+                self._waiting = None
 
     def set_reference(self, points_base: np.ndarray) -> None:
         key = next((k for k, c in reversed(self._observed) if c is points_base), None)

@@ -421,7 +421,7 @@ class TrialRunner:
                     if sampled is None:
                         sampled = observation_cloud(frame)
                     if async_ta:  # the adaptation process estimates the reference while the network samples
-                        controller.adapter.observe(sampled)
+                        controller.adapter.observe(sampled, frame=frame.points_base)
                     if realtime:
                         assert pool is not None
                         pending_obs = (obs_t, sampled)

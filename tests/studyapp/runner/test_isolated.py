@@ -73,6 +73,9 @@ def test_process_adapter_matches_the_in_process_adapter_and_never_mixes_referenc
         T, diag = remote.correction(f1.points_base)
         assert not diag["fresh"] and diag["async"]
         np.testing.assert_array_equal(T, np.eye(4))
+        # the first correction is the newest cloud the child has, the reference itself, against itself
+        T_first, _ = _wait_for_fresh(remote, f1.points_base)
+        np.testing.assert_allclose(T_first, np.eye(4), atol=1e-9)
         T_remote, diag = _wait_for_fresh(remote, f1.points_base)
         T_local, diag_local = local.correction(f1.points_base)
         np.testing.assert_allclose(T_remote, T_local, atol=1e-9)
@@ -90,21 +93,33 @@ def test_process_adapter_matches_the_in_process_adapter_and_never_mixes_referenc
         assert not diag["fresh"]
         np.testing.assert_array_equal(T, np.eye(4))
         T_switch, _ = _wait_for_fresh(remote, f2.points_base)
-        e2 = local.estimate_regions(f2.points_base)  # the child's steps, in the child's order
+        # the child's steps, in the child's order: the frame in flight, then the cloud of the chunk (not
+        # announced by observe(), so announced by set_reference), which is also the newest it has
+        local.correction(f2.points_base)
+        e2 = local.estimate_regions(f2.points_base)
         local.correction_for(e2)
-        local.set_reference(f2.points_base)
+        local.set_reference(estimate=e2)
         np.testing.assert_allclose(T_switch, local.correction_for(e2)[0], atol=1e-9)
         T_new, _ = _wait_for_fresh(remote, f1.points_base)
         e1 = local.estimate_regions(f1.points_base)
         np.testing.assert_allclose(T_new, local.correction_for(e1)[0], atol=1e-9)
         assert np.linalg.norm(T_new[:3, 3]) > 0.005  # f1 really moved against f2
 
-        # observe(): a chunk's observation estimated while the network samples, installed when it arrives
+        # observe(): a chunk's observation, registered like a frame while the network samples; its regions
+        # become the reference when the chunk arrives, and the newest frame (that observation) is registered
+        # to it at once
         remote.observe(f0.points_base)
+        T_seen, _ = _wait_for_fresh(remote, f1.points_base)
+        e0 = local.estimate_regions(f0.points_base)
+        np.testing.assert_allclose(T_seen, local.correction_for(e0)[0], atol=1e-9)  # f0 against f2
         remote.set_reference(f0.points_base)
-        T_obs, _ = _wait_for_fresh(remote, f1.points_base)  # the newest frame (f1) against f0
-        local.set_reference(f0.points_base)
-        np.testing.assert_allclose(T_obs, local.correction_for(e1)[0], atol=1e-9)
+        T_switch, _ = _wait_for_fresh(remote, f1.points_base)
+        local.set_reference(estimate=e0)
+        np.testing.assert_allclose(T_switch, local.correction_for(e0)[0], atol=1e-9)
+        assert np.linalg.norm(T_switch[:3, 3]) < 1e-3  # a cloud against itself
+        # then a new frame (the same points, a new camera frame), f1, against f0
+        T_next, _ = _wait_for_fresh(remote, f1.points_base.copy())
+        np.testing.assert_allclose(T_next, local.correction(f1.points_base)[0], atol=1e-9)
 
         # a fresh trial starts from a fresh adapter in the child
         remote.start_trial(shoulder)
