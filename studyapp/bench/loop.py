@@ -27,6 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument(
+        "--no-request-ahead",
+        dest="request_ahead",
+        action="store_false",
+        help="ask for each chunk when the last one's actions end and hold meanwhile (default: ask early, by "
+        "the measured inference latency)",
+    )
+    parser.add_argument(
         "--inference",
         choices=["process", "thread", "both"],
         default="both",
@@ -126,7 +133,9 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
                     backend,
                     lambda m: loaded,
                     adapters,
-                    settings=LoopSettings(pacing=args.pacing),
+                    settings=LoopSettings(
+                        pacing=args.pacing, request_ahead=getattr(args, "request_ahead", True)
+                    ),
                     operator="bench",
                 )
                 res = runner.run_trial(trial["trial_id"])
@@ -144,6 +153,9 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
         "tier": args.tier,
         "pacing": args.pacing,
         "inference_in": "process" if isolate else "thread",
+        "request_ahead": getattr(args, "request_ahead", True) and args.pacing == "realtime",
+        # the expert harness's outcome is the expert's, never the method's
+        "dressing_ratio": res.dressing_ratio if weights == "bundled checkpoint" else None,
         "adaptation_in": ("a process" if isolate else "the control thread")
         if loaded.use_adaptation
         else None,
@@ -172,7 +184,9 @@ def format_text(r: dict[str, Any]) -> str:
     for run in runs:
         lines += [
             f"  -- inference in a {run['inference_in']}: trial ended {run['termination_reason']} after "
-            f"{_f(run['duration_s'])} s, {run['ticks']} control ticks",
+            f"{_f(run['duration_s'])} s, {run['ticks']} control ticks, dressing ratio "
+            f"{_f(run.get('dressing_ratio'), '.3f')}"
+            + (", chunks asked for early" if run.get("request_ahead") else ""),
             f"  control rate               {_f(run['control_rate_hz'])} Hz",
             f"  adaptation rate            {_f(run.get('adaptation_rate_hz'))} Hz   (fresh corrections; target >= 50)"
             + (f", computed in {run['adaptation_in']}" if run.get("adaptation_in") else ""),

@@ -122,6 +122,12 @@ class LoopSettings:
     # One torch thread for inference: the control loop needs the other core, and OpenMP threads that spin
     # against a busy core made a 30 ms chunk take 300-1200 ms (measured on this 2-core machine).
     inference_threads: int = 1
+    # Real time: ask for the next chunk early, by the measured inference latency, so it is ready when the
+    # current chunk's T_a actions end (no hold, no missed deadline). False: ask when they end and hold the
+    # last target while the network samples (~one inference latency per chunk). Measured in simulation
+    # (bench loop): asking early meets the deadline targets, but Ours and DP3 then hover a few centimetres
+    # short of the shoulder until the step cap, where holding lets them finish; see the issue notes.
+    request_ahead: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.control_rate_hz <= 1000:
@@ -262,7 +268,9 @@ class TrialRunner:
                     "control_rate_hz": self.settings.control_rate_hz,
                     "controller": {
                         **cfg.__dict__,
-                        "request_lead": "adaptive" if self.settings.pacing == "realtime" else 0.0,
+                        "request_lead": "adaptive"
+                        if self.settings.pacing == "realtime" and self.settings.request_ahead
+                        else 0.0,
                     },
                     "limits": self.limits.__dict__,
                     "protocol_sha256": self.study.protocol.sha256,
@@ -339,7 +347,8 @@ class TrialRunner:
             return float(np.clip(recent + period, min(cc.dt_action_s, max_lead), max_lead))
 
         leads_ms: list[float] = []
-        if realtime:
+        ahead = realtime and self.settings.request_ahead
+        if ahead:
             controller.request_lead_s = request_lead([])
         n_obs = self.settings.observation_points
 
@@ -402,7 +411,7 @@ class TrialRunner:
                 if pending is not None and pending.done():
                     poses, dt_ms = pending.result()
                     infer_ms.append(dt_ms)
-                    if realtime:
+                    if ahead:
                         controller.request_lead_s = request_lead(infer_ms)
                         leads_ms.append(controller.request_lead_s * 1000.0)
                     assert pending_obs is not None
