@@ -248,7 +248,7 @@ class ProcessAdapter:
 
     def _reset_state(self) -> None:
         self._in_flight: set[float] = set()  # send stamps of the clouds with the child (replies carry them)
-        self._waiting: np.ndarray | None = None  # newest cloud not yet handed over
+        self._waiting: np.ndarray | None = None  # newest cloud not yet handed over (the caller's object)
         self._last_cloud: np.ndarray | None = None
         self._T = np.eye(4)
         self._diag: dict[str, Any] = {}
@@ -307,7 +307,7 @@ class ProcessAdapter:
 
         if not self._in_flight and self._waiting is not None:
             sent_at = time.perf_counter()
-            self._send("frame", self._generation, self._waiting, sent_at)
+            self._send("frame", self._generation, np.ascontiguousarray(self._waiting), sent_at)
             self._in_flight.add(sent_at)
             self._waiting = None
 
@@ -319,11 +319,10 @@ class ProcessAdapter:
 
         key = self._next_key
         self._next_key += 1
-        cloud = np.ascontiguousarray(points_base)
-        self._observed.append((key, cloud))
+        self._observed.append((key, points_base))  # the caller's object: set_reference finds it by identity
         del self._observed[:-4]  # a chunk is accepted or dropped long before four more are requested
         sent_at = time.perf_counter()
-        self._send("observe", self._generation, key, cloud, sent_at)
+        self._send("observe", self._generation, key, np.ascontiguousarray(points_base), sent_at)
         self._in_flight.add(sent_at)
         if frame is not None:
             self._last_cloud = frame
@@ -342,7 +341,7 @@ class ProcessAdapter:
     def correction(self, points_base: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         self._drain()
         if points_base is not self._last_cloud:  # a new cloud: it waits for the child (newest wins)
-            self._last_cloud = self._waiting = np.ascontiguousarray(points_base)
+            self._last_cloud = self._waiting = points_base
         self._send_waiting()
         fresh, self._fresh = self._fresh, False
         return self._T, {**self._diag, "fresh": fresh, "async": True}

@@ -125,8 +125,9 @@ class LoopSettings:
     # Real time: ask for the next chunk early, by the measured inference latency, so it is ready when the
     # current chunk's T_a actions end (no hold, no missed deadline). False: ask when they end and hold the
     # last target while the network samples (~one inference latency per chunk). Measured in simulation
-    # (bench loop): asking early meets the deadline targets, but Ours and DP3 then hover a few centimetres
-    # short of the shoulder until the step cap, where holding lets them finish; see the issue notes.
+    # (bench loop): asking early meets the deadline targets; policies trained on clean demonstrations only
+    # (DP3, the first Ours) then hovered a few centimetres short of the shoulder until the step cap, where
+    # holding let them finish; the DART-trained Ours finishes either way. See the issue notes.
     request_ahead: bool = True
 
     def __post_init__(self) -> None:
