@@ -27,7 +27,9 @@ def table(rows: list[list[str]], header: list[str]) -> str:
 def print_runner_event(e) -> None:
     """How the command line shows a trial as it runs (the TUI renders the same events its own way)."""
     if e.kind == "trial_started":
-        print(f"\ntrial {e.trial_id}: {e.data['method']} (attempt id {e.data['attempt_id']}) ...", flush=True)
+        # the blinded code only: a participant may see the screen (exports and reports reveal the method)
+        code = e.data.get("method_code") or "?"
+        print(f"\ntrial {e.trial_id}: method {code} (attempt id {e.data['attempt_id']}) ...", flush=True)
     elif e.kind == "phase":
         print(f"  {e.t_s:5.2f} s  sleeve inserted; the arm starts its motion", flush=True)
     elif e.kind == "safety":

@@ -278,7 +278,12 @@ class TrialRunner:
                 },
             )
             self.on_event(
-                RunnerEvent("trial_started", trial_id, 0.0, {"attempt_id": attempt_id, "method": method})
+                RunnerEvent(
+                    "trial_started",
+                    trial_id,
+                    0.0,
+                    {"attempt_id": attempt_id, "method": method, "method_code": self._code(method)},
+                )
             )
             outcome = self._loop(trial_id, scenario, loaded, controller, recorder, stop)
             outcome["loaded"] = loaded
@@ -571,6 +576,13 @@ class TrialRunner:
         rec.event("trial_finished", duration, reason=reason)
         self.on_event(RunnerEvent("trial_finished", trial_id, duration, {"reason": reason, "loop": loop}))
         return {"reason": reason, "summary": summary, "gt": gt}
+
+    def _code(self, method: str) -> str | None:
+        """The method's blinded code in this study (what a face shows while participants can see it)."""
+        from studyapp.store.models import MethodCode
+
+        with self.study.read() as s:
+            return s.scalar(select(MethodCode.code).where(MethodCode.method == method))
 
     def _safety_event(self, rec: Recorder, trial_id: int, v: SafetyVerdict) -> None:
         rec.flush()  # the telemetry window around the event is on disk before anything else happens

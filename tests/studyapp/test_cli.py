@@ -245,3 +245,14 @@ def test_unknown_command_and_missing_flag_exit_2(capsys) -> None:
 def test_protocol_check_reports_balance(capsys) -> None:
     code, out, _ = run(capsys, "protocol", "check", "canonical_motion", "--seed", "4")
     assert code == 0 and "252 trials" in out and "cells exact" in out
+
+
+def test_a_running_trial_is_shown_by_its_blinded_code_only(capsys) -> None:
+    from studyapp.cli._common import print_runner_event
+    from studyapp.runner.trial import RunnerEvent
+
+    print_runner_event(
+        RunnerEvent("trial_started", 7, 0.0, {"attempt_id": 3, "method": "dp3_ta", "method_code": "E"})
+    )
+    out = capsys.readouterr().out
+    assert "trial 7: method E (attempt id 3)" in out and "dp3" not in out

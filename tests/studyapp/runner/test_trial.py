@@ -116,6 +116,9 @@ def test_operator_stop_at_any_moment(study, world, fakes) -> None:
     res = runner(study, world, fakes, on_event=on_event).run_trial(first_trial(study), stop)
     assert res.termination_reason == "operator_stop" and world.stopped_at[0] < 0.5
     assert events[0].kind == "trial_started" and events[-1].kind == "trial_finished"
+    # faces get the blinded code to show (a participant may see the screen) as well as the method
+    row = next(r for r in schedule_rows(study, "P01") if r["trial_id"] == first_trial(study))
+    assert events[0].data["method_code"] == row["method_code"] and len(row["method_code"]) == 1
 
 
 def test_step_cap_in_simulation(study, fakes) -> None:
