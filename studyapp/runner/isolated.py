@@ -10,9 +10,46 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
+
+
+def _spawn(target: Callable[..., None], args: tuple, name: str) -> tuple[Any, Any]:
+    """A daemon child in a fresh interpreter, and the parent's end of its pipe."""
+    ctx = mp.get_context("spawn")
+    conn, child = ctx.Pipe()
+    proc = ctx.Process(target=target, args=(child, *args), daemon=True, name=name)
+    proc.start()
+    child.close()
+    return conn, proc
+
+
+def _messages(conn: Any) -> Iterator[tuple]:
+    """A child's side: say ready, then every message until "stop" or the parent going away."""
+    conn.send(("ready", None))
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):  # the parent went away without saying stop
+            return
+        if msg[0] == "stop":
+            return
+        yield msg
+
+
+def _stop(conn: Any, proc: Any) -> None:
+    """Ask a child to stop, and terminate it if it does not within 5 s."""
+    try:
+        if proc.is_alive():
+            conn.send(("stop", None))
+            proc.join(timeout=5)
+    except (BrokenPipeError, OSError):
+        pass
+    if proc.is_alive():
+        proc.terminate()
 
 
 def _serve(conn: Any, checkpoint: str, method: str, threads: int, seed: int, niceness: int = 0) -> None:
@@ -37,14 +74,7 @@ def _serve(conn: Any, checkpoint: str, method: str, threads: int, seed: int, nic
     for _ in range(3):
         policy.predict_chunk(dummy)
     policy.reset(seed)
-    conn.send(("ready", None))
-    while True:
-        try:
-            msg = conn.recv()
-        except (EOFError, OSError):  # the parent went away without saying stop
-            break
-        if msg[0] == "stop":
-            break
+    for msg in _messages(conn):
         if msg[0] == "reset":
             policy.reset(msg[1])
             conn.send(("ok", None))
@@ -72,16 +102,9 @@ class ProcessPolicy:
         niceness: int = 0,
         timeout_s: float = 120.0,
     ):
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(
-            target=_serve,
-            args=(child, checkpoint, method, threads, seed, niceness),
-            daemon=True,
-            name=f"policy-{method}",
+        self._conn, self._proc = _spawn(
+            _serve, (checkpoint, method, threads, seed, niceness), f"policy-{method}"
         )
-        self._proc.start()
-        child.close()
         if not self._conn.poll(timeout_s):
             self.close()
             raise RuntimeError(f"the inference process for {method} did not start within {timeout_s:g} s")
@@ -101,14 +124,7 @@ class ProcessPolicy:
         return value
 
     def close(self) -> None:
-        try:
-            if self._proc.is_alive():
-                self._conn.send(("stop", None))
-                self._proc.join(timeout=5)
-        except (BrokenPipeError, OSError):
-            pass
-        if self._proc.is_alive():
-            self._proc.terminate()
+        _stop(self._conn, self._proc)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -132,8 +148,6 @@ def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> No
         the observation ``key`` becomes the reference; the newest frame's regions are registered to it at once
     ("frame", generation, cloud, sent_at) -> ("correction", generation, T, diagnostics, compute_ms, sent_at)
     """
-    import time
-
     from studyapp.runtime import single_threaded_blas
 
     if niceness:
@@ -156,15 +170,8 @@ def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> No
         compute_ms = (time.perf_counter() - t) * 1000.0
         conn.send(("correction", generation, T, _plain_diagnostics(diag), compute_ms, sent_at))
 
-    conn.send(("ready", None))
-    while True:
-        try:
-            msg = conn.recv()
-        except (EOFError, OSError):  # the parent went away without saying stop
-            break
+    for msg in _messages(conn):
         kind = msg[0]
-        if kind == "stop":
-            break
         t = time.perf_counter()
         try:
             if kind == "trial":
@@ -227,23 +234,12 @@ class ProcessAdapter:
     def __init__(
         self, config: Any = None, *, num_points: int = 1024, niceness: int = 5, timeout_s: float = 60.0
     ) -> None:
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(
-            target=_serve_adapter,
-            args=(child, config, niceness, num_points),
-            daemon=True,
-            name="adaptation",
-        )
-        self._proc.start()
-        child.close()
+        self._conn, self._proc = _spawn(_serve_adapter, (config, niceness, num_points), "adaptation")
         self.timeout_s = timeout_s
-        self._outstanding = 0
+        self._outstanding = 1  # replies not yet read: the "ready"
         self._generation = 0
-        self._observed: list[tuple[int, np.ndarray]] = []  # (key, cloud) of requested chunks
         self._next_key = 0
         self._reset_state()
-        self._outstanding = 1  # the "ready"
         self._expect("ready")
 
     def _reset_state(self) -> None:
@@ -253,7 +249,7 @@ class ProcessAdapter:
         self._T = np.eye(4)
         self._diag: dict[str, Any] = {}
         self._fresh = False
-        self._observed = []
+        self._observed: list[tuple[int, np.ndarray]] = []  # (key, cloud) of requested chunks
 
     def _receive(self) -> tuple:
         if not self._conn.poll(self.timeout_s):
@@ -286,8 +282,6 @@ class ProcessAdapter:
 
     def _drain(self, block: bool = False) -> None:
         """Take every reply that has arrived (all of them when ``block``)."""
-        import time
-
         while self._outstanding and (block or self._conn.poll(0)):
             msg = self._receive()
             if msg[0] == "correction":
@@ -303,8 +297,6 @@ class ProcessAdapter:
                     self._fresh = True
 
     def _send_waiting(self) -> None:
-        import time
-
         if not self._in_flight and self._waiting is not None:
             sent_at = time.perf_counter()
             self._send("frame", self._generation, np.ascontiguousarray(self._waiting), sent_at)
@@ -315,8 +307,6 @@ class ProcessAdapter:
         """A chunk is being predicted from this cloud: the child registers it like a frame (a correction comes
         back) and keeps its regions for the chunk's reference. ``frame``: the camera frame the cloud was
         sampled from, which is then not handed over a second time."""
-        import time
-
         key = self._next_key
         self._next_key += 1
         self._observed.append((key, points_base))  # the caller's object: set_reference finds it by identity
@@ -347,11 +337,4 @@ class ProcessAdapter:
         return self._T, {**self._diag, "fresh": fresh, "async": True}
 
     def close(self) -> None:
-        try:
-            if self._proc.is_alive():
-                self._conn.send(("stop",))
-                self._proc.join(timeout=5)
-        except (BrokenPipeError, OSError):
-            pass
-        if self._proc.is_alive():
-            self._proc.terminate()
+        _stop(self._conn, self._proc)
