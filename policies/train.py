@@ -249,6 +249,13 @@ def evaluate_loss(
     return loss
 
 
+def _sha256_of(path: Path) -> str:
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
 def train(
     *,
     method: str,
@@ -258,6 +265,7 @@ def train(
     seed: int = 0,
     device: str | None = None,
     resume: bool = False,
+    init_from: str | os.PathLike[str] | None = None,
     profile: str = "cpu",
     config: MethodConfig | None = None,
     num_points: int | None = None,
@@ -300,7 +308,36 @@ def train(
     store = DemoStore.open(demos, mode="r")
     data_hash = store.data_hash()
     resume_payload = None
+    init_payload = None
+    init_record: dict[str, Any] | None = None
     saved_normalizers = None
+    if resume and init_from is not None:
+        raise TrainingError("--resume and --init-from exclude each other (a resumed fine-tune keeps its origin)")
+    if init_from is not None:
+        init_path = Path(init_from)
+        if not init_path.is_file():
+            raise TrainingError(f"--init-from: no checkpoint at {init_path}")
+        if init_path.resolve() == out.resolve():
+            raise TrainingError("--init-from: give a checkpoint other than --out")
+        init_payload = load_checkpoint(init_path)
+        if init_payload.get("method") != method:
+            raise TrainingError(
+                f"--init-from: {init_path} holds {init_payload.get('method')!r} weights, not {method!r}"
+            )
+        config = MethodConfig.from_dict(init_payload["method_config"])
+        from policies.normalizer import normalizers_from_state
+
+        saved_normalizers = normalizers_from_state(init_payload["normalizers"])
+        if batch_size is not None:
+            config = dataclasses.replace(
+                config, train=dataclasses.replace(config.train, batch_size=int(batch_size))
+            )
+        init_record = {
+            "path": str(init_path.resolve()),
+            "sha256": _sha256_of(init_path),
+            "data_hash": init_payload["data"]["hash"],
+            "global_step": int(init_payload["train"]["global_step"]),
+        }
     if resume:
         if not out.is_file():
             raise TrainingError(f"--resume: no checkpoint at {out}")
@@ -308,6 +345,7 @@ def train(
         if resume_payload["method"] != method or resume_payload["data"]["hash"] != data_hash:
             raise TrainingError(f"--resume: {out} was trained on other data or another method")
         config = MethodConfig.from_dict(resume_payload["method_config"])
+        init_record = resume_payload.get("init_from")
         from policies.normalizer import normalizers_from_state
 
         saved_normalizers = normalizers_from_state(resume_payload["normalizers"])
@@ -354,6 +392,11 @@ def train(
         epoch_rows = [dict(r) for r in resume_payload["train"]["epoch_rows"]]
         wall_before = float(resume_payload["train"]["wall_s"])
         log(f"resuming {method} at epoch {epoch}/{epochs_target}")
+    elif init_payload is not None:
+        model.load_state_dict(init_payload["model_state_dict"])
+        ema.averaged.load_state_dict(init_payload["ema_state_dict"])
+        ema.step = int(init_payload["train"]["ema_step"])  # the average goes on at its reached decay
+        log(f"fine-tuning {method} from {init_record['path']} (step {init_record['global_step']})")
 
     def payload() -> dict[str, Any]:
         return {
@@ -375,6 +418,7 @@ def train(
                 "num_steps": int(samples.steps["pose"].shape[0]),
                 "num_samples": len(samples),
             },
+            "init_from": init_record,
             "train": {
                 "epoch": epoch,
                 "epochs_target": epochs_target,

@@ -48,6 +48,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="diffusion target: epsilon (noise) or sample (x0); default: the method's. Recorded in the checkpoint.",
     )
     parser.add_argument("--resume", action="store_true", help="continue from --out to --epochs in total")
+    parser.add_argument(
+        "--init-from",
+        type=Path,
+        default=None,
+        metavar="CKPT",
+        help="fine-tune: start from this checkpoint's weights, configuration and normalisers (same method), "
+        "with a fresh optimiser and schedule over --epochs; recorded in the new checkpoint",
+    )
     parser.add_argument("--force", action="store_true", help="overwrite an existing --out")
     parser.set_defaults(func=_run)
 
@@ -69,6 +77,13 @@ def _run(args: argparse.Namespace) -> int:
         )
     if not (args.demos / "index.json").is_file():
         raise UserError(f"--demos: {args.demos} is not a demonstration store (no index.json)")
+    if args.init_from is not None:
+        if args.resume:
+            raise UserError("--init-from and --resume exclude each other (a resumed fine-tune keeps its origin)")
+        if not args.init_from.is_file():
+            raise UserError(f"--init-from: no checkpoint at {args.init_from}")
+        if args.prediction_type is not None or args.num_points is not None:
+            raise UserError("--init-from: the configuration comes from that checkpoint; drop --prediction-type/--num-points")
     if args.out.exists() and not (args.resume or args.force):
         raise UserError(f"--out: {args.out} exists; pass --resume to continue it or --force to overwrite")
     if args.resume and not args.out.is_file():
@@ -114,6 +129,7 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed,
             device=args.device,
             resume=args.resume,
+            init_from=args.init_from,
             profile=args.profile,
             num_points=args.num_points,
             batch_size=args.batch_size,

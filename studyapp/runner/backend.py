@@ -54,6 +54,7 @@ class GroundTruth:
     dressing_ratio: float
     inserted: bool
     invalid_contact: bool
+    invalid_contact_kind: str | None = None  # "garment_body" | "gripper_body" where the simulator knows
     fault: str | None = None  # simulator fault (explosion, deep penetration): not the method's failure
 
 

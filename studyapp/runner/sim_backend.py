@@ -120,6 +120,7 @@ class SimBackend:
             dressing_ratio=float(gt.dressing_ratio),
             inserted=bool(gt.insertion_success),
             invalid_contact=bool(gt.invalid_contact),
+            invalid_contact_kind=gt.invalid_contact_kind,
             fault=self._fault or gt.simulator_fault,
         )
 

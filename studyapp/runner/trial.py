@@ -495,7 +495,7 @@ class TrialRunner:
                         break
                     if gt.invalid_contact:
                         reason = "invalid_contact"
-                        rec.event("invalid_contact", now)
+                        rec.event("invalid_contact", now, contact=gt.invalid_contact_kind)
                         b.stop_robot()
                         break
                     if gt.dressing_ratio >= complete_ratio:

@@ -128,3 +128,59 @@ def test_cli_trains_and_reports_user_errors(
         and "unknown method" in err
         and "not a demonstration store" in err
     )
+    other = ["train", "--method", "ours", "--demos", str(demos), "--out", str(tmp_path / "t.pt")]
+    assert main([*other, "--init-from", str(out), "--resume"]) == 2
+    assert main([*other, "--init-from", str(tmp_path / "none.pt")]) == 2
+    assert main([*other, "--init-from", str(out), "--num-points", "64"]) == 2
+    assert not (tmp_path / "t.pt").exists()
+    err = capsys.readouterr().err
+    assert "exclude each other" in err and "no checkpoint at" in err and "comes from that checkpoint" in err
+    assert main([*other, "--init-from", str(out), "--epochs", "1"]) == 0
+    assert load_checkpoint(tmp_path / "t.pt")["init_from"]["path"] == str(out.resolve())
+
+
+def test_fine_tuning_starts_from_the_checkpoint_and_says_so(demos: Path, tmp_path: Path) -> None:
+    config = tiny_config("ours", train=TrainConfig(batch_size=16, lr=3e-3, warmup_steps=2, epochs=8))
+    base = tmp_path / "base.pt"
+    train(method="ours", demos=demos, out=base, config=config, epochs=8, seed=1)
+    more = make_store(tmp_path / "more", n_episodes=3, n_steps=12, seed=5)
+    store = DemoStore.open(more)
+    src = load_checkpoint(base)
+
+    # two epochs (a few warm-up steps) from the trained weights stay near them; a fresh run is far away
+    tuned = tmp_path / "tuned.pt"
+    train(method="ours", demos=more, out=tuned, epochs=2, seed=2, init_from=base)
+    fresh = tmp_path / "fresh.pt"
+    train(method="ours", demos=more, out=fresh, config=config, epochs=2, seed=2)
+
+    def distance(a: dict, key: str) -> float:
+        return sum(float((a[key][k] - src[key][k]).abs().sum()) for k in src[key])
+
+    for key in ("model_state_dict", "ema_state_dict"):
+        near, far = distance(load_checkpoint(tuned), key), distance(load_checkpoint(fresh), key)
+        assert near < 0.1 * far, (key, near, far)
+
+    saved = load_checkpoint(tuned)
+    assert saved["method_config"] == src["method_config"]  # the configuration comes with the weights
+    assert saved["normalizers"] == src["normalizers"]  # kept, not refitted to the new data
+    assert saved["data"]["hash"] == store.data_hash()
+    origin = saved["init_from"]
+    assert origin["path"] == str(base.resolve()) and origin["data_hash"] == src["data"]["hash"]
+    assert len(origin["sha256"]) == 64 and origin["global_step"] == src["train"]["global_step"]
+    assert saved["train"]["global_step"] == 2 * -(-store_samples(store, src) // 16)
+
+    # a fine-tune resumes like any run and keeps its origin; the two flags exclude each other
+    resumed = train(method="ours", demos=more, out=tuned, epochs=3, seed=2, resume=True)
+    assert resumed.epochs_done == 3 and load_checkpoint(tuned)["init_from"] == origin
+    with pytest.raises(TrainingError, match="exclude"):
+        train(method="ours", demos=more, out=tuned, epochs=4, resume=True, init_from=base)
+    with pytest.raises(TrainingError, match="not 'dp3'"):
+        train(method="dp3", demos=more, out=tmp_path / "d.pt", epochs=1, init_from=base)
+    with pytest.raises(TrainingError, match="no checkpoint"):
+        train(method="ours", demos=more, out=tmp_path / "x.pt", epochs=1, init_from=tmp_path / "none.pt")
+
+
+def store_samples(store: DemoStore, payload: dict) -> int:
+    from policies.methods import MethodConfig
+
+    return len(build_samples(store, MethodConfig.from_dict(payload["method_config"])))

@@ -124,6 +124,7 @@ class FakeWorld:
             dressing_ratio=ratio,
             inserted=self.inserted,
             invalid_contact=self._due(self.faults.invalid_contact_at_s),
+            invalid_contact_kind="gripper_body" if self._due(self.faults.invalid_contact_at_s) else None,
             fault="explosion" if self._due(self.faults.sim_fault_at_s) else None,
         )
 

@@ -94,6 +94,8 @@ def test_each_fault_stops_the_robot_and_is_recorded(study, fakes, fault, reason)
         rec = read_recording(study.path / a.recording_path)
     assert rec["sealed"]
     assert any(e["kind"] in ("safety", reason) for e in rec["events"])
+    if reason == "invalid_contact":  # which contact it was, where the backend knows
+        assert [e["contact"] for e in rec["events"] if e["kind"] == "invalid_contact"] == ["gripper_body"]
 
 
 def test_a_stalled_robot_ends_the_trial_after_the_stall_timeout(study, world, fakes) -> None:
