@@ -4,8 +4,9 @@ Pure computation with time passed in, so the same object runs in simulation lock
 in tests. Every chunk is stamped with the time of the observation it was predicted from; action i of a chunk is
 the target commanded during ``[t_obs + i * dt_action_s, t_obs + (i + 1) * dt_action_s)`` — exactly how the
 demonstrations were recorded (a target per 15 Hz step) — and only the first ``execution_horizon`` actions are
-ever used. A chunk whose usable actions are all in the past is stale and gives no command (the loop holds and
-counts a miss). Between actions the trajectory adaptation re-projects the held target at the loop's own rate.
+used, plus, in real time, up to ``bridge_actions`` more of its predicted actions while the next chunk is being
+computed (the next chunk is asked for when T_a actions have run). A chunk whose usable actions are all in the
+past is stale and gives no command (the loop holds and counts a miss). Between actions the trajectory adaptation re-projects the held target at the loop's own rate.
 """
 
 from __future__ import annotations
@@ -87,6 +88,9 @@ class Controller:
     # How much earlier than ``chunk_period_s`` the next chunk is asked for, so it is ready when the current
     # chunk's actions run out (the real-time loop sets it from the measured inference latency; 0 in lockstep).
     request_lead_s: float = 0.0
+    # How many predicted actions past T_a a chunk may still give while the next one is computed (the real-time
+    # loop's "bridge" hand-over sets T_p - T_a; 0: hold at T_a).
+    bridge_actions: int = 0
     stats: dict[str, int] = field(default_factory=lambda: {"chunks": 0, "stale_commands": 0, "commands": 0})
 
     def __post_init__(self) -> None:
@@ -131,7 +135,7 @@ class Controller:
         cfg = self.config
         k = (now_s - self._t_obs) / cfg.dt_action_s  # fractional action index at now
         i = max(int(np.floor(k + 1e-9)), 0)
-        if i >= cfg.execution_horizon:
+        if i >= min(cfg.execution_horizon + max(self.bridge_actions, 0), len(self._poses)):
             self.stats["stale_commands"] += 1
             return Command(None, self._t_obs, k, eye, {"stale": True})
         target = self._poses[i]

@@ -393,7 +393,8 @@ def train(
         wall_before = float(resume_payload["train"]["wall_s"])
         log(f"resuming {method} at epoch {epoch}/{epochs_target}")
     elif init_payload is not None:
-        model.load_state_dict(init_payload["model_state_dict"])
+        # a bundled (stripped) checkpoint keeps only the EMA weights: the model starts from those then
+        model.load_state_dict(init_payload.get("model_state_dict", init_payload["ema_state_dict"]))
         ema.averaged.load_state_dict(init_payload["ema_state_dict"])
         ema.step = int(init_payload["train"]["ema_step"])  # the average goes on at its reached decay
         log(f"fine-tuning {method} from {init_record['path']} (step {init_record['global_step']})")

@@ -27,11 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument(
-        "--no-request-ahead",
-        dest="request_ahead",
-        action="store_false",
-        help="ask for each chunk when the last one's actions end and hold meanwhile (default: ask early, by "
-        "the measured inference latency)",
+        "--handover",
+        choices=["bridge", "early", "hold"],
+        default="bridge",
+        help="how a chunk hands over to the next in real time: bridge (default: ask when T_a actions have run, "
+        "keep commanding the chunk's next predicted actions meanwhile), early (ask early by the measured "
+        "inference latency), hold (ask when T_a actions have run, hold meanwhile)",
     )
     parser.add_argument(
         "--inference",
@@ -134,7 +135,7 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
                     lambda m: loaded,
                     adapters,
                     settings=LoopSettings(
-                        pacing=args.pacing, request_ahead=getattr(args, "request_ahead", True)
+                        pacing=args.pacing, handover=getattr(args, "handover", "bridge")
                     ),
                     operator="bench",
                 )
@@ -153,7 +154,7 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
         "tier": args.tier,
         "pacing": args.pacing,
         "inference_in": "process" if isolate else "thread",
-        "request_ahead": getattr(args, "request_ahead", True) and args.pacing == "realtime",
+        "handover": getattr(args, "handover", "bridge") if args.pacing == "realtime" else None,
         # the expert harness's outcome is the expert's, never the method's
         "dressing_ratio": res.dressing_ratio if weights == "bundled checkpoint" else None,
         "adaptation_in": ("a process" if isolate else "the control thread")
@@ -186,7 +187,7 @@ def format_text(r: dict[str, Any]) -> str:
             f"  -- inference in a {run['inference_in']}: trial ended {run['termination_reason']} after "
             f"{_f(run['duration_s'])} s, {run['ticks']} control ticks, dressing ratio "
             f"{_f(run.get('dressing_ratio'), '.3f')}"
-            + (", chunks asked for early" if run.get("request_ahead") else ""),
+            + (f", chunk hand-over: {run['handover']}" if run.get("handover") else ""),
             f"  control rate               {_f(run['control_rate_hz'])} Hz",
             f"  adaptation rate            {_f(run.get('adaptation_rate_hz'))} Hz   (fresh corrections; target >= 50)"
             + (f", computed in {run['adaptation_in']}" if run.get("adaptation_in") else ""),
@@ -202,6 +203,16 @@ def format_text(r: dict[str, Any]) -> str:
                 f"p95 {_f(run['ta_age_ms_p95'], '.2f')} ms"
                 if run.get("ta_age_ms_p50") is not None
                 else ""
+            ),
+            *(
+                [
+                    "  adaptation clouds: "
+                    + ", ".join(f"{k} {v}" for k, v in run["adaptation_counts"].items())
+                    + "   (clouds: new frames; handed: to the child; superseded: replaced while waiting; "
+                    "dropped: computed for an older chunk)"
+                ]
+                if run.get("adaptation_counts")
+                else []
             ),
             "  tick parts, mean ms: "
             + ", ".join(f"{k} {_f(v['mean'], '.2f')}" for k, v in run.get("tick_parts_ms", {}).items()),

@@ -230,6 +230,9 @@ class ProcessAdapter:
     """
 
     asynchronous = True  # the runner hands it whole frames and counts only fresh corrections
+    # Lockstep pacing sets this: each cloud's correction is waited for (the world waits for the computation,
+    # as it waits for the network), so a lockstep trial does not depend on how busy the machine is.
+    wait = False
 
     def __init__(
         self, config: Any = None, *, num_points: int = 1024, niceness: int = 5, timeout_s: float = 60.0
@@ -250,6 +253,9 @@ class ProcessAdapter:
         self._diag: dict[str, Any] = {}
         self._fresh = False
         self._observed: list[tuple[int, np.ndarray]] = []  # (key, cloud) of requested chunks
+        # where the clouds went: new ones seen, handed over (frames and chunk observations), replaced while
+        # waiting (the newest won), corrections taken, and corrections dropped (an older chunk's reference)
+        self.counts = dict.fromkeys(("clouds", "handed", "superseded", "corrections", "dropped"), 0)
 
     def _receive(self) -> tuple:
         if not self._conn.poll(self.timeout_s):
@@ -286,7 +292,10 @@ class ProcessAdapter:
             msg = self._receive()
             if msg[0] == "correction":
                 self._in_flight.discard(msg[5])  # (a reference's reply re-registers an older frame)
-                if msg[1] == self._generation:
+                if msg[1] != self._generation:
+                    self.counts["dropped"] += 1
+                else:
+                    self.counts["corrections"] += 1
                     _, _, T, diag, compute_ms, sent_at = msg
                     self._T = T
                     self._diag = {
@@ -301,6 +310,7 @@ class ProcessAdapter:
             sent_at = time.perf_counter()
             self._send("frame", self._generation, np.ascontiguousarray(self._waiting), sent_at)
             self._in_flight.add(sent_at)
+            self.counts["handed"] += 1
             self._waiting = None
 
     def observe(self, points_base: np.ndarray, *, frame: np.ndarray | None = None) -> None:
@@ -314,7 +324,10 @@ class ProcessAdapter:
         sent_at = time.perf_counter()
         self._send("observe", self._generation, key, np.ascontiguousarray(points_base), sent_at)
         self._in_flight.add(sent_at)
+        self.counts["handed"] += 1
         if frame is not None:
+            if frame is not self._last_cloud:
+                self.counts["clouds"] += 1
             self._last_cloud = frame
             if self._waiting is frame:
                 self._waiting = None
@@ -331,8 +344,12 @@ class ProcessAdapter:
     def correction(self, points_base: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         self._drain()
         if points_base is not self._last_cloud:  # a new cloud: it waits for the child (newest wins)
+            self.counts["clouds"] += 1
+            self.counts["superseded"] += self._waiting is not None
             self._last_cloud = self._waiting = points_base
         self._send_waiting()
+        if self.wait:
+            self._drain(block=True)
         fresh, self._fresh = self._fresh, False
         return self._T, {**self._diag, "fresh": fresh, "async": True}
 

@@ -19,10 +19,15 @@ class SimBackend:
     simulated = True
 
     def __init__(self, tier: str = "fast", *, camera_every: int = 1) -> None:
+        from dataclasses import replace
+
         from hardware.sim.world import PyBulletWorld, WorldConfig
 
         self.tier = tier
-        self.world = PyBulletWorld(WorldConfig(tier=tier))
+        config = WorldConfig(tier=tier)
+        # The runner never sees the camera's segmentation labels: not rendering them saves ~10 % of a frame.
+        config = replace(config, camera=replace(config.camera, with_labels=False))
+        self.world = PyBulletWorld(config)
         self.camera_every = max(1, int(camera_every))
         self._tick = 0
         self._fault: str | None = None

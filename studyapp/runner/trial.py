@@ -38,6 +38,8 @@ from studyapp.study import StudyHandle, hold_attempt_lock, record_outcome, start
 # Dressing is complete when the opening is within this distance of the shoulder joint (the shoulder cap and the
 # gripper leave no room to go further): a ratio of 1 - 0.05 / arm length, 0.93-0.94 for adult arms.
 COMPLETE_MARGIN_M = 0.05
+HANDOVERS = ("bridge", "early", "hold")  # how a real-time chunk hands over to the next (LoopSettings)
+
 END_REASONS = (
     "dressing_complete",
     "invalid_contact",
@@ -122,15 +124,21 @@ class LoopSettings:
     # One torch thread for inference: the control loop needs the other core, and OpenMP threads that spin
     # against a busy core made a 30 ms chunk take 300-1200 ms (measured on this 2-core machine).
     inference_threads: int = 1
-    # Real time: ask for the next chunk early, by the measured inference latency, so it is ready when the
-    # current chunk's T_a actions end (no hold, no missed deadline). False: ask when they end and hold the
-    # last target while the network samples (~one inference latency per chunk). Measured in simulation
-    # (bench loop): asking early meets the deadline targets; policies trained on clean demonstrations only
-    # (DP3, the first Ours) then hovered a few centimetres short of the shoulder until the step cap, where
-    # holding let them finish; the DART-trained Ours finishes either way. See the issue notes.
-    request_ahead: bool = True
+    # Real time: how one chunk hands over to the next while the network samples (lockstep has no wait).
+    # "bridge" (default): ask for the next chunk when the current one's T_a actions have run, and meanwhile keep
+    #   commanding the current chunk's next predicted actions (T_a..T_p-1), as diffusion_policy's real-robot
+    #   loop does: a chunk per T_a actions (3.75 Hz), no hold, no extra inference.
+    # "early": ask early by the measured inference latency so the next chunk is there when T_a actions end
+    #   (chunks then come faster than T_a actions, ~5 Hz, and the network and adaptation share the cores more).
+    # "hold": ask when T_a actions end and hold the last target meanwhile (~one inference latency per chunk).
+    # Measured in simulation (bench loop, see the issue notes): bridge and early meet the deadline targets and
+    # the DART-trained policies finish with either; policies trained on clean demonstrations only hovered short
+    # of the shoulder when asked early, where holding let them finish.
+    handover: str = "bridge"
 
     def __post_init__(self) -> None:
+        if self.handover not in HANDOVERS:
+            raise ValueError(f"LoopSettings.handover must be one of {HANDOVERS}, got {self.handover!r}")
         if not 1 <= self.control_rate_hz <= 1000:
             raise ValueError(f"LoopSettings.control_rate_hz must be in [1, 1000], got {self.control_rate_hz}")
 
@@ -269,8 +277,9 @@ class TrialRunner:
                     "control_rate_hz": self.settings.control_rate_hz,
                     "controller": {
                         **cfg.__dict__,
+                        "handover": self.settings.handover if self.settings.pacing == "realtime" else "lockstep",
                         "request_lead": "adaptive"
-                        if self.settings.pacing == "realtime" and self.settings.request_ahead
+                        if self.settings.pacing == "realtime" and self.settings.handover == "early"
                         else 0.0,
                     },
                     "limits": self.limits.__dict__,
@@ -340,6 +349,8 @@ class TrialRunner:
         frame = None
         sampled: np.ndarray | None = None
         async_ta = bool(getattr(controller.adapter, "asynchronous", False))
+        if async_ta:
+            controller.adapter.wait = not realtime  # lockstep waits for the adaptation as for the network
         cc = controller.config
         # Real time: ask for the next chunk the slowest of the last few inference latencies plus a tick before
         # the current chunk's actions run out: at least one action early, at most half the chunk early (a
@@ -353,13 +364,18 @@ class TrialRunner:
             return float(np.clip(recent + period, min(cc.dt_action_s, max_lead), max_lead))
 
         leads_ms: list[float] = []
-        ahead = realtime and self.settings.request_ahead
+        ahead = realtime and self.settings.handover == "early"
         if ahead:
             controller.request_lead_s = request_lead([])
+        if realtime and self.settings.handover == "bridge":
+            controller.bridge_actions = cc.prediction_horizon - cc.execution_horizon
         n_obs = self.settings.observation_points
 
         def observation_cloud(f) -> np.ndarray:
             return farthest_point_sample(f.points_base, n_obs).astype(np.float32)
+
+        # Load the sampler's library (open3d, ~0.8 s) now, not inside the first chunk request's tick.
+        farthest_point_sample(np.random.default_rng(0).random((n_obs + 1, 3)), n_obs)
 
         complete_ratio = 1.0 - COMPLETE_MARGIN_M / (scenario.arm_length_cm / 100.0)
         wall_next = time.perf_counter()
@@ -558,6 +574,9 @@ class TrialRunner:
         loop["adaptation_rate_hz"] = ta_fresh / duration if loaded.use_adaptation and duration > 0 else None
         loop["ta_age_ms_p50"], loop["ta_age_ms_p95"] = _pct(ta_age_ms, 50), _pct(ta_age_ms, 95)
         loop["request_lead_ms_p50"] = _pct(leads_ms, 50)
+        counts = getattr(controller.adapter, "counts", None) if async_ta else None
+        if counts is not None:  # where the clouds went (ProcessAdapter): what a fresh-correction rate is made of
+            loop["adaptation_counts"] = dict(counts)
         loop["tick_parts_ms"] = {
             k: {"p50": _pct(v, 50), "p95": _pct(v, 95), "mean": float(np.mean(v)) if v else None}
             for k, v in parts_ms.items()

@@ -69,6 +69,23 @@ def test_chunk_requests_follow_the_chunk_period() -> None:
     assert c.wants_chunk(cfg.chunk_period_s - 0.1) and not c.wants_chunk(cfg.chunk_period_s - 0.11)
 
 
+def test_a_bridged_chunk_gives_its_next_actions_until_the_next_arrives() -> None:
+    cfg = ControllerConfig(use_adaptation=False)
+    dt = cfg.dt_action_s
+    held, bridged = Controller(cfg), Controller(cfg, bridge_actions=cfg.prediction_horizon - cfg.execution_horizon)
+    for c in (held, bridged):
+        c.accept_chunk(0.0, chunk())
+    # past T_a actions: holding gives no command; bridging gives the chunk's predicted action T_a, then T_a + 1
+    assert held.command(4.2 * dt).T_base_target is None and held.stats["stale_commands"] == 1
+    np.testing.assert_allclose(bridged.command(4.2 * dt).T_base_target, chunk()[4])
+    np.testing.assert_allclose(bridged.command(5.5 * dt).T_base_target, chunk()[5])
+    # never past the prediction horizon
+    assert bridged.command(8.0 * dt).T_base_target is None and bridged.stats["stale_commands"] == 1
+    # the next chunk takes over where time is in it
+    assert bridged.accept_chunk(4.0 * dt, chunk() + 1.0)
+    np.testing.assert_allclose(bridged.command(4.9 * dt).T_base_target, chunk()[0] + 1.0)
+
+
 def test_adaptation_moves_position_and_keeps_orientation() -> None:
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("x", 30, degrees=True).as_matrix()

@@ -174,6 +174,14 @@ def test_fine_tuning_starts_from_the_checkpoint_and_says_so(demos: Path, tmp_pat
     assert resumed.epochs_done == 3 and load_checkpoint(tuned)["init_from"] == origin
     with pytest.raises(TrainingError, match="exclude"):
         train(method="ours", demos=more, out=tuned, epochs=4, resume=True, init_from=base)
+    # a bundled checkpoint (stripped: EMA weights only) can be fine-tuned too; the model starts from the EMA
+    from policies.checkpoint import save_checkpoint
+
+    stripped = tmp_path / "bundled.pt"
+    save_checkpoint(stripped, strip_for_inference(src))
+    again = tmp_path / "again.pt"
+    train(method="ours", demos=more, out=again, epochs=1, seed=2, init_from=stripped)
+    assert distance(load_checkpoint(again), "ema_state_dict") < 0.1 * distance(load_checkpoint(fresh), "ema_state_dict")
     with pytest.raises(TrainingError, match="not 'dp3'"):
         train(method="dp3", demos=more, out=tmp_path / "d.pt", epochs=1, init_from=base)
     with pytest.raises(TrainingError, match="no checkpoint"):

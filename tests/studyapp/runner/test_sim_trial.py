@@ -84,7 +84,8 @@ def test_the_adaptation_in_its_own_process_adapts_every_trial(canonical_study, s
         for _ in range(2):  # two of the participant's trials, through the same child
             res = _run(canonical_study, sim, "ours", adapters=adapters)
             assert res.termination_reason == "dressing_complete"
-            assert res.loop["adaptation_rate_hz"] > 0 and res.loop["ta_age_ms_p50"] > 0
+            # lockstep waits for each correction: a fresh one nearly every tick, however busy the machine is
+            assert res.loop["adaptation_rate_hz"] > 50 and res.loop["ta_age_ms_p50"] > 0
             with canonical_study.read() as s:
                 path = canonical_study.path / s.get(Attempt, res.attempt_id).recording_path
             ta = read_recording(path)["streams"]["adaptation"]

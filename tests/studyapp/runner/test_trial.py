@@ -185,16 +185,29 @@ def test_realtime_pacing_holds_its_rates(study, world, fakes) -> None:
     # how many ticks were late is a benchmark figure (studyapp bench loop), not a unit-test assertion
     assert 0 <= res.loop["late_ticks"] <= res.loop["ticks"]
     assert res.loop["chunks"] >= 10
+    # the default hand-over bridges: a chunk per T_a = 4 actions (nothing asked early), and no hold
+    assert res.loop["request_lead_ms_p50"] is None
+    assert res.loop["chunk_rate_hz"] <= 15 / 4 + 0.05
+    with study.read() as s:
+        path = study.path / s.get(Attempt, res.attempt_id).recording_path
+    assert read_recording(path)["meta"]["controller"]["handover"] == "bridge"
+
+
+def test_realtime_can_ask_early_or_hold_instead(study, world, fakes) -> None:
+    early = runner(study, world, fakes, settings=LoopSettings(pacing="realtime", handover="early"))
+    res = early.run_trial(first_trial(study, "ours"))
+    assert res.termination_reason == "dressing_complete"
     # chunks are asked for early, by the measured latency: at least an action, at most half a chunk
     assert 1000 / 15 <= res.loop["request_lead_ms_p50"] <= 0.5 * 4000 / 15 + 1e-6
 
-
-def test_realtime_can_hold_instead_of_asking_early(study, world, fakes) -> None:
-    r = runner(study, world, fakes, settings=LoopSettings(pacing="realtime", request_ahead=False))
-    res = r.run_trial(first_trial(study, "ours"))
+    r = runner(study, fakes["FakeWorld"](), fakes, settings=LoopSettings(pacing="realtime", handover="hold"))
+    res = r.run_trial(first_trial(study, "ours"), rerun=True)
     assert res.termination_reason == "dressing_complete" and res.loop["request_lead_ms_p50"] is None
     with study.read() as s:
         path = study.path / s.get(Attempt, res.attempt_id).recording_path
-    assert read_recording(path)["meta"]["controller"]["request_lead"] == 0.0
+    meta = read_recording(path)["meta"]["controller"]
+    assert meta["request_lead"] == 0.0 and meta["handover"] == "hold"
     # a chunk per T_a = 4 actions at most (nothing asked early)
     assert res.loop["chunk_rate_hz"] <= 15 / 4 + 0.05
+    with pytest.raises(ValueError, match="handover"):
+        LoopSettings(handover="soon")
