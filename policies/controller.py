@@ -24,7 +24,10 @@ class ChunkPolicy(Protocol):
     def predict_poses(
         self, points_base: np.ndarray, T_base_tcp: np.ndarray, image: np.ndarray | None = None
     ) -> np.ndarray:
-        """points_base (N, 3), T_base_tcp (4, 4), image (H, W, 3) for image methods -> (T_p, 4, 4) targets."""
+        """points_base (N, 3), T_base_tcp (4, 4), image (H, W, 3) for image methods -> (T_p, 4, 4) targets.
+
+        A policy with several observation steps (T_o > 1) also takes ``history=``: the T_o - 1 earlier
+        observations as (points_base, T_base_tcp, image) tuples, oldest first, one action period apart."""
         ...
 
 

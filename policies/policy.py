@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import collections
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -239,10 +240,8 @@ class Policy:
             out[key] = torch.from_numpy(stacked).to(self.device)
         return out
 
-    def predict_chunk(self, obs: Observation) -> ActionChunk:
-        import torch
-
-        step = prepare_step(
+    def _step(self, obs: Observation) -> dict[str, np.ndarray]:
+        return prepare_step(
             config=self.config,
             preprocess=self.preprocess,
             normalizers=self.normalizers,
@@ -250,6 +249,16 @@ class Policy:
             ee_pose9=pose_to_vec9(np.asarray(obs.T_base_tcp)),
             image=obs.image_rgb,
         )
+
+    def predict_chunk(self, obs: Observation, history: Sequence[Observation] | None = None) -> ActionChunk:
+        """The chunk for ``obs``. A policy with T_o > 1 observation steps conditions on the T_o - 1 before it:
+        ``history`` (oldest first, one action period apart, as the demonstrations' steps are) when the caller
+        has them, as the runner does; without it, on the observations it was asked about before (padded with
+        the first at the start, as training pads an episode's start), which is right only for a caller that
+        asks at every action step."""
+        import torch
+
+        step = self._step(obs)
         if self.config.family == "diff_mpc":
             return self._plan(step, obs)
         with torch.inference_mode():
@@ -262,11 +271,17 @@ class Policy:
                 self._rnn_steps += 1
                 action = action[:, None]  # (1, 1, D_a)
             else:
-                if not self._history:
-                    self._history.extend([step] * self.config.n_obs_steps)  # pad with the first frame
+                n_obs = self.config.n_obs_steps
+                if history is not None and n_obs > 1:
+                    earlier = [self._step(o) for o in list(history)[-(n_obs - 1) :]]
+                    steps = [*([(earlier or [step])[0]] * (n_obs - 1 - len(earlier))), *earlier, step]
                 else:
-                    self._history.append(step)
-                action = self.model.sample(self._batch(list(self._history)), self._generator)  # (1, T_p, D_a)
+                    if not self._history:
+                        self._history.extend([step] * n_obs)  # pad with the first frame
+                    else:
+                        self._history.append(step)
+                    steps = list(self._history)
+                action = self.model.sample(self._batch(steps), self._generator)  # (1, T_p, D_a)
         actions = self.normalizers["action"].unnormalize(action[0].float().cpu().numpy()).astype(np.float64)
         # The network's 6-D rotation is only near-orthonormal; hand out its projection onto SO(3).
         actions[:, 3:] = matrix_to_rot6d(rot6d_to_matrix(actions[:, 3:]))

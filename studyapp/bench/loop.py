@@ -85,10 +85,10 @@ class _TimedExpert:
         self.network.reset(seed)
         self.expert.reset()
 
-    def predict_poses(self, points_base, T_base_tcp, image=None):
+    def predict_poses(self, points_base, T_base_tcp, image=None, history=None):
         import numpy as np
 
-        poses = self.network.predict_poses(points_base, T_base_tcp, image)
+        poses = self.network.predict_poses(points_base, T_base_tcp, image, history=history)
         world = self.backend.world
         target = self.expert.act(world.robot.get_state(), world.participant.landmarks())
         return np.stack([target] * len(poses))

@@ -59,6 +59,7 @@ def _serve(conn: Any, checkpoint: str, method: str, threads: int, seed: int, nic
         os.nice(niceness)
     torch.set_num_threads(threads)
     from policies.policy import Observation, Policy
+    from studyapp.runner.methods import observations
 
     policy = Policy.load(checkpoint, method=method, seed=seed)
     # Warm up before reporting ready: the first calls of the frozen network are several times slower, and a
@@ -79,11 +80,9 @@ def _serve(conn: Any, checkpoint: str, method: str, threads: int, seed: int, nic
             policy.reset(msg[1])
             conn.send(("ok", None))
             continue
-        _, points, T, image = msg
+        _, points, T, image, history = msg
         try:
-            chunk = policy.predict_chunk(
-                Observation(points_base=points, T_base_tcp=T, t_s=0.0, image_rgb=image)
-            )
+            chunk = policy.predict_chunk(*observations(points, T, image, history))
             conn.send(("poses", chunk.T_base_target))
         except Exception as exc:  # the runner sees the child's error as its own
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
@@ -116,8 +115,14 @@ class ProcessPolicy:
         self._conn.send(("reset", seed))
         self._conn.recv()
 
-    def predict_poses(self, points_base: np.ndarray, T_base_tcp: np.ndarray, image: np.ndarray | None = None):
-        self._conn.send(("predict", np.ascontiguousarray(points_base), T_base_tcp, image))
+    def predict_poses(
+        self,
+        points_base: np.ndarray,
+        T_base_tcp: np.ndarray,
+        image: np.ndarray | None = None,
+        history: list[tuple] | None = None,
+    ):
+        self._conn.send(("predict", np.ascontiguousarray(points_base), T_base_tcp, image, history))
         kind, value = self._conn.recv()
         if kind == "error":
             raise RuntimeError(f"inference process: {value}")

@@ -27,15 +27,26 @@ class PolicyAdapter:
     def reset(self, seed: int | None = None) -> None:
         self.policy.reset(seed)
 
-    def predict_poses(self, points_base: np.ndarray, T_base_tcp: np.ndarray, image: np.ndarray | None = None):
+    def predict_poses(
+        self,
+        points_base: np.ndarray,
+        T_base_tcp: np.ndarray,
+        image: np.ndarray | None = None,
+        history: list[tuple] | None = None,
+    ):
         # Only the poses are taken: the runner stamps the chunk with the time of the observation it handed in
         # and the controller applies the same convention as ActionChunk.times_s (action i at t_obs + i / 15 Hz).
-        from policies.policy import Observation
+        return self.policy.predict_chunk(*observations(points_base, T_base_tcp, image, history)).T_base_target
 
-        chunk = self.policy.predict_chunk(
-            Observation(points_base=points_base, T_base_tcp=T_base_tcp, t_s=0.0, image_rgb=image)
-        )
-        return chunk.T_base_target
+
+def observations(points_base, T_base_tcp, image, history) -> tuple:
+    """(Observation, earlier Observations or None) from the runner's arrays (history: (points, T, image) tuples)."""
+    from policies.policy import Observation
+
+    obs = Observation(points_base=points_base, T_base_tcp=T_base_tcp, t_s=0.0, image_rgb=image)
+    if history is None:
+        return obs, None
+    return obs, [Observation(points_base=p, T_base_tcp=T, t_s=0.0, image_rgb=i) for p, T, i in history]
 
 
 def checkpoint_candidates(method_weights: str, study_dir: Path | None) -> list[Path]:
@@ -91,6 +102,7 @@ def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, i
             weights_of=config.weights_of,
             needs_image=policy.config.modality == "image",
             prediction_horizon=policy.config.horizon,
+            observation_steps=policy.config.n_obs_steps if policy.config.family == "diffusion" else 1,
             execution_horizon=min(policy.config.n_action_steps, policy.config.horizon),
         )
         cache[method] = loaded

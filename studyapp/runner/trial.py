@@ -13,6 +13,7 @@ thread; a late tick or a chunk that is not ready in time is a real miss.
 
 from __future__ import annotations
 
+import collections
 import json
 import sys
 import threading
@@ -70,6 +71,7 @@ class LoadedMethod:
     weights_of: str | None = None  # the method whose checkpoint this is (ours for ours_no_ta)
     prediction_horizon: int | None = None  # the method's own T_p / T_a (BC-LSTM: one action per call)
     execution_horizon: int | None = None
+    observation_steps: int = 1  # T_o: a policy with more is handed the earlier observations too (history=)
 
 
 MethodLoader = Callable[[str], LoadedMethod]  # raises PreflightError with a reason
@@ -370,6 +372,23 @@ class TrialRunner:
         if realtime and self.settings.handover == "bridge":
             controller.bridge_actions = cc.prediction_horizon - cc.execution_horizon
         n_obs = self.settings.observation_points
+        # A policy with T_o > 1 is handed the observations one action period apart before the current one, as
+        # its demonstrations paired consecutive 15 Hz steps (not the ones it was last asked about, a chunk ago).
+        obs_steps = max(int(loaded.observation_steps), 1)
+        recent: collections.deque[tuple[float, np.ndarray, np.ndarray, np.ndarray | None]] = collections.deque(
+            maxlen=max(1, round((obs_steps - 1) * cc.dt_action_s * self.settings.control_rate_hz) + 2)
+        )
+
+        def history_at(t_now: float) -> list[tuple] | None:
+            if obs_steps == 1:
+                return None
+            out = []
+            for j in range(obs_steps - 1, 0, -1):  # oldest first
+                t_j = t_now - j * cc.dt_action_s
+                past = [r for r in recent if r[0] <= t_j + 1e-9]
+                if past:  # the newest observation at or before t - j dt; none yet at a trial's start
+                    out.append(past[-1][1:])
+            return out
 
         def observation_cloud(f) -> np.ndarray:
             return farthest_point_sample(f.points_base, n_obs).astype(np.float32)
@@ -395,6 +414,8 @@ class TrialRunner:
                     last_frame_s = now
                 if state is not None:
                     last_state_s = now
+                    if obs_steps > 1 and frame is not None:
+                        recent.append((now, frame.points_base, state.T_base_tcp, frame.image))
                 t_sensed = time.perf_counter()
                 # A camera silent past its timeout is a fault; without robot state there is nothing to watch
                 # the safety limits on, so a missing state is a fault at once.
@@ -449,6 +470,7 @@ class TrialRunner:
                 ):
                     controller.mark_requested(now)
                     obs_t, pts, T, img = now, frame.points_base, state.T_base_tcp, frame.image
+                    hist = history_at(now)
                     if sampled is None:
                         sampled = observation_cloud(frame)
                     if async_ta:  # the adaptation process estimates the reference while the network samples
@@ -456,9 +478,9 @@ class TrialRunner:
                     if realtime:
                         assert pool is not None
                         pending_obs = (obs_t, sampled)
-                        pending = pool.submit(_timed_predict, loaded.policy, pts, T, img)
+                        pending = pool.submit(_timed_predict, loaded.policy, pts, T, img, hist)
                     else:
-                        poses, dt_ms = _timed_predict(loaded.policy, pts, T, img)
+                        poses, dt_ms = _timed_predict(loaded.policy, pts, T, img, hist)
                         infer_ms.append(dt_ms)
                         if controller.accept_chunk(obs_t, poses, sampled):
                             chunk_times.append(now)
@@ -696,10 +718,19 @@ class TrialRunner:
 
 
 def _timed_predict(
-    policy: ChunkPolicy, points: np.ndarray, T: np.ndarray, image: np.ndarray | None
+    policy: ChunkPolicy,
+    points: np.ndarray,
+    T: np.ndarray,
+    image: np.ndarray | None,
+    history: list[tuple] | None = None,
 ) -> tuple[np.ndarray, float]:
     t = time.perf_counter()
-    poses = policy.predict_poses(points, T, image) if image is not None else policy.predict_poses(points, T)
+    if history is not None:
+        poses = policy.predict_poses(points, T, image, history=history)
+    elif image is not None:
+        poses = policy.predict_poses(points, T, image)
+    else:
+        poses = policy.predict_poses(points, T)
     return poses, (time.perf_counter() - t) * 1000.0
 
 

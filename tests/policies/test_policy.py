@@ -117,6 +117,19 @@ def test_observation_history_and_reset(trained: dict[str, Any]) -> None:
     policy.predict_chunk(b)
     after_b = policy.predict_chunk(b).actions
     assert not np.allclose(after_a, after_b)  # the previous frame is part of the condition
+
+    # Handed explicitly (the runner's frames one action apart), the earlier observation is the condition
+    # instead of the one asked about before: same result as that history, another with another.
+    a, b, c = _observations()
+    policy.reset()
+    policy.predict_chunk(c)  # asked about before; ignored when the history is given
+    np.testing.assert_allclose(policy.predict_chunk(b, history=[a]).actions, after_a, rtol=0, atol=0)
+    policy.reset()
+    policy.predict_chunk(c)
+    assert not np.allclose(policy.predict_chunk(b, history=[c]).actions, after_a)
+    policy.reset()  # no earlier frame yet (a trial's first chunk): padded with the current one, as training pads
+    policy.predict_chunk(a)
+    np.testing.assert_allclose(policy.predict_chunk(b, history=[]).actions, after_b, rtol=0, atol=0)
     with pytest.raises(ValueError, match="needs an RGB image"):
         Policy.load(trained["dp_image"][0]).predict_chunk(
             Observation(points_base=None, T_base_tcp=np.eye(4), t_s=0.0)

@@ -169,10 +169,27 @@ def world() -> FakeWorld:
     return FakeWorld()
 
 
+class WithHistory(TowardShoulder):
+    """TowardShoulder with T_o = 2: remembers the current and earlier poses it was handed at each request."""
+
+    observation_steps = 2
+
+    def __init__(self, **kw) -> None:
+        super().__init__(**kw)
+        self.requests: list[tuple[np.ndarray, list[np.ndarray]]] = []
+
+    def predict_poses(self, points_base, T_base_tcp, image=None, history=None) -> np.ndarray:
+        self.requests.append((T_base_tcp.copy(), [T.copy() for _, T, _ in history]))
+        return super().predict_poses(points_base, T_base_tcp)
+
+
 def loader_for(policy, use_ta: bool = True):
     def load(method: str) -> LoadedMethod:
         return LoadedMethod(
-            policy=policy, use_adaptation=use_ta and method in ("ours", "dp3_ta"), checkpoint_sha256="f" * 64
+            policy=policy,
+            use_adaptation=use_ta and method in ("ours", "dp3_ta"),
+            checkpoint_sha256="f" * 64,
+            observation_steps=getattr(policy, "observation_steps", 1),
         )
 
     return load
@@ -184,6 +201,7 @@ def fakes():
         "FakeWorld": FakeWorld,
         "Faults": Faults,
         "TowardShoulder": TowardShoulder,
+        "WithHistory": WithHistory,
         "MeanShiftAdapter": MeanShiftAdapter,
         "loader_for": loader_for,
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from sqlalchemy import select
 
@@ -96,6 +97,25 @@ def test_each_fault_stops_the_robot_and_is_recorded(study, fakes, fault, reason)
     assert any(e["kind"] in ("safety", reason) for e in rec["events"])
     if reason == "invalid_contact":  # which contact it was, where the backend knows
         assert [e["contact"] for e in rec["events"] if e["kind"] == "invalid_contact"] == ["gripper_body"]
+
+
+def test_a_two_step_policy_gets_the_observation_one_action_earlier(study, world, fakes) -> None:
+    # DP3 and DP-image condition on T_o = 2 steps 1/15 s apart, as their demonstrations were recorded: the
+    # runner hands the frame of one action period before, not the one of the previous chunk request.
+    policy = fakes["WithHistory"]()
+    res = runner(study, world, fakes, policy=policy).run_trial(first_trial(study, "dp3"))
+    assert res.termination_reason == "dressing_complete"
+    with study.read() as s:
+        tel = read_recording(study.path / s.get(Attempt, res.attempt_id).recording_path)["streams"]["telemetry"]
+    first, *later = policy.requests
+    assert first[1] == []  # nothing earlier at the trial's start (the policy pads with the current frame)
+    assert len(later) >= 5
+    def tick_of(T: np.ndarray) -> float:  # the time of the (first) tick whose measured pose this is
+        same = np.flatnonzero(np.all(np.isclose(tel["T_base_tcp"], T, rtol=0, atol=1e-12), axis=(1, 2)))
+        return float(tel["t_s"][same[0]])
+
+    for current, (earlier,) in later:
+        assert tick_of(earlier) == pytest.approx(tick_of(current) - 1 / 15, abs=0.5 / 60)  # to the tick
 
 
 def test_a_stalled_robot_ends_the_trial_after_the_stall_timeout(study, world, fakes) -> None:
