@@ -402,6 +402,20 @@ class TrialRunner:
             while reason is None:
                 tick_start = time.perf_counter()
                 now = b.now_s() - t0
+                # A chunk the network has finished is installed first thing, before sensing: an adaptation
+                # process then registers its newest frame to the new reference while this tick senses, and
+                # the switch tick already commands a fresh correction.
+                if pending is not None and pending.done():
+                    poses, dt_ms = pending.result()
+                    infer_ms.append(dt_ms)
+                    if ahead:
+                        controller.request_lead_s = request_lead(infer_ms)
+                        leads_ms.append(controller.request_lead_s * 1000.0)
+                    assert pending_obs is not None
+                    if controller.accept_chunk(pending_obs[0], poses, pending_obs[1]):
+                        chunk_times.append(now)
+                        rec.record("clouds", t_obs_s=pending_obs[0], points_base=pending_obs[1])
+                    pending = None
                 state = b.robot_state()
                 new_frame = b.camera_frame()
                 if new_frame is not None and new_frame is not frame:
@@ -451,17 +465,6 @@ class TrialRunner:
 
                 t_checked = time.perf_counter()
                 # -- chunks (15 Hz) ------------------------------------------------------------------------
-                if pending is not None and pending.done():
-                    poses, dt_ms = pending.result()
-                    infer_ms.append(dt_ms)
-                    if ahead:
-                        controller.request_lead_s = request_lead(infer_ms)
-                        leads_ms.append(controller.request_lead_s * 1000.0)
-                    assert pending_obs is not None
-                    if controller.accept_chunk(pending_obs[0], poses, pending_obs[1]):
-                        chunk_times.append(now)
-                        rec.record("clouds", t_obs_s=pending_obs[0], points_base=pending_obs[1])
-                    pending = None
                 if (
                     pending is None
                     and frame is not None
