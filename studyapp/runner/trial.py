@@ -133,11 +133,10 @@ class LoopSettings:
     # "early": ask early by the measured inference latency so the next chunk is there when T_a actions end
     #   (chunks then come faster than T_a actions, ~5 Hz, and the network and adaptation share the cores more).
     # "hold": ask when T_a actions end and hold the last target meanwhile (~one inference latency per chunk).
-    # Measured in simulation (bench loop, 2 cores, see the issue notes): bridge gives 52 Hz fresh corrections,
-    # < 0.2 % late ticks and < 1 % stale commands (the first chunk's wait); early gave 44-48 Hz (more inference
-    # and chunk switches competing with the adaptation process); hold leaves ~20 % of commands stale. Policies
-    # trained on clean demonstrations only hovered short of the shoulder when asked early, where holding let
-    # them finish; the DART-trained Ours finishes with all three.
+    # Measured in simulation (bench loop, 2 cores, bundled Ours, see the issue notes): bridge 52 Hz fresh
+    # corrections, < 0.2 % late ticks, < 1 % stale commands (the first chunk's wait); early 51 Hz with ~5 Hz
+    # chunks (more inference); hold 41 Hz with 25 % of commands stale. The DART-trained Ours dresses with all
+    # three; policies trained on clean demonstrations only hovered short of the shoulder when asked early.
     handover: str = "bridge"
 
     def __post_init__(self) -> None:
