@@ -82,11 +82,17 @@ def record_sim_demos(
     teleop: str = "scripted",
     max_steps: int | None = None,
     num_points: int = 1024,
+    shoulder_deg: tuple[float, float] | None = None,
+    elbow_deg: tuple[float, float] | None = None,
     progress: Callable[[DemoSummary], None] | None = None,
 ) -> DemoSummary:
     """Record `episodes` episodes into the store at `out` (created or appended): successful scripted-expert
     demonstrations (``teleop="scripted"``) or exploratory trajectories, every one kept (``"exploratory"``).
-    ``num_points``: the cloud size the store keeps (after crop + FPS)."""
+    ``num_points``: the cloud size the store keeps (after crop + FPS). ``shoulder_deg`` / ``elbow_deg``:
+    (lo, hi) joint angles in degrees to draw the postures from, inside the joints' ranges (targeted
+    collection where a policy is weak); default: the whole range."""
+    import math
+
     import numpy as np
 
     from hardware.sim.expert import DARTExpert, ExploratoryExpert, ScriptedExpert
@@ -98,6 +104,19 @@ def record_sim_demos(
         raise UserError(f"--episodes must be at least 1, got {episodes}")
     if teleop not in TELEOPS:
         raise UserError(f"--teleop: expected one of {TELEOPS}, got {teleop!r}")
+    from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
+
+    def posture_range(name: str, value, joint_range) -> tuple[float, float] | None:
+        if value is None:
+            return None
+        lo, hi = (float(v) for v in value)
+        r_lo, r_hi = (math.degrees(v) for v in joint_range)
+        if not (np.isfinite(lo) and np.isfinite(hi) and r_lo - 1e-6 <= lo < hi <= r_hi + 1e-6):
+            raise UserError(f"--{name}: expected LO,HI with {r_lo:g} <= LO < HI <= {r_hi:g} degrees, got {lo:g},{hi:g}")
+        return math.radians(lo), math.radians(hi)
+
+    shoulder_box = posture_range("shoulder-deg", shoulder_deg, SHOULDER_RANGE_RAD)
+    elbow_box = posture_range("elbow-deg", elbow_deg, ELBOW_RANGE_RAD)
     exploratory = teleop == "exploratory"
     max_steps = max_steps or (EXPLORATORY_MAX_STEPS if exploratory else MAX_STEPS)
     if not 1 <= max_steps <= MAX_STEPS:
@@ -122,6 +141,8 @@ def record_sim_demos(
             # Appending with the same seed continues its sequence of episode seeds instead of repeating it.
             base = seed * SEED_STRIDE
             offsets = (int(e["outcome"].get("seed", -1)) - base for e in store.episodes)
+            if progress is not None:
+                progress(summary)  # the store is open and the arguments were good: show the bar at 0
             attempt = 1 + max((o for o in offsets if 0 <= o < SEED_STRIDE), default=-1)
             while summary.kept < episodes:
                 ep_seed = base + attempt
@@ -134,9 +155,17 @@ def record_sim_demos(
                 if exploratory and rng.random() < EXPLORATORY_MOTION_SHARE:
                     pattern = V.CANONICAL_MOTIONS[int(rng.integers(len(V.CANONICAL_MOTIONS)))]
                     motion = MotionSpec(pattern=pattern, speed_rad_s=1.0, seed=int(rng.integers(1 << 30)))
-                # posture left to the seed: uniformly within the 45 degree shoulder and elbow ranges
+                # posture left to the seed: uniformly within the 45 degree shoulder and elbow ranges, or within
+                # the sub-ranges asked for (drawn from a stream of their own: the expert's stays as it was)
+                posture = {}
+                if shoulder_box or elbow_box:
+                    box_rng = np.random.default_rng([ep_seed, 1])
+                    if shoulder_box:
+                        posture["shoulder_rad"] = float(box_rng.uniform(*shoulder_box))
+                    if elbow_box:
+                        posture["elbow_rad"] = float(box_rng.uniform(*elbow_box))
                 try:
-                    world.reset(ep_seed, Scenario(garment=garment, body_model=body, motion=motion))
+                    world.reset(ep_seed, Scenario(garment=garment, body_model=body, motion=motion, **posture))
                 except RuntimeError as exc:  # e.g. no IK solution for this posture's start pose
                     summary.reasons["scenario_unreachable"] = (
                         summary.reasons.get("scenario_unreachable", 0) + 1

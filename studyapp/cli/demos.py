@@ -32,10 +32,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--tier", choices=["fast", "cloth"], default="fast")
     rec.add_argument("--no-images", action="store_true", help="do not store RGB images (DP-image needs them)")
+    for joint, lo, hi in (("shoulder", -22.5, 22.5), ("elbow", 0.0, 45.0)):
+        rec.add_argument(
+            f"--{joint}-deg",
+            type=_angle_range,
+            default=None,
+            metavar="LO,HI",
+            help=f"draw the {joint} angle from LO..HI degrees (within {lo:g}..{hi:g}; default the whole range): "
+            "targeted collection where a policy is weak",
+        )
     rec.set_defaults(func=_record)
     info = dsub.add_parser("info", help="episodes, outcomes and the data hash of a store")
     info.add_argument("path", type=Path)
     info.set_defaults(func=_info)
+
+
+def _angle_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI in degrees, got {text!r}") from None
+    return lo, hi
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -43,9 +60,12 @@ def _record(args: argparse.Namespace) -> int:
 
     from studyapp.demos import record_sim_demos
 
-    bar = tqdm(total=args.episodes, unit="episode", file=sys.stderr, dynamic_ncols=True)
+    bar = None  # made at the first episode, so an argument error is not printed across a progress bar
 
     def progress(s) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=args.episodes, unit="episode", file=sys.stderr, dynamic_ncols=True)
         bar.n = s.kept
         bar.set_postfix_str(f"discarded {s.discarded}")
         bar.refresh()
@@ -59,9 +79,12 @@ def _record(args: argparse.Namespace) -> int:
         teleop=args.teleop,
         max_steps=args.max_steps,
         num_points=args.num_points,
+        shoulder_deg=args.shoulder_deg,
+        elbow_deg=args.elbow_deg,
         progress=progress,
     )
-    bar.close()
+    if bar is not None:
+        bar.close()
     print(
         f"kept {s.kept} episodes ({s.steps} steps), discarded {s.discarded} ({s.reasons}) in {s.wall_s:.0f} s "
         f"({s.wall_s / max(s.kept, 1):.1f} s per kept episode)"

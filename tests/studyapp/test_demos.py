@@ -91,3 +91,22 @@ def test_cli_refuses_bad_input_and_writes_nothing(tmp_path: Path, capsys: pytest
     assert "--episodes" in err and "--max-steps" in err and "not a demonstration store" in err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["notes.txt"]
+
+
+def test_postures_can_be_drawn_from_a_sub_range(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Targeted collection: where a policy is weak (a corner of the posture range), record more there.
+    out = tmp_path / "corner"
+    base = ["demos", "record", "--backend", "sim", "--no-images", "--num-points", "64", "--seed", "6"]
+    assert main([*base, "--episodes", "2", "--out", str(out), "--shoulder-deg", "15,22.5", "--elbow-deg", "40,45"]) == 0
+    for e in DemoStore.open(out).episodes:
+        assert 15 <= np.degrees(e["arm_config"]["shoulder_rad"]) <= 22.5
+        assert 40 <= np.degrees(e["arm_config"]["elbow_rad"]) <= 45
+    # outside the joint's range, reversed or malformed: refused by name, nothing written
+    for bad in (["--shoulder-deg", "10,30"], ["--elbow-deg", "30,20"]):
+        assert main([*base, "--episodes", "1", "--out", str(tmp_path / "bad"), *bad]) == 2
+    with pytest.raises(SystemExit) as exc:  # malformed: argparse's usage error
+        main([*base, "--episodes", "1", "--out", str(tmp_path / "bad"), "--elbow-deg", "10"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--shoulder-deg" in err and "--elbow-deg" in err and "LO,HI" in err
+    assert not (tmp_path / "bad").exists()
