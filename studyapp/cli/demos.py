@@ -39,7 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             default=None,
             metavar="LO,HI",
             help=f"draw the {joint} angle from LO..HI degrees (within {lo:g}..{hi:g}; default the whole range): "
-            "targeted collection where a policy is weak",
+            "targeted collection where a policy is weak; write a negative LO with '=': "
+            f"--{joint}-deg=-20,-8",
         )
     rec.set_defaults(func=_record)
     info = dsub.add_parser("info", help="episodes, outcomes and the data hash of a store")

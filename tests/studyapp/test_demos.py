@@ -98,7 +98,10 @@ def test_postures_can_be_drawn_from_a_sub_range(tmp_path: Path, capsys: pytest.C
     out = tmp_path / "corner"
     base = ["demos", "record", "--backend", "sim", "--no-images", "--num-points", "64", "--seed", "6"]
     assert main([*base, "--episodes", "2", "--out", str(out), "--shoulder-deg", "15,22.5", "--elbow-deg", "40,45"]) == 0
-    for e in DemoStore.open(out).episodes:
+    assert main([*base, "--episodes", "1", "--out", str(out), "--shoulder-deg=-22.5,-20"]) == 0  # appends
+    first, second, third = DemoStore.open(out).episodes
+    assert -22.5 <= np.degrees(third["arm_config"]["shoulder_rad"]) <= -20
+    for e in (first, second):
         assert 15 <= np.degrees(e["arm_config"]["shoulder_rad"]) <= 22.5
         assert 40 <= np.degrees(e["arm_config"]["elbow_rad"]) <= 45
     # outside the joint's range, reversed or malformed: refused by name, nothing written
