@@ -47,6 +47,7 @@ def _bundle(args: argparse.Namespace) -> int:
         "method": method,
         "checkpoint_sha256": sha,
         "data": payload.get("data"),
+        "init_from": payload.get("init_from"),  # a fine-tune's starting checkpoint (path, sha256, its data)
         "training_command": args.command,
         "epochs": train.get("epoch"),
         "global_step": train.get("global_step"),

@@ -169,6 +169,18 @@ def test_fine_tuning_starts_from_the_checkpoint_and_says_so(demos: Path, tmp_pat
     assert len(origin["sha256"]) == 64 and origin["global_step"] == src["train"]["global_step"]
     assert saved["train"]["global_step"] == 2 * -(-store_samples(store, src) // 16)
 
+    # bundling keeps the origin beside the weights (checkpoint bundle writes <method>.json)
+    import hashlib
+    import json
+
+    from studyapp.cli import main
+
+    assert main(["checkpoint", "bundle", str(tuned), "--to", str(tmp_path / "bundled"), "--command", "train ..."]) == 0
+    meta = json.loads((tmp_path / "bundled" / "ours.json").read_text())
+    assert meta["init_from"] == origin and meta["training_command"] == "train ..."
+    with open(tmp_path / "bundled" / "ours.pt", "rb") as f:
+        assert meta["checkpoint_sha256"] == hashlib.file_digest(f, "sha256").hexdigest()
+
     # a fine-tune resumes like any run and keeps its origin; the two flags exclude each other
     resumed = train(method="ours", demos=more, out=tuned, epochs=3, seed=2, resume=True)
     assert resumed.epochs_done == 3 and load_checkpoint(tuned)["init_from"] == origin
