@@ -93,7 +93,10 @@ def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, i
         if isolate:
             from studyapp.runner.isolated import ProcessPolicy
 
-            runner_policy = ProcessPolicy(str(path), method, seed=seed)
+            # nice +5, as the adaptation process: the control loop comes first. With the bridge hand-over a
+            # slower chunk costs nothing (it has T_p - T_a actions, 267 ms, to arrive); measured in bench loop:
+            # fresh corrections 50.6-51.6 -> 52.7-53.2 Hz, late ticks 0.77 % -> 0 %, inference p50 49 -> 51 ms.
+            runner_policy = ProcessPolicy(str(path), method, seed=seed, niceness=5)
         loaded = LoadedMethod(
             policy=runner_policy,
             use_adaptation=bool(policy.adaptation),
