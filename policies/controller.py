@@ -6,7 +6,8 @@ the target commanded during ``[t_obs + i * dt_action_s, t_obs + (i + 1) * dt_act
 demonstrations were recorded (a target per 15 Hz step) — and only the first ``execution_horizon`` actions are
 used, plus, in real time, up to ``bridge_actions`` more of its predicted actions while the next chunk is being
 computed (the next chunk is asked for when T_a actions have run). A chunk whose usable actions are all in the
-past is stale and gives no command (the loop holds and counts a miss). Between actions the trajectory adaptation re-projects the held target at the loop's own rate.
+past is stale and gives no command (the loop holds and counts a miss). Between actions the trajectory
+adaptation re-projects the held target at the loop's own rate.
 """
 
 from __future__ import annotations

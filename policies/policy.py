@@ -274,7 +274,8 @@ class Policy:
                 n_obs = self.config.n_obs_steps
                 if history is not None and n_obs > 1:
                     earlier = [self._step(o) for o in list(history)[-(n_obs - 1) :]]
-                    steps = [*([(earlier or [step])[0]] * (n_obs - 1 - len(earlier))), *earlier, step]
+                    pad = earlier[0] if earlier else step  # fewer than T_o - 1 earlier: repeat the oldest
+                    steps = [pad] * (n_obs - 1 - len(earlier)) + earlier + [step]
                 else:
                     if not self._history:
                         self._history.extend([step] * n_obs)  # pad with the first frame

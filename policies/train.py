@@ -312,7 +312,9 @@ def train(
     init_record: dict[str, Any] | None = None
     saved_normalizers = None
     if resume and init_from is not None:
-        raise TrainingError("--resume and --init-from exclude each other (a resumed fine-tune keeps its origin)")
+        raise TrainingError(
+            "--resume and --init-from exclude each other (a resumed fine-tune keeps its origin)"
+        )
     if init_from is not None:
         init_path = Path(init_from)
         if not init_path.is_file():

@@ -112,7 +112,9 @@ def record_sim_demos(
         lo, hi = (float(v) for v in value)
         r_lo, r_hi = (math.degrees(v) for v in joint_range)
         if not (np.isfinite(lo) and np.isfinite(hi) and r_lo - 1e-6 <= lo < hi <= r_hi + 1e-6):
-            raise UserError(f"--{name}: expected LO,HI with {r_lo:g} <= LO < HI <= {r_hi:g} degrees, got {lo:g},{hi:g}")
+            raise UserError(
+                f"--{name}: expected LO,HI with {r_lo:g} <= LO < HI <= {r_hi:g} degrees, got {lo:g},{hi:g}"
+            )
         return math.radians(lo), math.radians(hi)
 
     shoulder_box = posture_range("shoulder-deg", shoulder_deg, SHOULDER_RANGE_RAD)

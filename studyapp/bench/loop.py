@@ -134,9 +134,7 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
                     backend,
                     lambda m: loaded,
                     adapters,
-                    settings=LoopSettings(
-                        pacing=args.pacing, handover=getattr(args, "handover", "bridge")
-                    ),
+                    settings=LoopSettings(pacing=args.pacing, handover=getattr(args, "handover", "bridge")),
                     operator="bench",
                 )
                 res = runner.run_trial(trial["trial_id"])

@@ -79,11 +79,15 @@ def _run(args: argparse.Namespace) -> int:
         raise UserError(f"--demos: {args.demos} is not a demonstration store (no index.json)")
     if args.init_from is not None:
         if args.resume:
-            raise UserError("--init-from and --resume exclude each other (a resumed fine-tune keeps its origin)")
+            raise UserError(
+                "--init-from and --resume exclude each other (a resumed fine-tune keeps its origin)"
+            )
         if not args.init_from.is_file():
             raise UserError(f"--init-from: no checkpoint at {args.init_from}")
         if args.prediction_type is not None or args.num_points is not None:
-            raise UserError("--init-from: the configuration comes from that checkpoint; drop --prediction-type/--num-points")
+            raise UserError(
+                "--init-from: the configuration comes from that checkpoint; drop --prediction-type/--num-points"
+            )
     if args.out.exists() and not (args.resume or args.force):
         raise UserError(f"--out: {args.out} exists; pass --resume to continue it or --force to overwrite")
     if args.resume and not args.out.is_file():

@@ -280,7 +280,9 @@ class TrialRunner:
                     "control_rate_hz": self.settings.control_rate_hz,
                     "controller": {
                         **cfg.__dict__,
-                        "handover": self.settings.handover if self.settings.pacing == "realtime" else "lockstep",
+                        "handover": self.settings.handover
+                        if self.settings.pacing == "realtime"
+                        else "lockstep",
                         "request_lead": "adaptive"
                         if self.settings.pacing == "realtime" and self.settings.handover == "early"
                         else 0.0,
@@ -376,8 +378,10 @@ class TrialRunner:
         # A policy with T_o > 1 is handed the observations one action period apart before the current one, as
         # its demonstrations paired consecutive 15 Hz steps (not the ones it was last asked about, a chunk ago).
         obs_steps = max(int(loaded.observation_steps), 1)
-        recent: collections.deque[tuple[float, np.ndarray, np.ndarray, np.ndarray | None]] = collections.deque(
-            maxlen=max(1, round((obs_steps - 1) * cc.dt_action_s * self.settings.control_rate_hz) + 2)
+        recent: collections.deque[tuple[float, np.ndarray, np.ndarray, np.ndarray | None]] = (
+            collections.deque(
+                maxlen=max(1, round((obs_steps - 1) * cc.dt_action_s * self.settings.control_rate_hz) + 2)
+            )
         )
 
         def history_at(t_now: float) -> list[tuple] | None:
@@ -601,7 +605,9 @@ class TrialRunner:
         loop["ta_age_ms_p50"], loop["ta_age_ms_p95"] = _pct(ta_age_ms, 50), _pct(ta_age_ms, 95)
         loop["request_lead_ms_p50"] = _pct(leads_ms, 50)
         counts = getattr(controller.adapter, "counts", None) if async_ta else None
-        if counts is not None:  # where the clouds went (ProcessAdapter): what a fresh-correction rate is made of
+        if (
+            counts is not None
+        ):  # where the clouds went (ProcessAdapter): what a fresh-correction rate is made of
             loop["adaptation_counts"] = dict(counts)
         loop["tick_parts_ms"] = {
             k: {"p50": _pct(v, 50), "p95": _pct(v, 95), "mean": float(np.mean(v)) if v else None}

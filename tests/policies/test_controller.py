@@ -72,7 +72,10 @@ def test_chunk_requests_follow_the_chunk_period() -> None:
 def test_a_bridged_chunk_gives_its_next_actions_until_the_next_arrives() -> None:
     cfg = ControllerConfig(use_adaptation=False)
     dt = cfg.dt_action_s
-    held, bridged = Controller(cfg), Controller(cfg, bridge_actions=cfg.prediction_horizon - cfg.execution_horizon)
+    held, bridged = (
+        Controller(cfg),
+        Controller(cfg, bridge_actions=cfg.prediction_horizon - cfg.execution_horizon),
+    )
     for c in (held, bridged):
         c.accept_chunk(0.0, chunk())
     # past T_a actions: holding gives no command; bridging gives the chunk's predicted action T_a, then T_a + 1

@@ -175,7 +175,12 @@ def test_fine_tuning_starts_from_the_checkpoint_and_says_so(demos: Path, tmp_pat
 
     from studyapp.cli import main
 
-    assert main(["checkpoint", "bundle", str(tuned), "--to", str(tmp_path / "bundled"), "--command", "train ..."]) == 0
+    assert (
+        main(
+            ["checkpoint", "bundle", str(tuned), "--to", str(tmp_path / "bundled"), "--command", "train ..."]
+        )
+        == 0
+    )
     meta = json.loads((tmp_path / "bundled" / "ours.json").read_text())
     assert meta["init_from"] == origin and meta["training_command"] == "train ..."
     with open(tmp_path / "bundled" / "ours.pt", "rb") as f:
@@ -193,7 +198,9 @@ def test_fine_tuning_starts_from_the_checkpoint_and_says_so(demos: Path, tmp_pat
     save_checkpoint(stripped, strip_for_inference(src))
     again = tmp_path / "again.pt"
     train(method="ours", demos=more, out=again, epochs=1, seed=2, init_from=stripped)
-    assert distance(load_checkpoint(again), "ema_state_dict") < 0.1 * distance(load_checkpoint(fresh), "ema_state_dict")
+    assert distance(load_checkpoint(again), "ema_state_dict") < 0.1 * distance(
+        load_checkpoint(fresh), "ema_state_dict"
+    )
     with pytest.raises(TrainingError, match="not 'dp3'"):
         train(method="dp3", demos=more, out=tmp_path / "d.pt", epochs=1, init_from=base)
     with pytest.raises(TrainingError, match="no checkpoint"):

@@ -97,7 +97,12 @@ def test_postures_can_be_drawn_from_a_sub_range(tmp_path: Path, capsys: pytest.C
     # Targeted collection: where a policy is weak (a corner of the posture range), record more there.
     out = tmp_path / "corner"
     base = ["demos", "record", "--backend", "sim", "--no-images", "--num-points", "64", "--seed", "6"]
-    assert main([*base, "--episodes", "2", "--out", str(out), "--shoulder-deg", "15,22.5", "--elbow-deg", "40,45"]) == 0
+    assert (
+        main(
+            [*base, "--episodes", "2", "--out", str(out), "--shoulder-deg", "15,22.5", "--elbow-deg", "40,45"]
+        )
+        == 0
+    )
     assert main([*base, "--episodes", "1", "--out", str(out), "--shoulder-deg=-22.5,-20"]) == 0  # appends
     first, second, third = DemoStore.open(out).episodes
     assert -22.5 <= np.degrees(third["arm_config"]["shoulder_rad"]) <= -20

@@ -106,10 +106,13 @@ def test_a_two_step_policy_gets_the_observation_one_action_earlier(study, world,
     res = runner(study, world, fakes, policy=policy).run_trial(first_trial(study, "dp3"))
     assert res.termination_reason == "dressing_complete"
     with study.read() as s:
-        tel = read_recording(study.path / s.get(Attempt, res.attempt_id).recording_path)["streams"]["telemetry"]
+        tel = read_recording(study.path / s.get(Attempt, res.attempt_id).recording_path)["streams"][
+            "telemetry"
+        ]
     first, *later = policy.requests
     assert first[1] == []  # nothing earlier at the trial's start (the policy pads with the current frame)
     assert len(later) >= 5
+
     def tick_of(T: np.ndarray) -> float:  # the time of the (first) tick whose measured pose this is
         same = np.flatnonzero(np.all(np.isclose(tel["T_base_tcp"], T, rtol=0, atol=1e-12), axis=(1, 2)))
         return float(tel["t_s"][same[0]])
