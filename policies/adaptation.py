@@ -157,12 +157,31 @@ class ReferenceRegion:
 
     ``register(reference, current)`` is ``ReferenceRegion(reference).register(current)``; the adapter keeps
     one per chunk, since every execution step registers the same R_t.
+
+    ``axis`` (3,), the arm's axis at a band-shaped region: the initial guess then aligns the two centroids
+    across the axis only. Along it a band's centroid is where the garment boundary cut it, not where the arm
+    is (a frame whose region is cut 10 cm further along would otherwise start, and on a near-tube stay,
+    10 cm off: measured in simulation on still arms, the adaptation's only large errors); GICP still slides
+    the band along the axis as far as the shapes pin it.
     """
 
-    def __init__(self, reference: np.ndarray, config: RegistrationConfig | None = None) -> None:
+    def __init__(
+        self,
+        reference: np.ndarray,
+        config: RegistrationConfig | None = None,
+        *,
+        axis: np.ndarray | None = None,
+    ) -> None:
         self.config = config or RegistrationConfig()
         self.points = _check_cloud(reference, "reference")
         self.centre = self.points.mean(axis=0) if len(self.points) else np.zeros(3)
+        self.axis = None
+        if axis is not None:
+            a = np.asarray(axis, dtype=np.float64).reshape(-1)
+            norm = float(np.linalg.norm(a)) if a.shape == (3,) else 0.0
+            if not np.isfinite(norm) or norm == 0.0:
+                raise ValueError(f"axis: expected a non-zero 3-vector, got {axis!r}")
+            self.axis = a / norm
         self._ref0 = self.points - self.centre
         self._source = None
         if len(self.points) >= self.config.min_points:
@@ -180,7 +199,10 @@ class ReferenceRegion:
         cur0 = current - self.centre
         init = np.eye(4)
         if cfg.centroid_init:
-            init[:3, 3] = cur0.mean(axis=0)
+            shift = cur0.mean(axis=0)
+            if self.axis is not None:  # across the axis only (see the class)
+                shift = shift - (shift @ self.axis) * self.axis
+            init[:3, 3] = shift
         target, target_tree = _prepared(cur0, cfg.covariance_neighbors)
         result = _align(target, self._source, target_tree, init, cfg)
         T = np.asarray(result.T_target_source, dtype=np.float64)
@@ -288,6 +310,25 @@ def remove_roll(T: np.ndarray, axis: np.ndarray, pivot: np.ndarray) -> np.ndarra
     return out
 
 
+def remove_slide(T: np.ndarray, axis: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """T without the pivot's displacement along ``axis`` (its rotation and its motion across the axis kept).
+
+    Along the arm a band of it shows where it was cut, not where the arm is: its end is the garment boundary,
+    and that moves as the robot draws the sleeve on, or jumps when a frame's region is cut elsewhere. A
+    registration's slide along the axis is that cut moving (measured on still arms in simulation: the
+    adaptation's only large errors, 5-14 cm, were such slides), and following it would chase the robot's own
+    progress. The arm's motion across its axis, which the band pins, is kept.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    pivot = np.asarray(pivot, dtype=np.float64)
+    d = T[:3, :3] @ pivot + T[:3, 3] - pivot
+    out = T.copy()
+    out[:3, 3] -= (d @ a) * a
+    return out
+
+
 def arm_centric_correction(
     T: np.ndarray, centre: np.ndarray, rho: float, eps: float
 ) -> tuple[np.ndarray, float]:
@@ -317,6 +358,14 @@ class AdapterConfig:
     correction (||Log T|| in the twist norm, metres and radians together, as in the paper, measured in the
     arm-centric frame at the reference ROI's centroid); ``suppress_roll`` drops the registration's rotation
     about the ROI's own axis, which a near-tubular band cannot observe (see :func:`remove_roll`);
+    ``lateral_init``: GICP starts from the two regions' centroids aligned across the arm's axis only, for the
+    same reason along it (see :class:`ReferenceRegion`); ``suppress_slide`` drops the registration's
+    displacement along that axis (see :func:`remove_slide`);
+    ``max_region_speed_m_s`` and ``speed_slack_m``: a registration that would have the reference region
+    move faster than this since the last trusted correction (plus the slack, the estimate's own noise) is
+    not trusted: an arm does not jump centimetres between two frames 17 ms apart, a region cut from
+    another stretch of the arm does. It needs the clouds' times (``t_s``); 0 switches the check off. An
+    untrusted registration holds the chunk's last trusted correction (the identity at its start).
     ``shoulder_reset_m``: when no cloud point lies this close to the tracked shoulder estimate, the
     estimate falls back to the configured one; ``shoulder_track_max_m``: how far the tracked estimate may
     move from the configured shoulder (0: no tracking).
@@ -330,6 +379,10 @@ class AdapterConfig:
     shoulder_reset_m: float = 0.08
     shoulder_track_max_m: float = 0.02
     suppress_roll: bool = True
+    lateral_init: bool = True
+    suppress_slide: bool = True
+    max_region_speed_m_s: float = 3.0
+    speed_slack_m: float = 0.01
     region: ArmRegionConfig = field(default_factory=ArmRegionConfig)
     # One GICP pass in the loop: on 96-point bands the trimmed refit leaves the median error unchanged
     # (measured) and costs a third of the registration time.
@@ -349,6 +402,8 @@ class AdapterConfig:
             ("eps", True),
             ("shoulder_reset_m", True),
             ("shoulder_track_max_m", False),
+            ("max_region_speed_m_s", False),
+            ("speed_slack_m", False),
         ):
             value = float(getattr(self, name))
             if not np.isfinite(value) or value < 0 or (positive and value == 0):
@@ -360,8 +415,8 @@ class AdapterConfig:
 
 @dataclass(frozen=True)
 class RegionEstimate:
-    """The field and regions of one cloud: source index, phi (N,), the regions, the ROI's points (K, 3), and
-    the shoulder estimate the field's source was taken from."""
+    """The field and regions of one cloud: source index, phi (N,), the regions, the ROI's points (K, 3), the
+    shoulder estimate the field's source was taken from, and the cloud's time (s; None: not given)."""
 
     source_index: int
     phi: np.ndarray
@@ -370,6 +425,7 @@ class RegionEstimate:
     field_ms: float
     region_ms: float
     shoulder_base_m: np.ndarray | None = None
+    t_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -426,6 +482,10 @@ class TrajectoryAdapter:
         self._reference_shoulder = self.shoulder_base_m.copy()
         self._direction_hint: np.ndarray | None = None
         self._prepared_reference: ReferenceRegion | None = None
+        self._held_T = np.eye(
+            4
+        )  # the chunk's last trusted correction (before the bound) and its cloud's time
+        self._held_t: float | None = None
         self._step = 0
 
     @staticmethod
@@ -456,9 +516,11 @@ class TrajectoryAdapter:
 
     # ------------------------------------------------------------------------------ regions
 
-    def estimate_regions(self, points_base: np.ndarray) -> RegionEstimate:
-        """Field, U and R of one cloud (N, 3) in the base frame, from the current shoulder estimate."""
+    def estimate_regions(self, points_base: np.ndarray, t_s: float | None = None) -> RegionEstimate:
+        """Field, U and R of one cloud (N, 3) in the base frame, from the current shoulder estimate; ``t_s``
+        the cloud's time (its exposure), for the speed check."""
         points = _check_cloud(points_base, "points_base")
+        t_s = None if t_s is None else float(t_s)
         cfg = self.config
         t0 = time.perf_counter()
         if len(points) < max(2 * cfg.knn_k, 16):  # nothing to see (arm out of the crop box, camera dropout)
@@ -480,6 +542,7 @@ class TrajectoryAdapter:
                 (time.perf_counter() - t0) * 1e3,
                 0.0,
                 self.shoulder_base_m.copy(),
+                t_s,
             )
         dist = np.linalg.norm(points - self.shoulder_base_m, axis=1)
         source = int(np.argmin(dist))
@@ -506,32 +569,45 @@ class TrajectoryAdapter:
             field_ms=(t1 - t0) * 1e3,
             region_ms=(t2 - t1) * 1e3,
             shoulder_base_m=self.shoulder_base_m.copy(),
+            t_s=t_s,
         )
 
     # ------------------------------------------------------------------------------ the loop
 
     def set_reference(
-        self, points_base: np.ndarray | None = None, *, estimate: RegionEstimate | None = None
+        self,
+        points_base: np.ndarray | None = None,
+        *,
+        estimate: RegionEstimate | None = None,
+        t_s: float | None = None,
     ) -> RegionEstimate:
-        """Take the reference region R_t from the cloud the chunk was predicted from (the controller's hook),
-        or install ``estimate``, that cloud's regions computed earlier (an asynchronous adapter estimates them
-        while the chunk is being predicted)."""
+        """Take the reference region R_t from the cloud the chunk was predicted from (the controller's hook;
+        ``t_s`` its time), or install ``estimate``, that cloud's regions computed earlier (an asynchronous
+        adapter estimates them while the chunk is being predicted)."""
         if (points_base is None) == (estimate is None):
             raise ValueError("set_reference: expected exactly one of points_base and estimate")
-        self._reference = estimate if estimate is not None else self.estimate_regions(points_base)
-        shoulder = self._reference.shoulder_base_m
-        self._reference_shoulder = (self.shoulder_base_m if shoulder is None else shoulder).copy()
-        self._prepared_reference = None
+        self._install_reference(estimate if estimate is not None else self.estimate_regions(points_base, t_s))
         return self._reference
 
-    def correction(self, points_base: np.ndarray) -> tuple[np.ndarray, dict[str, object]]:
-        """T^lambda (4, 4) for the newest cloud against the reference region, and diagnostics.
+    def _install_reference(self, estimate: RegionEstimate) -> None:
+        self._reference = estimate
+        shoulder = estimate.shoulder_base_m
+        self._reference_shoulder = (self.shoulder_base_m if shoulder is None else shoulder).copy()
+        self._prepared_reference = None
+        self._held_T, self._held_t = np.eye(4), estimate.t_s
+
+    def correction(
+        self, points_base: np.ndarray, t_s: float | None = None
+    ) -> tuple[np.ndarray, dict[str, object]]:
+        """T^lambda (4, 4) for the newest cloud (``t_s`` its time) against the reference region, and
+        diagnostics.
 
         Without a reference yet, this cloud becomes the reference and the correction is the identity.
-        Diagnostics: T (the registration's transform, identity if untrusted), lambda, trusted, reason,
-        converged, inliers, rmse_m, fitness, roi_size, region_complete, roi_indices and timings_ms.
+        Diagnostics: T (the transform the correction bounds: the registration's when trusted, else the
+        chunk's last trusted one, ``held``), lambda, trusted, reason, converged, inliers, rmse_m, fitness,
+        roi_size, region_complete, roi_indices and timings_ms.
         """
-        return self.correction_for(self.estimate_regions(points_base))
+        return self.correction_for(self.estimate_regions(points_base, t_s))
 
     def correction_for(self, estimate: RegionEstimate) -> tuple[np.ndarray, dict[str, object]]:
         """:meth:`correction` of a cloud whose regions are already estimated (the estimate of the newest cloud
@@ -550,15 +626,20 @@ class TrajectoryAdapter:
             "roi_indices": estimate.regions.roi_indices,
         }
         if self._reference is None:
-            self._reference = estimate
+            self._install_reference(estimate)
             self._reference_shoulder = self.shoulder_base_m.copy()
-            self._prepared_reference = None
             T_lambda = np.eye(4)
-            diag.update(T=np.eye(4), lambda_=0.0, trusted=True, reason="reference set", registration=None)
+            diag.update(
+                T=np.eye(4), lambda_=0.0, trusted=True, held=False, reason="reference set", registration=None
+            )
         else:
             t_reg = time.perf_counter()
             if self._prepared_reference is None:
-                self._prepared_reference = ReferenceRegion(self._reference.roi_points, cfg.registration)
+                self._prepared_reference = ReferenceRegion(
+                    self._reference.roi_points,
+                    cfg.registration,
+                    axis=self._reference.regions.axis_direction if cfg.lateral_init else None,
+                )
             reg = self._prepared_reference.register(estimate.roi_points)
             timings["registration"] = (time.perf_counter() - t_reg) * 1e3
             t_proj = time.perf_counter()
@@ -566,17 +647,28 @@ class TrajectoryAdapter:
             centre = (
                 self._reference.roi_points.mean(axis=0) if len(self._reference.roi_points) else np.zeros(3)
             )
-            if cfg.suppress_roll and reg.trusted:
-                T = remove_roll(T, self._reference.regions.axis_direction, centre)
-            T_lambda, lam = arm_centric_correction(T, centre, cfg.rho, cfg.eps)
-            if reg.trusted:
+            trusted, reason = reg.trusted, reg.reason
+            axis = self._reference.regions.axis_direction
+            if cfg.suppress_roll and trusted:
+                T = remove_roll(T, axis, centre)
+            if cfg.suppress_slide and trusted:
+                T = remove_slide(T, axis, centre)
+            if trusted:
+                reason = self._too_fast(T, estimate.t_s)
+                trusted = not reason
+            if trusted:
+                self._held_T, self._held_t = T, estimate.t_s
                 self.shoulder_base_m = self._track_shoulder(T)
+            else:
+                T = self._held_T
+            T_lambda, lam = arm_centric_correction(T, centre, cfg.rho, cfg.eps)
             timings["projection"] = (time.perf_counter() - t_proj) * 1e3
             diag.update(
                 T=T,
                 lambda_=lam,
-                trusted=reg.trusted,
-                reason=reg.reason,
+                trusted=trusted,
+                held=not trusted,
+                reason=reason,
                 converged=reg.converged,
                 inliers=reg.inliers,
                 rmse_m=reg.rmse_m,
@@ -588,16 +680,42 @@ class TrajectoryAdapter:
         diag["timings_ms"] = timings
         return T_lambda, diag
 
+    def _too_fast(self, T: np.ndarray, t_s: float | None) -> str:
+        """Why T moves the reference region faster than an arm can since the last trusted correction ("" if
+        it does not, or if either time is unknown)."""
+        cfg = self.config
+        if cfg.max_region_speed_m_s == 0 or t_s is None or self._held_t is None or self._reference is None:
+            return ""
+        ref = self._reference.roi_points
+        moved = float(
+            np.sqrt(
+                np.mean(
+                    np.sum(
+                        (se3.transform_points(T, ref) - se3.transform_points(self._held_T, ref)) ** 2, axis=1
+                    )
+                )
+            )
+        )
+        dt = max(t_s - self._held_t, 0.0)
+        allowed = cfg.speed_slack_m + cfg.max_region_speed_m_s * dt
+        if moved <= allowed:
+            return ""
+        return (
+            f"too fast: the region would move {moved:.3f} m in {dt:.3f} s "
+            f"(at most {allowed:.3f} m at {cfg.max_region_speed_m_s:g} m/s)"
+        )
+
     def new_chunk(
         self,
         positions_base: np.ndarray,
         orientations: np.ndarray | None = None,
         points_base: np.ndarray | None = None,
+        t_s: float | None = None,
     ) -> RegionEstimate | None:
         """Start a chunk: (T_a, 3) position targets (base frame) and their orientations (T_a, ...), kept as is.
 
-        With ``points_base`` (the cloud the chunk was predicted from) the reference region is taken now;
-        otherwise from the next ``step``'s cloud.
+        With ``points_base`` (the cloud the chunk was predicted from, ``t_s`` its time) the reference region
+        is taken now; otherwise from the next ``step``'s cloud.
         """
         positions = np.asarray(positions_base, dtype=np.float64)
         if positions.ndim != 2 or positions.shape[1] != 3 or len(positions) == 0:
@@ -610,19 +728,21 @@ class TrajectoryAdapter:
         self._chunk_orientations = None if orientations is None else orientations.copy()
         self._reference = None
         self._prepared_reference = None
+        self._held_T, self._held_t = np.eye(4), None
         self._step = 0
         if points_base is not None:
-            return self.set_reference(points_base)
+            return self.set_reference(points_base, t_s=t_s)
         return None
 
-    def step(self, points_base: np.ndarray) -> AdaptationStep:
-        """One execution step on the newest cloud (N, 3): the adapted pending targets and diagnostics."""
+    def step(self, points_base: np.ndarray, t_s: float | None = None) -> AdaptationStep:
+        """One execution step on the newest cloud (N, 3; ``t_s`` its time): the adapted pending targets and
+        diagnostics."""
         if self._chunk_positions is None:
             raise RuntimeError("step() before new_chunk(): there is no chunk to adapt")
         if self._step >= len(self._chunk_positions):
             raise RuntimeError(f"the chunk has {len(self._chunk_positions)} steps; call new_chunk() for more")
         t0 = time.perf_counter()
-        T_lambda, diag = self.correction(points_base)
+        T_lambda, diag = self.correction(points_base, t_s)
         t1 = time.perf_counter()
         pending = self._chunk_positions[self._step :]
         adapted = se3.transform_points(T_lambda, pending)

@@ -40,12 +40,17 @@ class MotionAdapter(Protocol):
     each chunk it requests, and hands it whole frames (it samples them itself).
     """
 
-    def set_reference(self, points_base: np.ndarray) -> None:
-        """Take the reference region R_t from the cloud the chunk was predicted from."""
+    def set_reference(self, points_base: np.ndarray, t_s: float | None = None) -> None:
+        """Take the reference region R_t from the cloud the chunk was predicted from (``t_s``: its time)."""
         ...
 
-    def correction(self, points_base: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """The bounded correction T^lambda (4, 4) for the current cloud, and diagnostics."""
+    def correction(
+        self, points_base: np.ndarray, t_s: float | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """The bounded correction T^lambda (4, 4) for the current cloud (``t_s``: its time), and diagnostics.
+
+        The times are the clouds' own (their exposure, in any one clock): the adaptation checks with them
+        that a correction does not move the arm faster than an arm moves."""
         ...
 
 
@@ -113,8 +118,17 @@ class Controller:
     def mark_requested(self, now_s: float) -> None:
         self._requested_at = now_s
 
-    def accept_chunk(self, t_obs_s: float, poses: np.ndarray, points_base: np.ndarray | None = None) -> bool:
-        """Install a chunk predicted from the observation at `t_obs_s`. An older chunk than the current is dropped."""
+    def accept_chunk(
+        self,
+        t_obs_s: float,
+        poses: np.ndarray,
+        points_base: np.ndarray | None = None,
+        points_t_s: float | None = None,
+    ) -> bool:
+        """Install a chunk predicted from the observation at `t_obs_s`. An older chunk than the current is dropped.
+
+        `points_base` is the cloud it was predicted from (the adaptation's reference), `points_t_s` that cloud's
+        own time."""
         poses = np.asarray(poses, dtype=float)
         if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) < self.config.execution_horizon:
             # a BC-LSTM step gives one action: its controller runs with execution_horizon = 1
@@ -125,12 +139,14 @@ class Controller:
             return False
         self._poses, self._t_obs = poses, t_obs_s
         if self.config.use_adaptation and self.adapter is not None and points_base is not None:
-            self.adapter.set_reference(points_base)
+            self.adapter.set_reference(points_base, t_s=points_t_s)
         self.stats["chunks"] += 1
         return True
 
-    def command(self, now_s: float, points_base: np.ndarray | None = None) -> Command:
-        """The target for time `now_s`, adapted to the newest cloud when TA is on."""
+    def command(
+        self, now_s: float, points_base: np.ndarray | None = None, points_t_s: float | None = None
+    ) -> Command:
+        """The target for time `now_s`, adapted to the newest cloud (`points_t_s` its own time) when TA is on."""
         eye = np.eye(4)
         self.stats["commands"] += 1
         if self._poses is None or self._t_obs is None:
@@ -145,7 +161,7 @@ class Controller:
         target = self._poses[i]
         correction, diag = eye, {}
         if cfg.use_adaptation and self.adapter is not None and points_base is not None:
-            correction, diag = self.adapter.correction(points_base)
+            correction, diag = self.adapter.correction(points_base, t_s=points_t_s)
             # TA moves the position only; the predicted orientation is kept (paper, Eq. 12).
             target = target.copy()
             target[:3, 3] = correction[:3, :3] @ target[:3, 3] + correction[:3, 3]

@@ -147,11 +147,12 @@ def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> No
     """The adaptation child. Messages, answered in order, one reply each:
 
     ("trial", shoulder)                   -> ("ok",)            a fresh adapter
-    ("observe", generation, key, cloud, sent_at) -> ("correction", ...)
+    ("observe", generation, key, cloud, t_s, sent_at) -> ("correction", ...)
         a chunk's observation, a frame like any other whose regions are also kept under ``key``
     ("reference", generation, key)        -> ("correction", ...) or ("reference", generation)
         the observation ``key`` becomes the reference; the newest frame's regions are registered to it at once
-    ("frame", generation, cloud, sent_at) -> ("correction", generation, T, diagnostics, compute_ms, sent_at)
+    ("frame", generation, cloud, t_s, sent_at) -> ("correction", generation, T, diagnostics, compute_ms, sent_at)
+    (``t_s``: the cloud's own time, for the adaptation's speed check; ``sent_at``: when it was handed over)
     """
     from studyapp.runtime import single_threaded_blas
 
@@ -188,8 +189,8 @@ def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> No
             if adapter is None:
                 raise RuntimeError(f"{kind!r} before a trial was started")
             if kind == "observe":
-                _, generation, key, points, sent_at = msg
-                estimate = observed[key] = adapter.estimate_regions(cloud(points))
+                _, generation, key, points, t_s, sent_at = msg
+                estimate = observed[key] = adapter.estimate_regions(cloud(points), t_s)
                 newest = (estimate, sent_at)
                 correct(estimate, generation, sent_at, t)
             elif kind == "reference":
@@ -202,8 +203,8 @@ def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> No
                 else:
                     conn.send(("reference", generation))
             else:  # frame
-                _, generation, points, sent_at = msg
-                estimate = adapter.estimate_regions(cloud(points))
+                _, generation, points, t_s, sent_at = msg
+                estimate = adapter.estimate_regions(cloud(points), t_s)
                 newest = (estimate, sent_at)
                 correct(estimate, generation, sent_at, t)
         except Exception as exc:  # the runner sees the child's error as its own
@@ -242,7 +243,10 @@ class ProcessAdapter:
     def __init__(
         self, config: Any = None, *, num_points: int = 1024, niceness: int = 5, timeout_s: float = 60.0
     ) -> None:
-        self._conn, self._proc = _spawn(_serve_adapter, (config, niceness, num_points), "adaptation")
+        from policies.adaptation import AdapterConfig
+
+        self.config = config if config is not None else AdapterConfig()  # what the child runs, for the record
+        self._conn, self._proc = _spawn(_serve_adapter, (self.config, niceness, num_points), "adaptation")
         self.timeout_s = timeout_s
         self._outstanding = 1  # replies not yet read: the "ready"
         self._generation = 0
@@ -253,6 +257,7 @@ class ProcessAdapter:
     def _reset_state(self) -> None:
         self._in_flight: set[float] = set()  # send stamps of the clouds with the child (replies carry them)
         self._waiting: np.ndarray | None = None  # newest cloud not yet handed over (the caller's object)
+        self._waiting_t: float | None = None  # its time
         self._last_cloud: np.ndarray | None = None
         self._T = np.eye(4)
         self._diag: dict[str, Any] = {}
@@ -313,21 +318,25 @@ class ProcessAdapter:
     def _send_waiting(self) -> None:
         if not self._in_flight and self._waiting is not None:
             sent_at = time.perf_counter()
-            self._send("frame", self._generation, np.ascontiguousarray(self._waiting), sent_at)
+            self._send(
+                "frame", self._generation, np.ascontiguousarray(self._waiting), self._waiting_t, sent_at
+            )
             self._in_flight.add(sent_at)
             self.counts["handed"] += 1
             self._waiting = None
 
-    def observe(self, points_base: np.ndarray, *, frame: np.ndarray | None = None) -> None:
-        """A chunk is being predicted from this cloud: the child registers it like a frame (a correction comes
-        back) and keeps its regions for the chunk's reference. ``frame``: the camera frame the cloud was
-        sampled from, which is then not handed over a second time."""
+    def observe(
+        self, points_base: np.ndarray, *, frame: np.ndarray | None = None, t_s: float | None = None
+    ) -> None:
+        """A chunk is being predicted from this cloud (``t_s``: its time): the child registers it like a frame
+        (a correction comes back) and keeps its regions for the chunk's reference. ``frame``: the camera frame
+        the cloud was sampled from, which is then not handed over a second time."""
         key = self._next_key
         self._next_key += 1
         self._observed.append((key, points_base))  # the caller's object: set_reference finds it by identity
         del self._observed[:-4]  # a chunk is accepted or dropped long before four more are requested
         sent_at = time.perf_counter()
-        self._send("observe", self._generation, key, np.ascontiguousarray(points_base), sent_at)
+        self._send("observe", self._generation, key, np.ascontiguousarray(points_base), t_s, sent_at)
         self._in_flight.add(sent_at)
         self.counts["handed"] += 1
         if frame is not None:
@@ -337,21 +346,24 @@ class ProcessAdapter:
             if self._waiting is frame:
                 self._waiting = None
 
-    def set_reference(self, points_base: np.ndarray) -> None:
+    def set_reference(self, points_base: np.ndarray, t_s: float | None = None) -> None:
         key = next((k for k, c in reversed(self._observed) if c is points_base), None)
         if key is None:  # not announced by observe(): announce it now (the child estimates it first)
-            self.observe(points_base)
+            self.observe(points_base, t_s=t_s)
             key = self._observed[-1][0]
         self._generation += 1
         self._send("reference", self._generation, key)
         self._T, self._diag, self._fresh = np.eye(4), {}, False
 
-    def correction(self, points_base: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    def correction(
+        self, points_base: np.ndarray, t_s: float | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         self._drain()
         if points_base is not self._last_cloud:  # a new cloud: it waits for the child (newest wins)
             self.counts["clouds"] += 1
             self.counts["superseded"] += self._waiting is not None
             self._last_cloud = self._waiting = points_base
+            self._waiting_t = t_s
         self._send_waiting()
         if self.wait:
             self._drain(block=True)

@@ -14,6 +14,7 @@ thread; a late tick or a chunk that is not ready in time is a real miss.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import sys
 import threading
@@ -288,6 +289,8 @@ class TrialRunner:
                         else 0.0,
                     },
                     "limits": self.limits.__dict__,
+                    # every setting of the trajectory adaptation (bound, gates, speed check), when it runs
+                    "adaptation": _adapter_settings(adapter),
                     "protocol_sha256": self.study.protocol.sha256,
                 },
             )
@@ -327,7 +330,7 @@ class TrialRunner:
         supervisor = SafetySupervisor(self.limits)
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference") if realtime else None
         pending: Future | None = None
-        pending_obs: tuple[float, np.ndarray] | None = None
+        pending_obs: tuple[float, np.ndarray, float] | None = None  # request time, cloud, its exposure
         phase = "static_insertion"
         t0 = b.now_s()
         t_motion = None
@@ -417,9 +420,10 @@ class TrialRunner:
                         controller.request_lead_s = request_lead(infer_ms)
                         leads_ms.append(controller.request_lead_s * 1000.0)
                     assert pending_obs is not None
-                    if controller.accept_chunk(pending_obs[0], poses, pending_obs[1]):
+                    t_req, cloud, cloud_t = pending_obs
+                    if controller.accept_chunk(t_req, poses, cloud, cloud_t):
                         chunk_times.append(now)
-                        rec.record("clouds", t_obs_s=pending_obs[0], points_base=pending_obs[1])
+                        rec.record("clouds", t_obs_s=t_req, points_base=cloud)
                     pending = None
                 state = b.robot_state()
                 new_frame = b.camera_frame()
@@ -482,22 +486,24 @@ class TrialRunner:
                     if sampled is None:
                         sampled = observation_cloud(frame)
                     if async_ta:  # the adaptation process estimates the reference while the network samples
-                        controller.adapter.observe(sampled, frame=frame.points_base)
+                        controller.adapter.observe(sampled, frame=frame.points_base, t_s=frame.t_s)
                     if realtime:
                         assert pool is not None
-                        pending_obs = (obs_t, sampled)
+                        pending_obs = (obs_t, sampled, frame.t_s)
                         pending = pool.submit(_timed_predict, loaded.policy, pts, T, img, hist)
                     else:
                         poses, dt_ms = _timed_predict(loaded.policy, pts, T, img, hist)
                         infer_ms.append(dt_ms)
-                        if controller.accept_chunk(obs_t, poses, sampled):
+                        if controller.accept_chunk(obs_t, poses, sampled, frame.t_s):
                             chunk_times.append(now)
                             rec.record("clouds", t_obs_s=obs_t, points_base=sampled)
 
                 # -- adaptation and command (50 Hz) ------------------------------------------------------
                 t_ta = time.perf_counter()
                 cmd = controller.command(
-                    now, frame.points_base if async_ta and frame is not None else sampled
+                    now,
+                    frame.points_base if async_ta and frame is not None else sampled,
+                    None if frame is None else frame.t_s,
                 )
                 fresh_correction = False
                 if loaded.use_adaptation and cmd.T_base_target is not None:
@@ -725,6 +731,11 @@ class TrialRunner:
             committed=simulated,
             loop=summary["loop"],
         )
+
+
+def _adapter_settings(adapter: Any) -> dict[str, Any] | None:
+    config = getattr(adapter, "config", None)
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else None
 
 
 def _timed_predict(

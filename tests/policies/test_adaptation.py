@@ -16,6 +16,7 @@ from hardware.sim.synthetic_arm import (
 from policies import se3
 from policies.adaptation import (
     AdapterConfig,
+    ReferenceRegion,
     RegistrationConfig,
     TrajectoryAdapter,
     bounded_correction,
@@ -249,3 +250,100 @@ def test_remove_roll_keeps_the_swing_and_the_pivot():
     # A pure roll about the axis is removed entirely.
     roll = rigid_motion(0.3 * np.array([0.0, 0.0, 1.0]), [0.0, 0.0, 0.0], np.array([0.1, 0.2, 0.0]))
     np.testing.assert_allclose(remove_roll(roll, [0.0, 0.0, 1.0], [0.1, 0.2, 0.0]), np.eye(4), atol=1e-12)
+
+
+def test_remove_slide_keeps_the_rotation_and_the_motion_across_the_axis():
+    from scipy.spatial.transform import Rotation
+
+    from policies.adaptation import remove_slide
+
+    rng = np.random.default_rng(11)
+    for _ in range(10):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.4, size=3)).as_matrix()
+        T[:3, 3] = rng.normal(scale=0.05, size=3)
+        pivot = rng.normal(scale=0.5, size=3)
+        out = remove_slide(T, axis, pivot)
+        np.testing.assert_array_equal(out[:3, :3], T[:3, :3])
+        before = se3.transform_points(T, pivot[None])[0] - pivot
+        after = se3.transform_points(out, pivot[None])[0] - pivot
+        assert abs(after @ axis) < 1e-12  # nothing along the axis
+        np.testing.assert_allclose(after, before - (before @ axis) * axis, atol=1e-12)  # all across it
+    # A slide along the axis alone is removed entirely; a move across it is kept whole.
+    np.testing.assert_allclose(
+        remove_slide(rigid_motion([0, 0, 0], [0.08, 0, 0]), [1.0, 0, 0], [0.3, 0, 0]), np.eye(4), atol=1e-12
+    )
+    up = rigid_motion([0, 0, 0], [0.0, 0.0, 0.03])
+    np.testing.assert_allclose(remove_slide(up, [1.0, 0, 0], [0.3, 0, 0]), up)
+
+
+def _bands(offset_m: float, seed: int = 3, n: int = 96):
+    """Two regions of interest of one still arm: the n uncovered points nearest the garment boundary, and n
+    points cut ``offset_m`` further toward the shoulder (two frames whose boundary fell at different
+    places); and the arm's axis there."""
+    frame = SyntheticArmScene(seed=seed, torso=False).render(seed=1)
+    est = TrajectoryAdapter(shoulder_base_m=frame.landmarks_base["shoulder"]).estimate_regions(
+        frame.points_base
+    )
+    s = est.regions.axial_m
+    idx = np.flatnonzero(np.isfinite(s) & est.regions.uncovered_mask)
+    order = idx[np.argsort(-s[idx])]  # from the boundary toward the shoulder
+    start = int(np.flatnonzero(s[order] <= s[order[0]] - offset_m)[0])
+    return (
+        frame.points_base[order[:n]],
+        frame.points_base[order[start : start + n]],
+        est.regions.axis_direction,
+    )
+
+
+def test_a_band_cut_further_along_a_still_arm_does_not_pass_for_motion():
+    # Along a near-tube the centroids of two bands say where each was cut, not where the arm went. Started
+    # from them, GICP can stay there and pass its own checks: here (one seeded case, as the simulator's
+    # still-arm trials showed) 11 cm of motion on an arm that did not move. Aligned across the axis only,
+    # the start is right and the estimate is not trusted. (GICP can still slide a band along itself from
+    # there; the speed check below is what bounds such a jump.)
+    first, second, axis = _bands(0.12)
+    centre = first.mean(axis=0)
+
+    def moved(T):
+        return float(np.linalg.norm(se3.transform_points(T, centre[None])[0] - centre))
+
+    full = ReferenceRegion(first).register(second)
+    assert full.trusted and moved(full.T_current_reference) > 0.10
+    lateral = ReferenceRegion(first, axis=axis).register(second)
+    assert not lateral.trusted and moved(lateral.T_current_reference) == 0.0
+    with pytest.raises(ValueError, match="axis"):
+        ReferenceRegion(first, axis=np.zeros(3))
+
+
+def test_a_jump_no_arm_makes_is_not_trusted_and_the_last_correction_is_held():
+    scene = SyntheticArmScene(seed=7, torso=False)
+    f0 = scene.render(seed=1)
+    f1 = scene.render(T_base_motion=rigid_motion([0, 0, 0], [0.0, 0.0, 0.01]), seed=2)  # 1 cm in 17 ms
+    leap = rigid_motion([0, 0, 0], [0.0, 0.0, 0.10])  # 10 cm one frame later: 5.4 m/s
+    f2 = scene.render(T_base_motion=leap, seed=3)
+    cfg = AdapterConfig(rho=1.0, max_region_speed_m_s=3.0, speed_slack_m=0.01)
+    adapter = TrajectoryAdapter(shoulder_base_m=f0.landmarks_base["shoulder"], config=cfg)
+    adapter.set_reference(f0.points_base, t_s=0.0)
+    T1, d1 = adapter.correction(f1.points_base, t_s=1 / 60)
+    assert d1["trusted"] and not d1["held"]
+    T2, d2 = adapter.correction(f2.points_base, t_s=2 / 60)
+    assert not d2["trusted"] and d2["held"] and "too fast" in d2["reason"]
+    assert d2["registration"].trusted  # GICP itself found the leap fine: only its speed is refused
+    np.testing.assert_allclose(T2, T1)  # held, not snapped back to the identity
+    # The same leap 0.1 s later is an arm's speed (1 m/s): it is followed.
+    T3, d3 = adapter.correction(f2.points_base, t_s=1 / 60 + 0.1)
+    assert d3["trusted"], d3["reason"]
+    assert T3[2, 3] == pytest.approx(0.10, abs=0.02)
+    # Without times, or with the check off, nothing is refused for its speed.
+    for config, t in ((cfg, None), (AdapterConfig(rho=1.0, max_region_speed_m_s=0.0), 2 / 60)):
+        other = TrajectoryAdapter(shoulder_base_m=f0.landmarks_base["shoulder"], config=config)
+        other.set_reference(f0.points_base, t_s=None if t is None else 0.0)
+        other.correction(f1.points_base, t_s=None if t is None else 1 / 60)
+        assert other.correction(f2.points_base, t_s=t)[1]["trusted"]
+    # A new reference starts from the identity again.
+    adapter.set_reference(f2.points_base, t_s=1.0)
+    T4, _ = adapter.correction(np.zeros((0, 3)), t_s=1.02)
+    np.testing.assert_array_equal(T4, np.eye(4))

@@ -19,12 +19,14 @@ def chunk(n: int = 8) -> np.ndarray:
 
 class Shift:
     def __init__(self, T: np.ndarray) -> None:
-        self.T, self.refs = T, 0
+        self.T, self.refs, self.times = T, 0, []
 
-    def set_reference(self, points_base: np.ndarray) -> None:
+    def set_reference(self, points_base: np.ndarray, t_s: float | None = None) -> None:
         self.refs += 1
+        self.times.append(("reference", t_s))
 
-    def correction(self, points_base: np.ndarray):
+    def correction(self, points_base: np.ndarray, t_s: float | None = None):
+        self.times.append(("correction", t_s))
         return self.T, {"lambda": 0.5}
 
 
@@ -102,6 +104,16 @@ def test_adaptation_moves_position_and_keeps_orientation() -> None:
     np.testing.assert_allclose(cmd.T_base_target[:3, 3], T[:3, :3] @ poses[1, :3, 3] + T[:3, 3])
     np.testing.assert_allclose(cmd.T_base_target[:3, :3], poses[1, :3, :3])
     assert cmd.diagnostics["lambda"] == 0.5
+
+
+def test_the_clouds_own_times_reach_the_adapter() -> None:
+    # The adaptation's speed check needs when each cloud was taken, not when the controller was asked.
+    adapter = Shift(np.eye(4))
+    c = Controller(ControllerConfig(use_adaptation=True), adapter)
+    c.accept_chunk(1.0, chunk(), points_base=np.zeros((10, 3)), points_t_s=0.98)
+    c.command(1.07, points_base=np.zeros((10, 3)), points_t_s=1.05)
+    c.command(1.08, points_base=np.zeros((10, 3)))
+    assert adapter.times == [("reference", 0.98), ("correction", 1.05), ("correction", None)]
 
 
 def test_bad_chunk_shape_is_refused() -> None:

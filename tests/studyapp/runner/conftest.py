@@ -154,10 +154,10 @@ class MeanShiftAdapter:
     def __init__(self) -> None:
         self.ref: np.ndarray | None = None
 
-    def set_reference(self, points_base: np.ndarray) -> None:
+    def set_reference(self, points_base: np.ndarray, t_s: float | None = None) -> None:
         self.ref = points_base.mean(axis=0)
 
-    def correction(self, points_base: np.ndarray):
+    def correction(self, points_base: np.ndarray, t_s: float | None = None):
         T = np.eye(4)
         if self.ref is not None:
             T[:3, 3] = points_base.mean(axis=0) - self.ref

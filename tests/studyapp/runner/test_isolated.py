@@ -41,13 +41,13 @@ def test_process_policy_matches_in_process_policy() -> None:
     assert not remote._proc.is_alive()
 
 
-def _wait_for_fresh(adapter, points, timeout_s: float = 20.0):
+def _wait_for_fresh(adapter, points, timeout_s: float = 20.0, t_s: float | None = None):
     """Call ``correction`` like the control loop does, tick after tick, until a fresh result comes back."""
     import time
 
     end = time.perf_counter() + timeout_s
     while time.perf_counter() < end:
-        T, diag = adapter.correction(points)
+        T, diag = adapter.correction(points, t_s=t_s)
         if diag["fresh"]:
             return T, diag
         time.sleep(0.002)
@@ -135,3 +135,29 @@ def test_process_adapter_matches_the_in_process_adapter_and_never_mixes_referenc
     finally:
         remote.close()
     assert not remote._proc.is_alive()
+
+
+def test_the_clouds_times_reach_the_childs_speed_check() -> None:
+    # A region leaping 10 cm in one 17 ms frame is refused in the child as in-process: the times go along.
+    from hardware.sim.synthetic_arm import SyntheticArmScene, rigid_motion
+    from policies.adaptation import AdapterConfig
+    from studyapp.runner.isolated import ProcessAdapter
+
+    scene = SyntheticArmScene(seed=7, torso=False)
+    f0 = scene.render(seed=1)
+    f1 = scene.render(T_base_motion=rigid_motion([0, 0, 0], [0.0, 0.0, 0.01]), seed=2)
+    f2 = scene.render(T_base_motion=rigid_motion([0, 0, 0], [0.0, 0.0, 0.10]), seed=3)
+    remote = ProcessAdapter(AdapterConfig(rho=1.0), niceness=0).start_trial(f0.landmarks_base["shoulder"])
+    try:
+        remote.observe(f0.points_base, t_s=0.0)
+        remote.set_reference(f0.points_base)
+        _wait_for_fresh(remote, f1.points_base, t_s=1 / 60)  # the reference against itself comes first
+        T1, d1 = _wait_for_fresh(remote, f1.points_base, t_s=1 / 60)
+        assert d1["trusted"] and T1[2, 3] > 0.005
+        T2, d2 = _wait_for_fresh(remote, f2.points_base, t_s=2 / 60)
+        assert not d2["trusted"] and d2["held"] and "too fast" in d2["reason"]
+        np.testing.assert_allclose(T2, T1)
+        T3, d3 = _wait_for_fresh(remote, f2.points_base.copy(), t_s=0.2)  # the same leap, at an arm's speed
+        assert d3["trusted"] and T3[2, 3] > 0.08
+    finally:
+        remote.close()

@@ -68,6 +68,11 @@ def test_a_good_approach_dresses_through_the_whole_stack(canonical_study, sim) -
     rec = read_recording(path)
     assert rec["sealed"] and rec["meta"]["tier"] == "fast"
     assert len(rec["streams"]["adaptation"]["t_s"]) > 10  # TA ran between chunks
+    # every setting of the adaptation it ran with is in the recording
+    from policies.adaptation import AdapterConfig
+
+    assert rec["meta"]["adaptation"]["max_region_speed_m_s"] == AdapterConfig().max_region_speed_m_s
+    assert rec["meta"]["adaptation"]["registration"]["max_rmse_m"] == AdapterConfig().registration.max_rmse_m
     assert rec["streams"]["clouds"]["points_base"].shape[1:] == (1024, 3)
     assert res.loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # T_a = 1 here: a chunk every action
 
