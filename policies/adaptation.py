@@ -482,9 +482,8 @@ class TrajectoryAdapter:
         self._reference_shoulder = self.shoulder_base_m.copy()
         self._direction_hint: np.ndarray | None = None
         self._prepared_reference: ReferenceRegion | None = None
-        self._held_T = np.eye(
-            4
-        )  # the chunk's last trusted correction (before the bound) and its cloud's time
+        # the chunk's last trusted registration (before the bound) and its cloud's time
+        self._held_T = np.eye(4)
         self._held_t: float | None = None
         self._step = 0
 
@@ -687,15 +686,8 @@ class TrajectoryAdapter:
         if cfg.max_region_speed_m_s == 0 or t_s is None or self._held_t is None or self._reference is None:
             return ""
         ref = self._reference.roi_points
-        moved = float(
-            np.sqrt(
-                np.mean(
-                    np.sum(
-                        (se3.transform_points(T, ref) - se3.transform_points(self._held_T, ref)) ** 2, axis=1
-                    )
-                )
-            )
-        )
+        step = se3.transform_points(T, ref) - se3.transform_points(self._held_T, ref)
+        moved = float(np.sqrt(np.mean(np.sum(step**2, axis=1))))  # RMS over the region's points
         dt = max(t_s - self._held_t, 0.0)
         allowed = cfg.speed_slack_m + cfg.max_region_speed_m_s * dt
         if moved <= allowed:
