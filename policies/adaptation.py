@@ -681,9 +681,9 @@ class TrajectoryAdapter:
 
     def _too_fast(self, T: np.ndarray, t_s: float | None) -> str:
         """Why T moves the reference region faster than an arm can since the last trusted correction ("" if
-        it does not, or if either time is unknown)."""
+        it does not, or if either time is unknown). Called only with a reference installed."""
         cfg = self.config
-        if cfg.max_region_speed_m_s == 0 or t_s is None or self._held_t is None or self._reference is None:
+        if cfg.max_region_speed_m_s == 0 or t_s is None or self._held_t is None:
             return ""
         ref = self._reference.roi_points
         step = se3.transform_points(T, ref) - se3.transform_points(self._held_T, ref)

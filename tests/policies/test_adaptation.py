@@ -225,19 +225,26 @@ def test_adapter_config_is_checked():
         TrajectoryAdapter(shoulder_base_m=[0.0, 1.0])
 
 
+def _random_axes_and_motions(seed: int, translation_m: float, n: int = 10):
+    """Seeded (unit axis, rigid motion, pivot) triples: rotations of ~0.4 rad, translations of ``translation_m``."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.4, size=3)).as_matrix()
+        T[:3, 3] = rng.normal(scale=translation_m, size=3)
+        yield axis, T, rng.normal(scale=0.5, size=3)
+
+
 def test_remove_roll_keeps_the_swing_and_the_pivot():
     from scipy.spatial.transform import Rotation
 
     from policies.adaptation import remove_roll
 
-    rng = np.random.default_rng(9)
-    for _ in range(10):
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.4, size=3)).as_matrix()
-        T[:3, 3] = rng.normal(scale=0.02, size=3)
-        pivot = rng.normal(scale=0.5, size=3)
+    for axis, T, pivot in _random_axes_and_motions(seed=9, translation_m=0.02):
         out = remove_roll(T, axis, pivot)
         np.testing.assert_allclose(
             out[:3, :3] @ axis, T[:3, :3] @ axis, atol=1e-12
@@ -253,18 +260,9 @@ def test_remove_roll_keeps_the_swing_and_the_pivot():
 
 
 def test_remove_slide_keeps_the_rotation_and_the_motion_across_the_axis():
-    from scipy.spatial.transform import Rotation
-
     from policies.adaptation import remove_slide
 
-    rng = np.random.default_rng(11)
-    for _ in range(10):
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.4, size=3)).as_matrix()
-        T[:3, 3] = rng.normal(scale=0.05, size=3)
-        pivot = rng.normal(scale=0.5, size=3)
+    for axis, T, pivot in _random_axes_and_motions(seed=11, translation_m=0.05):
         out = remove_slide(T, axis, pivot)
         np.testing.assert_array_equal(out[:3, :3], T[:3, :3])
         before = se3.transform_points(T, pivot[None])[0] - pivot
