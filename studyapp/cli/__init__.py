@@ -16,6 +16,7 @@ from studyapp.errors import StateError, UserError
 
 # Order is the order of `studyapp --help`.
 COMMAND_MODULES = [
+    "studyapp.cli.tui",
     "studyapp.cli.init",
     "studyapp.cli.participant",
     "studyapp.cli.schedule",
@@ -60,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv:  # `studyapp` alone opens the terminal app on the embedded default study
+        argv = ["tui"]
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
