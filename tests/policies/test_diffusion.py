@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -106,7 +107,8 @@ def test_ddim_eta0_intermediate_states_follow_the_closed_form() -> None:
         torch.testing.assert_close(x, ab.sqrt() * x0_star + (1 - ab).sqrt() * eps_T, rtol=0, atol=1e-10)
 
 
-def test_stochastic_ddim_also_converges_for_a_point_mass_and_is_seeded() -> None:
+def test_stochastic_ddim_also_lands_on_a_point_mass() -> None:
+    # The last step (to ab = 1) draws no noise, so this holds for any sigma: the steps are checked below.
     sched = NoiseSchedule.create("squaredcos_cap_v2", 100)
     x0_star = torch.full((1, 8, 3), 0.3, dtype=torch.float64)
     x_T = torch.randn(2, 8, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
@@ -115,6 +117,89 @@ def test_stochastic_ddim_also_converges_for_a_point_mass_and_is_seeded() -> None
         model, x_T, sched, num_inference_steps=10, eta=1.0, generator=torch.Generator().manual_seed(3)
     )
     torch.testing.assert_close(out, x0_star.expand_as(out), rtol=0, atol=1e-9)
+
+
+def _gaussian_data_predictor(sched: NoiseSchedule, mean: float, std: float):
+    """The exact eps-denoiser when the data is N(mean, std^2) per element: E[eps | x_k], in closed form."""
+
+    def model(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        ab = sched.alphas_cumprod[k].to(x.dtype).view(-1, *([1] * (x.ndim - 1)))
+        return (1 - ab).sqrt() * (x - ab.sqrt() * mean) / (ab * std**2 + 1 - ab)
+
+    return model
+
+
+def _corr(a: torch.Tensor, b: torch.Tensor) -> float:
+    return torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1].item()
+
+
+@pytest.mark.parametrize("eta", [1.0, 0.5])
+def test_stochastic_ddim_steps_have_the_forward_posteriors_variance(eta: float) -> None:
+    # For the point mass x0*, the forward process's posterior q(x_s | x_t, x0*) (Bayes, skipping to s < t) is
+    # N(mu_post, v_post) with mu_post = (sqrt(ab_s) (1 - a) x0* + sqrt(a) (1 - ab_s) x_t) / (1 - ab_t),
+    # v_post = (1 - ab_s) (1 - a) / (1 - ab_t), a = ab_t / ab_s. DDIM's sigma is eta sqrt(v_post) (Song et
+    # al., eq. 16): eta = 1 is that posterior exactly; any eta keeps the marginal q(x_s | x0*). Checked on
+    # 4096 seeded samples per step (a 3 % tolerance on variances is > 6 standard errors).
+    sched = NoiseSchedule.create("squaredcos_cap_v2", 100)
+    gen = torch.Generator().manual_seed(6)
+    x0_star = torch.rand(1, 8, 3, generator=gen, dtype=torch.float64) - 0.5
+    x_T = torch.randn(4096, 8, 3, generator=gen, dtype=torch.float64)
+    base = _point_mass_predictor(sched, x0_star, "epsilon")
+    seen: list[tuple[int, torch.Tensor]] = []
+
+    def model(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        seen.append((int(k[0]), x.clone()))
+        return base(x, k)
+
+    ddim_sample(model, x_T, sched, num_inference_steps=10, eta=eta, clip_sample=None, generator=gen)
+    assert len(seen) == 10
+    for (t, x_t), (s, x_s) in itertools.pairwise(seen):
+        ab_t, ab_s = sched.alphas_cumprod[t].item(), sched.alphas_cumprod[s].item()
+        a = ab_t / ab_s
+        v_post = (1 - ab_s) * (1 - a) / (1 - ab_t)
+        mu_post = (math.sqrt(ab_s) * (1 - a) * x0_star + math.sqrt(a) * (1 - ab_s) * x_t) / (1 - ab_t)
+        eps_t = (x_t - math.sqrt(ab_t) * x0_star) / math.sqrt(1 - ab_t)
+        # the marginal q(x_s | x0*) = N(sqrt(ab_s) x0*, 1 - ab_s) is kept, whatever eta
+        marginal = (x_s - math.sqrt(ab_s) * x0_star).var().item()
+        assert marginal == pytest.approx(1 - ab_s, rel=0.03), (t, s)
+        # of which sigma^2 = eta^2 v_post is fresh noise, uncorrelated with where the step started
+        fresh = x_s - math.sqrt(ab_s) * x0_star - math.sqrt(1 - ab_s - eta**2 * v_post) * eps_t
+        assert fresh.var().item() == pytest.approx(eta**2 * v_post, rel=0.03), (t, s)
+        assert abs(_corr(fresh, eps_t)) < 0.02, (t, s)
+        if eta == 1.0:  # and the step is the forward posterior itself
+            resid = x_s - mu_post
+            assert resid.var().item() == pytest.approx(v_post, rel=0.03), (t, s)
+            assert abs(_corr(resid, x_t)) < 0.02, (t, s)
+
+
+def test_stochastic_ddim_is_seeded_by_its_generator_alone() -> None:
+    # Gaussian data (not a point mass), so the injected noise reaches the output.
+    sched = NoiseSchedule.create("squaredcos_cap_v2", 100)
+    model = _gaussian_data_predictor(sched, mean=0.2, std=0.3)
+    x_T = torch.randn(4, 8, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    global_seeds = itertools.count(1000)
+
+    def sample(seed: int, eta: float = 1.0) -> torch.Tensor:
+        torch.manual_seed(
+            next(global_seeds)
+        )  # the global RNG differs every call: only the generator may matter
+        return ddim_sample(
+            model,
+            x_T,
+            sched,
+            num_inference_steps=10,
+            eta=eta,
+            clip_sample=None,
+            generator=torch.Generator().manual_seed(seed),
+        )
+
+    first = sample(3)
+    torch.testing.assert_close(sample(3), first, rtol=0, atol=0)  # same seed, same draw
+    other = sample(4)
+    assert (other - first).abs().max().item() > 0.05  # another seed, another draw
+    deterministic = sample(3, eta=0.0)
+    torch.testing.assert_close(sample(4, eta=0.0), deterministic, rtol=0, atol=0)  # eta = 0 draws nothing
+    assert (first - deterministic).abs().max().item() > 0.05
 
 
 def test_clipping_bounds_the_prediction() -> None:
