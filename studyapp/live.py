@@ -1,0 +1,280 @@
+"""What a live trial view shows, kept headless: the runner's events folded into one state (phase, progress,
+force and momentum against their limits with a short history, stall timer, correction, loop rates, an event
+log), a throttle that turns the runner's event stream into at most ~10 batches a second without ever blocking
+the control thread, and the participant's motion cue, which depends on the condition and the clock only (so it
+is the same for every method of the condition).
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+HISTORY = 120  # telemetry samples kept for the plots (12 s at the runner's 10 Hz telemetry)
+
+
+def _get(e: Any, name: str, default: Any = None) -> Any:
+    """A field of a typed runner event (studyapp.runner.events), or of the older RunnerEvent's ``data``."""
+    if name in getattr(type(e), "__dataclass_fields__", {}) and name != "data":
+        return getattr(e, name)
+    data = getattr(e, "data", None)
+    return data.get(name, default) if isinstance(data, dict) else default
+
+
+@dataclass
+class LiveState:
+    trial_id: int | None = None
+    attempt_id: int | None = None
+    method_code: str | None = None
+    pacing: str | None = None
+    phase: str = "preflight"  # preflight | static_insertion | motion | ended
+    t_s: float = 0.0
+    t_motion_s: float | None = None
+    dressing_ratio: float | None = None
+    force_n: float | None = None
+    momentum_kgms: float | None = None
+    max_force_n: float | None = None
+    max_momentum_kgms: float | None = None
+    stall_s: float | None = None
+    stall_timeout_s: float | None = None
+    correction: str | None = None
+    correction_mm: float | None = None
+    correction_deg: float | None = None
+    tick_hz: float | None = None
+    fresh_correction_hz: float | None = None
+    chunk_hz: float | None = None
+    late_ticks: int | None = None
+    end_reason: str | None = None
+    safety: str | None = None
+    preflight_error: str | None = None
+    loop: dict[str, Any] = field(default_factory=dict)
+    force_history: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=HISTORY))
+    momentum_history: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=HISTORY)
+    )
+    log: list[str] = field(default_factory=list)
+    telemetry_samples: int = 0
+
+    @property
+    def running(self) -> bool:
+        return self.phase in ("preflight", "static_insertion", "motion")
+
+    def apply(self, e: Any) -> None:
+        kind = e.kind
+        t = float(_get(e, "t_s", 0.0) or 0.0)
+        if kind == "trial_started":
+            self.trial_id = _get(e, "trial_id")
+            self.attempt_id = _get(e, "attempt_id")
+            self.method_code = _get(e, "method_code")
+            self.pacing = _get(e, "pacing")
+            self.phase = "static_insertion"
+            self._limits(_get(e, "limits"))
+            self._log(t, f"trial {self.trial_id} started (method {self.method_code or '?'})")
+        elif kind == "phase":
+            self.phase = _get(e, "phase") or "motion"
+            if self.phase == "motion":
+                self.t_motion_s = t
+                self._log(t, "sleeve inserted: the arm starts its motion")
+        elif kind == "telemetry":
+            self.telemetry_samples += 1
+            self.t_s = t
+            self.phase = _get(e, "phase") or self.phase
+            self.dressing_ratio = _get(e, "dressing_ratio")
+            self.force_n = float(_get(e, "tool_force_n", 0.0))
+            self.momentum_kgms = float(_get(e, "joint_momentum_kgms", 0.0))
+            self.force_history.append(self.force_n)
+            self.momentum_history.append(self.momentum_kgms)
+            self._limits(_get(e, "limits"))
+            self.stall_s = _get(e, "stall_s")
+            self.correction = _get(e, "correction")
+            self.correction_mm = _get(e, "correction_mm")
+            self.correction_deg = _get(e, "correction_deg")
+            rates = _get(e, "rates")
+            if rates is not None:
+                self.tick_hz = rates.tick_hz
+                self.fresh_correction_hz = rates.fresh_correction_hz
+                self.chunk_hz = rates.chunk_hz
+                self.late_ticks = rates.late_ticks
+        elif kind == "safety":
+            reason = _get(e, "reason") or _get(e, "kind")
+            self.safety = f"{reason}: {_get(e, 'message', '')}"
+            self._log(t, f"SAFETY STOP {self.safety}")
+        elif kind == "trial_finished":
+            self.t_s = t
+            self.phase = "ended"
+            self.end_reason = _get(e, "reason")
+            ratio = _get(e, "dressing_ratio")
+            if ratio is not None:
+                self.dressing_ratio = ratio
+            self.loop = dict(_get(e, "loop", {}) or {})
+            self._log(t, f"ended: {self.end_reason}")
+        elif kind == "preflight_failed":
+            self.phase = "ended"
+            self.preflight_error = _get(e, "reason")
+            self._log(t, f"preflight failed: {self.preflight_error}")
+
+    def _limits(self, limits: Any) -> None:
+        if limits is not None:
+            self.max_force_n = limits.max_tool_force_n
+            self.max_momentum_kgms = limits.max_joint_momentum_kgms
+            self.stall_timeout_s = limits.stall_timeout_s
+
+    def _log(self, t: float, text: str) -> None:
+        self.log.append(f"{t:6.2f} s  {text}")
+
+
+class EventThrottle:
+    """Called on the runner's thread: passes events on in batches, telemetry at most every ``interval_s``.
+
+    Never blocks the caller beyond a short lock: ``emit`` must itself be non-blocking (Textual's
+    ``post_message`` is; ``call_from_thread`` waits for the UI and must not be used here). Telemetry between two
+    emits is kept, not dropped, so plots see every sample; any other event flushes at once.
+    """
+
+    def __init__(self, emit: Callable[[list[Any]], None], interval_s: float = 0.1) -> None:
+        self.emit = emit
+        self.interval_s = interval_s
+        self._buffer: list[Any] = []
+        self._last = 0.0
+        self._lock = threading.Lock()
+
+    def __call__(self, event: Any) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._buffer.append(event)
+            if event.kind == "telemetry" and now - self._last < self.interval_s:
+                return
+            batch, self._buffer, self._last = self._buffer, [], now
+        self.emit(batch)
+
+    def flush(self) -> None:
+        with self._lock:
+            batch, self._buffer = self._buffer, []
+        if batch:
+            self.emit(batch)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The participant's cue: what to do now, from the condition's motion and the trial clock only.
+
+MOTION_CUES: dict[str, tuple[str, tuple[str, str]]] = {
+    # motion -> (instruction, the two halves of its beat)
+    "up_and_down": ("Raise and lower your arm, keeping it straight", ("up", "down")),
+    "side_to_side": ("Swing your arm from side to side", ("out", "in")),
+    "back_and_forth": ("Bend and straighten your elbow", ("bend", "straighten")),
+    "waving": ("Wave your forearm", ("left", "right")),
+    "phone_use": ("Bring your hand to your ear as if taking a call, then back", ("to ear", "back")),
+    "object_receiving": ("Reach forward as if taking an object, then back", ("reach", "back")),
+}
+BEAT_S = 2.0  # one there-and-back per two seconds, shown as a beat of two halves
+
+
+@dataclass(frozen=True)
+class Cue:
+    headline: str
+    detail: str
+    beat: str  # "" outside the motion phase
+
+
+def motion_cue(motion: str | None, phase: str, t_s: float, t_motion_s: float | None) -> Cue:
+    if phase == "preflight":
+        return Cue("Get ready", "Sit still, arm relaxed at your side; the trial is about to start.", "")
+    if phase == "static_insertion":
+        return Cue(
+            "Hold your arm still",
+            "Hand open, pointing at the sleeve; the robot brings the sleeve to your hand.",
+            f"still for {t_s:4.1f} s",
+        )
+    if phase == "motion":
+        text, halves = MOTION_CUES.get(motion or "", ("Move as instructed", ("now", "now")))
+        since = max(0.0, t_s - (t_motion_s or 0.0))
+        n = int(since // (BEAT_S / 2))
+        half = halves[n % 2]
+        dots = "●○" if n % 2 == 0 else "○●"
+        return Cue(
+            f"Now: {text.lower()}", "Keep the rhythm of the beat; stop if anything hurts.", f"{dots} {half}"
+        )
+    return Cue("Relax", "The trial has ended; you may lower your arm.", "")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The trial session a face runs trials through.
+
+
+def open_trial_session(
+    study: Any,
+    *,
+    operator: str,
+    on_event: Callable[[Any], None],
+    backend_name: str = "sim",
+    tier: str = "fast",
+    realtime: bool = True,
+) -> Any:
+    """A headless trial session (``.run_trial(trial_id, stop)``, ``.close()``) on the study, real-time paced.
+
+    studyapp.runner.session.TrialSession where it exists; until then the same thing built from a TrialRunner
+    exactly as `studyapp run` builds it.
+    """
+    from studyapp.runner.trial import LoopSettings
+
+    settings = LoopSettings(pacing="realtime" if realtime else "lockstep")
+    try:
+        from studyapp.runner.session import TrialSession  # type: ignore[attr-defined]
+    except ImportError:
+        return RunnerSession(study, backend_name=backend_name, tier=tier, settings=settings,
+                             on_event=on_event, operator=operator)  # fmt: skip
+    return TrialSession(
+        study, backend_name=backend_name, tier=tier, settings=settings, on_event=on_event, operator=operator
+    )
+
+
+class RunnerSession:
+    """TrialSession's interface over a TrialRunner (the backend, the loader and the adapters run_participant uses)."""
+
+    def __init__(self, study, *, backend_name, tier, settings, on_event, operator) -> None:
+        from studyapp.runner.methods import make_loader
+        from studyapp.runner.session import make_adapter_factory, make_backend
+        from studyapp.runner.trial import TrialRunner
+
+        isolate = settings.pacing == "realtime"
+        self.backend = make_backend(backend_name, tier=tier)
+        self._adapters = make_adapter_factory(isolate=isolate)
+        self.runner = TrialRunner(study, self.backend, make_loader(study.path, isolate=isolate), self._adapters,
+                                  settings=settings, on_event=on_event, operator=operator)  # fmt: skip
+
+    @property
+    def simulated(self) -> bool:
+        return bool(self.backend.simulated)
+
+    def preflight(self, trial_id: int) -> None:
+        self.runner.preflight(trial_id)
+
+    def run_trial(self, trial_id: int, stop: Any = None) -> Any:
+        return self.runner.run_trial(trial_id, stop)
+
+    def close(self) -> None:
+        try:
+            self.backend.close()
+        finally:
+            close = getattr(self._adapters, "close", None)
+            if close is not None:
+                close()
+
+    def __enter__(self) -> RunnerSession:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def session_preflight(session: Any, trial_id: int) -> None:
+    """Connect the backend and load the trial's checkpoint now (raises PreflightError with the reason)."""
+    for owner in (session, getattr(session, "runner", None)):
+        check = getattr(owner, "preflight", None)
+        if check is not None:
+            check(trial_id)
+            return
