@@ -87,6 +87,44 @@ class Command:
     diagnostics: dict[str, Any]
 
 
+HANDOVERS = ("bridge", "early", "hold")
+
+
+@dataclass
+class Handover:
+    """How a chunk hands over to the next while the network samples (real time; lockstep never waits).
+
+    ``bridge``: ask for the next chunk when the current one's T_a actions have run, and meanwhile keep
+    commanding its next predicted actions (T_a..T_p-1), as diffusion_policy's real-robot loop does: a chunk per
+    T_a actions, no hold, no extra inference. ``early``: ask early by the slowest of the last few inference
+    latencies plus a control period, so the next chunk is there when T_a actions end (at least one action early,
+    at most half a chunk: a slow network must not turn into ever more chunks and slower inference; a chunk of
+    T_a = 1 cannot be asked for early). ``hold``: ask when T_a actions end and hold the last target meanwhile.
+    """
+
+    mode: str = "bridge"
+    control_period_s: float = 1.0 / 60.0
+    _latencies_s: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.mode not in HANDOVERS:
+            raise ValueError(f"Handover.mode must be one of {HANDOVERS}, got {self.mode!r}")
+
+    def bridge_actions(self, cfg: ControllerConfig) -> int:
+        return cfg.prediction_horizon - cfg.execution_horizon if self.mode == "bridge" else 0
+
+    def request_lead_s(self, cfg: ControllerConfig) -> float:
+        if self.mode != "early":
+            return 0.0
+        max_lead = cfg.chunk_period_s / 2 if cfg.execution_horizon > 1 else 0.0
+        recent = max(self._latencies_s[-8:]) if self._latencies_s else cfg.dt_action_s
+        return float(np.clip(recent + self.control_period_s, min(cfg.dt_action_s, max_lead), max_lead))
+
+    def inference_took(self, latency_s: float) -> None:
+        self._latencies_s.append(latency_s)
+        del self._latencies_s[:-8]
+
+
 @dataclass
 class Controller:
     config: ControllerConfig
@@ -101,10 +139,21 @@ class Controller:
     # loop's "bridge" hand-over sets T_p - T_a; 0: hold at T_a).
     bridge_actions: int = 0
     stats: dict[str, int] = field(default_factory=lambda: {"chunks": 0, "stale_commands": 0, "commands": 0})
+    # Real time: how chunks hand over (sets request_lead_s and bridge_actions); None in lockstep.
+    handover: Handover | None = None
 
     def __post_init__(self) -> None:
         if self.config.use_adaptation and self.adapter is None:
             raise ValueError("ControllerConfig.use_adaptation is on but no adapter was given")
+        if self.handover is not None:
+            self.bridge_actions = self.handover.bridge_actions(self.config)
+            self.request_lead_s = self.handover.request_lead_s(self.config)
+
+    def inference_took(self, latency_s: float) -> None:
+        """A chunk took this long to predict (real time): an ``early`` hand-over asks that much sooner."""
+        if self.handover is not None:
+            self.handover.inference_took(latency_s)
+            self.request_lead_s = self.handover.request_lead_s(self.config)
 
     def reset(self) -> None:
         self._poses = self._t_obs = self._requested_at = None

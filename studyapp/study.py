@@ -439,16 +439,95 @@ def finish_attempt(
     actor: str | None = None,
 ) -> None:
     """The trial ended (any reason); it now waits for the measured outcome and the ratings."""
-    with study.session(actor=actor, reason=f"attempt ended: {termination_reason}") as s:
+    conclude_attempt(
+        study,
+        attempt_id,
+        AttemptEnd(
+            termination_reason=termination_reason,
+            recording_path=recording_path,
+            recording_sha256=recording_sha256,
+        ),
+        actor=actor,
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class SafetyRecord:
+    """A safety event of an attempt, as the supervisor reported it."""
+
+    t_s: float
+    kind: str
+    value: float | None
+    limit: float | None
+    message: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimulatedOutcome:
+    """The simulator's measurement of a trial and the virtual participant's ratings (flagged simulated)."""
+
+    covered_arm_length_cm: float
+    insertion_success: bool
+    ratings: dict[str, int]
+
+
+@dataclass(frozen=True, kw_only=True)
+class AttemptEnd:
+    """Everything the runner knows when an attempt ends."""
+
+    termination_reason: str
+    recording_path: str | None = None
+    recording_sha256: str | None = None
+    checkpoint: tuple[str, str, str] | None = None  # (method whose weights, path, sha256) that ran
+    safety_events: tuple[SafetyRecord, ...] = ()
+    outcome: SimulatedOutcome | None = None  # None: it waits for the experimenter's measurement
+
+
+def conclude_attempt(
+    study: StudyHandle, attempt_id: int, end: AttemptEnd, *, actor: str | None = None
+) -> float | None:
+    """End a running attempt in one transaction: its reason and sealed recording, the checkpoint it ran (the
+    store knows every checkpoint any of its trials ran; reports list them), its safety events, and either the
+    simulated outcome (committed with it, ratings flagged simulated) or the wait for the measured one.
+    Returns the dressing ratio when an outcome was committed."""
+    from studyapp.store.models import PolicyCheckpoint, SafetyEvent
+
+    with study.session(actor=actor, reason=f"attempt ended: {end.termination_reason}") as s:
         a = _attempt(s, study, attempt_id)
         if a.status != "running":
             raise StateError(f"attempt {attempt_id} is {a.status}, not running")
-        a.status = "awaiting_outcome"
         a.ended_at = datetime.now(UTC)
-        a.termination_reason = termination_reason
-        a.recording_path = recording_path
-        a.recording_sha256 = recording_sha256
-        a.trial.status = "awaiting_outcome"
+        a.termination_reason = end.termination_reason
+        a.recording_path = end.recording_path
+        a.recording_sha256 = end.recording_sha256
+        if end.checkpoint is not None:
+            method, path, sha = end.checkpoint
+            if s.scalar(select(PolicyCheckpoint.id).where(PolicyCheckpoint.sha256 == sha)) is None:
+                s.add(PolicyCheckpoint(method=method, path=path, sha256=sha))
+        for v in end.safety_events:
+            s.add(
+                SafetyEvent(
+                    attempt_id=a.id,
+                    t_s=v.t_s,
+                    kind=v.kind,
+                    value=v.value,
+                    limit_value=v.limit,
+                    details_json=json.dumps({"message": v.message}),
+                )
+            )
+        if end.outcome is None:
+            a.status = "awaiting_outcome"
+            a.trial.status = "awaiting_outcome"
+            return None
+        protocol_scales = {r.key for r in study.protocol.spec.ratings}
+        return record_outcome(
+            study,
+            a,
+            covered_arm_length_cm=end.outcome.covered_arm_length_cm,
+            insertion_success=end.outcome.insertion_success,
+            ratings={k: v for k, v in end.outcome.ratings.items() if k in protocol_scales},
+            simulated_ratings=True,
+        )
 
 
 def attempt_lock_path(study: StudyHandle, attempt_id: int) -> Path:

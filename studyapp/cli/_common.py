@@ -28,11 +28,10 @@ def print_runner_event(e) -> None:
     """How the command line shows a trial as it runs (the TUI renders the same events its own way)."""
     if e.kind == "trial_started":
         # the blinded code only: a participant may see the screen (exports and reports reveal the method)
-        code = e.data.get("method_code") or "?"
-        print(f"\ntrial {e.trial_id}: method {code} (attempt id {e.data['attempt_id']}) ...", flush=True)
+        print(f"\ntrial {e.trial_id}: method {e.method_code or '?'} (attempt id {e.attempt_id}) ...", flush=True)
     elif e.kind == "phase":
         print(f"  {e.t_s:5.2f} s  sleeve inserted; the arm starts its motion", flush=True)
     elif e.kind == "safety":
-        print(f"  {e.t_s:5.2f} s  SAFETY {e.data['kind']}: {e.data['message']}", flush=True)
+        print(f"  {e.t_s:5.2f} s  SAFETY {e.reason}: {e.message}", flush=True)
     elif e.kind == "trial_finished":
-        print(f"  {e.t_s:5.2f} s  ended: {e.data['reason']}", flush=True)
+        print(f"  {e.t_s:5.2f} s  ended: {e.reason}", flush=True)

@@ -60,10 +60,18 @@ class SafetySupervisor:
     limits: SafetyLimits
     _history: deque[tuple[float, np.ndarray]] = field(default_factory=deque)
     _started_s: float | None = None
+    # where the TCP last moved the stall distance from, and when: the stall timer a live view shows
+    _anchor: tuple[float, np.ndarray] | None = None
 
     def reset(self) -> None:
         self._history.clear()
         self._started_s = None
+        self._anchor = None
+
+    def stalled_for_s(self, now_s: float) -> float:
+        """How long the TCP has stayed within the stall distance of where it last was (0 before any sample).
+        The stall verdict itself looks at the whole window's extent; this is the timer a person watches."""
+        return 0.0 if self._anchor is None else max(now_s - self._anchor[0], 0.0)
 
     def check(self, s: SafetySample) -> SafetyVerdict | None:
         lim = self.limits
@@ -99,6 +107,8 @@ class SafetySupervisor:
         if self._started_s is None:
             self._started_s = s.t_s
         p = np.asarray(s.tcp_position_m, dtype=float)
+        if self._anchor is None or np.linalg.norm(p - self._anchor[1]) >= lim.stall_min_motion_m:
+            self._anchor = (s.t_s, p)
         self._history.append((s.t_s, p))
         while self._history and self._history[0][0] < s.t_s - lim.stall_timeout_s:
             self._history.popleft()

@@ -24,6 +24,7 @@ class TrialMeasures:
     peak_force_n: float
     termination_reason: str
     dressing_ratio: float
+    invalid_contacts: int = 0  # onsets of invalid contact (a protocol may let the trial go on after one)
 
 
 def rate(m: TrialMeasures) -> dict[str, int]:
@@ -32,6 +33,6 @@ def rate(m: TrialMeasures) -> dict[str, int]:
     comfort = bisect.bisect_right(COMFORT_PEAK_FORCE_CUTS_N, m.peak_force_n)
     if m.termination_reason in EARLY_END_REASONS:
         freedom += 1
-    if m.termination_reason == "invalid_contact":
+    if m.termination_reason == "invalid_contact" or m.invalid_contacts > 0:
         comfort += 2
     return {"freedom_of_movement": min(freedom, 5), "comfort": min(comfort, 5)}

@@ -249,10 +249,13 @@ def test_protocol_check_reports_balance(capsys) -> None:
 
 def test_a_running_trial_is_shown_by_its_blinded_code_only(capsys) -> None:
     from studyapp.cli._common import print_runner_event
-    from studyapp.runner.trial import RunnerEvent
+    from studyapp.runner.events import Limits, TrialStarted
 
+    limits = Limits(max_tool_force_n=120, max_joint_momentum_kgms=20, stall_timeout_s=5)
     print_runner_event(
-        RunnerEvent("trial_started", 7, 0.0, {"attempt_id": 3, "method": "dp3_ta", "method_code": "E"})
+        TrialStarted(
+            trial_id=7, attempt_id=3, method_code="E", pacing="realtime", control_rate_hz=60, limits=limits
+        )
     )
     out = capsys.readouterr().out
     assert "trial 7: method E (attempt id 3)" in out and "dp3" not in out

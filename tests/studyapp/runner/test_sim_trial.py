@@ -74,7 +74,7 @@ def test_a_good_approach_dresses_through_the_whole_stack(canonical_study, sim) -
     assert rec["meta"]["adaptation"]["max_region_speed_m_s"] == AdapterConfig().max_region_speed_m_s
     assert rec["meta"]["adaptation"]["registration"]["max_rmse_m"] == AdapterConfig().registration.max_rmse_m
     assert rec["streams"]["clouds"]["points_base"].shape[1:] == (1024, 3)
-    assert res.loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # T_a = 1 here: a chunk every action
+    assert res.loop["sim"]["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # T_a = 1 here: a chunk every action
 
 
 def test_the_adaptation_in_its_own_process_adapts_every_trial(canonical_study, sim) -> None:
@@ -90,7 +90,7 @@ def test_the_adaptation_in_its_own_process_adapts_every_trial(canonical_study, s
             res = _run(canonical_study, sim, "ours", adapters=adapters)
             assert res.termination_reason == "dressing_complete"
             # lockstep waits for each correction: a fresh one nearly every tick, however busy the machine is
-            assert res.loop["adaptation_rate_hz"] > 50 and res.loop["ta_age_ms_p50"] > 0
+            assert res.loop["sim"]["adaptation_rate_hz"] > 50 and res.loop["ta_age_ms_p50"] > 0
             with canonical_study.read() as s:
                 path = canonical_study.path / s.get(Attempt, res.attempt_id).recording_path
             ta = read_recording(path)["streams"]["adaptation"]
@@ -126,7 +126,7 @@ def test_diff_mpc_runs_a_simulated_trial_through_the_runner(canonical_study, sim
     trial = next(r["trial_id"] for r in schedule_rows(canonical_study, "P01") if r["method"] == "diff_mpc")
     res = runner.run_trial(trial)
     assert res.termination_reason in END_REASONS and res.termination_reason != "simulator_fault"
-    assert res.loop["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # a plan every 15 Hz action
+    assert res.loop["sim"]["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # a plan every 15 Hz action
     with canonical_study.read() as s:
         a = s.get(Attempt, res.attempt_id)
         assert a.dressing_ratio is not None

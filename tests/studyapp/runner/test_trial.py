@@ -62,9 +62,11 @@ def test_a_good_trial_dresses_and_commits_with_a_sealed_recording(study, world, 
 
     _, provenance = trial_table(study)
     assert provenance["checkpoints"]["ours"] == "f" * 64  # the store knows what each trial ran
-    loop = res.loop
-    assert loop["control_rate_hz"] == pytest.approx(60.0, rel=0.02)  # adaptation >= 50 Hz
-    assert loop["chunk_rate_hz"] == pytest.approx(15.0 / 4, rel=0.02)  # a chunk per T_a = 4 actions at 15 Hz
+    sim = res.loop["sim"]  # lockstep: the schedule in the backend's clock, whatever the machine's speed
+    assert sim["control_rate_hz"] == pytest.approx(60.0, rel=0.02)  # adaptation >= 50 Hz
+    assert sim["chunk_rate_hz"] == pytest.approx(15.0 / 4, rel=0.02)  # a chunk per T_a = 4 actions at 15 Hz
+    assert sim["adaptation_rate_hz"] == pytest.approx(60.0, rel=0.02)  # TA at every tick, in-thread
+    assert res.loop["clock"].startswith("wall") and res.loop["wall_s"] > 0
 
 
 @pytest.mark.parametrize(
@@ -141,9 +143,13 @@ def test_operator_stop_at_any_moment(study, world, fakes) -> None:
     res = runner(study, world, fakes, on_event=on_event).run_trial(first_trial(study), stop)
     assert res.termination_reason == "operator_stop" and world.stopped_at[0] < 0.5
     assert events[0].kind == "trial_started" and events[-1].kind == "trial_finished"
-    # faces get the blinded code to show (a participant may see the screen) as well as the method
+    # faces get the blinded code to show (a participant may see the screen), never the method's key
     row = next(r for r in schedule_rows(study, "P01") if r["trial_id"] == first_trial(study))
-    assert events[0].data["method_code"] == row["method_code"] and len(row["method_code"]) == 1
+    assert events[0].method_code == row["method_code"] and len(row["method_code"]) == 1
+    assert not hasattr(events[0], "method")
+    tel = [e for e in events if e.kind == "telemetry"]
+    assert tel and all(e.limits.max_tool_force_n == 120.0 and e.correction in ("fresh", "held") for e in tel)
+    assert events[-1].reason == "operator_stop" and events[-1].attempt_id == res.attempt_id
 
 
 def test_step_cap_in_simulation(study, fakes) -> None:
@@ -200,20 +206,64 @@ def test_adaptation_follows_a_moving_arm(study, fakes) -> None:
     assert lag(results[True]) < 0.5 * lag(results[False])
 
 
-def test_realtime_pacing_holds_its_rates(study, world, fakes) -> None:
+PERIOD_MS = 1000 / 60
+
+
+def paced_at_60_hz(loop: dict) -> list[str]:
+    """What is wrong with a real-time loop's wall-clock figures (empty: it kept 60 Hz). Loose enough for a
+    loaded 2-core machine (one tick in five may be late, the median period within 20 %), tight enough that a
+    loop that never sleeps (thousands of Hz) or sleeps a period too long (30 Hz) fails."""
+    wrong = []
+    if not 0.8 * PERIOD_MS <= loop["tick_period_ms_p50"] <= 1.2 * PERIOD_MS:
+        wrong.append(f"median tick period {loop['tick_period_ms_p50']:.2f} ms")
+    if not 48.0 <= loop["control_rate_hz"] <= 63.0:
+        wrong.append(f"control rate {loop['control_rate_hz']:.1f} Hz")
+    if loop["adaptation_rate_hz"] is not None and loop["adaptation_rate_hz"] < 45.0:
+        wrong.append(f"fresh corrections {loop['adaptation_rate_hz']:.1f} Hz")
+    if loop["late_tick_fraction"] > 0.2:
+        wrong.append(f"{loop['late_tick_fraction']:.0%} late ticks")
+    return wrong
+
+
+def test_realtime_pacing_holds_its_rates_by_the_wall_clock(study, world, fakes) -> None:
     r = runner(study, world, fakes, settings=LoopSettings(pacing="realtime"))
     res = r.run_trial(first_trial(study, "ours"))
     assert res.termination_reason == "dressing_complete"
-    assert res.loop["control_rate_hz"] == pytest.approx(60.0, rel=0.05)
-    # how many ticks were late is a benchmark figure (studyapp bench loop), not a unit-test assertion
-    assert 0 <= res.loop["late_ticks"] <= res.loop["ticks"]
-    assert res.loop["chunks"] >= 10
+    loop = res.loop
+    assert paced_at_60_hz(loop) == []
+    # the wall clock and the backend's agree on how long a real-time trial took (a second's slack)
+    assert loop["wall_s"] == pytest.approx(loop["sim"]["duration_s"], abs=1.0)
+    assert loop["chunks"] >= 10
     # the default hand-over bridges: a chunk per T_a = 4 actions (nothing asked early), and no hold
-    assert res.loop["request_lead_ms_p50"] is None
-    assert res.loop["chunk_rate_hz"] <= 15 / 4 + 0.05
+    assert loop["request_lead_ms_p50"] is None
+    assert loop["chunk_rate_hz"] <= 15 / 4 * 1.2
     with study.read() as s:
         path = study.path / s.get(Attempt, res.attempt_id).recording_path
     assert read_recording(path)["meta"]["controller"]["handover"] == "bridge"
+
+
+@pytest.mark.parametrize("broken", ["never_sleeps", "sleeps_twice_as_long"])
+def test_the_rate_check_fails_a_broken_pacer(study, world, fakes, monkeypatch, broken) -> None:
+    # The check above must be able to fail: a pacer that never sleeps, or one that sleeps a period too long.
+    import time
+
+    from studyapp.runner import loop as loop_module
+
+    def never_sleeps(self) -> None:
+        pass
+
+    def sleeps_twice_as_long(self) -> None:
+        time.sleep(2 * self.period_ns / 1e9)
+
+    monkeypatch.setattr(
+        loop_module.Pacer,
+        "wait",
+        {"never_sleeps": never_sleeps, "sleeps_twice_as_long": sleeps_twice_as_long}[broken],
+    )
+    res = runner(study, world, fakes, settings=LoopSettings(pacing="realtime")).run_trial(
+        first_trial(study, "ours")
+    )
+    assert paced_at_60_hz(res.loop) != []
 
 
 def test_realtime_can_ask_early_or_hold_instead(study, world, fakes) -> None:
@@ -231,6 +281,6 @@ def test_realtime_can_ask_early_or_hold_instead(study, world, fakes) -> None:
     meta = read_recording(path)["meta"]["controller"]
     assert meta["request_lead"] == 0.0 and meta["handover"] == "hold"
     # a chunk per T_a = 4 actions at most (nothing asked early)
-    assert res.loop["chunk_rate_hz"] <= 15 / 4 + 0.05
+    assert res.loop["sim"]["chunk_rate_hz"] <= 15 / 4 + 0.05
     with pytest.raises(ValueError, match="handover"):
         LoopSettings(handover="soon")
