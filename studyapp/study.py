@@ -5,6 +5,7 @@ and edit outcomes. The CLI and the TUI are faces over these functions; every cha
 from __future__ import annotations
 
 import getpass
+import hashlib
 import json
 import os
 import shutil
@@ -16,13 +17,20 @@ from datetime import UTC, date, datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import func, inspect, select
 from sqlalchemy.orm import Session, selectinload
 
 from protocols.design import build_schedule
 from protocols.schema import Protocol, ProtocolError, load_protocol, parse_protocol
-from studyapp import __version__
-from studyapp.errors import StateError, UserError
+from studyapp import __version__, validation
+from studyapp.errors import (
+    DamagedStoreError,
+    NotAStudyError,
+    ProtocolChangedError,
+    ReadOnlyStudyError,
+    StateError,
+    UserError,
+)
 from studyapp.store.db import Store, open_store
 from studyapp.store.models import (
     Attempt,
@@ -89,14 +97,15 @@ class StudyHandle:
 def create_study(path: Path, protocol: str | Path, seed: int, *, actor: str | None = None) -> StudyHandle:
     """Create a study folder with its store and frozen schedule. All or nothing: on any error no folder is left."""
     path = Path(path)
-    if seed < 0:
-        raise UserError(f"--seed must be a non-negative integer, got {seed}")
+    seed = check_seed(seed)
     try:
         proto = load_protocol(protocol)
     except ProtocolError as exc:
         raise UserError(str(exc)) from None
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         raise UserError(f"{path} already exists and is not an empty folder; choose a new study folder")
+    if path.parent.exists() and not path.parent.is_dir():
+        raise UserError(f"{path.parent} is a file, not a folder to create the study in")
     schedule = build_schedule(proto, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     # Build in a sibling temp folder and rename into place, so an interrupted init never leaves a half study.
@@ -153,18 +162,105 @@ def create_study(path: Path, protocol: str | Path, seed: int, *, actor: str | No
 
 
 def open_study(path: Path) -> StudyHandle:
+    """Open a study folder, or raise the app's error saying what the folder or its store is instead.
+
+    Nothing is written: an empty, foreign, damaged or newer store is refused as it is (see
+    :func:`studyapp.store.db.open_store`); a folder that cannot be written opens read-only.
+    """
     path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such folder; create a study with `studyapp init --study {path}`")
+    if not path.is_dir():
+        raise UserError(f"{path} is a file, not a study folder")
     db = path / DB_NAME
-    if not db.is_file():
-        raise UserError(f"{path} is not a study folder (no {DB_NAME}); create one with `studyapp init`")
+    if not db.exists():
+        raise NotAStudyError(f"{path} is not a study folder (no {DB_NAME}); create one with `studyapp init`")
     store = open_store(db)
-    with store.read() as s:
-        study = s.scalars(select(Study)).one_or_none()
-        if study is None:
-            store.close()
-            raise UserError(f"{db} holds no study")
-        proto = parse_protocol(study.protocol_text, source=f"{path.name}/protocol (frozen)")
-        return StudyHandle(path=path, store=store, study_id=study.id, protocol=proto)
+    try:
+        with store.read() as s:
+            if "studies" not in inspect(s.connection()).get_table_names():
+                raise NotAStudyError(f"{db} holds no study")
+            study = s.scalars(select(Study)).one_or_none()
+            if study is None:
+                raise NotAStudyError(f"{db} holds no study")
+            try:
+                proto = parse_protocol(study.protocol_text, source=f"{path.name}/protocol (frozen)")
+            except ProtocolError as exc:
+                raise DamagedStoreError(
+                    f"{db}: the frozen protocol text no longer validates ({exc})"
+                ) from None
+            if proto.sha256 != study.protocol_sha256:
+                raise DamagedStoreError(
+                    f"{db}: the frozen protocol text does not match its own recorded sha256; restore "
+                    "study.db from a backup"
+                )
+            return StudyHandle(path=path, store=store, study_id=study.id, protocol=proto)
+    except BaseException:
+        store.close()
+        raise
+
+
+PROTOCOL_FILE = "protocol.toml"
+
+
+def protocol_file_problem(study: StudyHandle) -> str | None:
+    """Why the study's protocol.toml no longer is the frozen protocol (changed, missing, unreadable), or None."""
+    f = study.path / PROTOCOL_FILE
+    try:
+        data = f.read_bytes()
+    except FileNotFoundError:
+        return f"{f} is missing"
+    except IsADirectoryError:
+        return f"{f} is a folder, not the protocol file"
+    except OSError as exc:
+        return f"{f} cannot be read ({exc.strerror})"
+    sha = hashlib.sha256(data).hexdigest()
+    if sha != study.protocol.sha256:
+        return (
+            f"{f} was changed after the study was created (its sha256 is {sha[:12]}..., the frozen protocol's "
+            f"{study.protocol.sha256[:12]}...)"
+        )
+    return None
+
+
+def check_protocol_file(study: StudyHandle) -> None:
+    """Refuse to run trials when protocol.toml differs from the protocol the schedule was frozen from."""
+    problem = protocol_file_problem(study)
+    if problem is not None:
+        raise ProtocolChangedError(
+            f"{problem}; no trial runs against a protocol that is not the study's frozen one. Write the frozen "
+            f"text back with `studyapp protocol restore --study {study.path}` (an edited file is kept beside "
+            "it), or start a new study for the changed protocol"
+        )
+
+
+def restore_protocol_file(study: StudyHandle) -> tuple[Path, Path | None]:
+    """Write the frozen protocol text back to protocol.toml; an edited file is first kept as protocol.toml.edited-*.
+
+    Returns the protocol file and where the edited copy was kept (None when there was none).
+    """
+    if study.store.readonly:
+        raise ReadOnlyStudyError(f"{study.path} is read-only; the protocol file cannot be written back")
+    f = study.path / PROTOCOL_FILE
+    if protocol_file_problem(study) is None:
+        return f, None
+    kept = None
+    if f.is_file():
+        kept = f.with_name(f"{PROTOCOL_FILE}.edited-{datetime.now(UTC):%Y%m%dT%H%M%SZ}")
+        os.replace(f, kept)
+    elif f.exists():
+        raise UserError(f"{f} is a folder; move it away, then run this again")
+    fd, tmp = tempfile.mkstemp(prefix=f".{PROTOCOL_FILE}.", dir=study.path)
+    try:
+        with os.fdopen(fd, "wb") as out:
+            out.write(study.protocol.text.encode("utf-8"))
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, f)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return f, kept
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -192,9 +288,16 @@ def pseudonym_for(slot: int) -> str:
     return f"P{slot:02d}"
 
 
-def _check_range(name: str, value: float, lo: float, hi: float, unit: str) -> None:
-    if not (lo <= value <= hi):
-        raise UserError(f"{name} must be between {lo:g} and {hi:g} {unit}, got {value:g}")
+def _check_range(name: str, value: float, lo: float, hi: float, unit: str) -> float:
+    return validation.number(name, value, lo=lo, hi=hi, unit=unit)
+
+
+SEED_LIMIT = 2**63  # build_schedule's range: the seed is stored as SQLite's signed 64-bit INTEGER
+
+
+def check_seed(seed: object, name: str = "--seed") -> int:
+    """A schedule seed: a whole number in [0, 2**63)."""
+    return validation.whole(name, seed, lo=0, hi=SEED_LIMIT - 1)
 
 
 def enrol(
@@ -213,8 +316,8 @@ def enrol(
     """Enrol the next planned slot and return the new participant (pseudonym P01, P02, ...)."""
     if sex not in SEXES:
         raise UserError(f"--sex must be one of {', '.join(SEXES)}, got {sex!r}")
-    _check_range("--height-cm", height_cm, 50, 250, "cm")
-    _check_range("--arm-length-cm", arm_length_cm, 20, 120, "cm")
+    height_cm = _check_range("--height-cm", height_cm, 50, 250, "cm")
+    arm_length_cm = _check_range("--arm-length-cm", arm_length_cm, 20, 120, "cm")
     if arm_length_cm >= height_cm:
         raise UserError(
             f"--arm-length-cm ({arm_length_cm:g}) must be shorter than --height-cm ({height_cm:g})"
@@ -392,6 +495,7 @@ def start_attempt(
     A completed trial (or one still waiting for its outcome) is only run again with ``rerun=True``; every
     earlier attempt is kept, and one left waiting for an outcome is marked aborted.
     """
+    check_protocol_file(study)  # the one gate every trial passes: never run against an edited protocol
     with study.session(actor=actor, reason="attempt started") as s:
         t = _trial(s, study, trial_id)
         participant = t.condition.slot.participant
@@ -405,9 +509,13 @@ def start_attempt(
             raise StateError(f"trial {trial_id} is running right now")
         if t.status in ("completed", "awaiting_outcome"):
             if not rerun:
-                raise StateError(
-                    f"trial {trial_id} is {t.status}; start a rerun with --rerun to add an attempt"
+                # No command reruns a finished trial (its attempts are all kept); say what can be done instead.
+                what = (
+                    "enter its measured outcome with `studyapp outcome enter`"
+                    if t.status == "awaiting_outcome"
+                    else "correct its outcome with `studyapp outcome edit` (audited)"
                 )
+                raise StateError(f"trial {trial_id} is {t.status} and is not run again; {what}")
             for other in t.attempts:
                 if other.status == "awaiting_outcome":
                     other.status = "aborted"
@@ -535,12 +643,73 @@ def attempt_lock_path(study: StudyHandle, attempt_id: int) -> Path:
     return study.path / "recordings" / f".a{attempt_id:06d}.lock"
 
 
-def hold_attempt_lock(study: StudyHandle, attempt_id: int):  # -> file object; keep it open while running
+class AttemptLock:
+    """A held attempt lock. ``close()`` removes the lock file and then drops the lock, so a finished attempt leaves
+    no ``.aNNNNNN.lock`` behind (a killed runner leaves its file; recovery and ``status`` find it free)."""
+
+    def __init__(self, path: Path, f: Any) -> None:
+        self.path = path
+        self._file = f
+
+    def fileno(self) -> int:
+        return self._file.fileno()
+
+    @property
+    def closed(self) -> bool:
+        return self._file.closed
+
+    def close(self) -> None:
+        if self._file.closed:
+            return
+        try:
+            # Only our own file: another process may have replaced the name since (it then holds that one).
+            if os.stat(self.path).st_ino == os.fstat(self._file.fileno()).st_ino:
+                self.path.unlink()
+        except FileNotFoundError:
+            pass
+        finally:
+            self._file.close()  # drops the flock; the attempt is already concluded in the store
+
+    def __enter__(self) -> AttemptLock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def hold_attempt_lock(study: StudyHandle, attempt_id: int):  # -> AttemptLock; keep it open while running
     import fcntl
 
-    f = open(attempt_lock_path(study, attempt_id), "a+")  # noqa: SIM115 - the caller owns the lock's lifetime
-    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    return f
+    path = attempt_lock_path(study, attempt_id)
+    f = open(path, "a+")  # noqa: SIM115 - the caller owns the lock's lifetime
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BaseException:
+        f.close()
+        raise
+    return AttemptLock(path, f)
+
+
+def attempt_alive(study: StudyHandle, attempt_id: int) -> bool:
+    """Whether a runner still holds this attempt's lock. Reads only: nothing is created, locked for long or written.
+
+    No lock file, or one nobody holds, means the runner is gone (killed, crashed, power lost).
+    """
+    import fcntl
+
+    try:
+        fd = os.open(attempt_lock_path(study, attempt_id), os.O_RDONLY)
+    except FileNotFoundError:
+        return False
+    except OSError:
+        return True  # cannot look: do not call a runner dead on a guess
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # closing drops the shared lock we may have taken
+    return False
 
 
 def recover_interrupted(study: StudyHandle, *, actor: str | None = None) -> list[int]:
@@ -549,8 +718,6 @@ def recover_interrupted(study: StudyHandle, *, actor: str | None = None) -> list
     An attempt is only taken for dead when nobody holds its lock, so a runner still at work elsewhere is left
     alone. The interrupted attempt and its partial recording are kept. Returns the recovered attempt ids.
     """
-    import fcntl
-
     recovered = []
     with study.session(actor=actor or "recovery", reason="runner died mid-attempt; marked interrupted") as s:
         running = s.scalars(
@@ -561,14 +728,8 @@ def recover_interrupted(study: StudyHandle, *, actor: str | None = None) -> list
             .where(ParticipantSlot.study_id == study.study_id, Attempt.status == "running")
         ).all()
         for a in running:
-            lock = attempt_lock_path(study, a.id)
-            lock.parent.mkdir(parents=True, exist_ok=True)
-            with open(lock, "a+") as f:
-                try:
-                    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    continue  # alive
-                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+            if attempt_alive(study, a.id):
+                continue
             a.status = "interrupted"
             a.ended_at = datetime.now(UTC)
             a.termination_reason = "interrupted"
@@ -611,6 +772,7 @@ def enter_outcome(
     actor: str | None = None,
 ) -> float:
     """Record the measured covered arm length, insertion and ratings; commit the attempt. Returns the ratio."""
+    covered_arm_length_cm = validation.number("--covered-arm-cm", covered_arm_length_cm, lo=0, unit="cm")
     with study.session(actor=actor, reason="outcome entered") as s:
         a = _attempt(s, study, attempt_id)
         if a.status != "awaiting_outcome":
@@ -646,6 +808,7 @@ def record_outcome(
     missing = [r.key for r in study.protocol.spec.ratings if r.key not in ratings]
     if missing:
         raise UserError(f"missing rating(s): {', '.join(missing)}")
+    ratings = {scale: validation.whole(f"{scale} level", level) for scale, level in ratings.items()}
     scores = {scale: _rating_score(study, scale, level) for scale, level in ratings.items()}
     a.covered_arm_length_cm = float(covered_arm_length_cm)
     a.dressing_ratio = ratio
@@ -663,8 +826,7 @@ def record_outcome(
 
 
 def _ratio(covered_cm: float, arm_cm: float) -> float:
-    if covered_cm < 0:
-        raise UserError(f"covered arm length must be >= 0 cm, got {covered_cm:g}")
+    covered_cm = validation.number("covered arm length", covered_cm, lo=0, unit="cm")
     if covered_cm > arm_cm:
         raise UserError(
             f"covered arm length {covered_cm:g} cm exceeds the participant's arm length {arm_cm:g} cm"
@@ -708,6 +870,12 @@ def edit_outcome(
             a.insertion_success = new
             return old, str(new).lower()
         if field == "termination_reason":
+            from studyapp.runner.trial import END_REASONS
+
+            if value not in END_REASONS:
+                raise UserError(
+                    f"--value for termination_reason must be one of {', '.join(END_REASONS)}, got {value!r}"
+                )
             old = a.termination_reason or ""
             a.termination_reason = value
             return old, value
@@ -731,10 +899,7 @@ def parse_bool(value: str, name: str) -> bool:
 
 
 def _parse_float(name: str, value: str) -> float:
-    try:
-        return float(value)
-    except ValueError:
-        raise UserError(f"{name} must be a number, got {value!r}") from None
+    return validation.number(name, value)
 
 
 def _parse_int(name: str, value: str) -> int:

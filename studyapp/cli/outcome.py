@@ -66,9 +66,11 @@ def _history(args: argparse.Namespace) -> int:
     from sqlalchemy import select
 
     from studyapp.store.models import AuditEntry
+    from studyapp.validation import whole
 
+    limit = whole("--limit", args.limit, lo=1)
     with open_from(args) as study, study.read() as s:
-        entries = s.scalars(select(AuditEntry).order_by(AuditEntry.id.desc()).limit(args.limit)).all()
+        entries = s.scalars(select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit)).all()
         rows = [
             [
                 e.at.strftime("%Y-%m-%d %H:%M:%S"),

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from studyapp.cli._common import add_study_arg, open_from
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("protocol", help="list, show or check protocol files")
@@ -17,6 +19,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     check.add_argument("name", metavar="NAME_OR_PATH")
     check.add_argument("--seed", type=int, default=0)
     check.set_defaults(func=_check)
+    restore = psub.add_parser(
+        "restore",
+        help="write a study's frozen protocol text back to its protocol.toml (an edited file is kept beside it)",
+    )
+    add_study_arg(restore)
+    restore.set_defaults(func=_restore)
+    diff = psub.add_parser("diff", help="show how a study's protocol.toml differs from its frozen protocol")
+    add_study_arg(diff)
+    diff.set_defaults(func=_diff)
 
 
 def _load(name: str):  # -> Protocol
@@ -47,11 +58,55 @@ def _show(args: argparse.Namespace) -> int:
 
 def _check(args: argparse.Namespace) -> int:
     from protocols.design import build_schedule
+    from studyapp.study import check_seed
 
     proto = _load(args.name)
-    sched = build_schedule(proto, args.seed)
+    sched = build_schedule(proto, check_seed(args.seed))
     print(
         f"{proto.source}: valid ({proto.spec.kind}); seed {args.seed}: {len(sched.slots)} slots, {sched.n_trials} trials"
     )
     print(f"  balance: {sched.balance.summary()}")
     return 0
+
+
+def _restore(args: argparse.Namespace) -> int:
+    from studyapp.study import restore_protocol_file
+
+    with open_from(args) as study:
+        path, kept = restore_protocol_file(study)
+    if kept is None and path.is_file():
+        print(
+            f"{path} already is the frozen protocol (sha256 {study.protocol.sha256[:16]}...); nothing to do"
+        )
+    else:
+        print(f"wrote the frozen protocol back to {path} (sha256 {study.protocol.sha256[:16]}...)")
+        if kept is not None:
+            print(f"  the edited file is kept as {kept}")
+    return 0
+
+
+def _diff(args: argparse.Namespace) -> int:
+    import difflib
+
+    from studyapp.study import PROTOCOL_FILE, protocol_file_problem
+
+    with open_from(args) as study:
+        problem = protocol_file_problem(study)
+        frozen = study.protocol.text
+    if problem is None:
+        print("protocol.toml is the frozen protocol")
+        return 0
+    f = args.study / PROTOCOL_FILE
+    try:
+        current = f.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        current = ""
+    lines = difflib.unified_diff(
+        frozen.splitlines(keepends=True),
+        current.splitlines(keepends=True),
+        fromfile="frozen (in study.db)",
+        tofile=str(f),
+    )
+    print(problem)
+    print("".join(lines), end="")
+    return 1
