@@ -1,17 +1,101 @@
-"""A study's progress at a glance: trials by status, attempts, termination reasons and safety events."""
+"""A study's progress at a glance: trials by status, attempts, termination reasons, safety events, and whether
+the recordings still match their checksums. Reads only: on a read-only folder it works as anywhere else.
+"""
 
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import select
 
 from studyapp.store.models import Attempt, Condition, ParticipantSlot, SafetyEvent, Trial
-from studyapp.study import StudyHandle, list_participants
+from studyapp.study import StudyHandle, attempt_alive, list_participants, protocol_file_problem
 
 
-def study_status(study: StudyHandle) -> dict[str, Any]:
+@dataclass(frozen=True, kw_only=True)
+class RecordingCheck:
+    """One attempt's recording against the store: ``ok`` True (sealed, matches), False (fails), None (unsealed)."""
+
+    attempt_id: int
+    trial_id: int
+    attempt_status: str
+    path: str | None
+    ok: bool | None
+    problem: str | None = None
+
+
+def check_recordings(study: StudyHandle, *, checksums: bool = True) -> list[RecordingCheck]:
+    """Check every attempt's recording: a sealed one (the store holds its sha256) against its manifest and that
+    sha256; an unsealed one (interrupted, running) is listed as such. ``checksums=False`` only checks that each
+    sealed recording's manifest and files are there (no hashing: fast on a large study)."""
+    with study.read() as s:
+        attempts = s.execute(
+            select(
+                Attempt.id, Attempt.trial_id, Attempt.status, Attempt.recording_path, Attempt.recording_sha256
+            )
+            .join(Trial)
+            .join(Condition)
+            .join(ParticipantSlot)
+            .where(ParticipantSlot.study_id == study.study_id)
+            .order_by(Attempt.id)
+        ).all()
+    return [
+        _check_one(study.path, a_id, trial_id, status, rel, sha, checksums)
+        for a_id, trial_id, status, rel, sha in attempts
+    ]
+
+
+def _check_one(
+    root: Path, attempt_id: int, trial_id: int, status: str, rel: str | None, sha: str | None, checksums: bool
+) -> RecordingCheck:
+    import json
+
+    from studyapp.runner.recording import MANIFEST, verify_recording
+
+    def result(ok: bool | None, problem: str | None = None) -> RecordingCheck:
+        return RecordingCheck(
+            attempt_id=attempt_id, trial_id=trial_id, attempt_status=status, path=rel, ok=ok, problem=problem
+        )
+
+    if sha is None:  # never sealed: interrupted, running, or a trial that ended before recording
+        return result(None, "not sealed (the attempt did not finish)" if rel else "no recording")
+    if rel is None:
+        return result(False, "the store records a checksum but no recording path")
+    path = root / rel
+    if not path.is_dir():
+        return result(False, f"{rel} is missing")
+    try:
+        if not checksums:
+            manifest = json.loads((path / MANIFEST).read_text())
+            missing = [name for name in manifest["files"] if not (path / name).is_file()]
+            if missing:
+                return result(False, f"{rel}: {missing[0]} is missing")
+            return result(True)
+        total = verify_recording(path)
+    except FileNotFoundError:
+        return result(False, f"{rel}: no {MANIFEST} (the sealed recording lost its manifest)")
+    except (
+        ValueError,
+        KeyError,
+        TypeError,
+        OSError,
+    ) as exc:  # ValueError: a checksum or JSON that does not match
+        return result(
+            False, f"{exc}" if isinstance(exc, ValueError) else f"{rel}: unreadable manifest ({exc})"
+        )
+    if total != sha:
+        return result(
+            False, f"{rel}: its manifest is not the one sealed in the store (sha256 {total[:12]}...)"
+        )
+    return result(True)
+
+
+def study_status(study: StudyHandle, *, verify: bool = True, checksums: bool = True) -> dict[str, Any]:
+    """Everything `studyapp status` shows. A running attempt whose runner is gone (its lock is free) is shown as
+    interrupted, as the next run will record it; nothing is written here."""
     with study.read() as s:
         base = (
             select(Trial, ParticipantSlot.slot)
@@ -36,19 +120,37 @@ def study_status(study: StudyHandle) -> dict[str, Any]:
             .where(ParticipantSlot.study_id == study.study_id)
             .order_by(SafetyEvent.id)
         ).all()
+        dead = {
+            a.id: a.trial_id for a in attempts if a.status == "running" and not attempt_alive(study, a.id)
+        }
+        dead_trials = set(dead.values())
+
+        def trial_status(t: Trial) -> str:
+            return "pending" if t.id in dead_trials and t.status == "running" else t.status
+
+        def attempt_status(a: Attempt) -> str:
+            return "interrupted" if a.id in dead else a.status
+
         per_slot: dict[int, Counter[str]] = {}
         for t, slot in trials:
-            per_slot.setdefault(slot, Counter())[t.status] += 1
-        return {
+            per_slot.setdefault(slot, Counter())[trial_status(t)] += 1
+        out: dict[str, Any] = {
             "study": study.path.name,
             "protocol": study.protocol.name,
             "protocol_sha256": study.protocol.sha256,
+            "protocol_file": protocol_file_problem(study),  # None: protocol.toml is the frozen text
+            "read_only": study.store.readonly,
             "trials": len(trials),
-            "trials_by_status": dict(Counter(t.status for t, _ in trials)),
+            "trials_by_status": dict(Counter(trial_status(t) for t, _ in trials)),
             "attempts": len(attempts),
-            "attempts_by_status": dict(Counter(a.status for a in attempts)),
+            "attempts_by_status": dict(Counter(attempt_status(a) for a in attempts)),
+            "interrupted_unrecorded": sorted(dead),  # runner gone; the next run records them as interrupted
             "termination_reasons": dict(
-                Counter(a.termination_reason for a in attempts if a.termination_reason)
+                Counter(
+                    "interrupted" if a.id in dead else a.termination_reason
+                    for a in attempts
+                    if a.termination_reason or a.id in dead
+                )
             ),
             "participants": [
                 {
@@ -73,3 +175,12 @@ def study_status(study: StudyHandle) -> dict[str, Any]:
                 for e, trial_id in events
             ],
         }
+    if verify:
+        checks = check_recordings(study, checksums=checksums)
+        out["recordings"] = {
+            "sealed": sum(c.ok is not None for c in checks),
+            "verified": sum(c.ok is True for c in checks),
+            "checksums": checksums,
+            "failed": [asdict(c) for c in checks if c.ok is False],
+        }
+    return out

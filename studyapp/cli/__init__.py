@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "studyapp.cli.run",
     "studyapp.cli.status",
     "studyapp.cli.export",
+    "studyapp.cli.verify",
     "studyapp.cli.report",
     "studyapp.cli.protocol",
     "studyapp.cli.demo",
@@ -50,14 +51,63 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:  # a face whose issue has not landed yet
-            if exc.name == name:
-                continue
-            raise
+        # Every listed command must import: a broken module is a bug to see at once, never a silently missing
+        # command (an experimenter would only find out when the command they need "does not exist").
+        module = importlib.import_module(name)
         module.register(sub)
     return parser
+
+
+def translate_error(exc: BaseException) -> UserError | StateError | None:
+    """The app's error for an expected failure of the OS, SQLite/SQLAlchemy, pandas or torch; None for a bug.
+
+    The one place these become a one-line message and exit 2 (what was asked cannot be done: a path, a file)
+    or 3 (the study's state). Anything not recognised here keeps its traceback: it is a defect to report.
+    """
+    import errno
+    import sqlite3
+
+    if "sqlalchemy" in sys.modules:
+        from sqlalchemy.exc import DBAPIError
+
+        if isinstance(exc, DBAPIError) and isinstance(exc.orig, sqlite3.Error):
+            exc = exc.orig
+    if isinstance(exc, sqlite3.Error):
+        from studyapp.store.db import classify_sqlite_error
+
+        return classify_sqlite_error(exc)
+    if isinstance(exc, UnicodeDecodeError):
+        return UserError(f"a file that should be text is not ({exc.reason} at byte {exc.start})")
+    if isinstance(exc, OSError) and exc.errno is not None:
+        where = f"{exc.filename}: " if exc.filename else ""
+        what = exc.strerror or str(exc)
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return StateError(f"{where}{what}; free some space and try again")
+        if exc.errno in (errno.EIO,):
+            return StateError(f"{where}{what}; check the disk")
+        if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+            return UserError(f"{where}{what}: cannot write or read there; choose another path")
+        if exc.errno in (errno.EISDIR, errno.ENOTDIR, errno.EEXIST, errno.ENOENT, errno.ENAMETOOLONG):
+            return UserError(f"{where}{what}")
+        return None
+    if "pandas" in sys.modules:
+        import pandas as pd
+
+        if isinstance(exc, pd.errors.EmptyDataError):
+            return UserError(f"the table is empty ({exc})")
+        if isinstance(exc, pd.errors.ParserError):
+            return UserError(f"the table cannot be read as CSV ({str(exc).splitlines()[0]})")
+    if "protocols.schema" in sys.modules:
+        from protocols.schema import ProtocolError
+
+        if isinstance(exc, ProtocolError):
+            return UserError(str(exc))
+    if "policies.dataset" in sys.modules:
+        from policies.dataset import StoreLockedError as DemoStoreLocked
+
+        if isinstance(exc, DemoStoreLocked):
+            return StateError(str(exc))
+    return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -69,8 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = args.func(args)
     except (UserError, StateError) as exc:
-        print(f"studyapp: error: {exc}", file=sys.stderr)
-        return exc.exit_code
+        return _report(exc)
     except KeyboardInterrupt:
         print("studyapp: interrupted", file=sys.stderr)
         return 130
@@ -79,7 +128,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except Exception as exc:
+        translated = translate_error(exc)
+        if translated is None:
+            raise
+        return _report(translated)
     return int(result or 0)
+
+
+def _report(exc: UserError | StateError) -> int:
+    message = " ".join(str(exc).split())  # one line, whatever the message held
+    print(f"studyapp: error: {message}", file=sys.stderr)
+    return exc.exit_code
 
 
 if __name__ == "__main__":

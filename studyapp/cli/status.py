@@ -12,6 +12,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("status", help="show progress, attempts and safety events")
     add_study_arg(p)
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="check only that every sealed recording's files are there, without their checksums",
+    )
     p.set_defaults(func=run)
 
 
@@ -19,17 +24,35 @@ def run(args: argparse.Namespace) -> int:
     from studyapp.status import study_status
 
     with open_from(args) as study:
-        st = study_status(study)
+        st = study_status(study, checksums=not args.quick)
     if args.json:
         print(json.dumps(st, indent=2))
         return 0
     by = st["trials_by_status"]
-    print(f"{st['study']}: protocol {st['protocol']} ({st['protocol_sha256'][:12]})")
+    print(
+        f"{st['study']}: protocol {st['protocol']} ({st['protocol_sha256'][:12]})"
+        + ("  [read-only folder]" if st["read_only"] else "")
+    )
+    if st["protocol_file"]:
+        print(f"  PROTOCOL CHANGED: {st['protocol_file']}; trials will not run until it is restored")
+        print(f"    (studyapp protocol restore --study {args.study})")
     print(f"  trials {st['trials']}: " + ", ".join(f"{k} {v}" for k, v in sorted(by.items())))
     print(
         f"  attempts {st['attempts']}: "
         + ", ".join(f"{k} {v}" for k, v in sorted(st["attempts_by_status"].items()))
     )
+    if st["interrupted_unrecorded"]:
+        ids = ", ".join(str(i) for i in st["interrupted_unrecorded"])
+        print(f"  interrupted (runner gone, recorded at the next run): attempt {ids}")
+    rec = st["recordings"]
+    print(
+        f"  recordings: {rec['verified']}/{rec['sealed']} sealed ones "
+        + ("match their checksums" if rec["checksums"] else "complete (checksums not checked: --quick)")
+    )
+    for f in rec["failed"]:
+        print(
+            f"  RECORDING FAILS VERIFICATION: attempt {f['attempt_id']} (trial {f['trial_id']}): {f['problem']}"
+        )
     if st["termination_reasons"]:
         print("  ends: " + ", ".join(f"{k} {v}" for k, v in sorted(st["termination_reasons"].items())))
     if st["participants"]:
