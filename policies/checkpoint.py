@@ -31,7 +31,21 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str = "cpu") -> 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    payload = torch.load(path, map_location=map_location, weights_only=True)
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: an empty file (0 bytes), not a {CHECKPOINT_FORMAT} checkpoint")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except (OSError, MemoryError):
+        raise  # the disk or the machine, not the file's content: let the caller see it as such
+    except Exception as exc:
+        # torch.load reports a damaged file in many ways: RuntimeError (zip reader: truncated, bad central
+        # directory), pickle.UnpicklingError (weights_only refusing a foreign object, random bytes), EOFError,
+        # ValueError, KeyError, IndexError... A checkpoint that does not load is one error for the caller.
+        first = (str(exc).splitlines() or [type(exc).__name__])[0]
+        raise ValueError(
+            f"{path}: not a readable {CHECKPOINT_FORMAT} checkpoint (damaged, truncated or another kind of "
+            f"file: {type(exc).__name__}: {first[:200]})"
+        ) from exc
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
     return payload

@@ -20,6 +20,7 @@ episodes with the arm moving, at most ``max_steps`` steps each, and *every* epis
 from __future__ import annotations
 
 import getpass
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,8 +28,9 @@ from pathlib import Path
 from typing import Any
 
 from protocols import vocabulary as V
-from studyapp.errors import UserError
+from studyapp.errors import StateError, UserError
 from studyapp.runner.trial import COMPLETE_MARGIN_M  # a demonstration ends where a trial counts as dressed
+from studyapp.validation import whole
 
 MAX_STEPS = 500  # the protocol's simulation cap, in 15 Hz steps
 TELEOPS = ("scripted", "dart", "exploratory")
@@ -71,6 +73,19 @@ def store_settings(world: Any, *, store_images: bool, num_points: int = 1024):  
     )
 
 
+def check_demo_store_path(out: Path) -> None:
+    """Refuse an --out that cannot be a demonstration store, before the simulator is started."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; a demonstration store is a folder: choose a new --out")
+    if out.is_dir() and not (out / "index.json").is_file() and any(out.iterdir()):
+        raise UserError(f"{out} exists and is not a demonstration store; choose a new --out")
+    parent = next((p for p in (out, *out.parents) if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise UserError(f"--out {out}: {parent} is a file, not a folder")
+    if parent is not None and not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"--out {out}: {parent} cannot be written (permissions or a read-only file system)")
+
+
 def record_sim_demos(
     out: Path,
     episodes: int,
@@ -98,12 +113,23 @@ def record_sim_demos(
     from hardware.sim.expert import DARTExpert, ExploratoryExpert, ScriptedExpert
     from hardware.sim.motions import MotionSpec
     from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
-    from policies.dataset import DemoStore, EpisodeInfo
+    from policies.dataset import DemoStore, EpisodeInfo, StoreLockedError
 
-    if episodes < 1:
-        raise UserError(f"--episodes must be at least 1, got {episodes}")
+    episodes = whole("--episodes", episodes, lo=1)
     if teleop not in TELEOPS:
         raise UserError(f"--teleop: expected one of {TELEOPS}, got {teleop!r}")
+    whole("--seed", seed, lo=0, hi=(2**63 - 1) // SEED_STRIDE - 1)  # episode seeds stay 64-bit
+    exploratory = teleop == "exploratory"
+    # None is "the default"; 0 is a value, and refused (never read as "no value given")
+    max_steps = whole(
+        "--max-steps",
+        (EXPLORATORY_MAX_STEPS if exploratory else MAX_STEPS) if max_steps is None else max_steps,
+        lo=1,
+        hi=MAX_STEPS,
+    )
+    num_points = whole("--num-points", num_points, lo=16)
+    out = Path(out)
+    check_demo_store_path(out)
     from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
 
     def posture_range(name: str, value, joint_range) -> tuple[float, float] | None:
@@ -119,22 +145,18 @@ def record_sim_demos(
 
     shoulder_box = posture_range("shoulder-deg", shoulder_deg, SHOULDER_RANGE_RAD)
     elbow_box = posture_range("elbow-deg", elbow_deg, ELBOW_RANGE_RAD)
-    exploratory = teleop == "exploratory"
-    max_steps = max_steps or (EXPLORATORY_MAX_STEPS if exploratory else MAX_STEPS)
-    if not 1 <= max_steps <= MAX_STEPS:
-        raise UserError(f"--max-steps: expected 1..{MAX_STEPS}, got {max_steps}")
-    if num_points < 16:
-        raise UserError(f"--num-points: expected at least 16, got {num_points}")
-    out = Path(out)
     operator = operator or f"{teleop}-expert ({getpass.getuser()})"
     summary = DemoSummary()
     t0 = time.perf_counter()
     with PyBulletWorld(WorldConfig(tier=tier)) as world:
         world.reset(seed, Scenario())
         if (out / "index.json").exists():
-            store = DemoStore.open(out, mode="a")
-        elif out.exists() and any(out.iterdir()):
-            raise UserError(f"{out} exists and is not a demonstration store; choose a new --out")
+            try:
+                store = DemoStore.open(out, mode="a")
+            except StoreLockedError as exc:
+                raise StateError(str(exc)) from None
+            except ValueError as exc:  # an index or attributes that do not parse: not ours to append to
+                raise UserError(f"{out} cannot be appended to: {exc}") from None
         else:
             store = DemoStore.create(
                 out, store_settings(world, store_images=store_images, num_points=num_points)

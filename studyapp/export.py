@@ -231,6 +231,47 @@ def _atomic_write(path: Path, text: str) -> None:
         raise
 
 
+def check_writable(paths: list[Path]) -> None:
+    """Refuse, before anything is written, output files that cannot be written: a missing folder, a folder in the
+    way, a read-only file system or folder (os.access sees both), a special file system such as /proc."""
+    for path in paths:
+        folder = path.parent
+        if not folder.exists():
+            raise UserError(f"folder {folder} does not exist")
+        if not folder.is_dir():
+            raise UserError(f"{folder} is a file, not a folder to write {path.name} into")
+        if path.is_dir():
+            raise UserError(f"{path} is a folder; choose another --out (a folder is in the way)")
+        if path.exists() and not path.is_file():
+            raise UserError(f"{path} is not a regular file; choose another --out")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise UserError(f"{folder} cannot be written (permissions or a read-only file system)")
+        if _special_fs(folder):
+            raise UserError(
+                f"{folder} is on a system file system ({_special_fs(folder)}); choose another --out"
+            )
+
+
+def _special_fs(folder: Path) -> str | None:
+    """The type of the kernel's virtual file system `folder` is on (proc, sysfs, ...), else None."""
+    try:
+        mounts = Path("/proc/self/mounts").read_text().splitlines()
+    except OSError:
+        return None
+    resolved = str(folder.resolve())
+    best, kind = "", None
+    for line in mounts:
+        parts = line.split()
+        if len(parts) < 3:
+            continue
+        point = parts[1].replace("\\040", " ")
+        if (resolved == point or resolved.startswith(point.rstrip("/") + "/")) and len(point) > len(best):
+            best, kind = point, parts[2]
+    return (
+        kind if kind in ("proc", "sysfs", "devtmpfs", "cgroup", "cgroup2", "debugfs", "securityfs") else None
+    )
+
+
 def dictionary_paths(out: Path) -> tuple[Path, Path]:
     base = out.with_suffix("")
     return base.with_name(base.name + ".meta.json"), base.with_name(base.name + ".dictionary.md")
@@ -243,10 +284,9 @@ def write_export(
     out = Path(out)
     if out.suffix.lower() != ".csv":
         raise UserError(f"--out must name a .csv file, got {out}")
-    if not out.parent.is_dir():
-        raise UserError(f"folder {out.parent} does not exist")
-    df, provenance = trial_table(study, deidentified=deidentified)
     meta_path, md_path = dictionary_paths(out)
+    check_writable([out, meta_path, md_path])  # all three or none: no CSV left without its dictionary
+    df, provenance = trial_table(study, deidentified=deidentified)
     columns = {c: {"dtype": COLUMNS[c][0], "description": COLUMNS[c][1]} for c in df.columns}
     md = [
         f"# Data dictionary: {out.name}",

@@ -28,10 +28,18 @@ def _load(path: Path) -> dict:
     from policies.checkpoint import load_checkpoint
     from studyapp.errors import UserError
 
+    if path.is_dir():
+        raise UserError(f"{path} is a folder, not a checkpoint file")
     try:
-        return load_checkpoint(path)
+        payload = load_checkpoint(path)
     except (FileNotFoundError, ValueError) as exc:
         raise UserError(str(exc)) from None
+    missing = [k for k in ("method", "method_config") if k not in payload]
+    if missing:
+        raise UserError(
+            f"{path}: a checkpoint without {', '.join(missing)}; it cannot be bundled or described"
+        )
+    return payload
 
 
 def _bundle(args: argparse.Namespace) -> int:

@@ -98,10 +98,12 @@ def _info(args: argparse.Namespace) -> int:
     from policies.dataset import DemoStore
     from studyapp.errors import UserError
 
+    if args.path.exists() and not args.path.is_dir():
+        raise UserError(f"{args.path} is a file; a demonstration store is a folder with an index.json")
     try:
         store = DemoStore.open(args.path)
-    except (FileNotFoundError, ValueError) as exc:
-        raise UserError(str(exc)) from None
+    except (FileNotFoundError, NotADirectoryError, ValueError, KeyError) as exc:  # ValueError: bad JSON too
+        raise UserError(f"{args.path}: not a readable demonstration store ({exc})") from None
     with store:
         eps = store.episodes
         print(f"{args.path}: {len(eps)} episodes, data hash {store.data_hash()}")

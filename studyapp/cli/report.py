@@ -47,6 +47,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _read_table(reader, path: Path, *args, what: str):
+    """Read a CSV the way `reader` does, turning an empty, binary or malformed file into one message naming it."""
+    import pandas as pd
+
+    if path.is_dir():
+        raise UserError(f"{what} {path} is a folder, not a CSV file")
+    try:
+        return reader(path, *args)
+    except pd.errors.EmptyDataError:
+        raise UserError(f"{what} {path} is empty (no header, no rows)") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{what} {path} is not a text CSV file (it holds binary data)") from None
+    except pd.errors.ParserError as exc:
+        first = (str(exc).splitlines() or [""])[0]
+        raise UserError(f"{what} {path} cannot be read as CSV ({first})") from None
+
+
 def _timestamp() -> str:
     return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
 
@@ -77,9 +94,11 @@ def run(args: argparse.Namespace) -> int:
         else:
             if args.out is None:
                 raise UserError("--out DIR is required with --trials")
-            trials, provenance = read_trials_csv(args.trials, args.meta)
+            trials, provenance = _read_table(read_trials_csv, args.trials, args.meta, what="trial table")
+            if len(trials) == 0:
+                raise UserError(f"--trials {args.trials}: the table has a header but no trial rows")
             out = args.out
-        tau = read_tau_sweep_csv(tau_path) if tau_path is not None else None
+        tau = _read_table(read_tau_sweep_csv, tau_path, what="tau sweep") if tau_path is not None else None
         if out.exists() and not out.is_dir():
             raise UserError(f"--out {out} exists and is not a folder")
         report = build_report(trials, provenance, out_dir=out, tau_sweep=tau)
