@@ -134,24 +134,33 @@ def test_registration_flags_what_it_cannot_trust():
 
 
 def test_bounded_correction_bounds_the_step_and_keeps_its_direction():
+    # Twists drawn at known norms, half inside the bound and half beyond it, so both branches run.
     rng = np.random.default_rng(5)
-    for _ in range(10):
-        xi = np.concatenate([rng.normal(scale=0.05, size=3), rng.normal(scale=0.2, size=3)])
-        T = se3.exp(xi)
-        rho, eps = 0.03, 1e-6
+    rho, eps = 0.03, 1e-6
+    for norm in (0.2 * rho, 0.5 * rho, 0.9 * rho, 0.99 * rho, 1.5 * rho, 3 * rho, 10 * rho, 30 * rho):
+        direction = np.concatenate([rng.normal(size=3), rng.normal(scale=3.0, size=3)])
+        T = se3.exp(norm * direction / np.linalg.norm(direction))
+        assert se3.norm(T) == pytest.approx(norm, rel=1e-9)
         lam = correction_fraction(T, rho, eps)
         Tl = bounded_correction(T, rho, eps)
-        assert 0 < lam <= 1
-        assert se3.norm(Tl) <= rho + 1e-9
-        if se3.norm(T) + eps <= rho:
+        if norm + eps <= rho:  # within the bound: applied whole
+            assert lam == 1.0
             np.testing.assert_allclose(Tl, T, atol=1e-12)
+        else:  # beyond it: shortened to the bound (less eps's sliver), never past it
+            assert lam == pytest.approx(rho / (norm + eps), rel=1e-12)
+            assert se3.norm(Tl) == pytest.approx(rho * norm / (norm + eps), rel=1e-9)
+            assert se3.norm(Tl) <= rho
         # Same screw, shorter: Log T^lambda is lambda Log T.
-        np.testing.assert_allclose(se3.log(Tl), lam * se3.log(T), atol=1e-9)
+        np.testing.assert_allclose(se3.log(Tl), lam * se3.log(T), atol=1e-12)
     np.testing.assert_allclose(bounded_correction(np.eye(4), 0.05, 1e-6), np.eye(4), atol=1e-15)
-    small = rigid_motion([0, 0, 0.001], [0.002, 0, 0])
-    np.testing.assert_allclose(bounded_correction(small, 0.05, 1e-6), small, atol=1e-12)
     with pytest.raises(ValueError, match="eps"):
         correction_fraction(np.eye(4), 0.1, 0.0)
+
+
+def _across(motion_m, axis: np.ndarray) -> np.ndarray:
+    """The part of a translation across the arm's axis: what a band of arm pins (its slide is dropped)."""
+    v = np.asarray(motion_m, dtype=np.float64)
+    return v - (v @ axis) * axis
 
 
 def test_adapter_moves_pending_targets_with_the_arm_and_keeps_orientation():
@@ -169,19 +178,26 @@ def test_adapter_moves_pending_targets_with_the_arm_and_keeps_orientation():
     first = adapter.step(f0.points_base)  # takes the reference: no correction
     np.testing.assert_allclose(first.positions_base, targets)
     assert first.registration is None and first.roi_size == 96
+    axis = adapter.reference.regions.axis_direction
     second = adapter.step(f1.points_base)
     assert second.registration is not None and second.registration.trusted
     assert second.positions_base.shape == (3, 3)
     moved = (second.positions_base - targets[1:]).mean(axis=0)
-    # Across the arm (up) the band pins the motion; along the arm it slides a little (a near-tube).
-    assert moved[2] == pytest.approx(0.012, abs=0.003)
-    assert np.linalg.norm(moved - [0.0, 0.0, 0.012]) < 0.009
-    assert se3.rotation_angle_rad(second.T_applied) < np.deg2rad(2.0)
+    # The band pins the motion across the arm; its slide along the arm is dropped (a near-tube's cut). This
+    # seeded case: 1.0 mm off the motion across the arm, 0.5 mm along it, 0.4 degrees (10 % short fails).
+    assert np.linalg.norm(moved - _across([0.0, 0.0, 0.012], axis)) < 0.0015
+    assert abs(moved @ axis) < 0.0015
+    assert second.lambda_ == 1.0 and se3.rotation_angle_rad(second.T_applied) < np.deg2rad(1.0)
     assert second.orientations is not None
     np.testing.assert_array_equal(second.orientations, orientations[1:])
     assert set(second.timings_ms) == {"field", "region", "registration", "projection", "total"}
-    # The shoulder estimate rides along with the registration.
-    assert adapter.shoulder_base_m[2] - f0.landmarks_base["shoulder"][2] == pytest.approx(0.012, abs=0.006)
+    # The shoulder estimate rides along with the registration (here within its 2 cm tracking limit): 2.2 mm
+    # off the arm's motion across itself, carried 30 cm from the band.
+    shoulder0 = f0.landmarks_base["shoulder"]
+    np.testing.assert_allclose(
+        adapter.shoulder_base_m, se3.transform_points(second.T_applied, shoulder0[None])[0], atol=1e-12
+    )
+    assert np.linalg.norm(adapter.shoulder_base_m - shoulder0 - _across([0.0, 0.0, 0.012], axis)) < 0.003
     third = adapter.step(f2.points_base)
     # The bound holds in the arm-centric frame (origin at the reference region's centroid).
     shift = np.eye(4)
@@ -191,6 +207,28 @@ def test_adapter_moves_pending_targets_with_the_arm_and_keeps_orientation():
     adapter.step(f1.points_base)
     with pytest.raises(RuntimeError, match="steps"):
         adapter.step(f1.points_base)
+
+
+def test_the_arms_slide_along_itself_is_dropped_and_its_motion_across_kept():
+    # 1 cm along the arm (which lies along -y here) and 12 mm up: with the slide suppressed the targets move
+    # across the arm only (seeded: 0.1 mm along, 2.1 mm off across); unsuppressed, GICP does see 10 mm of it.
+    scene = SyntheticArmScene(seed=7, torso=False)
+    f0 = scene.render(seed=1)
+    f1 = scene.render(T_base_motion=rigid_motion([0, 0, 0], [0.0, 0.01, 0.012]), seed=2)
+    targets = f0.landmarks_base["elbow"] + np.outer(np.arange(4), [0.0, -0.01, 0.05])
+    moved = {}
+    for suppress in (True, False):
+        config = AdapterConfig(rho=0.05, suppress_slide=suppress)
+        adapter = TrajectoryAdapter(shoulder_base_m=f0.landmarks_base["shoulder"], config=config)
+        adapter.new_chunk(targets)
+        adapter.step(f0.points_base)
+        axis = adapter.reference.regions.axis_direction
+        step = adapter.step(f1.points_base)
+        assert step.registration is not None and step.registration.trusted
+        moved[suppress] = (step.positions_base - targets[1:]).mean(axis=0)
+    assert abs(moved[True] @ axis) < 0.001
+    assert np.linalg.norm(moved[True] - _across([0.0, 0.01, 0.012], axis)) < 0.003
+    assert abs(moved[False] @ axis) > 0.005
 
 
 def test_an_empty_view_gives_no_correction():
@@ -208,12 +246,14 @@ def test_adapter_meets_the_controllers_protocol():
     f0, f1 = scene.render(seed=1), scene.render(T_base_motion=rigid_motion([0, 0, 0], [0.01, 0, 0]), seed=2)
     adapter = TrajectoryAdapter(shoulder_base_m=f0.landmarks_base["shoulder"])
     adapter.set_reference(f0.points_base)
+    axis = adapter.reference.regions.axis_direction
+    assert abs(axis[0]) < 0.1  # the arm lies along -y here: a 1 cm move in x is across it
     T, diag = adapter.correction(f1.points_base)
-    assert T.shape == (4, 4) and diag["trusted"]
-    assert 0.0 < diag["lambda_"] <= 1.0
-    assert (
-        np.linalg.norm(T[:3, 3] + T[:3, :3] @ f0.landmarks_base["elbow"] - f0.landmarks_base["elbow"]) < 0.02
-    )
+    assert T.shape == (4, 4) and diag["trusted"] and diag["lambda_"] == 1.0
+    # The elbow follows the arm (this seeded case: 2.2 mm short of the 1 cm; the identity is 10 mm off).
+    elbow = f0.landmarks_base["elbow"]
+    elbow_moved = se3.transform_points(T, elbow[None])[0] - elbow
+    assert np.linalg.norm(elbow_moved - _across([0.01, 0.0, 0.0], axis)) < 0.003
 
 
 def test_adapter_config_is_checked():
