@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import argparse
 
+import pytest
+
 from studyapp.bench import ta
+
+
+def test_iou_of_two_index_sets() -> None:
+    assert ta._iou([1, 2, 3], [2, 3, 4]) == pytest.approx(0.5)
+    assert ta._iou([5, 6], [6, 5]) == 1.0
+    assert ta._iou([1], [2]) == 0.0
+    assert ta._iou([], []) == 1.0
 
 
 def test_bench_reports_both_pipelines_and_their_agreement():
@@ -15,8 +24,14 @@ def test_bench_reports_both_pipelines_and_their_agreement():
     for name in ("fast", "reference"):
         step = result[name]["step"]
         assert step["n"] == 8 and 0 < step["p50_ms"] <= step["p95_ms"] <= step["p99_ms"] <= step["max_ms"]
-        assert 0.0 <= result[name]["roi_purity_mean"] <= 1.0
-    assert 0.0 <= result["roi_iou"]["min"] <= result["roi_iou"]["mean"] <= 1.0
+        # both regions of interest lie in the band at the garment boundary (measured: 0.999 and 0.991)
+        assert result[name]["roi_purity_mean"] >= 0.95
+    # The run-time field's regions agree with the reference's on the same frames (these 8 seeded frames:
+    # median IoU 0.94, mean 0.87 with one frame at 0.47). A k-NN heat step at ten times or a third of the
+    # diffusion time, with k = 3, or from the wrong source point scores a median of 0.04-0.43.
+    iou = result["roi_iou"]
+    assert iou["median"] >= 0.9 and iou["mean"] >= 0.8
+    assert 0.0 <= iou["min"] <= iou["mean"] <= 1.0
     assert result["machine"]["cpu_count"] >= 1
     text = ta.format_text(result)
     assert "p99" in text and "IoU" in text
