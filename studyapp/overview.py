@@ -208,8 +208,21 @@ def trial_attempts(study: StudyHandle, trial_id: int) -> list[AttemptView]:
         ]
 
 
-def attempt_audit(study: StudyHandle, attempt_id: int) -> list[AuditEntry]:
-    """Every audit row of an attempt and of its ratings, oldest first (detached rows: read their fields)."""
+@dataclass(frozen=True, kw_only=True)
+class AuditView:
+    at: datetime
+    actor: str
+    action: str
+    table_name: str
+    row_id: int | None
+    field: str | None
+    old_value: str | None
+    new_value: str | None
+    reason: str | None
+
+
+def attempt_audit(study: StudyHandle, attempt_id: int) -> list[AuditView]:
+    """Every audit row of an attempt and of its ratings, oldest first."""
     from studyapp.store.models import Rating
 
     with study.read() as s:
@@ -224,7 +237,11 @@ def attempt_audit(study: StudyHandle, attempt_id: int) -> list[AuditEntry]:
             )
             .order_by(AuditEntry.id)
         )
-        return list(s.scalars(q).all())
+        return [
+            AuditView(at=e.at, actor=e.actor, action=e.action, table_name=e.table_name, row_id=e.row_id,
+                      field=e.field, old_value=e.old_value, new_value=e.new_value, reason=e.reason)
+            for e in s.scalars(q).all()
+        ]  # fmt: skip
 
 
 def add_note(

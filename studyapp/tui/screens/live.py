@@ -1,0 +1,222 @@
+"""The live trial view: phase, dressing progress, force and momentum against their limits (plots), the stall
+timer, the adaptation correction (trusted or held), achieved loop rates, an event log, and the participant's
+motion cue. The runner runs in a thread worker; its events arrive as messages at <= 10 Hz and only update the
+widgets. Space (or x, or escape) stops the robot in the cycle the request arrives, at every moment."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+from textual import work
+from textual.app import ComposeResult
+from textual.binding import Binding, BindingType
+from textual.containers import Horizontal, Vertical
+from textual.screen import Screen
+from textual.widgets import Footer, Header, Log, ProgressBar, Sparkline, Static
+
+from studyapp.live import EventThrottle, LiveState, motion_cue
+from studyapp.tui.guard import describe
+from studyapp.tui.messages import RunnerEvents, TrialDone
+
+CORRECTION_WORDS = {
+    "fresh": "[green]fresh, trusted[/green]",
+    "held": "[yellow]held (not trusted)[/yellow]",
+    "repeated": "repeated (computing)",
+    "off": "off (method without TA)",
+    "stale": "[red]stale: holding target[/red]",
+}
+
+
+def _vs_limit(value: float | None, limit: float | None, unit: str) -> str:
+    if value is None:
+        return "–"
+    if limit is None:
+        return f"{value:6.1f} {unit}"
+    share = value / limit if limit else 0.0
+    colour = "red" if share >= 0.8 else ("yellow" if share >= 0.5 else "green")
+    return f"[{colour}]{value:6.1f}[/{colour}] / {limit:g} {unit}"
+
+
+class LiveTrialScreen(Screen[str]):
+    CSS_PATH = "live.tcss"
+    BINDINGS: ClassVar[list[BindingType]] = [
+        Binding("space", "stop", "STOP", priority=True),
+        Binding("x", "stop", "Stop", show=False, priority=True),
+        Binding("escape", "escape", "Stop/Back", show=False, priority=True),
+        Binding("o", "outcome", "Enter outcome"),
+        Binding("enter", "close", "Back"),
+    ]
+
+    def __init__(self, row: dict[str, Any], person: dict[str, Any]) -> None:
+        super().__init__()
+        from studyapp.runner.trial import StopRequest
+
+        self.row = row
+        self.person = person
+        self.stop = StopRequest()
+        self.state = LiveState(trial_id=row["trial_id"], method_code=row["method_code"])
+        self.result: Any = None
+        self.error: str | None = None
+        self.done = False
+
+    def compose(self) -> ComposeResult:
+        yield Header()
+        yield Static(id="status")
+        with Horizontal(id="body"):
+            with Vertical(id="gauges"):
+                yield Static("dressing progress", classes="label")
+                yield ProgressBar(total=1.0, show_eta=False, id="progress")
+                yield Static(id="force-label", classes="label")
+                yield Sparkline([0.0], id="force")
+                yield Static(id="momentum-label", classes="label")
+                yield Sparkline([0.0], id="momentum")
+                yield Static(id="figures")
+            with Vertical(id="cue"):
+                yield Static(id="cue-headline")
+                yield Static(id="cue-beat")
+                yield Static(id="cue-detail")
+        yield Log(id="log", max_lines=200)
+        yield Footer()
+
+    def on_mount(self) -> None:
+        self.app.trial_running = True
+        self.app.refresh_bindings()
+        self.throttle = EventThrottle(lambda batch: self.post_message(RunnerEvents(batch)), interval_s=0.1)
+        self.app.set_event_sink(self.throttle)
+        self.query_one(Log).write_line(f"trial {self.row['trial_id']}: preflight (loading the method)…")
+        self._draw()
+        self._cue_timer = self.set_interval(0.25, self._draw_cue)
+        self._run(self.row["trial_id"])
+
+    @work(thread=True, exclusive=True, group="trial", exit_on_error=False)
+    def _run(self, trial_id: int) -> None:
+        from studyapp.runner.trial import PreflightError
+
+        try:
+            session = self.app.trial_session()
+            result = session.run_trial(trial_id, self.stop)
+        except PreflightError as exc:
+            self.throttle.flush()
+            self.post_message(TrialDone(error=str(exc), preflight=True))
+            return
+        except Exception as exc:  # a failed trial ends this view, never the app
+            self.throttle.flush()
+            self.post_message(TrialDone(error=describe(exc)))
+            return
+        self.throttle.flush()
+        self.post_message(TrialDone(result=result))
+
+    # -- runner messages --------------------------------------------------------------------------------------
+    def on_runner_events(self, message: RunnerEvents) -> None:
+        log = self.query_one(Log)
+        before = len(self.state.log)
+        for e in message.events:
+            self.state.apply(e)
+        for line in self.state.log[before:]:
+            log.write_line(line)
+        self._draw()
+
+    def on_trial_done(self, message: TrialDone) -> None:
+        self.done = True
+        self.result = message.result
+        self.error = message.error
+        self.app.set_event_sink(None)
+        self.state.phase = "ended"
+        log = self.query_one(Log)
+        if message.error:
+            what = "preflight failed" if message.preflight else "trial failed"
+            log.write_line(f"{what}: {message.error}")
+            self.notify(message.error, title=what, severity="error", timeout=10)
+        elif message.result is not None:
+            r = message.result
+            ratio = f", dressing ratio {r.dressing_ratio:.2f}" if r.dressing_ratio is not None else ""
+            committed = "SIMULATED outcome committed" if r.committed else "measure it now: press o"
+            log.write_line(f"result: {r.termination_reason}{ratio}; {committed}")
+        self._draw()
+        self._draw_cue()
+        self.app.trial_ended()
+        self.refresh_bindings()
+
+    # -- drawing (only what the state says; called per batch, <= ~10 Hz) ---------------------------------------
+    def _draw(self) -> None:
+        s = self.state
+        if self.done:
+            if self.error:
+                head = f"[b red]NOT RUN[/b red] · {self.error}"
+            elif self.result is not None:
+                head = f"[b]ENDED[/b] · {self.result.termination_reason.replace('_', ' ')}"
+                if self.result.committed:
+                    head += " · outcome [b]SIMULATED[/b], committed"
+                else:
+                    head += " · [b]awaiting outcome[/b]: press o"
+            else:
+                head = "[b]ENDED[/b]"
+        elif self.stop.is_set():
+            head = "[b red]STOPPING[/b red] · the robot halts in this cycle"
+        else:
+            head = f"[b]{s.phase.replace('_', ' ').upper()}[/b] · t {s.t_s:5.1f} s"
+        self.query_one("#status", Static).update(
+            f"Trial {self.row['trial_id']} · method [b]{self.row['method_code']}[/b] · {head}"
+        )
+        self.query_one("#progress", ProgressBar).update(progress=max(0.0, min(1.0, s.dressing_ratio or 0.0)))
+        self.query_one("#force-label", Static).update(
+            f"tool force {_vs_limit(s.force_n, s.max_force_n, 'N')}"
+        )
+        self.query_one("#momentum-label", Static).update(
+            f"joint momentum {_vs_limit(s.momentum_kgms, s.max_momentum_kgms, 'kg m/s')}"
+        )
+        if s.force_history:
+            self.query_one("#force", Sparkline).data = list(s.force_history)
+            self.query_one("#momentum", Sparkline).data = list(s.momentum_history)
+        stall = _vs_limit(s.stall_s, s.stall_timeout_s, "s") if s.stall_s is not None else "–"
+        corr = CORRECTION_WORDS.get(s.correction or "", s.correction or "–")
+        if s.correction_mm is not None:
+            corr += f" {s.correction_mm:.1f} mm {s.correction_deg or 0.0:.1f}°"
+        rates = (
+            f"loop {_hz(s.tick_hz)} · TA {_hz(s.fresh_correction_hz)} · chunks {_hz(s.chunk_hz)}"
+            f" · late {s.late_ticks if s.late_ticks is not None else '–'}"
+        )
+        self.query_one("#figures", Static).update(f"stall {stall}\ncorrection {corr}\n{rates}")
+
+    def _draw_cue(self) -> None:
+        s = self.state
+        cue = motion_cue(self.row["motion"], s.phase, s.t_s, s.t_motion_s)
+        self.query_one("#cue-headline", Static).update(cue.headline)
+        self.query_one("#cue-beat", Static).update(cue.beat)
+        self.query_one("#cue-detail", Static).update(cue.detail)
+
+    # -- keys -------------------------------------------------------------------------------------------------
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        # Hidden rather than greyed: while the robot moves the footer shows the stop key first and alone.
+        if action == "stop":
+            return not self.done
+        if action == "close":
+            return self.done
+        if action == "outcome":
+            return self.done and self.result is not None and not self.result.committed
+        return True
+
+    def action_stop(self) -> None:
+        if self.done or self.stop.is_set():
+            return
+        self.stop.request()
+        self.query_one(Log).write_line("STOP requested by the operator")
+        self._draw()
+
+    def action_escape(self) -> None:
+        if self.done:
+            self.action_close()
+        else:
+            self.action_stop()
+
+    def action_close(self) -> None:
+        if self.done:
+            self.dismiss("closed")
+
+    def action_outcome(self) -> None:
+        if self.done:
+            self.dismiss("outcome")
+
+
+def _hz(value: float | None) -> str:
+    return "–" if value is None else f"{value:.1f} Hz"

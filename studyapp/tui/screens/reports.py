@@ -1,0 +1,107 @@
+"""Reports: generate the study's report in the background (as `studyapp report --study DIR`), read its tables
+here and list its figures. Method names appear in reports (they are for the analysis, not the participant)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import ClassVar
+
+from textual import work
+from textual.app import ComposeResult
+from textual.binding import Binding, BindingType
+from textual.containers import Horizontal, VerticalScroll
+from textual.screen import Screen
+from textual.widgets import Footer, Header, LoadingIndicator, Markdown, OptionList, Static
+
+from studyapp.reporting import list_reports, make_study_report
+from studyapp.tui.guard import describe
+from studyapp.tui.messages import ReportMade
+
+
+class ReportsScreen(Screen):
+    CSS_PATH = "reports.tcss"
+    BINDINGS: ClassVar[list[BindingType]] = [Binding("g", "make_report", "Generate")]
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.making = False
+        self.reports: list[Path] = []
+
+    def compose(self) -> ComposeResult:
+        yield Header()
+        yield Static(
+            "Reports: [b]g[/b] generates one from the store (tables, figures, statistics)", id="hint"
+        )
+        yield LoadingIndicator(id="busy")
+        with Horizontal():
+            yield OptionList(id="list")
+            with VerticalScroll(id="view"):
+                yield Markdown(id="tables")
+                yield Static(id="figures")
+        yield Footer()
+
+    def on_mount(self) -> None:
+        self.query_one("#busy").display = False
+
+    def on_screen_resume(self) -> None:
+        self._load()
+
+    def _load(self, select: Path | None = None) -> None:
+        self.reports = list_reports(self.app.study.path)
+        ol = self.query_one(OptionList)
+        ol.clear_options()
+        ol.add_options([p.name for p in self.reports] or ["(no report yet)"])
+        if self.reports:
+            ol.highlighted = self.reports.index(select) if select in self.reports else 0
+            self._show(self.reports[ol.highlighted])
+
+    def on_option_list_option_highlighted(self, event: OptionList.OptionHighlighted) -> None:
+        if self.reports and event.option_index < len(self.reports):
+            self._show(self.reports[event.option_index])
+
+    def _show(self, folder: Path) -> None:
+        parts = [f"# {folder.name}"]
+        for name in ("table_garments.md", "table_motions.md"):
+            f = folder / name
+            if f.is_file():
+                parts.append(f.read_text(encoding="utf-8"))
+        self.query_one("#tables", Markdown).update("\n\n".join(parts))
+        figures = sorted(p.name for p in folder.glob("*.png"))
+        self.query_one("#figures", Static).update(
+            "[b]Figures[/b] (PNG and PDF beside them; report.html shows them all)\n"
+            + "\n".join(f"  {folder / n}" for n in figures)
+        )
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        if action == "make_report" and self.making:
+            return None
+        return True
+
+    def action_make_report(self) -> None:
+        if self.making:
+            return
+        self.making = True
+        self.query_one("#busy").display = True
+        self.refresh_bindings()
+        self._make()
+
+    @work(thread=True, exclusive=True, group="report", exit_on_error=False)
+    def _make(self) -> None:
+        try:
+            report = make_study_report(self.app.study.path)
+        except Exception as exc:
+            self.post_message(ReportMade(error=describe(exc)))
+            return
+        partial = report.partial[0] if report.partial else None
+        self.post_message(ReportMade(path=report.out_dir, partial=partial))
+
+    def on_report_made(self, message: ReportMade) -> None:
+        self.making = False
+        self.query_one("#busy").display = False
+        self.refresh_bindings()
+        if message.error:
+            self.notify(message.error, title="report not made", severity="error", timeout=10)
+            return
+        self.notify(f"report written to {message.path}" + (f" (PARTIAL: {message.partial})" if message.partial else ""),
+                    timeout=8)  # fmt: skip
+        self._load(select=Path(message.path))
