@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -43,24 +44,46 @@ PROBE = r"""
 import importlib, json, pkgutil, sys
 name = sys.argv[1]
 pkg = importlib.import_module(name)
-failed = []
+walked, failed = [name], []
 if hasattr(pkg, "__path__") and name.count(".") == 0:
     for info in pkgutil.walk_packages(pkg.__path__, prefix=name + "."):
-        if ".migrations" in info.name:
+        if ".migrations" in info.name:  # Alembic's scripts run only inside Alembic
             continue
+        walked.append(info.name)
         try:
             importlib.import_module(info.name)
-        except ImportError as exc:  # optional device libraries may be absent; the direction still counts
-            failed.append(f"{info.name}: {exc}")
-print(json.dumps({"modules": sorted(sys.modules), "failed": failed}))
+        except Exception as exc:  # reported, and the test fails on it: an unimportable module proves nothing
+            failed.append(f"{info.name}: {type(exc).__name__}: {exc}")
+print(json.dumps({"modules": sorted(sys.modules), "walked": walked, "failed": failed}))
 """
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _module_files(package: str) -> set[str]:
+    """Dotted names of the package's modules on disk (migrations aside)."""
+    base = ROOT / package
+    out = set()
+    for path in base.rglob("*.py"):
+        rel = path.relative_to(ROOT).with_suffix("")
+        if "migrations" in rel.parts:
+            continue
+        parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+        out.add(".".join(parts))
+    return out
 
 
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
 def test_package_does_not_load_what_it_must_not(package: str) -> None:
     res = subprocess.run([sys.executable, "-c", PROBE, package], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    loaded = set(json.loads(res.stdout.strip().splitlines()[-1])["modules"])
+    probe = json.loads(res.stdout.strip().splitlines()[-1])
+    # Every module was imported: one that fails to import (a device library gone, a broken import) would
+    # otherwise drop out of the check unseen; the real adapters import their device libraries lazily.
+    assert probe["failed"] == [], probe["failed"]
+    if "." not in package:  # and the walk reached every module file of the package
+        assert set(probe["walked"]) == _module_files(package)
+    loaded = set(probe["modules"])
     bad = sorted(m for m in FORBIDDEN[package] if m in loaded)
     assert not bad, f"importing {package} (and its submodules) loaded {bad}"
 
