@@ -94,11 +94,31 @@ class _TimedExpert:
         return np.stack([target] * len(poses))
 
 
+def machine_reference_ms(repeats: int = 7) -> float:
+    """The median time of one fixed computation (robust_laplacian on 1024 seeded points; SPEC's table: 17 ms),
+    measured in this process beside the loop's figures: this machine's speed varies up to 3x from day to day,
+    so a figure is read against this one."""
+    import time
+
+    import numpy as np
+    import robust_laplacian
+
+    points = np.random.default_rng(0).normal(size=(1024, 3))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter_ns()
+        robust_laplacian.point_cloud_laplacian(points)
+        times.append((time.perf_counter_ns() - t) / 1e6)
+    return float(np.median(times))
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     modes = ["thread", "process"] if args.inference == "both" else [args.inference]
+    reference = machine_reference_ms()
     runs = {mode: _one(args, isolate=mode == "process") for mode in modes}
     out = dict(runs[modes[-1]])
     out["inference_in"] = modes[-1]
+    out["machine"]["reference_laplacian_1024_ms"] = reference
     if len(runs) > 1:
         out["baseline_thread"] = runs["thread"]
     return out
@@ -175,33 +195,34 @@ def _f(v: Any, fmt: str = ".1f") -> str:
 
 
 def format_text(r: dict[str, Any]) -> str:
+    m = r["machine"]
     lines = [
         f"bench loop: one {r['tier']} simulated trial of {r['method']}, {r['pacing']} pacing, weights: {r['weights']}",
-        f"  machine: {r['machine']['platform']}, {r['machine']['cpus']} CPUs, torch threads {r['machine']['torch_threads']}",
+        f"  machine: {m['platform']}, {m['cpus']} CPUs, torch threads {m['torch_threads']}; reference "
+        f"(robust_laplacian, 1024 points) {_f(m.get('reference_laplacian_1024_ms'), '.1f')} ms (SPEC: 17 ms)",
+        "  every rate and latency below is by the wall clock (perf_counter_ns); [sim] by the simulator's clock",
     ]
     runs = [r["baseline_thread"], r] if "baseline_thread" in r else [r]
     for run in runs:
+        sim = run.get("sim", {})
         lines += [
             f"  -- inference in a {run['inference_in']}: trial ended {run['termination_reason']} after "
-            f"{_f(run['duration_s'])} s, {run['ticks']} control ticks, dressing ratio "
-            f"{_f(run.get('dressing_ratio'), '.3f')}"
+            f"{_f(run['wall_s'])} s wall [sim {_f(sim.get('duration_s'))} s], {run['ticks']} control ticks, "
+            f"dressing ratio {_f(run.get('dressing_ratio'), '.3f')}"
             + (f", chunk hand-over: {run['handover']}" if run.get("handover") else ""),
-            f"  control rate               {_f(run['control_rate_hz'])} Hz",
-            f"  adaptation rate            {_f(run.get('adaptation_rate_hz'))} Hz   (fresh corrections; target >= 50)"
+            f"  control rate               {_f(run['control_rate_hz'])} Hz   [sim {_f(sim.get('control_rate_hz'))}]; "
+            f"tick period p50 {_f(run['tick_period_ms_p50'], '.2f')} ms  p95 {_f(run['tick_period_ms_p95'], '.2f')}"
+            f"  max {_f(run['tick_period_ms_max'], '.2f')} ms",
+            f"  fresh corrections          {_f(run.get('adaptation_rate_hz'))} Hz   (target >= 50)"
             + (f", computed in {run['adaptation_in']}" if run.get("adaptation_in") else ""),
             f"  chunk rate                 {_f(run['chunk_rate_hz'], '.2f')} Hz   (a chunk per T_a = 4 actions at "
             f"15 Hz: 3.75), {run['chunks']} chunks",
-            f"  tick latency   p50 {_f(run['tick_ms_p50'], '.2f')} ms  p95 {_f(run['tick_ms_p95'], '.2f')} ms  "
+            f"  tick work      p50 {_f(run['tick_ms_p50'], '.2f')} ms  p95 {_f(run['tick_ms_p95'], '.2f')} ms  "
             f"p99 {_f(run['tick_ms_p99'], '.2f')} ms  (period {_f(run['deadline_period_ms'], '.2f')} ms)",
             f"  inference      p50 {_f(run['inference_ms_p50'], '.2f')} ms  p95 {_f(run['inference_ms_p95'], '.2f')} ms",
             f"  adaptation     p50 {_f(run['ta_ms_p50'], '.2f')} ms  p95 {_f(run['ta_ms_p95'], '.2f')} ms  "
-            f"p99 {_f(run['ta_ms_p99'], '.2f')} ms"
-            + (
-                f"; cloud to correction in use p50 {_f(run['ta_age_ms_p50'], '.2f')} ms  "
-                f"p95 {_f(run['ta_age_ms_p95'], '.2f')} ms"
-                if run.get("ta_age_ms_p50") is not None
-                else ""
-            ),
+            f"p99 {_f(run['ta_ms_p99'], '.2f')} ms; cloud to command p50 {_f(run['ta_age_ms_p50'], '.2f')} ms  "
+            f"p95 {_f(run['ta_age_ms_p95'], '.2f')} ms",
             *(
                 [
                     "  adaptation clouds: "
@@ -215,6 +236,6 @@ def format_text(r: dict[str, Any]) -> str:
             "  tick parts, mean ms: "
             + ", ".join(f"{k} {_f(v['mean'], '.2f')}" for k, v in run.get("tick_parts_ms", {}).items()),
             f"  missed deadlines: {run['late_ticks']} late ticks ({_f(100 * (run['late_tick_fraction'] or 0), '.2f')} %), "
-            f"{run['stale_commands']} stale commands ({_f(100 * run['stale_fraction'], '.2f')} %)   (target < 1 %)",
+            f"{run['stale_commands']} stale commands ({_f(100 * run['stale_fraction'], '.2f')} %)   (target <= 1 %)",
         ]
     return "\n".join(lines)

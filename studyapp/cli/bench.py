@@ -17,20 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         p = bench_sub.add_parser(name, help=help_text)
         p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
         p.set_defaults(func=_run, bench_module=module_name)
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            p.set_defaults(func=_missing)
-            continue
-        module.add_arguments(p)
-
-
-def _missing(args: argparse.Namespace) -> int:
-    from studyapp.errors import StateError
-
-    raise StateError(f"benchmark {args.bench!r} is not built yet ({args.bench_module} missing)")
+        importlib.import_module(module_name).add_arguments(p)  # a broken benchmark module fails loudly
 
 
 def _run(args: argparse.Namespace) -> int:

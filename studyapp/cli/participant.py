@@ -26,6 +26,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add.add_argument(
         "--consent-by", default=None, metavar="NAME", help="who obtained consent (default: operator)"
     )
+    add.add_argument(
+        "--simulated",
+        action="store_true",
+        help="a virtual participant, to rehearse in simulation (their outcomes are the simulator's, flagged)",
+    )
     add.set_defaults(func=_add)
 
     ls = psub.add_parser("list", help="list enrolled participants")
@@ -53,6 +58,7 @@ def _add(args: argparse.Namespace) -> int:
             consent_form_version=args.consent_form,
             consent_date=args.consent_date,
             consent_obtained_by=args.consent_by,
+            simulated=args.simulated,
         )
     print(info.pseudonym)
     return 0

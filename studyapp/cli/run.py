@@ -6,6 +6,7 @@ import argparse
 import signal
 import sys
 
+from policies.controller import HANDOVERS
 from studyapp.cli._common import add_study_arg, open_from, print_runner_event
 
 
@@ -16,6 +17,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", default="sim", help="sim (the real rig adapter comes with the rig issue)")
     p.add_argument("--tier", choices=["fast", "cloth"], default="fast", help="simulation fidelity")
     p.add_argument("--limit", type=int, default=None, metavar="K", help="at most K trials")
+    _add_pacing(p, default="realtime")
+    p.add_argument(
+        "--handover",
+        choices=list(HANDOVERS),
+        default="bridge",
+        help="how a chunk hands over to the next in real time (default bridge; see README)",
+    )
     p.set_defaults(func=_run)
 
     d = sub.add_parser(
@@ -32,7 +40,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="KEY",
         help="only this method's pending trials (repeatable), e.g. after replacing its checkpoint",
     )
+    _add_pacing(d, default="lockstep")
     d.set_defaults(func=_dryrun)
+
+
+def _add_pacing(p: argparse.ArgumentParser, *, default: str) -> None:
+    p.add_argument(
+        "--pacing",
+        choices=["realtime", "lockstep"],
+        default=default,
+        help=f"realtime: 60 Hz by the wall clock, the network and the adaptation in their own processes; "
+        f"lockstep: the world waits for the computation, so results do not depend on the machine "
+        f"(default {default})",
+    )
 
 
 def _check_positive(name: str, value: int | None) -> None:
@@ -44,25 +64,36 @@ def _check_positive(name: str, value: int | None) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from studyapp.runner.session import run_participant
-    from studyapp.runner.trial import StopRequest
+    from studyapp.runner.trial import LoopSettings, StopRequest
 
     _check_positive("--limit", args.limit)
     stop = StopRequest()
-    signal.signal(
-        signal.SIGINT, lambda *_: stop.request()
-    )  # Ctrl-C is the operator stop: the robot halts first
 
-    with open_from(args) as study:
-        s = run_participant(
-            study,
-            args.participant,
-            backend_name=args.backend,
-            tier=args.tier,
-            on_event=print_runner_event,
-            stop=stop,
-            limit=args.limit,
-        )
+    def operator_stop(*_: object) -> None:  # Ctrl-C is the operator stop: the robot halts in that cycle
+        if not stop.is_set():
+            print("\n  operator stop (Ctrl-C): stopping the robot", file=sys.stderr, flush=True)
+        stop.request()
+
+    previous = signal.signal(signal.SIGINT, operator_stop)
+    try:
+        with open_from(args) as study:
+            s = run_participant(
+                study,
+                args.participant,
+                backend_name=args.backend,
+                tier=args.tier,
+                settings=LoopSettings(pacing=args.pacing, handover=args.handover),
+                on_event=print_runner_event,
+                stop=stop,
+                limit=args.limit,
+            )
+    finally:
+        signal.signal(signal.SIGINT, previous)
     _print_summary(s)
+    if not (s.completed or s.awaiting_outcome or s.skipped or s.errors):
+        print(
+            f"  {args.participant} has no pending trial (see `studyapp schedule --participant {args.participant}`)"
+        )
     return 0 if not s.errors else 1
 
 
@@ -90,6 +121,7 @@ def _dryrun(args: argparse.Namespace) -> int:
             tier=args.tier,
             methods=args.method,
             progress=progress,
+            pacing=args.pacing,
         )
     if bar is not None:
         bar.close()

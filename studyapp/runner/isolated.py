@@ -17,6 +17,17 @@ from typing import Any
 import numpy as np
 
 
+def _child_start(niceness: int) -> None:
+    """First thing in a child: Ctrl-C at the terminal reaches the whole process group, and it is the operator's
+    stop for the control loop to handle (the robot stops in that cycle); a child that died of it would take the
+    trial down with a broken pipe instead. The parent ends its children itself."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if niceness:
+        os.nice(niceness)
+
+
 def _spawn(target: Callable[..., None], args: tuple, name: str) -> tuple[Any, Any]:
     """A daemon child in a fresh interpreter, and the parent's end of its pipe."""
     ctx = mp.get_context("spawn")
@@ -53,10 +64,9 @@ def _stop(conn: Any, proc: Any) -> None:
 
 
 def _serve(conn: Any, checkpoint: str, method: str, threads: int, seed: int, niceness: int = 0) -> None:
+    _child_start(niceness)
     import torch
 
-    if niceness:
-        os.nice(niceness)
     torch.set_num_threads(threads)
     from policies.policy import Observation, Policy
     from studyapp.runner.methods import observations
@@ -156,8 +166,7 @@ def _serve_adapter(conn: Any, config: Any, niceness: int, num_points: int) -> No
     """
     from studyapp.runtime import single_threaded_blas
 
-    if niceness:
-        os.nice(niceness)
+    _child_start(niceness)
     single_threaded_blas()
     from policies.adaptation import TrajectoryAdapter
     from policies.preprocess import farthest_point_sample

@@ -404,6 +404,8 @@ class ControlLoop:
             self.b.stop_robot()
             self.chunks.close()
             s.duration_s = self.b.now_s() - t0
+        if s.gt is None:  # stopped before the first tick measured it: the world as the trial left it
+            s.gt = self.b.ground_truth()
         return s
 
     # -- the parts -----------------------------------------------------------------------------------------------

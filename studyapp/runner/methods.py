@@ -111,4 +111,13 @@ def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, i
         cache[method] = loaded
         return loaded
 
+    def close() -> None:
+        """End the policies' child processes (isolated), once the session is over."""
+        for loaded in cache.values():
+            stop = getattr(loaded.policy, "close", None)
+            if stop is not None:
+                stop()
+        cache.clear()
+
+    load.close = close  # type: ignore[attr-defined]
     return load

@@ -23,6 +23,7 @@ from studyapp.runner.trial import (
 )
 from studyapp.study import (
     StudyHandle,
+    check_protocol_file,
     enrol,
     list_participants,
     open_study,
@@ -34,6 +35,7 @@ BACKENDS: dict[str, str] = {
     # name -> "module:factory"; factory(tier=..., seed=...) -> TrialBackend
     "sim": "studyapp.runner.sim_backend:make_sim_backend",
 }
+SIMULATED_BACKENDS = frozenset({"sim"})  # their outcomes are the simulator's: virtual participants only
 
 
 def make_backend(name: str, **kwargs: Any):  # -> TrialBackend
@@ -80,10 +82,17 @@ class IsolatedAdapters:
 
 
 def enrol_virtual_participants(study: StudyHandle, *, actor: str = "dry-run") -> list[str]:
-    """Fill every free slot with a virtual participant (body model from the slot or cycled by slot number)."""
+    """Fill every free slot with a virtual participant (body model from the slot or cycled by slot number).
+
+    Only in a study without real participants: beside a real one, the free slots belong to the participants
+    still to come, and a virtual participant in one would take it for good. Returns the new pseudonyms.
+    """
     from hardware.sim.anthropometry import body_model
 
-    taken = {p.slot for p in list_participants(study)}
+    people = list_participants(study)
+    if any(not p.simulated for p in people):
+        return []
+    taken = {p.slot for p in people}
     rows = schedule_rows(study)
     slots = sorted({r["participant_slot"] for r in rows} - taken)
     body_of_slot = {r["participant_slot"]: r["params"].get("body_model") for r in rows}
@@ -104,9 +113,15 @@ def enrol_virtual_participants(study: StudyHandle, *, actor: str = "dry-run") ->
 
 
 def pending_trials(
-    study: StudyHandle, participant: str | None = None, methods: Collection[str] | None = None
+    study: StudyHandle,
+    participant: str | None = None,
+    methods: Collection[str] | None = None,
+    *,
+    virtual_only: bool = False,
 ) -> list[int]:
-    """Pending trials of enrolled, active participants in schedule order (of ``methods`` only, if given)."""
+    """Pending trials of enrolled, active participants in schedule order (of ``methods`` only, if given;
+    of virtual participants only with ``virtual_only``: what a dry-run may fill)."""
+    virtual = {p.pseudonym for p in list_participants(study) if p.simulated} if virtual_only else set()
     return [
         r["trial_id"]
         for r in schedule_rows(study, participant)
@@ -114,7 +129,46 @@ def pending_trials(
         and r["participant_id"] is not None
         and not r["withdrawn"]
         and (methods is None or r["method"] in methods)
+        and (not virtual_only or r["participant_id"] in virtual)
     ]
+
+
+def dry_run_refusal(study: StudyHandle, methods: Collection[str] | None = None) -> str | None:
+    """Why a dry-run of this study would have no virtual participant's trial to run, or None when it has one.
+
+    A dry-run only ever runs virtual participants' trials: it never touches a real participant's, and it never
+    takes a free slot beside real participants (see :func:`enrol_virtual_participants`).
+    """
+    people = list_participants(study)
+    real = [p.pseudonym for p in people if not p.simulated]
+    free = len({r["participant_slot"] for r in schedule_rows(study)}) - len(people)
+    if pending_trials(study, methods=methods, virtual_only=True) or (free and not real):
+        return None  # a virtual participant's trial to run, or free slots to enrol virtual participants into
+    which = " of these methods" if methods else ""
+    if not real:
+        return f"nothing to dry-run: every virtual participant's trial{which} has been run (or awaits its outcome)"
+    if free:
+        reason = (
+            f"it has real participants ({', '.join(real)}), and its {free} free slot(s) are kept for the "
+            "participants still to come"
+        )
+    elif len(real) == len(people):
+        reason = f"all {len(people)} slots are held by real participants"
+    else:
+        reason = f"its virtual participants have no pending trial{which}"
+    return (
+        f"no slot for a dry-run in this study: {reason}; a dry-run never runs a real participant's trials. "
+        f"Rehearse on a dry-run copy instead: `studyapp init --study COPY --protocol "
+        f"{study.path / 'protocol.toml'} --seed {_seed(study)}` makes the same schedule"
+    )
+
+
+def _seed(study: StudyHandle) -> int:
+    from studyapp.store.models import Study
+
+    with study.read() as s:
+        st = s.get(Study, study.study_id)
+        return st.seed if st is not None else 0
 
 
 @dataclass
@@ -133,6 +187,86 @@ class RunSummary:
         return out
 
 
+class TrialSession:
+    """One participant's session on one backend: the backend, the method loader and the adaptation held open
+    across trials, so the TUI and ``run`` start each trial without reloading anything. Real-time pacing (the
+    default here) puts the network and the adaptation in their own processes (studyapp.runner.isolated):
+    bench loop measured 0.2 % stale actions that way against 1.7 % with the network in a thread.
+
+    ``run_trial`` raises PreflightError (nothing written, the trial stays pending) and stops the robot in the
+    cycle ``stop.request()`` arrives in. Close it (or use it as a context manager) to end the child processes.
+    """
+
+    def __init__(
+        self,
+        study: StudyHandle,
+        *,
+        backend_name: str = "sim",
+        tier: str = "fast",
+        settings: LoopSettings | None = None,
+        on_event: Callable[[RunnerEvent], None] | None = None,
+        operator: str | None = None,
+    ) -> None:
+        from studyapp.runner.methods import make_loader
+
+        self.study = study
+        self.settings = settings or LoopSettings(pacing="realtime")
+        isolate = self.settings.pacing == "realtime"
+        self.backend = make_backend(backend_name, tier=tier)
+        self.adapters = make_adapter_factory(isolate=isolate)
+        self.runner = TrialRunner(
+            study,
+            self.backend,
+            make_loader(study.path, isolate=isolate),
+            self.adapters,
+            settings=self.settings,
+            on_event=on_event,
+            operator=operator,
+        )
+
+    def run_trial(
+        self, trial_id: int, stop: StopRequest | None = None, *, rerun: bool = False
+    ) -> AttemptResult:
+        return self.runner.run_trial(trial_id, stop, rerun=rerun)
+
+    def close(self) -> None:
+        self.backend.close()
+        for owner in (self.adapters, self.runner.load_method):
+            close = getattr(owner, "close", None)
+            if close is not None:
+                close()
+
+    def __enter__(self) -> TrialSession:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def check_can_run(study: StudyHandle, participant: str, *, simulated_backend: bool) -> None:
+    """Refuse, before anything is written, a session that could run nothing or the wrong thing: an unknown or
+    withdrawn participant, a real participant on a simulated backend (a simulated outcome would be committed as
+    that person's result), or a protocol file that no longer matches the study's frozen one."""
+    from studyapp.errors import StateError, UserError
+
+    people = {p.pseudonym: p for p in list_participants(study)}
+    p = people.get(participant)
+    if p is None:
+        known = ", ".join(people) or "nobody is enrolled yet"
+        raise UserError(f"no participant {participant!r} in this study (enrolled: {known})")
+    if p.withdrawn:
+        raise StateError(
+            f"{participant} is withdrawn ({p.withdrawal_reason or 'no reason given'}); no trials are run for them"
+        )
+    if simulated_backend and not p.simulated:
+        raise StateError(
+            f"{participant} is a real participant: a simulated backend would commit the simulator's outcome as "
+            f"their result. Run their trials on the rig, or rehearse with a virtual participant "
+            f"(`studyapp participant add --simulated ...`) or `studyapp dryrun`"
+        )
+    check_protocol_file(study)
+
+
 def run_participant(
     study: StudyHandle,
     participant: str,
@@ -143,43 +277,34 @@ def run_participant(
     on_event: Callable[[RunnerEvent], None] | None = None,
     stop: StopRequest | None = None,
     limit: int | None = None,
+    operator: str | None = None,
 ) -> RunSummary:
-    """Run a participant's pending trials in schedule order, one after the other, in this process."""
-    from studyapp.runner.methods import make_loader
-
+    """Run a participant's pending trials in schedule order, one after the other (``settings`` None: lockstep,
+    as a walk-through; `studyapp run` passes real time)."""
+    check_can_run(study, participant, simulated_backend=backend_name in SIMULATED_BACKENDS)
     summary = RunSummary(recovered=recover_interrupted(study))
     t0 = time.perf_counter()
-    backend = make_backend(backend_name, tier=tier)
-    # Real time: the network runs in its own process (bench loop: 0.2 % stale actions vs 1.7 % in a thread).
-    isolate = settings is not None and settings.pacing == "realtime"
-    adapters = make_adapter_factory(isolate=isolate)
-    runner = TrialRunner(
+    with TrialSession(
         study,
-        backend,
-        make_loader(study.path, isolate=isolate),
-        adapters,
-        settings=settings,
+        backend_name=backend_name,
+        tier=tier,
+        settings=settings or LoopSettings(),
         on_event=on_event,
-    )
-    try:
+        operator=operator,
+    ) as session:
         for trial in pending_trials(study, participant):
             if stop is not None and stop.is_set():
                 break
             if limit is not None and len(summary.completed) + len(summary.awaiting_outcome) >= limit:
                 break  # `limit` counts trials that ran; ones skipped at preflight stay pending and do not count
             try:
-                res = runner.run_trial(trial, stop)
+                res = session.run_trial(trial, stop)
             except PreflightError as exc:
                 summary.skipped[trial] = str(exc)
                 continue
             (summary.completed if res.committed else summary.awaiting_outcome).append(res)
             if res.termination_reason == "operator_stop":
                 break
-    finally:
-        backend.close()
-        close = getattr(adapters, "close", None)
-        if close is not None:
-            close()
     summary.wall_s = time.perf_counter() - t0
     return summary
 
@@ -205,24 +330,24 @@ def _watch_parent(parent_pid: int, poll_s: float = 1.0) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def _init_worker(study_dir: str, tier: str, threads: int, parent_pid: int | None = None) -> None:
+def _init_worker(
+    study_dir: str, tier: str, threads: int, parent_pid: int | None = None, pacing: str = "lockstep"
+) -> None:
     if parent_pid is not None:
         _watch_parent(parent_pid)
     import torch
 
     torch.set_num_threads(threads)
-    from studyapp.runner.methods import make_loader
-
-    study = open_study(Path(study_dir))
-    backend = make_backend("sim", tier=tier)
-    _worker["runner"] = TrialRunner(
-        study, backend, make_loader(study.path), make_adapter_factory(), operator="dry-run"
+    # Lockstep (the default): results do not depend on the machine. Real time rehearses the timing too, with
+    # the network and the adaptation in their own processes as in `run`.
+    _worker["session"] = TrialSession(
+        open_study(Path(study_dir)), tier=tier, settings=LoopSettings(pacing=pacing), operator="dry-run"
     )
 
 
 def _run_in_worker(trial_id: int) -> tuple[int, str, Any]:
     try:
-        return trial_id, "ok", _worker["runner"].run_trial(trial_id)
+        return trial_id, "ok", _worker["session"].run_trial(trial_id)
     except PreflightError as exc:
         return trial_id, "skipped", str(exc)
     except Exception as exc:  # one broken trial must not end a 252-trial dry-run; it is reported
@@ -237,9 +362,11 @@ def dry_run(
     tier: str = "fast",
     methods: Collection[str] | None = None,
     progress: Callable[[int, int, int, str], None] | None = None,
+    pacing: str = "lockstep",
 ) -> RunSummary:
-    """Enrol virtual participants, then run every pending trial in simulation (at most `limit`; of `methods`
-    only, if given: e.g. the trials of a method whose checkpoint was just replaced)."""
+    """Enrol virtual participants, then run their pending trials in simulation (at most `limit`; of `methods`
+    only, if given: e.g. the trials of a method whose checkpoint was just replaced). Real participants' trials
+    are never run; where no virtual participant's trial is left, it refuses (StateError) saying why."""
     if methods is not None:
         from studyapp.errors import UserError
 
@@ -249,18 +376,26 @@ def dry_run(
                 f"--method: {', '.join(unknown)} not in this study's protocol "
                 f"(its methods: {', '.join(study.protocol.spec.methods)})"
             )
+    # Every refusal comes before the first write: an edited protocol, no virtual participant's slot to fill.
+    check_protocol_file(study)
+    why = dry_run_refusal(study, methods)
+    if why is not None:
+        from studyapp.errors import StateError
+
+        raise StateError(why)
     summary = RunSummary(recovered=recover_interrupted(study, actor="dry-run"))
     enrol_virtual_participants(study)
-    trials = pending_trials(study, methods=methods)[:limit]
+    # Virtual participants only, whatever else is enrolled: a simulated result never lands in a real trial.
+    trials = pending_trials(study, methods=methods, virtual_only=True)[:limit]
     t0 = time.perf_counter()
     threads = max(1, (os.cpu_count() or 1) // max(workers, 1))
     if workers <= 1:
-        _init_worker(str(study.path), tier, threads)
+        _init_worker(str(study.path), tier, threads, pacing=pacing)
         results: Iterator[tuple[int, str, Any]] = (_run_in_worker(t) for t in trials)
         try:
             _collect(results, summary, len(trials), progress)
         finally:
-            _worker.pop("runner").backend.close()
+            _worker.pop("session").close()
     else:
         import multiprocessing as mp
 
@@ -270,7 +405,7 @@ def dry_run(
                 "spawn"
             ),  # a fresh interpreter per worker: no forked pybullet/torch state
             initializer=_init_worker,
-            initargs=(str(study.path), tier, threads, os.getpid()),
+            initargs=(str(study.path), tier, threads, os.getpid(), pacing),
         ) as pool:
             futures = [pool.submit(_run_in_worker, t) for t in trials]
             _collect((f.result() for f in as_completed(futures)), summary, len(trials), progress)

@@ -236,6 +236,8 @@ class TrialRunner:
             reset(scenario.motion_seed)  # the sampler's noise is reproducible per condition
         self.backend.prepare(scenario)
         controller = self._controller(scenario, method, loaded)
+        if stop.is_set():  # stopped while the trial was being prepared: it never started, nothing is written
+            raise PreflightError(f"{stop.reason} before the trial started")
         attempt_id = start_attempt(
             self.study,
             trial_id,
