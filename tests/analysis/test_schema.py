@@ -139,7 +139,8 @@ def test_layout_without_provenance_uses_the_canonical_order() -> None:
 
 
 def test_fallback_vocabulary_matches_the_protocols_package() -> None:
-    vocabulary = pytest.importorskip("protocols.vocabulary")
+    from protocols import vocabulary  # the tests may import it; analysis itself does not
+
     assert dict(vocabulary.METHODS) == KNOWN_METHODS
     assert tuple(vocabulary.GARMENTS) == KNOWN_GARMENTS
     assert tuple(vocabulary.MOTIONS) == KNOWN_MOTIONS

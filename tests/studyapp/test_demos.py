@@ -12,8 +12,6 @@ from policies.dataset import DemoStore
 from studyapp.cli import main
 from studyapp.demos import record_sim_demos
 
-pytest.importorskip("pybullet")
-
 
 def test_scripted_demonstrations_keep_only_successes_with_signals(tmp_path: Path) -> None:
     out = tmp_path / "demos"

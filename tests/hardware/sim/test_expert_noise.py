@@ -10,8 +10,6 @@ from hardware.sim.expert import DARTConfig, DARTExpert, OUPoseNoise, ScriptedExp
 from hardware.sim.geometry import rotation_log
 from hardware.sim.world import Scenario
 
-pytest.importorskip("pybullet")
-
 
 def test_ou_noise_has_its_stationary_std_and_is_correlated() -> None:
     noise = OUPoseNoise(np.random.default_rng(0), 0.01, 0.05, 0.6)

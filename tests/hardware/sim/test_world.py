@@ -173,7 +173,8 @@ def test_arm_is_static_until_insertion_then_moves_within_range_and_speed(fast_wo
 
 
 def test_camera_cloud_lies_on_the_rendered_surfaces(fast_world) -> None:
-    o3d = pytest.importorskip("open3d")
+    import open3d as o3d
+
     fast_world.reset(4, Scenario(garment="windbreaker"))
     expert = _expert()
     for _ in range(70):  # mid insertion: arm, sleeve and gripper all in view

@@ -172,7 +172,8 @@ def test_explosion_guard_fires_on_an_unstable_configuration() -> None:
 
 
 def test_cloth_camera_cloud_lies_on_the_simulated_cloth(cloth_world) -> None:
-    o3d = pytest.importorskip("open3d")
+    import open3d as o3d
+
     cloth_world.reset(4, Scenario(garment="windbreaker"))
     expert = _expert()
     for _ in range(75):

@@ -9,8 +9,6 @@ from studyapp.runner.session import dry_run, pending_trials
 from studyapp.store.models import Attempt
 from studyapp.study import list_participants, schedule_rows
 
-pytest.importorskip("pybullet")
-
 
 @pytest.mark.skipif(not (BUNDLED_DIR / "dp3.pt").is_file(), reason="no bundled checkpoints")
 def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_study) -> None:

@@ -15,8 +15,6 @@ from studyapp.runner.trial import LoadedMethod, TrialRunner
 from studyapp.store.models import Attempt
 from studyapp.study import enrol, schedule_rows
 
-pytest.importorskip("pybullet")
-
 
 class ExpertAsPolicy:
     def __init__(self, backend: SimBackend, **expert_kw) -> None:
