@@ -1,0 +1,338 @@
+"""Bad input through the CLI: each case exits 2 or 3 with one line naming what is wrong, prints no traceback,
+and leaves every file of the study folder and the store's logical content exactly as they were."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from studyapp.cli import main
+from studyapp.export import COLUMNS, IDENTIFYING
+from studyapp.study import finish_attempt, open_study, schedule_rows, start_attempt
+
+
+def snapshot(folder: Path) -> tuple[dict[str, str], list[str]]:
+    """(sha256 of every file and folder name under `folder`, every row of the store as SQL): equal iff unchanged.
+
+    Files are hashed first: the dump's own connection leaves nothing behind once closed.
+    """
+    files = {
+        str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir")
+        for p in sorted(folder.rglob("*"))
+    }
+    con = sqlite3.connect(folder / "study.db")
+    try:
+        dump = list(con.iterdump())
+    finally:
+        con.close()
+    return files, dump
+
+
+def cli(capsys, *argv: str) -> tuple[int, str, str]:
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as exc:  # argparse's own refusals
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_refused(capsys, folder: Path | None, argv: list, code: int, message: str) -> str:
+    before = snapshot(folder) if folder is not None else None
+    got, _out, err = cli(capsys, *argv)
+    assert got == code, (argv, got, err)
+    assert "Traceback" not in err and err.count("\n") == 1, err
+    assert message in err, err
+    if folder is not None:
+        assert snapshot(folder) == before, f"{argv} changed the study folder"
+    return err
+
+
+@pytest.fixture
+def study(tmp_path: Path, capsys) -> Path:
+    """A study with P01 (real) enrolled, one attempt awaiting its outcome and one completed."""
+    d = tmp_path / "s"
+    assert cli(capsys, "init", "--study", d, "--protocol", "canonical_motion", "--seed", "3")[0] == 0
+    add = ["participant", "add", "--study", d, "--sex", "f", "--height-cm", "165", "--arm-length-cm", "70"]
+    assert cli(capsys, *add)[0] == 0
+    with open_study(d) as s:
+        t1, t2 = (r["trial_id"] for r in schedule_rows(s, "P01")[:2])
+        for t in (t1, t2):
+            a = start_attempt(s, t, backend="real", actor="op")
+            finish_attempt(s, a, termination_reason="dressing_complete", actor="op")
+    enter = [
+        "outcome",
+        "enter",
+        "--study",
+        d,
+        "--attempt",
+        "2",
+        "--covered-arm-cm",
+        "60",
+        "--inserted",
+        "yes",
+    ]
+    assert cli(capsys, *enter, "--freedom", "0", "--comfort", "1")[0] == 0
+    return d
+
+
+HEADER = (",".join(c for c in COLUMNS if c not in IDENTIFYING) + "\n").encode()  # what `export` writes
+NON_FINITE = ["nan", "NaN", "inf", "-inf", "infinity", "1e999"]
+
+
+@pytest.mark.parametrize("value", [*NON_FINITE, "-1", "-0.001", "70.5", "1e6"])
+def test_outcome_enter_refuses_a_number_that_is_not_a_length(study: Path, capsys, value: str) -> None:
+    argv = [
+        "outcome",
+        "enter",
+        "--study",
+        study,
+        "--attempt",
+        "1",
+        f"--covered-arm-cm={value}",
+        "--inserted",
+        "yes",
+    ]
+    err = assert_refused(capsys, study, [*argv, "--freedom", "0", "--comfort", "0"], 2, "covered")
+    if value.lower() in ("nan", "inf", "-inf", "infinity", "1e999"):
+        assert "finite" in err
+
+
+@pytest.mark.parametrize("value", [*NON_FINITE, "-2", "71", "abc", ""])
+def test_outcome_edit_refuses_the_same_numbers_as_entry(study: Path, capsys, value: str) -> None:
+    argv = ["outcome", "edit", "--study", study, "--attempt", "2", "--field", "covered_arm_length_cm"]
+    assert_refused(capsys, study, [*argv, f"--value={value}", "--reason", "typo"], 2, "covered")
+
+
+@pytest.mark.parametrize("value", ["banana", "", "interrupted", "DRESSING_COMPLETE", "dressing complete"])
+def test_outcome_edit_accepts_only_known_termination_reasons(study: Path, capsys, value: str) -> None:
+    argv = ["outcome", "edit", "--study", study, "--attempt", "2", "--field", "termination_reason"]
+    err = assert_refused(
+        capsys, study, [*argv, f"--value={value}", "--reason", "typo"], 2, "termination_reason"
+    )
+    assert "dressing_complete" in err and "step_cap" in err  # it lists what it would take
+
+
+def test_outcome_edit_of_a_known_termination_reason_still_works(study: Path, capsys) -> None:
+    argv = ["outcome", "edit", "--study", study, "--attempt", "2", "--field", "termination_reason"]
+    code, out, err = cli(capsys, *argv, "--value", "stall", "--reason", "video review")
+    assert code == 0, err
+    assert "dressing_complete -> stall" in out
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("comfort", "6"),
+        ("comfort", "-1"),
+        ("comfort", "1.5"),
+        ("freedom_of_movement", "nan"),
+        ("comfort", ""),
+    ],
+)
+def test_outcome_edit_refuses_rating_levels_out_of_range(study: Path, capsys, field: str, value: str) -> None:
+    argv = ["outcome", "edit", "--study", study, "--attempt", "2", "--field", field, f"--value={value}"]
+    assert_refused(capsys, study, [*argv, "--reason", "typo"], 2, field)
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [("--height-cm", "nan"), ("--height-cm", "inf"), ("--arm-length-cm", "nan"), ("--arm-length-cm", "-inf")],
+)
+def test_enrolment_refuses_non_finite_body_measures(study: Path, capsys, flag: str, value: str) -> None:
+    measures = {"--height-cm": "165", "--arm-length-cm": "70", flag: value}
+    argv = ["participant", "add", "--study", study, "--sex", "f", *(f"{k}={v}" for k, v in measures.items())]
+    assert_refused(capsys, study, argv, 2, flag)
+
+
+@pytest.mark.parametrize("limit", ["0", "-1"])
+def test_history_limit_must_be_positive(study: Path, capsys, limit: str) -> None:
+    assert_refused(capsys, study, ["outcome", "history", "--study", study, f"--limit={limit}"], 2, "--limit")
+
+
+@pytest.mark.parametrize("seed", [str(2**63), str(2**64 + 5), "-1", "-9223372036854775809"])
+def test_a_seed_outside_the_schedules_range_is_refused(tmp_path: Path, capsys, seed: str) -> None:
+    target = tmp_path / "new"
+    assert_refused(
+        capsys, None, ["init", "--study", target, "--protocol", "capability", f"--seed={seed}"], 2, "--seed"
+    )
+    assert not target.exists() and list(tmp_path.iterdir()) == []
+    assert_refused(capsys, None, ["protocol", "check", "capability", f"--seed={seed}"], 2, "--seed")
+
+
+def test_the_largest_seed_in_range_is_accepted(tmp_path: Path, capsys) -> None:
+    code, _, err = cli(capsys, "protocol", "check", "capability", "--seed", str(2**63 - 1))
+    assert code == 0, err
+
+
+def test_init_into_a_path_under_a_file_is_refused(tmp_path: Path, capsys) -> None:
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert_refused(
+        capsys, None, ["init", "--study", f / "s", "--protocol", "capability", "--seed", "1"], 2, "afile"
+    )
+    assert f.read_text() == "x" and [p.name for p in tmp_path.iterdir()] == ["afile"]
+
+
+# -- export ------------------------------------------------------------------------------------------------------
+
+
+def test_export_into_proc_is_refused(study: Path, capsys) -> None:
+    assert_refused(capsys, study, ["export", "--study", study, "--out", "/proc/trials.csv"], 2, "/proc")
+
+
+def test_export_onto_a_folder_is_refused_and_writes_nothing(study: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    (out / "t.csv").mkdir(parents=True)
+    assert_refused(capsys, study, ["export", "--study", study, "--out", out / "t.csv"], 2, "is a folder")
+    (out / "t.csv").rmdir()
+    (out / "u.meta.json").mkdir()  # the dictionary's path in the way: not even the CSV is written
+    assert_refused(capsys, study, ["export", "--study", study, "--out", out / "u.csv"], 2, "u.meta.json")
+    assert sorted(p.name for p in out.iterdir()) == ["u.meta.json"]
+
+
+def test_export_under_a_file_is_refused(study: Path, tmp_path: Path, capsys) -> None:
+    f = tmp_path / "plain"
+    f.write_text("")
+    assert_refused(capsys, study, ["export", "--study", study, "--out", f / "t.csv"], 2, "is a file")
+
+
+# -- report ------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"", "is empty"),
+        (b"\n\n", "is empty"),
+        (HEADER, "no trial rows"),
+        (HEADER.replace(b"\n", b"\r\n"), "no trial rows"),
+        (bytes(range(256)) * 8, "not a text CSV"),
+        (b"\x89PNG\r\n\x1a\n" + b"\x00\xff" * 300, "not a text CSV"),
+        (b'a,b\n"unterminated\n', "cannot be read"),
+    ],
+    ids=["empty", "blank lines", "header only", "header only CRLF", "bytes", "png", "unterminated quote"],
+)
+def test_report_refuses_an_unreadable_trial_table(
+    tmp_path: Path, capsys, content: bytes, message: str
+) -> None:
+    table = tmp_path / "t.csv"
+    table.write_bytes(content)
+    out = tmp_path / "rep"
+    got, _o, err = cli(capsys, "report", "--trials", table, "--out", out)
+    assert got == 2 and "Traceback" not in err and err.count("\n") == 1, err
+    assert message in err and "t.csv" in err, err
+    assert not out.exists() and table.read_bytes() == content
+
+
+def test_report_refuses_a_folder_as_the_trial_table(tmp_path: Path, capsys) -> None:
+    (tmp_path / "t.csv").mkdir()
+    assert_refused(
+        capsys, None, ["report", "--trials", tmp_path / "t.csv", "--out", tmp_path / "r"], 2, "folder"
+    )
+
+
+# -- demonstrations ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--max-steps", "0", "--max-steps"),
+        ("--max-steps", "-3", "--max-steps"),
+        ("--max-steps", "501", "--max-steps"),
+        ("--episodes", "0", "--episodes"),
+        ("--num-points", "0", "--num-points"),
+        ("--seed", "-1", "--seed"),
+    ],
+)
+def test_demos_record_refuses_bad_numbers_before_recording(
+    tmp_path: Path, capsys, flag: str, value: str, message: str
+) -> None:
+    args = {"--episodes": "1", "--out": str(tmp_path / "demos"), flag: value}
+    argv = ["demos", "record", *(f"{k}={v}" for k, v in args.items())]
+    assert_refused(capsys, None, argv, 2, message)
+    assert not (tmp_path / "demos").exists()
+
+
+def test_demos_max_steps_zero_is_not_read_as_the_default(tmp_path: Path) -> None:
+    from studyapp.demos import record_sim_demos
+    from studyapp.errors import UserError
+
+    with pytest.raises(UserError, match="--max-steps"):
+        record_sim_demos(tmp_path / "d", 1, max_steps=0)
+
+
+def test_a_demonstration_store_path_that_is_a_file_is_refused(tmp_path: Path, capsys) -> None:
+    f = tmp_path / "demos.zarr"
+    f.write_bytes(b"not a store")
+    assert_refused(capsys, None, ["demos", "record", "--episodes", "1", "--out", f], 2, "is a file")
+    assert_refused(capsys, None, ["demos", "record", "--episodes", "1", "--out", f / "x"], 2, "is a file")
+    assert_refused(capsys, None, ["demos", "info", f], 2, "is a file")
+    assert f.read_bytes() == b"not a store"
+
+
+@pytest.mark.parametrize("index", ["{", "", "[]", '{"format": 1}'])
+def test_demos_info_on_a_damaged_index_is_refused(tmp_path: Path, capsys, index: str) -> None:
+    d = tmp_path / "store"
+    d.mkdir()
+    (d / "index.json").write_text(index)
+    assert_refused(capsys, None, ["demos", "info", d], 2, "not a readable demonstration store")
+
+
+# -- checkpoints -------------------------------------------------------------------------------------------------
+
+
+def _checkpoint_cases(tmp_path: Path) -> dict[str, bytes]:
+    import torch
+
+    from policies.checkpoint import save_checkpoint
+
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, {"method": "dp3", "method_config": {}, "weights": torch.zeros(64)})
+    data = good.read_bytes()
+    torch.save([1, 2, 3], tmp_path / "list.pt")
+    return {
+        "empty": b"",
+        "garbage": bytes(range(256)) * 16,
+        "text": b"this is not a checkpoint\n",
+        "truncated": data[: len(data) // 2],
+        "header only": data[:64],
+        "a list, not a checkpoint": (tmp_path / "list.pt").read_bytes(),
+    }
+
+
+@pytest.mark.parametrize(
+    "case", ["empty", "garbage", "text", "truncated", "header only", "a list, not a checkpoint"]
+)
+@pytest.mark.parametrize("action", ["info", "bundle"])
+def test_a_damaged_checkpoint_is_refused(tmp_path: Path, capsys, case: str, action: str) -> None:
+    pytest.importorskip("torch")
+    content = _checkpoint_cases(tmp_path)[case]
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(content)
+    to = tmp_path / "bundle"
+    argv = ["checkpoint", action, bad, *(["--to", to] if action == "bundle" else [])]
+    assert_refused(capsys, None, argv, 2, "bad.pt")
+    assert bad.read_bytes() == content and not to.exists()
+
+
+def test_load_checkpoint_raises_one_error_for_any_damaged_file(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from policies.checkpoint import load_checkpoint
+
+    for name, content in _checkpoint_cases(tmp_path).items():
+        p = tmp_path / f"{name}.bin"
+        p.write_bytes(content)
+        with pytest.raises(ValueError, match="checkpoint"):
+            load_checkpoint(p)
+    assert load_checkpoint(tmp_path / "good.pt")["method"] == "dp3"  # the real one still loads
+    assert math.isfinite(float(load_checkpoint(tmp_path / "good.pt")["weights"].sum()))
+
+
+def test_a_checkpoint_path_that_is_a_folder_is_refused(tmp_path: Path, capsys) -> None:
+    assert_refused(capsys, None, ["checkpoint", "info", tmp_path], 2, "is a folder")
