@@ -77,6 +77,8 @@ def _check_one(
         total = verify_recording(path)
     except FileNotFoundError:
         return result(False, f"{rel}: no {MANIFEST} (the sealed recording lost its manifest)")
+    except json.JSONDecodeError as exc:
+        return result(False, f"{rel}: its {MANIFEST} is not valid JSON ({exc})")
     except (
         ValueError,
         KeyError,

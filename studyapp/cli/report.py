@@ -49,10 +49,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _read_table(reader, path: Path, *args, what: str):
     """Read a CSV the way `reader` does, turning an empty, binary or malformed file into one message naming it."""
+    import codecs
+
     import pandas as pd
 
     if path.is_dir():
         raise UserError(f"{what} {path} is a folder, not a CSV file")
+    if path.is_file():
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+        try:
+            codecs.getincrementaldecoder("utf-8")().decode(head, final=False)  # a cut last character is fine
+        except UnicodeDecodeError:
+            head = b"\x00"
+        if b"\x00" in head:
+            raise UserError(f"{what} {path} is not a text CSV file (it holds binary data)")
     try:
         return reader(path, *args)
     except pd.errors.EmptyDataError:
