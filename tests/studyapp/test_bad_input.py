@@ -336,3 +336,50 @@ def test_load_checkpoint_raises_one_error_for_any_damaged_file(tmp_path: Path) -
 
 def test_a_checkpoint_path_that_is_a_folder_is_refused(tmp_path: Path, capsys) -> None:
     assert_refused(capsys, None, ["checkpoint", "info", tmp_path], 2, "is a folder")
+
+
+# -- the CLI's one translation point -----------------------------------------------------------------------------
+
+
+def test_a_command_module_that_does_not_import_fails_loudly(monkeypatch, tmp_path: Path) -> None:
+    import studyapp.cli as cli_module
+
+    monkeypatch.setattr(
+        cli_module, "COMMAND_MODULES", [*cli_module.COMMAND_MODULES, "studyapp.cli.no_such_face"]
+    )
+    with pytest.raises(ModuleNotFoundError, match="no_such_face"):
+        cli_module.build_parser()
+    broken = tmp_path / "broken_face.py"
+    broken.write_text("import a_library_that_is_not_installed\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(cli_module, "COMMAND_MODULES", ["broken_face"])
+    with pytest.raises(ModuleNotFoundError, match="a_library_that_is_not_installed"):
+        cli_module.build_parser()
+
+
+@pytest.mark.parametrize(
+    ("exc", "kind", "fragment"),
+    [
+        (sqlite3.OperationalError("database is locked"), "StoreLockedError", "locked by another process"),
+        (sqlite3.DatabaseError("file is not a database"), "DamagedStoreError", "backup"),
+        (sqlite3.DatabaseError("database disk image is malformed"), "DamagedStoreError", "intact"),
+        (sqlite3.OperationalError("attempt to write a readonly database"), "ReadOnlyStudyError", "read-only"),
+        (sqlite3.IntegrityError("CHECK constraint failed: ratio_range"), "StateError", "nothing was written"),
+        (OSError(28, "No space left on device", "/x/t.csv"), "StateError", "/x/t.csv"),
+        (PermissionError(13, "Permission denied", "/x/t.csv"), "UserError", "/x/t.csv"),
+        (OSError(30, "Read-only file system", "/x/t.csv"), "UserError", "Read-only file system"),
+        (IsADirectoryError(21, "Is a directory", "/x/t.csv"), "UserError", "Is a directory"),
+    ],
+)
+def test_expected_failures_become_the_apps_errors(exc: Exception, kind: str, fragment: str) -> None:
+    from studyapp.cli import translate_error
+
+    err = translate_error(exc)
+    assert type(err).__name__ == kind and fragment in str(err)
+
+
+@pytest.mark.parametrize("exc", [RuntimeError("a bug"), KeyError("x"), ValueError("y"), OSError("no errno")])
+def test_a_bug_is_not_dressed_up_as_an_error_message(exc: Exception) -> None:
+    from studyapp.cli import translate_error
+
+    assert translate_error(exc) is None  # main() re-raises it: a traceback to report
