@@ -84,6 +84,9 @@ class RobotState:
     tool_force_n: np.ndarray  # (3,) base frame
     is_protective_stopped: bool = False
     is_emergency_stopped: bool = False
+    # The controller refused a command (a real UR's servoL returned False, its control script stopped, the
+    # connection dropped): the arm holds and nothing more is sent until it is recovered. Never set in simulation.
+    control_fault: bool = False
     safety_message: str = ""  # why the arm stopped itself ("" while running)
 
     def __post_init__(self) -> None:
@@ -106,7 +109,7 @@ class RobotState:
 
     @property
     def is_stopped(self) -> bool:
-        return self.is_protective_stopped or self.is_emergency_stopped
+        return self.is_protective_stopped or self.is_emergency_stopped or self.control_fault
 
 
 @runtime_checkable
