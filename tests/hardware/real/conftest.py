@@ -1,0 +1,8 @@
+"""Makes the ur_rtde double importable by name here and in the servo process (spawn copies sys.path)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
