@@ -730,15 +730,29 @@ def recover_interrupted(study: StudyHandle, *, actor: str | None = None) -> list
         for a in running:
             if attempt_alive(study, a.id):
                 continue
-            a.status = "interrupted"
-            a.ended_at = datetime.now(UTC)
-            a.termination_reason = "interrupted"
-            if a.trial.status == "running":
-                a.trial.status = "pending"
+            _mark_interrupted(a)
             recovered.append(a.id)
     for attempt_id in recovered:
         attempt_lock_path(study, attempt_id).unlink(missing_ok=True)
     return recovered
+
+
+def interrupt_attempt(study: StudyHandle, attempt_id: int, why: str, *, actor: str | None = None) -> None:
+    """Mark one running attempt interrupted now (the worker running it was lost, or could not start it): it is
+    kept, and its trial is pending again for a new attempt. ``why`` goes into the audit trail."""
+    with study.session(actor=actor, reason=f"attempt interrupted: {why}") as s:
+        a = _attempt(s, study, attempt_id)
+        if a.status != "running":
+            raise StateError(f"attempt {attempt_id} is {a.status}, not running")
+        _mark_interrupted(a)
+
+
+def _mark_interrupted(a: Attempt) -> None:
+    a.status = "interrupted"
+    a.ended_at = datetime.now(UTC)
+    a.termination_reason = "interrupted"
+    if a.trial.status == "running":
+        a.trial.status = "pending"
 
 
 def _attempt(s: Session, study: StudyHandle, attempt_id: int) -> Attempt:

@@ -41,6 +41,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="only this method's pending trials (repeatable), e.g. after replacing its checkpoint",
     )
     _add_pacing(d, default="lockstep")
+    d.add_argument(
+        "--engine",
+        choices=["local", "ray"],
+        default="local",
+        help="where the trials run: local worker processes (default) or Ray tasks (--address, or a local Ray "
+        "instance of --workers CPUs); the driver alone writes the store",
+    )
+    d.add_argument(
+        "--address", default=None, metavar="ADDR", help="a Ray cluster's address (with --engine ray)"
+    )
     d.set_defaults(func=_dryrun)
 
 
@@ -122,6 +132,8 @@ def _dryrun(args: argparse.Namespace) -> int:
             methods=args.method,
             progress=progress,
             pacing=args.pacing,
+            engine=args.engine,
+            address=args.address,
         )
     if bar is not None:
         bar.close()
@@ -134,6 +146,10 @@ def _print_summary(s) -> None:
     print(
         f"\n{done} trials run in {s.wall_s:.1f} s" + (f" ({s.wall_s / done:.2f} s per trial)" if done else "")
     )
+    if s.interrupted:
+        print(
+            f"  {len(s.interrupted)} attempt(s) lost with their worker were marked interrupted, kept, and run again"
+        )
     if s.recovered:
         print(
             f"  {len(s.recovered)} interrupted attempt(s) from an earlier run were marked interrupted and kept"

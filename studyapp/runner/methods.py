@@ -57,6 +57,27 @@ def checkpoint_candidates(method_weights: str, study_dir: Path | None) -> list[P
     return out
 
 
+def resolve_checkpoint(method: str, study_dir: Path | None) -> Path:
+    """The checkpoint file a method would run (the study's own before the bundled one), or PreflightError
+    saying why there is none. Cheap: nothing is loaded (a sweep's driver checks this before opening attempts)."""
+    from policies.methods import method_config
+
+    try:
+        config = method_config(method)
+    except KeyError as exc:
+        raise PreflightError(str(exc)) from None
+    if not config.available:
+        raise PreflightError(f"{method} is not available yet: {config.unavailable_reason}")
+    paths = checkpoint_candidates(config.weights_of, study_dir)
+    path = next((p for p in paths if p.is_file()), None)
+    if path is None:
+        raise PreflightError(
+            f"no checkpoint for {method} (runs {config.weights_of}'s weights); looked in "
+            + ", ".join(str(p) for p in paths)
+        )
+    return path
+
+
 def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, isolate: bool = False):
     """A MethodLoader for the runner: method key -> LoadedMethod, or PreflightError saying why not.
 
@@ -64,25 +85,15 @@ def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, i
     """
     cache: dict[str, LoadedMethod] = {}
 
-    def load(method: str) -> LoadedMethod:
+    def load(method: str, checkpoint: Path | None = None) -> LoadedMethod:
+        """``checkpoint``: a file already resolved (a sweep's driver resolved it against the study)."""
         if method in cache:
             return cache[method]
         from policies.methods import method_config
         from policies.policy import Policy
 
-        try:
-            config = method_config(method)
-        except KeyError as exc:
-            raise PreflightError(str(exc)) from None
-        if not config.available:
-            raise PreflightError(f"{method} is not available yet: {config.unavailable_reason}")
-        paths = checkpoint_candidates(config.weights_of, study_dir)
-        path = next((p for p in paths if p.is_file()), None)
-        if path is None:
-            raise PreflightError(
-                f"no checkpoint for {method} (runs {config.weights_of}'s weights); looked in "
-                + ", ".join(str(p) for p in paths)
-            )
+        path = checkpoint if checkpoint is not None else resolve_checkpoint(method, study_dir)
+        config = method_config(method)
         try:
             policy = Policy.load(path, method=method, device=device, seed=seed)
         except Exception as exc:

@@ -4,12 +4,9 @@ protocols on a local process pool. Headless; the CLI shows progress from the eve
 
 from __future__ import annotations
 
-import os
 import time
-from collections.abc import Callable, Collection, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from protocols import vocabulary as V
@@ -26,7 +23,6 @@ from studyapp.study import (
     check_protocol_file,
     enrol,
     list_participants,
-    open_study,
     recover_interrupted,
     schedule_rows,
 )
@@ -178,6 +174,7 @@ class RunSummary:
     skipped: dict[int, str] = field(default_factory=dict)  # trial -> preflight reason
     errors: dict[int, str] = field(default_factory=dict)
     recovered: list[int] = field(default_factory=list)
+    interrupted: list[int] = field(default_factory=list)  # attempts whose worker was lost (kept, retried)
     wall_s: float = 0.0
 
     def reasons(self) -> dict[str, int]:
@@ -223,6 +220,14 @@ class TrialSession:
             on_event=on_event,
             operator=operator,
         )
+
+    @property
+    def simulated(self) -> bool:
+        return bool(self.backend.simulated)
+
+    def preflight(self, trial_id: int) -> None:
+        """Load the trial's checkpoint and connect the backend now (PreflightError with the reason)."""
+        self.runner.preflight(trial_id)
 
     def run_trial(
         self, trial_id: int, stop: StopRequest | None = None, *, rerun: bool = False
@@ -310,48 +315,7 @@ def run_participant(
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Dry-runs on a process pool: each worker opens the study, builds its own simulator and loads its own policies.
-
-_worker: dict[str, Any] = {}
-
-
-def _watch_parent(parent_pid: int, poll_s: float = 1.0) -> None:
-    """In a pool worker: exit as soon as the dry-run that spawned it is gone (killed, or its terminal closed),
-    instead of lingering with the study open. An attempt in flight is left 'running' under its flock, so the
-    next start marks it interrupted and keeps it, as for any killed runner."""
-    import threading
-
-    def watch() -> None:
-        while True:
-            time.sleep(poll_s)
-            if os.getppid() != parent_pid:  # re-parented: the parent died
-                os._exit(3)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-def _init_worker(
-    study_dir: str, tier: str, threads: int, parent_pid: int | None = None, pacing: str = "lockstep"
-) -> None:
-    if parent_pid is not None:
-        _watch_parent(parent_pid)
-    import torch
-
-    torch.set_num_threads(threads)
-    # Lockstep (the default): results do not depend on the machine. Real time rehearses the timing too, with
-    # the network and the adaptation in their own processes as in `run`.
-    _worker["session"] = TrialSession(
-        open_study(Path(study_dir)), tier=tier, settings=LoopSettings(pacing=pacing), operator="dry-run"
-    )
-
-
-def _run_in_worker(trial_id: int) -> tuple[int, str, Any]:
-    try:
-        return trial_id, "ok", _worker["session"].run_trial(trial_id)
-    except PreflightError as exc:
-        return trial_id, "skipped", str(exc)
-    except Exception as exc:  # one broken trial must not end a 252-trial dry-run; it is reported
-        return trial_id, "error", f"{type(exc).__name__}: {exc}"
+# Dry-runs: a sweep over the engines of studyapp/runner/engines.py (the driver alone writes the store).
 
 
 def dry_run(
@@ -363,6 +327,8 @@ def dry_run(
     methods: Collection[str] | None = None,
     progress: Callable[[int, int, int, str], None] | None = None,
     pacing: str = "lockstep",
+    engine: str = "local",
+    address: str | None = None,
 ) -> RunSummary:
     """Enrol virtual participants, then run their pending trials in simulation (at most `limit`; of `methods`
     only, if given: e.g. the trials of a method whose checkpoint was just replaced). Real participants' trials
@@ -388,38 +354,20 @@ def dry_run(
     # Virtual participants only, whatever else is enrolled: a simulated result never lands in a real trial.
     trials = pending_trials(study, methods=methods, virtual_only=True)[:limit]
     t0 = time.perf_counter()
-    threads = max(1, (os.cpu_count() or 1) // max(workers, 1))
-    if workers <= 1:
-        _init_worker(str(study.path), tier, threads, pacing=pacing)
-        results: Iterator[tuple[int, str, Any]] = (_run_in_worker(t) for t in trials)
-        try:
-            _collect(results, summary, len(trials), progress)
-        finally:
-            _worker.pop("session").close()
-    else:
-        import multiprocessing as mp
+    from studyapp.runner.engines import InProcess, make_engine, run_sweep
 
-        with ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=mp.get_context(
-                "spawn"
-            ),  # a fresh interpreter per worker: no forked pybullet/torch state
-            initializer=_init_worker,
-            initargs=(str(study.path), tier, threads, os.getpid(), pacing),
-        ) as pool:
-            futures = [pool.submit(_run_in_worker, t) for t in trials]
-            _collect((f.result() for f in as_completed(futures)), summary, len(trials), progress)
+    if engine == "local" and workers <= 1 and address is None:
+        runner = InProcess()  # one worker: this process, no spawn
+    else:
+        runner = make_engine(engine, workers, address)
+    try:
+        sweep = run_sweep(study, trials, engine=runner, tier=tier, pacing=pacing, progress=progress)
+    finally:
+        runner.close()
+    for res in sweep.results:
+        (summary.completed if res.committed else summary.awaiting_outcome).append(res)
+    summary.skipped.update(sweep.skipped)
+    summary.errors.update(sweep.errors)
+    summary.interrupted = sweep.interrupted
     summary.wall_s = time.perf_counter() - t0
     return summary
-
-
-def _collect(results, summary: RunSummary, total: int, progress) -> None:
-    for n, (trial, kind, value) in enumerate(results, start=1):
-        if kind == "ok":
-            (summary.completed if value.committed else summary.awaiting_outcome).append(value)
-        elif kind == "skipped":
-            summary.skipped[trial] = value
-        else:
-            summary.errors[trial] = value
-        if progress is not None:
-            progress(n, total, trial, kind if kind != "ok" else value.termination_reason)

@@ -27,6 +27,7 @@ import numpy as np
 from sqlalchemy import select
 
 from policies.controller import HANDOVERS, ChunkPolicy, Controller, ControllerConfig, Handover, MotionAdapter
+from protocols.schema import Protocol
 from studyapp.runner.backend import Scenario, TrialBackend
 from studyapp.runner.events import Limits, PreflightFailed, RunnerEvent, TrialFinished, TrialStarted
 from studyapp.runner.loop import ChunkSource, ControlLoop, EndRules, LoopState
@@ -173,32 +174,51 @@ def scenario_for_trial(study: StudyHandle, trial_id: int) -> tuple[Scenario, str
         )
 
 
-class TrialRunner:
-    """Runs trials of one study on one backend: preflight, the attempt's record, the control loop, the end.
+@dataclass(frozen=True, kw_only=True)
+class TrialPlan:
+    """What a trial is, read from the store before it runs: all an executor needs besides its backend."""
 
-    The shape of one attempt (``run_trial``): ``preflight`` (scenario, method, backend) -> ``_controller`` ->
-    ``start_attempt`` + its lock -> ``_recorder`` -> ``ControlLoop.run`` (studyapp/runner/loop.py) -> the
-    recording sealed -> ``_conclude`` (the study layer's ``conclude_attempt``: one transaction)."""
+    trial_id: int
+    method: str
+    method_code: str | None
+    scenario: Scenario
+
+
+@dataclass(frozen=True, kw_only=True)
+class Execution:
+    """What running one attempt produced, before the store knows of it (a worker hands this back)."""
+
+    end: AttemptEnd  # the recording's path is relative to the study folder
+    inserted: bool
+    dressing_ratio_gt: float | None
+    simulated: bool
+    loop: dict[str, Any]
+
+
+class TrialExecutor:
+    """Runs one planned attempt on a backend and writes its recording, and touches no store: the same code
+    in this process (``TrialRunner``), in a local pool worker and in a Ray task (studyapp/runner/engines.py).
+
+    The shape of an attempt: ``_controller`` -> ``_recorder`` -> ``ControlLoop.run`` (studyapp/runner/loop.py)
+    -> the recording sealed -> the ``Execution`` (the attempt's end, as the study layer will commit it)."""
 
     def __init__(
         self,
-        study: StudyHandle,
+        protocol: Protocol,
         backend: TrialBackend,
         load_method: MethodLoader,
         adapter_factory: AdapterFactory | None,
         *,
         settings: LoopSettings | None = None,
         on_event: Callable[[RunnerEvent], None] | None = None,
-        operator: str | None = None,
     ) -> None:
-        self.study = study
+        self.protocol = protocol
         self.backend = backend
         self.load_method = load_method
         self.adapter_factory = adapter_factory
         self.settings = settings or LoopSettings()
         self.on_event = on_event or (lambda e: None)
-        self.operator = operator
-        spec = study.protocol.spec
+        spec = protocol.spec
         self.limits = SafetyLimits(
             max_joint_momentum_kgms=spec.safety.max_joint_momentum_kgms,
             max_tool_force_n=spec.safety.max_tool_force_n,
@@ -211,78 +231,64 @@ class TrialRunner:
     def realtime(self) -> bool:
         return self.settings.pacing == "realtime"
 
-    # -----------------------------------------------------------------------------------------------------------
-    def preflight(self, trial_id: int) -> tuple[Scenario, str, LoadedMethod]:
-        scenario, method = scenario_for_trial(self.study, trial_id)
-        loaded = self.load_method(method)  # raises PreflightError (e.g. checkpoint missing)
+    def preflight(self, plan: TrialPlan) -> LoadedMethod:
+        loaded = self.load_method(plan.method)  # raises PreflightError (e.g. checkpoint missing)
         try:
             self.backend.connect()
         except Exception as exc:  # a device that does not answer: the trial stays pending
             raise PreflightError(f"backend {self.backend.name} did not connect: {exc}") from exc
-        return scenario, method, loaded
+        return loaded
 
-    def run_trial(
-        self, trial_id: int, stop: StopRequest | None = None, *, rerun: bool = False
-    ) -> AttemptResult:
-        """Run one attempt of a pending trial to its end. Preflight failures raise PreflightError, writing nothing."""
-        stop = stop or StopRequest()
-        try:
-            scenario, method, loaded = self.preflight(trial_id)
-        except PreflightError as exc:
-            self.on_event(PreflightFailed(trial_id=trial_id, reason=str(exc)))
-            raise
+    def prepare(self, plan: TrialPlan, loaded: LoadedMethod) -> Controller:
+        """The backend at the trial's start and the method's controller (still nothing written)."""
         reset = getattr(loaded.policy, "reset", None)
         if reset is not None:
-            reset(scenario.motion_seed)  # the sampler's noise is reproducible per condition
-        self.backend.prepare(scenario)
-        controller = self._controller(scenario, method, loaded)
-        if stop.is_set():  # stopped while the trial was being prepared: it never started, nothing is written
-            raise PreflightError(f"{stop.reason} before the trial started")
-        attempt_id = start_attempt(
-            self.study,
-            trial_id,
-            backend=self.backend.name,
-            tier=self.backend.tier,
-            simulated=self.backend.simulated,
-            rerun=rerun,
-            actor=self.operator,
+            reset(plan.scenario.motion_seed)  # the sampler's noise is reproducible per condition
+        self.backend.prepare(plan.scenario)
+        return self._controller(plan, loaded)
+
+    def execute(
+        self,
+        plan: TrialPlan,
+        loaded: LoadedMethod,
+        controller: Controller,
+        attempt_id: int,
+        study_dir: Path,
+        stop: StopRequest,
+    ) -> Execution:
+        """Run the prepared attempt to its end, its recording in ``study_dir/recordings/aNNNNNN``."""
+        rec_rel = f"recordings/a{attempt_id:06d}"
+        recorder = self._recorder(study_dir / rec_rel, plan, attempt_id, loaded, controller)
+        self.on_event(
+            TrialStarted(
+                trial_id=plan.trial_id,
+                attempt_id=attempt_id,
+                method_code=plan.method_code,
+                pacing=self.settings.pacing,
+                control_rate_hz=self.settings.control_rate_hz,
+                limits=_limits(self.limits),
+            )
         )
-        lock = hold_attempt_lock(self.study, attempt_id)
-        try:
-            rec_rel = f"recordings/a{attempt_id:06d}"
-            recorder = self._recorder(rec_rel, trial_id, attempt_id, method, scenario, loaded, controller)
-            self.on_event(
-                TrialStarted(
-                    trial_id=trial_id,
-                    attempt_id=attempt_id,
-                    method_code=self._code(method),
-                    pacing=self.settings.pacing,
-                    control_rate_hz=self.settings.control_rate_hz,
-                    limits=_limits(self.limits),
-                )
+        loop = self._loop(plan, loaded, controller, recorder, stop)
+        state = loop.run()
+        summary = self._summary(state, loop.figures())
+        recorder.event("trial_finished", state.duration_s, reason=state.reason)
+        self.on_event(
+            TrialFinished(
+                trial_id=plan.trial_id,
+                attempt_id=attempt_id,
+                t_s=state.duration_s,
+                reason=str(state.reason),
+                inserted=summary["inserted"],
+                dressing_ratio=summary["dressing_ratio_gt"],
+                loop=summary["loop"],
             )
-            loop = self._loop(trial_id, scenario, loaded, controller, recorder, stop)
-            state = loop.run()
-            summary = self._summary(state, loop.figures())
-            recorder.event("trial_finished", state.duration_s, reason=state.reason)
-            self.on_event(
-                TrialFinished(
-                    trial_id=trial_id,
-                    attempt_id=attempt_id,
-                    t_s=state.duration_s,
-                    reason=str(state.reason),
-                    inserted=summary["inserted"],
-                    dressing_ratio=summary["dressing_ratio_gt"],
-                    loop=summary["loop"],
-                )
-            )
-            sha = recorder.close(summary)
-            return self._conclude(trial_id, attempt_id, rec_rel, sha, scenario, loaded, loop, summary)
-        finally:
-            lock.close()
+        )
+        sha = recorder.close(summary)
+        return self._execution(plan, loaded, loop, summary, rec_rel, sha)
 
     # -----------------------------------------------------------------------------------------------------------
-    def _controller(self, scenario: Scenario, method: str, loaded: LoadedMethod) -> Controller:
+    def _controller(self, plan: TrialPlan, loaded: LoadedMethod) -> Controller:
         """The two-rate controller of this method. A chunk is predicted, then its first T_a actions run (the
         paper's execution horizon) while TA registers each step's region to the region of the chunk's own
         observation (Sec. IV-C, l = 0..T_a-1); only then is the next chunk due, handed over as the settings say."""
@@ -298,8 +304,10 @@ class TrialRunner:
         adapter = None
         if loaded.use_adaptation:
             if self.adapter_factory is None:
-                raise PreflightError(f"{method} needs trajectory adaptation but no adapter is configured")
-            adapter = self.adapter_factory(scenario, self.backend)
+                raise PreflightError(
+                    f"{plan.method} needs trajectory adaptation but no adapter is configured"
+                )
+            adapter = self.adapter_factory(plan.scenario, self.backend)
         handover = (
             Handover(self.settings.handover, control_period_s=1.0 / self.settings.control_rate_hz)
             if self.realtime
@@ -308,25 +316,18 @@ class TrialRunner:
         return Controller(cfg, adapter, handover=handover)
 
     def _recorder(
-        self,
-        rec_rel: str,
-        trial_id: int,
-        attempt_id: int,
-        method: str,
-        scenario: Scenario,
-        loaded: LoadedMethod,
-        controller: Controller,
+        self, path: Path, plan: TrialPlan, attempt_id: int, loaded: LoadedMethod, controller: Controller
     ) -> Recorder:
         handover = self.settings.handover if self.realtime else "lockstep"
         return Recorder(
-            self.study.path / rec_rel,
+            path,
             {
-                "trial_id": trial_id,
+                "trial_id": plan.trial_id,
                 "attempt_id": attempt_id,
-                "method": method,
+                "method": plan.method,
                 "use_adaptation": loaded.use_adaptation,
                 "checkpoint_sha256": loaded.checkpoint_sha256,
-                "scenario": scenario.__dict__,
+                "scenario": plan.scenario.__dict__,
                 "backend": self.backend.name,
                 "tier": self.backend.tier,
                 "pacing": self.settings.pacing,
@@ -340,14 +341,13 @@ class TrialRunner:
                 "end_on_invalid_contact": self.end_on_invalid_contact,
                 # every setting of the trajectory adaptation (bound, gates, speed check), when it runs
                 "adaptation": _adapter_settings(controller.adapter),
-                "protocol_sha256": self.study.protocol.sha256,
+                "protocol_sha256": self.protocol.sha256,
             },
         )
 
     def _loop(
         self,
-        trial_id: int,
-        scenario: Scenario,
+        plan: TrialPlan,
         loaded: LoadedMethod,
         controller: Controller,
         recorder: Recorder,
@@ -360,7 +360,7 @@ class TrialRunner:
             sys.modules["torch"].set_num_threads(self.settings.inference_threads)
         st = self.settings
         return ControlLoop(
-            trial_id=trial_id,
+            trial_id=plan.trial_id,
             backend=self.backend,
             controller=controller,
             chunks=ChunkSource(
@@ -372,9 +372,9 @@ class TrialRunner:
             ),
             supervisor=SafetySupervisor(self.limits),
             rules=EndRules(
-                complete_ratio=1.0 - COMPLETE_MARGIN_M / (scenario.arm_length_cm / 100.0),
+                complete_ratio=1.0 - COMPLETE_MARGIN_M / (plan.scenario.arm_length_cm / 100.0),
                 end_on_invalid_contact=self.end_on_invalid_contact,
-                max_duration_s=scenario.max_duration_s,
+                max_duration_s=plan.scenario.max_duration_s,
             ),
             recorder=recorder,
             stop=stop,
@@ -402,26 +402,18 @@ class TrialRunner:
             "loop": loop,
         }
 
-    def _code(self, method: str) -> str | None:
-        """The method's blinded code in this study (what a face shows while participants can see it)."""
-        from studyapp.store.models import MethodCode
-
-        with self.study.read() as s:
-            return s.scalar(select(MethodCode.code).where(MethodCode.method == method))
-
-    def _conclude(
+    def _execution(
         self,
-        trial_id: int,
-        attempt_id: int,
-        rec_rel: str,
-        sha: str,
-        scenario: Scenario,
+        plan: TrialPlan,
         loaded: LoadedMethod,
         loop: ControlLoop,
         summary: dict[str, Any],
-    ) -> AttemptResult:
-        """Hand the attempt's end to the study layer; in simulation the measured outcome commits with it."""
-        reason, gt = summary["termination_reason"], loop.s.gt
+        rec_rel: str,
+        sha: str,
+    ) -> Execution:
+        """The attempt's end as the study layer commits it; in simulation with the measured outcome and the
+        virtual participant's ratings."""
+        reason, gt, scenario = summary["termination_reason"], loop.s.gt, plan.scenario
         simulated = self.backend.simulated and gt is not None
         outcome = None
         if simulated:
@@ -440,8 +432,11 @@ class TrialRunner:
             )
         checkpoint = None
         if loaded.checkpoint_sha256:
-            method = loaded.weights_of or scenario_for_trial(self.study, trial_id)[1]
-            checkpoint = (method, loaded.checkpoint_path or "", loaded.checkpoint_sha256)
+            checkpoint = (
+                loaded.weights_of or plan.method,
+                loaded.checkpoint_path or "",
+                loaded.checkpoint_sha256,
+            )
         end = AttemptEnd(
             termination_reason=reason,
             recording_path=rec_rel,
@@ -453,16 +448,107 @@ class TrialRunner:
             ),
             outcome=outcome,
         )
-        ratio = conclude_attempt(self.study, attempt_id, end, actor=self.operator)
-        return AttemptResult(
-            trial_id=trial_id,
-            attempt_id=attempt_id,
-            termination_reason=reason,
-            dressing_ratio=ratio,
-            insertion_success=summary["inserted"] if simulated else None,
-            committed=simulated,
+        return Execution(
+            end=end,
+            inserted=summary["inserted"],
+            dressing_ratio_gt=summary["dressing_ratio_gt"],
+            simulated=simulated,
             loop=summary["loop"],
         )
+
+
+class TrialRunner:
+    """Runs trials of one study in this process: the plan read from the store, preflight (nothing written on a
+    failure), the attempt opened and its lock held, the executor's run, and the end committed by the study
+    layer (``conclude_attempt``: one transaction)."""
+
+    def __init__(
+        self,
+        study: StudyHandle,
+        backend: TrialBackend,
+        load_method: MethodLoader,
+        adapter_factory: AdapterFactory | None,
+        *,
+        settings: LoopSettings | None = None,
+        on_event: Callable[[RunnerEvent], None] | None = None,
+        operator: str | None = None,
+    ) -> None:
+        self.study = study
+        self.operator = operator
+        self.executor = TrialExecutor(
+            study.protocol, backend, load_method, adapter_factory, settings=settings, on_event=on_event
+        )
+
+    @property
+    def backend(self) -> TrialBackend:
+        return self.executor.backend
+
+    @property
+    def load_method(self) -> MethodLoader:
+        return self.executor.load_method
+
+    @property
+    def settings(self) -> LoopSettings:
+        return self.executor.settings
+
+    def preflight(self, trial_id: int) -> tuple[TrialPlan, LoadedMethod]:
+        """The trial's plan, its method loaded and the backend connected; PreflightError (with the reason, also
+        as an event) when it cannot start. Writes nothing."""
+        try:
+            plan = plan_trial(self.study, trial_id)
+            return plan, self.executor.preflight(plan)
+        except PreflightError as exc:
+            self.executor.on_event(PreflightFailed(trial_id=trial_id, reason=str(exc)))
+            raise
+
+    def run_trial(
+        self, trial_id: int, stop: StopRequest | None = None, *, rerun: bool = False
+    ) -> AttemptResult:
+        """Run one attempt of a pending trial to its end. Preflight failures raise PreflightError, writing nothing."""
+        stop = stop or StopRequest()
+        ex = self.executor
+        plan, loaded = self.preflight(trial_id)
+        controller = ex.prepare(plan, loaded)
+        if stop.is_set():  # stopped while the trial was being prepared: it never started, nothing is written
+            raise PreflightError(f"{stop.reason} before the trial started")
+        attempt_id = start_attempt(
+            self.study,
+            trial_id,
+            backend=ex.backend.name,
+            tier=ex.backend.tier,
+            simulated=ex.backend.simulated,
+            rerun=rerun,
+            actor=self.operator,
+        )
+        with hold_attempt_lock(self.study, attempt_id):
+            done = ex.execute(plan, loaded, controller, attempt_id, self.study.path, stop)
+            return commit_execution(self.study, trial_id, attempt_id, done, actor=self.operator)
+
+
+def plan_trial(study: StudyHandle, trial_id: int) -> TrialPlan:
+    scenario, method = scenario_for_trial(study, trial_id)
+    from studyapp.store.models import MethodCode
+
+    with study.read() as s:
+        code = s.scalar(select(MethodCode.code).where(MethodCode.method == method))
+    # the blinded code is what a face shows while participants can see it
+    return TrialPlan(trial_id=trial_id, method=method, method_code=code, scenario=scenario)
+
+
+def commit_execution(
+    study: StudyHandle, trial_id: int, attempt_id: int, done: Execution, *, actor: str | None
+) -> AttemptResult:
+    """Hand an executed attempt's end to the study layer; in simulation the measured outcome commits with it."""
+    ratio = conclude_attempt(study, attempt_id, done.end, actor=actor)
+    return AttemptResult(
+        trial_id=trial_id,
+        attempt_id=attempt_id,
+        termination_reason=done.end.termination_reason,
+        dressing_ratio=ratio,
+        insertion_success=done.inserted if done.simulated else None,
+        committed=done.simulated,
+        loop=done.loop,
+    )
 
 
 def _limits(lim: SafetyLimits) -> Limits:

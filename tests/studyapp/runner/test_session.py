@@ -57,7 +57,7 @@ def test_pool_workers_leave_when_their_parent_is_gone(tmp_path) -> None:
     code = textwrap.dedent(
         """
         import time
-        from studyapp.runner.session import _watch_parent
+        from studyapp.runner.engines import _watch_parent
         _watch_parent(parent_pid=-1, poll_s=0.05)
         time.sleep(30)
         """

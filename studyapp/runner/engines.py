@@ -1,0 +1,405 @@
+"""Where a sweep's trials run: this process, a local process pool (the default), or a Ray cluster.
+
+The driver (:func:`run_sweep`) alone writes the study store. For each trial it checks the method's checkpoint
+(a missing one leaves the trial pending, nothing written), opens the attempt and holds its lock while a worker
+runs it, then lays the returned recording into the study folder, checks it against its manifest and commits the
+end. A worker runs :func:`execute_job`, the one trial function of every engine, with its own simulator and
+policies; it writes the recording into a scratch folder and hands it back as bytes, so nothing but the driver
+needs the study folder. A worker lost mid-trial (killed, out of memory, its node gone) costs only what it was
+running: the driver marks the attempt interrupted, keeps it, and runs the trial again as a new attempt (once).
+
+Results do not depend on which worker ran what: each trial resets the simulator to its scenario and the
+policy's sampler to the condition's seed, and lockstep pacing makes the world wait for the computation.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import tarfile
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from studyapp.runner.trial import (
+    AttemptResult,
+    Execution,
+    LoopSettings,
+    PreflightError,
+    StopRequest,
+    TrialExecutor,
+    TrialPlan,
+    commit_execution,
+    plan_trial,
+)
+from studyapp.study import StudyHandle, hold_attempt_lock, interrupt_attempt, start_attempt
+
+ENGINES = ("local", "ray")
+MAX_TRIES = 2  # a trial whose worker was lost is run once more; both attempts are kept
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrialJob:
+    """One attempt for a worker: everything it needs, nothing that needs the study folder."""
+
+    plan: TrialPlan
+    attempt_id: int
+    protocol_text: str
+    protocol_source: str
+    tier: str
+    pacing: str
+    checkpoints: dict[str, str]  # method -> checkpoint path (resolved by the driver; same install or shared)
+    threads: int = 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class JobResult:
+    attempt_id: int
+    execution: Execution | None  # None: the worker could not start it (preflight), see ``error``
+    recording: bytes  # the recording folder as an uncompressed tar (its chunks are compressed already)
+    error: str | None
+    worker_pid: int
+    wall_s: float
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The worker's side: one TrialExecutor per (tier, pacing, protocol) kept for the worker's life, so a worker loads
+# its simulator and policies once.
+
+_executors: dict[tuple[str, str, str], TrialExecutor] = {}
+
+
+def _executor(job: TrialJob) -> TrialExecutor:
+    key = (job.tier, job.pacing, job.protocol_text)
+    if key not in _executors:
+        import torch
+
+        from protocols.schema import parse_protocol
+        from studyapp.runner.methods import make_loader
+        from studyapp.runner.session import make_adapter_factory, make_backend
+
+        torch.set_num_threads(job.threads)
+        isolate = job.pacing == "realtime"
+        load = make_loader(None, isolate=isolate)
+        paths = dict(job.checkpoints)
+        _executors[key] = TrialExecutor(
+            parse_protocol(job.protocol_text, source=job.protocol_source),
+            make_backend("sim", tier=job.tier),
+            lambda method: load(method, checkpoint=Path(paths[method]) if method in paths else None),
+            make_adapter_factory(isolate=isolate),
+            settings=LoopSettings(pacing=job.pacing),  # type: ignore[arg-type]
+        )
+    return _executors[key]
+
+
+def execute_job(job: TrialJob) -> JobResult:
+    """Run one attempt in this worker and hand back its end and its recording (the one trial function)."""
+    t0 = time.perf_counter()
+    ex = _executor(job)
+    with tempfile.TemporaryDirectory(prefix="studyapp-trial-") as scratch:
+        try:
+            loaded = ex.preflight(job.plan)
+            controller = ex.prepare(job.plan, loaded)
+        except PreflightError as exc:
+            return JobResult(
+                attempt_id=job.attempt_id,
+                execution=None,
+                recording=b"",
+                error=str(exc),
+                worker_pid=os.getpid(),
+                wall_s=time.perf_counter() - t0,
+            )
+        done = ex.execute(job.plan, loaded, controller, job.attempt_id, Path(scratch), StopRequest())
+        return JobResult(
+            attempt_id=job.attempt_id,
+            execution=done,
+            recording=_pack(Path(scratch) / done.end.recording_path),
+            error=None,
+            worker_pid=os.getpid(),
+            wall_s=time.perf_counter() - t0,
+        )
+
+
+def _pack(folder: Path) -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        tar.add(folder, arcname=".")
+    return buf.getvalue()
+
+
+def _unpack(data: bytes, target: Path) -> None:
+    """Lay a recording into the study folder: unpacked beside it, then renamed into place (all or nothing)."""
+    incoming = target.with_name(f".{target.name}.incoming")
+    shutil.rmtree(incoming, ignore_errors=True)
+    incoming.mkdir(parents=True)
+    with tarfile.open(fileobj=io.BytesIO(data), mode="r") as tar:
+        tar.extractall(incoming, filter="data")
+    os.replace(incoming, target)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Engines: submit jobs, hand back results as they finish; a lost worker's job comes back as WorkerLost.
+
+
+class WorkerLost(Exception):
+    """The worker running a job died (killed, crashed, out of memory, its node gone)."""
+
+
+class InProcess:
+    """The jobs run one after the other in this process (one worker, nothing spawned)."""
+
+    workers = 1
+
+    def __init__(self) -> None:
+        self._jobs: list[TrialJob] = []
+
+    def submit(self, job: TrialJob) -> None:
+        self._jobs.append(job)
+
+    def results(self) -> Iterator[tuple[int, JobResult | BaseException]]:
+        while self._jobs:
+            job = self._jobs.pop(0)
+            try:
+                yield job.attempt_id, execute_job(job)
+            except Exception as exc:  # the trial's own error, reported like a worker's
+                yield job.attempt_id, exc
+
+    def close(self) -> None:
+        for ex in _executors.values():
+            ex.backend.close()
+        _executors.clear()
+
+
+class LocalPool:
+    """A pool of spawned local processes (a fresh interpreter each: no forked pybullet/torch state)."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self._pool = self._new_pool()
+        self._futures: dict[Any, int] = {}
+
+    def _new_pool(self):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        return ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=mp.get_context("spawn"),
+            initializer=_watch_parent,
+            initargs=(os.getpid(),),
+        )
+
+    def submit(self, job: TrialJob) -> None:
+        self._futures[self._pool.submit(execute_job, job)] = job.attempt_id
+
+    def results(self) -> Iterator[tuple[int, JobResult | BaseException]]:
+        """Each finished job's (attempt id, result or exception), as they finish, until none is in flight."""
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        while self._futures:
+            done, _ = wait(list(self._futures), return_when=FIRST_COMPLETED)
+            broken = False
+            for f in done:
+                attempt = self._futures.pop(f)
+                try:
+                    yield attempt, f.result()
+                except BrokenProcessPool as exc:
+                    # A process pool cannot replace a dead worker: every job it had in flight is lost with it.
+                    broken = True
+                    yield attempt, WorkerLost(f"a pool worker died ({exc})")
+            if broken:
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = self._new_pool()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayEngine:
+    """One Ray task per trial on a Ray cluster (``address``), or a local Ray instance of ``workers`` CPUs.
+
+    A local instance is kept on the loopback interface. A task is never retried by Ray itself: the driver
+    does that, so the lost attempt is recorded as interrupted and the retry is a new attempt."""
+
+    def __init__(self, workers: int, address: str | None = None) -> None:
+        if address is None:
+            # Ray's own switch for a single-machine instance: its processes talk over 127.0.0.1 only.
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        import ray
+
+        self.ray = ray
+        self._owns = not ray.is_initialized()
+        if self._owns:
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+            if address is None:
+                kwargs["num_cpus"] = workers
+            ray.init(address=address, **kwargs)
+        self.workers = workers
+        self._task = ray.remote(num_cpus=1, max_retries=0)(execute_job)
+        self._refs: dict[Any, int] = {}
+
+    def submit(self, job: TrialJob) -> None:
+        self._refs[self._task.remote(job)] = job.attempt_id
+
+    def results(self) -> Iterator[tuple[int, JobResult | BaseException]]:
+        ray = self.ray
+        while self._refs:
+            done, _ = ray.wait(list(self._refs), num_returns=1)
+            for ref in done:
+                attempt = self._refs.pop(ref)
+                try:
+                    yield attempt, ray.get(ref)
+                except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as exc:
+                    yield attempt, WorkerLost(str(exc).splitlines()[0])
+                except ray.exceptions.RayTaskError as exc:  # the trial function raised: its own error
+                    yield attempt, exc.as_instanceof_cause()
+
+    def close(self) -> None:
+        if self._owns:
+            self.ray.shutdown()
+
+
+def make_engine(name: str, workers: int, address: str | None = None) -> LocalPool | RayEngine:
+    from studyapp.errors import UserError
+
+    if name == "ray":
+        return RayEngine(workers, address)
+    if address is not None:
+        raise UserError("--address names a Ray cluster; it goes with --engine ray")
+    if name == "local":
+        return LocalPool(workers)
+    raise UserError(f"--engine must be one of {', '.join(ENGINES)}, got {name!r}")
+
+
+def _watch_parent(parent_pid: int, poll_s: float = 1.0) -> None:
+    """In a pool worker: exit as soon as the driver that spawned it is gone (killed, or its terminal closed),
+    instead of lingering. The driver's attempt locks died with it, so the next start marks its attempts
+    interrupted and keeps them, as for any killed runner."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:  # re-parented: the parent died
+                os._exit(3)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The driver
+
+
+@dataclass
+class SweepOutcome:
+    """What happened to each trial of a sweep (the dry-run's RunSummary is filled from it)."""
+
+    results: list[AttemptResult]
+    skipped: dict[int, str]  # trial -> why it stayed pending (nothing written, or its attempt interrupted)
+    errors: dict[int, str]
+    interrupted: list[int]  # attempts whose worker was lost (kept, marked interrupted)
+
+
+def run_sweep(
+    study: StudyHandle,
+    trials: list[int],
+    *,
+    engine: InProcess | LocalPool | RayEngine,
+    tier: str = "fast",
+    pacing: str = "lockstep",
+    progress: Callable[[int, int, int, str], None] | None = None,
+    actor: str = "dry-run",
+) -> SweepOutcome:
+    """Run ``trials`` on ``engine``, at most one per worker at a time, committing each as it finishes."""
+    from studyapp.runner.methods import resolve_checkpoint
+
+    out = SweepOutcome(results=[], skipped={}, errors={}, interrupted=[])
+    threads = max(1, (os.cpu_count() or 1) // max(engine.workers, 1))
+    queue = [(t, 1) for t in trials]
+    running: dict[int, tuple[int, int, Any]] = {}  # attempt -> (trial, try, lock)
+    finished = 0
+
+    def dispatch() -> None:
+        while queue and len(running) < engine.workers:
+            trial, tries = queue.pop(0)
+            try:
+                plan = plan_trial(study, trial)
+                path = resolve_checkpoint(plan.method, study.path)  # missing: stays pending, nothing written
+            except PreflightError as exc:
+                report(trial, skipped=str(exc))
+                continue
+            attempt = start_attempt(study, trial, backend="sim", tier=tier, simulated=True, actor=actor)
+            running[attempt] = (trial, tries, hold_attempt_lock(study, attempt))
+            engine.submit(
+                TrialJob(
+                    plan=plan,
+                    attempt_id=attempt,
+                    protocol_text=study.protocol.text,
+                    protocol_source=f"{study.path.name}/protocol (frozen)",
+                    tier=tier,
+                    pacing=pacing,
+                    checkpoints={plan.method: str(path)},
+                    threads=threads,
+                )
+            )
+
+    def report(
+        trial: int, *, result: AttemptResult | None = None, skipped: str = "", error: str = ""
+    ) -> None:
+        nonlocal finished
+        finished += 1
+        if result is not None:
+            out.results.append(result)
+        elif skipped:
+            out.skipped[trial] = skipped
+        else:
+            out.errors[trial] = error
+        if progress is not None:
+            what = result.termination_reason if result else ("skipped" if skipped else "error")
+            progress(finished, len(trials), trial, what)
+
+    try:
+        dispatch()
+        for attempt, value in engine.results():
+            trial, tries, lock = running.pop(attempt)
+            try:
+                _settle(study, trial, attempt, tries, value, queue, out, report, actor)
+            finally:
+                lock.close()
+            dispatch()
+    finally:
+        for _, _, lock in running.values():
+            lock.close()
+    return out
+
+
+def _settle(study, trial, attempt, tries, value, queue, out, report, actor) -> None:
+    """One job came back: commit it, or record why not (and queue the retry of a lost worker's trial)."""
+    if isinstance(value, WorkerLost):
+        interrupt_attempt(study, attempt, f"worker lost: {value}", actor=actor)
+        out.interrupted.append(attempt)
+        if tries < MAX_TRIES:
+            queue.insert(0, (trial, tries + 1))
+        else:
+            report(trial, error=f"worker lost twice ({value}); attempts kept, trial pending")
+        return
+    if isinstance(value, BaseException):  # one broken trial must not end a 1470-trial sweep; it is reported
+        interrupt_attempt(study, attempt, f"error: {type(value).__name__}: {value}", actor=actor)
+        report(trial, error=f"{type(value).__name__}: {value}")
+        return
+    if value.execution is None:
+        interrupt_attempt(study, attempt, f"could not start: {value.error}", actor=actor)
+        report(trial, skipped=str(value.error))
+        return
+    from studyapp.runner.recording import verify_recording
+
+    target = study.path / value.execution.end.recording_path
+    _unpack(value.recording, target)
+    if verify_recording(target) != value.execution.end.recording_sha256:
+        raise RuntimeError(f"recording of attempt {attempt} does not match its manifest after the transfer")
+    report(trial, result=commit_execution(study, trial, attempt, value.execution, actor=actor))
