@@ -1,5 +1,6 @@
 """Small vectorised geometry for the simulator: rotations, signed distances to capsules and boxes, crossings of a
-polyline with a closed ring, and the triangle meshes the world renders. Numpy only.
+polyline with a closed ring, and the triangle meshes the world renders. Numpy, and scipy's Rotation for the
+rotation exp/log.
 """
 
 from __future__ import annotations
@@ -7,6 +8,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -24,10 +26,8 @@ def normalize(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
 
 
 def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle_rad`` about the unit ``axis`` (Rodrigues)."""
-    k = normalize(axis)
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle_rad) * K + (1.0 - np.cos(angle_rad)) * (K @ K)
+    """(3, 3) rotation by ``angle_rad`` about ``axis`` (normalised here)."""
+    return rotation_exp(normalize(axis) * float(angle_rad))
 
 
 def frame_from_z(z_axis: np.ndarray, x_hint: np.ndarray) -> np.ndarray:
@@ -71,31 +71,24 @@ def quat_xyzw_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
     return (float(x), float(y), float(z), float(w))
 
 
+# The rotation exp/log of the hardware side is scipy's (hardware must not import policies/se3.py, the policy
+# side's): its log goes through the quaternion, so it keeps full precision at zero and at a half turn, where an
+# arccos of the trace loses half the digits (~1e-8 rad).
+
+
 def rotation_angle(R: np.ndarray) -> float:
-    """Angle (rad) of a rotation matrix."""
-    c = (np.trace(R) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    """Angle (rad, in [0, pi]) of a rotation matrix (3, 3)."""
+    return float(Rotation.from_matrix(R).magnitude())
 
 
 def rotation_log(R: np.ndarray) -> np.ndarray:
-    """Axis-angle vector (3,) of a rotation matrix (robust near 0 and pi)."""
-    angle = rotation_angle(R)
-    if angle < 1e-9:
-        return np.zeros(3)
-    if np.pi - angle < 1e-6:
-        # near pi: axis from the symmetric part
-        M = (R + np.eye(3)) / 2.0
-        axis = normalize(M[:, int(np.argmax(np.diag(M)))])
-        return axis * angle
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2.0 * np.sin(angle))
-    return w * angle
+    """Rotation vector (3,) of a rotation matrix (3, 3): axis times angle, the angle in [0, pi]."""
+    return Rotation.from_matrix(R).as_rotvec()
 
 
 def rotation_exp(w: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-12:
-        return np.eye(3)
-    return rotation_about(w / angle, angle)
+    """(3, 3) rotation of a rotation vector (3,) (axis times angle, rad)."""
+    return Rotation.from_rotvec(np.asarray(w, dtype=np.float64).reshape(3)).as_matrix()
 
 
 # ------------------------------------------------------------------------------------------- distances

@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hardware.sim.geometry import rotation_exp
+
 ARM = 0
 GARMENT = 1
 OTHER = 2
@@ -712,12 +714,7 @@ def rigid_motion(
     """4x4 motion: rotate by the rotation vector about ``pivot_base_m`` (origin if None), then translate."""
     rv = np.asarray(rotation_vector_rad, dtype=np.float64).reshape(3)
     t = np.asarray(translation_m, dtype=np.float64).reshape(3)
-    angle = float(np.linalg.norm(rv))
-    K = np.zeros((3, 3))
-    if angle > 0:
-        k = rv / angle
-        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+    R = rotation_exp(rv)
     pivot = np.zeros(3) if pivot_base_m is None else np.asarray(pivot_base_m, dtype=np.float64).reshape(3)
     T = np.eye(4)
     T[:3, :3] = R

@@ -14,6 +14,8 @@ from hardware.sim.geometry import (
     mesh_edges,
     polyline_ring_crossings,
     quat_xyzw_from_matrix,
+    rotation_about,
+    rotation_angle,
     rotation_exp,
     rotation_log,
     segment_segment_closest,
@@ -28,6 +30,50 @@ def test_rotation_log_exp_round_trip_including_near_pi() -> None:
         axis /= np.linalg.norm(axis)
         R = rotation_exp(angle * axis)
         np.testing.assert_allclose(rotation_exp(rotation_log(R)), R, atol=1e-6)
+
+
+# Angles from the identity to a half turn, the two ends where an arccos-based log loses its digits:
+# arccos(1 - x) and arccos(-1 + x) are off by ~sqrt(machine eps) = 1.5e-8 rad there.
+EDGE_ANGLES_RAD = (
+    0.0,
+    1e-12,
+    1e-9,
+    1e-7,
+    1e-5,
+    1e-3,
+    0.5,
+    2.0,
+    np.pi - 1e-3,
+    np.pi - 1e-6,
+    np.pi - 1e-9,
+    np.pi,
+)
+
+
+def _axes(n: int, seed: int) -> np.ndarray:
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("angle", EDGE_ANGLES_RAD)
+def test_rotation_exp_log_invariants_near_zero_and_pi(angle: float) -> None:
+    for axis in _axes(5, seed=int(angle * 1e6) % 1000):
+        w = angle * axis
+        R = rotation_exp(w)
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-14)
+        assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-14)
+        np.testing.assert_allclose(R @ axis, axis, atol=1e-14)  # the axis stays put
+        u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)  # a perpendicular turns by the angle, in the right sense
+        np.testing.assert_allclose(R @ u, np.cos(angle) * u + np.sin(angle) * np.cross(axis, u), atol=1e-14)
+        assert rotation_angle(R) == pytest.approx(angle, rel=1e-9, abs=1e-15)
+        back = rotation_log(R)
+        if angle < np.pi - 1e-8:
+            np.testing.assert_allclose(back, w, rtol=1e-9, atol=1e-15)
+        else:  # at a half turn +w and -w are the same rotation: either is right
+            assert min(np.linalg.norm(back - w), np.linalg.norm(back + w)) < 1e-8
+        np.testing.assert_allclose(rotation_exp(back), R, atol=1e-14)
+        np.testing.assert_allclose(rotation_about(axis, angle), R, atol=1e-14)
 
 
 def test_quaternion_matches_pybullet() -> None:
