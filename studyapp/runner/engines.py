@@ -303,6 +303,7 @@ class SweepOutcome:
     skipped: dict[int, str]  # trial -> why it stayed pending (nothing written, or its attempt interrupted)
     errors: dict[int, str]
     interrupted: list[int]  # attempts whose worker was lost (kept, marked interrupted)
+    task_wall_s: list[float]  # each finished job's own wall time in its worker (load + trial + packing)
 
 
 def run_sweep(
@@ -318,7 +319,7 @@ def run_sweep(
     """Run ``trials`` on ``engine``, at most one per worker at a time, committing each as it finishes."""
     from studyapp.runner.methods import resolve_checkpoint
 
-    out = SweepOutcome(results=[], skipped={}, errors={}, interrupted=[])
+    out = SweepOutcome(results=[], skipped={}, errors={}, interrupted=[], task_wall_s=[])
     threads = max(1, (os.cpu_count() or 1) // max(engine.workers, 1))
     queue = [(t, 1) for t in trials]
     running: dict[int, tuple[int, int, Any]] = {}  # attempt -> (trial, try, lock)
@@ -392,6 +393,7 @@ def _settle(study, trial, attempt, tries, value, queue, out, report, actor) -> N
         interrupt_attempt(study, attempt, f"error: {type(value).__name__}: {value}", actor=actor)
         report(trial, error=f"{type(value).__name__}: {value}")
         return
+    out.task_wall_s.append(value.wall_s)
     if value.execution is None:
         interrupt_attempt(study, attempt, f"could not start: {value.error}", actor=actor)
         report(trial, skipped=str(value.error))

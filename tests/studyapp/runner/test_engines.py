@@ -115,3 +115,18 @@ def test_a_killed_ray_worker_costs_one_interrupted_attempt_and_the_trial_runs_ag
         from studyapp.study import recover_interrupted
 
         assert recover_interrupted(again) == []
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--configs", "pool9"], "--configs: unknown pool9"),
+        (["--configs", ","], "--configs: unknown (none given)"),
+        (["--trials", "0"], "--trials and --nodes must be at least 1"),
+    ],
+)
+def test_bench_dryrun_refuses_bad_arguments(capsys, argv, message) -> None:
+    from studyapp.cli import main
+
+    assert main(["bench", "dryrun", *argv]) == 2
+    assert message in capsys.readouterr().err
