@@ -116,49 +116,78 @@ class RealSenseCamera:
         ctx = rs.context()
         if c.reset_on_connect and c.playback_file is None:
             self.hardware_reset(ctx)
-        cfg = rs.config()
         if c.playback_file is not None:
-            cfg.enable_device_from_file(str(c.playback_file), False)  # no repeat: the end is the end
-            cfg.enable_stream(rs.stream.depth)
-            if c.with_rgb:
-                cfg.enable_stream(rs.stream.color)
-        else:
-            if c.serial:
-                cfg.enable_device(c.serial)
-            cfg.enable_stream(rs.stream.depth, c.width, c.height, rs.format.z16, c.fps)
-            if c.with_rgb:
-                cfg.enable_stream(rs.stream.color, c.width, c.height, rs.format.rgb8, c.fps)
-            if c.record_file is not None:
-                cfg.enable_record_to_file(str(c.record_file))
+            self._connect_playback(rs, ctx)
+            return
+        cfg = rs.config()
+        if c.serial:
+            cfg.enable_device(c.serial)
+        cfg.enable_stream(rs.stream.depth, c.width, c.height, rs.format.z16, c.fps)
+        if c.with_rgb:
+            cfg.enable_stream(rs.stream.color, c.width, c.height, rs.format.rgb8, c.fps)
+        if c.record_file is not None:
+            cfg.enable_record_to_file(str(c.record_file))
         pipeline = rs.pipeline(ctx)
         try:
             profile = pipeline.start(cfg)
         except RuntimeError as exc:
-            which = f"the recording {c.playback_file}" if c.playback_file else f"camera {c.serial or '(any)'}"
-            raise DeviceError(f"camera: could not start {which}: {exc}") from exc
+            raise DeviceError(f"camera: could not start camera {c.serial or '(any)'}: {exc}") from exc
         try:
             device = profile.get_device()
-            if c.playback_file is not None:
-                device.as_playback().set_real_time(bool(c.playback_real_time))
-            else:
-                self._enable_global_time(rs, device)
+            self._enable_global_time(rs, device)
             self.info = _device_info(rs, device)
-            vsp = profile.get_stream(rs.stream.depth).as_video_stream_profile()
-            intr = vsp.get_intrinsics()
-            self._intrinsics = CameraIntrinsics(
-                width=intr.width, height=intr.height, fx=intr.fx, fy=intr.fy, cx=intr.ppx, cy=intr.ppy
-            )
+            self._set_intrinsics(profile.get_stream(rs.stream.depth).as_video_stream_profile())
             self._pointcloud = rs.pointcloud()
             self._align = rs.align(rs.stream.depth) if c.with_rgb else None
             self._pipeline = pipeline
-            self._replay_offset_s = None
-            if c.playback_file is None:
-                for _ in range(c.warmup_frames):
-                    self._wait()
+            for _ in range(c.warmup_frames):
+                self._wait()
         except BaseException:
             self._pipeline = None
             pipeline.stop()
             raise
+
+    def _connect_playback(self, rs, ctx) -> None:
+        """A recording played through its device's sensors into a syncer, with the playback's real-time mode
+        set before the first frame (through a pipeline, a frame-by-frame replay drops frames at its start)."""
+        c = self.config
+        try:
+            device = ctx.load_device(str(c.playback_file))
+        except RuntimeError as exc:
+            raise DeviceError(f"camera: could not open the recording {c.playback_file}: {exc}") from exc
+        playback = device.as_playback()
+        playback.set_real_time(bool(c.playback_real_time))
+        wanted = {rs.stream.depth} | ({rs.stream.color} if c.with_rgb else set())
+        sync = rs.syncer(8)
+        started, depth_profile = [], None
+        for sensor in device.query_sensors():
+            profiles = [p for p in sensor.get_stream_profiles() if p.stream_type() in wanted]
+            if not profiles:
+                continue
+            sensor.open(profiles)
+            sensor.start(sync)
+            started.append(sensor)
+            for p in profiles:
+                if p.stream_type() == rs.stream.depth:
+                    depth_profile = p
+        if depth_profile is None:
+            for sensor in started:
+                sensor.stop()
+                sensor.close()
+            raise DeviceError(f"camera: the recording {c.playback_file} has no depth stream")
+        self.info = _device_info(rs, device)
+        self._set_intrinsics(depth_profile.as_video_stream_profile())
+        self._pointcloud = rs.pointcloud()
+        self._align = rs.align(rs.stream.depth) if c.with_rgb else None
+        self._playback = (device, playback, sync, started)
+        self._pipeline = _PlaybackHandle(started)
+        self._replay_offset_s = None
+
+    def _set_intrinsics(self, vsp) -> None:
+        intr = vsp.get_intrinsics()
+        self._intrinsics = CameraIntrinsics(
+            width=intr.width, height=intr.height, fx=intr.fx, fy=intr.fy, cx=intr.ppx, cy=intr.ppy
+        )
 
     def _enable_global_time(self, rs, device) -> None:
         for sensor in device.query_sensors():
@@ -202,10 +231,10 @@ class RealSenseCamera:
     def _wait_playback(self):
         """A recording ends when the playback says it stopped, not at the first slow frame (a frame-by-frame
         replay on a busy machine may take longer than a live frame's timeout)."""
-        rs, playback = self._rs, self._pipeline.get_active_profile().get_device().as_playback()
+        rs, (_, playback, sync, _) = self._rs, self._playback
         deadline = time.monotonic() + max(5.0, self.config.timeout_ms / 1000.0)
         while True:
-            ok, frames = self._pipeline.try_wait_for_frames(self.config.timeout_ms)
+            ok, frames = sync.try_wait_for_frames(self.config.timeout_ms)
             if ok:
                 return frames
             if playback.current_status() == rs.playback_status.stopped:
@@ -220,6 +249,13 @@ class RealSenseCamera:
         t0 = time.perf_counter()
         frames = self._wait()
         if self._align is not None:
+            # a frame set from the syncer may hold one stream only (the first of a pair, a dropped partner):
+            # alignment needs both, so wait for a complete one within the timeout
+            deadline = time.monotonic() + self.config.timeout_ms / 1000.0
+            while not (frames.get_depth_frame() and frames.get_color_frame()):
+                if time.monotonic() > deadline:
+                    raise DeviceError(f"camera: no depth and colour pair within {self.config.timeout_ms} ms")
+                frames = self._wait()
             frames = self._align.process(frames)
         depth = frames.get_depth_frame()
         if not depth:
@@ -270,6 +306,18 @@ class RealSenseCamera:
             )
         # global_time (and system_time) are the host's wall clock in ms: moved to the monotonic clock
         return t_frame_s - (time.time() - time.monotonic())
+
+
+class _PlaybackHandle:
+    """What disconnect() stops for a replay: the recording's started sensors."""
+
+    def __init__(self, sensors) -> None:
+        self.sensors = sensors
+
+    def stop(self) -> None:
+        for sensor in self.sensors:
+            sensor.stop()
+            sensor.close()
 
 
 def _serial(rs, device) -> str:
