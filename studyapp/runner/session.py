@@ -30,6 +30,8 @@ from studyapp.study import (
 BACKENDS: dict[str, str] = {
     # name -> "module:factory"; factory(tier=..., seed=...) -> TrialBackend
     "sim": "studyapp.runner.sim_backend:make_sim_backend",
+    "real": "studyapp.rig.backend:make_rig_backend",  # the UR10e, D435i and the lab settings
+    "replay": "studyapp.rig.backend:make_replay_backend",  # the camera side of a trial from a recording
 }
 SIMULATED_BACKENDS = frozenset({"sim"})  # their outcomes are the simulator's: virtual participants only
 

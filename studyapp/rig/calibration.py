@@ -1,0 +1,127 @@
+"""The camera-to-base calibration as a dated file: solved from TCP-touched points (hardware.calibration's rigid
+fit), stored with its residual, and refused for a trial when it is missing or older than the lab's limit."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import numpy as np
+
+from studyapp.errors import StateError, UserError
+
+# A fit worse than this is not stored without --force: at 5 mm RMS the cloud's arm is off by a garment's seam.
+MAX_RMS_M = 0.005
+MIN_PAIRS = 6
+
+
+class CalibrationError(StateError):
+    """No usable calibration: missing, unreadable, or older than the lab allows. A trial does not start."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Calibration:
+    T_base_camera: np.ndarray  # (4, 4)
+    rms_residual_m: float
+    max_residual_m: float
+    n_pairs: int
+    created_utc: datetime
+    camera_serial: str | None = None
+    robot_host: str | None = None
+    method: str = "tcp-touched sphere, Kabsch rigid fit"
+
+    def age(self, now: datetime | None = None) -> timedelta:
+        return (now or datetime.now(UTC)) - self.created_utc
+
+    def to_json(self) -> dict:
+        return {
+            "T_base_camera": np.asarray(self.T_base_camera).tolist(),
+            "rms_residual_m": self.rms_residual_m,
+            "max_residual_m": self.max_residual_m,
+            "n_pairs": self.n_pairs,
+            "created_utc": self.created_utc.isoformat(),
+            "camera_serial": self.camera_serial,
+            "robot_host": self.robot_host,
+            "method": self.method,
+        }
+
+
+def solve(points_base: np.ndarray, points_camera: np.ndarray, *, force: bool = False, **meta) -> Calibration:
+    """The calibration from N >= 6 pairs: where the TCP (the sphere's centre) was in the base frame and where
+    the camera saw the sphere's centre. Refuses a fit with an RMS residual above 5 mm unless ``force``."""
+    from hardware.calibration import fit_rigid
+
+    points_base, points_camera = np.asarray(points_base, float), np.asarray(points_camera, float)
+    if len(points_base) < MIN_PAIRS:
+        raise UserError(f"calibration needs at least {MIN_PAIRS} point pairs, got {len(points_base)}")
+    try:
+        fit = fit_rigid(points_camera, points_base)
+    except ValueError as exc:
+        raise UserError(f"calibration: {exc}") from None
+    if fit.rms_m > MAX_RMS_M and not force:
+        worst = int(np.argmax(fit.residuals_m))
+        raise UserError(
+            f"calibration: RMS residual {fit.rms_m * 1000:.1f} mm is above {MAX_RMS_M * 1000:.0f} mm (worst pair "
+            f"#{worst + 1}: {fit.residuals_m[worst] * 1000:.1f} mm); redo that pose, or store it with --force"
+        )
+    return Calibration(
+        T_base_camera=fit.T_target_source,
+        rms_residual_m=fit.rms_m,
+        max_residual_m=fit.max_m,
+        n_pairs=len(points_base),
+        created_utc=datetime.now(UTC),
+        **meta,
+    )
+
+
+def save(cal: Calibration, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(cal.to_json(), indent=2) + "\n", encoding="utf-8")
+    tmp.replace(path)  # a crash never leaves half a calibration
+
+
+def load(path: Path) -> Calibration:
+    from hardware.contracts import check_pose
+
+    if not path.is_file():
+        raise CalibrationError(
+            f"no camera calibration at {path}: run `studyapp calibrate capture` (README: The real rig)"
+        )
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+        created = datetime.fromisoformat(d["created_utc"])
+        if created.tzinfo is None:
+            raise ValueError("created_utc has no time zone")
+        return Calibration(
+            T_base_camera=check_pose(np.asarray(d["T_base_camera"], float), "T_base_camera"),
+            rms_residual_m=float(d["rms_residual_m"]),
+            max_residual_m=float(d["max_residual_m"]),
+            n_pairs=int(d["n_pairs"]),
+            created_utc=created,
+            camera_serial=d.get("camera_serial"),
+            robot_host=d.get("robot_host"),
+            method=d.get("method", ""),
+        )
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CalibrationError(f"{path}: not a readable calibration ({exc}); calibrate again") from None
+
+
+def load_current(path: Path, max_age: timedelta, *, camera_serial: str | None = None) -> Calibration:
+    """The calibration a trial may use, or CalibrationError saying why not (missing, too old, another camera)."""
+    cal = load(path)
+    age = cal.age()
+    if age > max_age:
+        raise CalibrationError(
+            f"the camera calibration ({path}) is {age.days} days old, above the lab's limit of "
+            f"{max_age.days} days: calibrate again (`studyapp calibrate capture`)"
+        )
+    if age < -timedelta(minutes=5):
+        raise CalibrationError(f"the camera calibration ({path}) is dated in the future; check the clock")
+    if camera_serial and cal.camera_serial and cal.camera_serial != camera_serial:
+        raise CalibrationError(
+            f"the calibration ({path}) is of camera {cal.camera_serial}, the lab's camera is {camera_serial}"
+        )
+    return cal
