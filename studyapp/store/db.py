@@ -1,4 +1,8 @@
-"""Engines, sessions, migrations and the audit hook of the study store. Nothing is built at import time."""
+"""Engines, sessions, migrations and the audit hook of the study store. Nothing is built at import time.
+
+Two backends: SQLite (the embedded default, one file in the study folder) and PostgreSQL (a server several rigs
+and dry-run drivers write to at once). Both run the same Alembic migrations and the same audit hook.
+"""
 
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from sqlalchemy import Engine, create_engine, event, inspect
+from sqlalchemy import URL, Engine, create_engine, event, inspect, make_url, text
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import QueuePool
 
@@ -24,6 +28,7 @@ from studyapp.errors import (
     ReadOnlyStudyError,
     StateError,
     StoreLockedError,
+    UserError,
 )
 from studyapp.store.models import AuditEntry, Base
 
@@ -32,6 +37,9 @@ MIGRATIONS_DIR = Path(__file__).parent / "migrations"
 
 BUSY_TIMEOUT_MS = 10_000  # how long a writer queues behind another (dry-run workers commit in turn)
 SQLITE_HEADER = b"SQLite format 3\x00"
+PG_CONNECT_TIMEOUT_S = 10  # an unreachable server is reported after this long, not after the OS's TCP timeout
+# Key of the transaction-level advisory lock that makes two processes migrating one PostgreSQL store take turns.
+PG_MIGRATION_LOCK = 0x5354_4D47  # "STMG"
 
 
 def make_engine(url: str, *, readonly_path: Path | None = None) -> Engine:
@@ -50,6 +58,17 @@ def make_engine(url: str, *, readonly_path: Path | None = None) -> Engine:
             "sqlite://",
             creator=lambda: sqlite3.connect(uri, uri=True, timeout=BUSY_TIMEOUT_MS / 1000),
             poolclass=QueuePool,
+        )
+    elif make_url(url).get_backend_name() == "postgresql":
+        # Timestamps come back in UTC whatever the server's zone, as SQLite's naive UTC values are read here.
+        engine = create_engine(
+            url,
+            pool_pre_ping=True,
+            connect_args={
+                "connect_timeout": PG_CONNECT_TIMEOUT_S,
+                "application_name": "studyapp",
+                "options": "-c timezone=UTC",
+            },
         )
     else:
         engine = create_engine(url)
@@ -87,21 +106,28 @@ def _readonly_uri(path: Path) -> str:
     return f"file:{quote(str(Path(path).resolve()))}?immutable=1"
 
 
-def alembic_config(engine: Engine):  # -> alembic.config.Config
+def alembic_config(engine: Engine | None = None):  # -> alembic.config.Config
+    """Alembic's configuration for this app's migrations. Migrations run on a connection handed in
+    (``cfg.attributes["connection"]``, see :func:`migrate`), so no URL (nor its password) is kept in it."""
     from alembic.config import Config
 
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
-    cfg.set_main_option("sqlalchemy.url", engine.url.render_as_string(hide_password=False))
     return cfg
 
 
 def migrate(engine: Engine, revision: str = "head") -> None:
-    """Upgrade the database to `revision` (default: the newest)."""
+    """Upgrade the database to `revision` (default: the newest), in one transaction.
+
+    On PostgreSQL two processes opening a store that is behind (two rigs started together) take turns on an
+    advisory lock; the second then finds the store at head and has nothing to do.
+    """
     from alembic import command
 
     cfg = alembic_config(engine)
     with engine.begin() as conn:
+        if conn.dialect.name == "postgresql":
+            conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": PG_MIGRATION_LOCK})
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, revision)
 
@@ -221,15 +247,24 @@ class Store:
     sessions: sessionmaker[Session]
     readonly: bool = False
     location: str = ""
+    readonly_why: str = ""  # what makes it read-only, when it is not the folder (a server's refusal)
+
+    @property
+    def dialect(self) -> str:
+        """The backend's name: "sqlite" or "postgresql"."""
+        return self.engine.dialect.name
 
     @contextmanager
     def session(self, actor: str | None = None, reason: str | None = None) -> Iterator[Session]:
         """A unit of work: commits on success, rolls back everything on any error (nothing half-written)."""
         if self.readonly:
+            why = self.readonly_why or "no write permission or a read-only file system"
+            where = (
+                "as a user that may write there" if self.readonly_why else "where the folder can be written"
+            )
             raise ReadOnlyStudyError(
-                f"{self.location} is read-only (no write permission or a read-only file system); this command "
-                "changes the study, so run it where the folder can be written. Reading commands (status, "
-                "schedule, export, report, verify) work as they are"
+                f"{self.location} is read-only ({why}); this command changes the study, so run it {where}. "
+                "Reading commands (status, schedule, export, report, verify) work as they are"
             )
         with self.sessions() as session:
             session.info["actor"] = actor
@@ -400,16 +435,19 @@ def probe_sqlite(path: Path) -> Probe:
     return Probe(path=path, writable=writable, tables=tables, revision=revision)
 
 
-def check_revision(location: str, revision: str | None, tables: frozenset[str] | None) -> str:
-    """'head' or 'behind' for a store of this app; else the error that says what the file is."""
+def check_revision(
+    location: str, revision: str | None, tables: frozenset[str] | None, *, kind: str = "SQLite database"
+) -> str:
+    """'head' or 'behind' for a store of this app; else the error that says what the file (or database) is."""
     known = known_revisions()
     heads = set(known) - {d for d in known.values() if d}
     head = next(iter(heads))
     if revision is None:
         if tables is not None and not tables:
+            how = "`studyapp init --study NEW_FOLDER`" + (" --db URL" if kind != "SQLite database" else "")
             raise NotAStudyError(
-                f"{location} is an empty SQLite database, not a study store; it was left as it is. Create a "
-                "study with `studyapp init --study NEW_FOLDER`"
+                f"{location} is an empty {kind}, not a study store; it was left as it is. Create a "
+                f"study with {how}"
             )
         shown = (
             ", ".join(sorted(tables)[:5]) + (", ..." if tables and len(tables) > 5 else "") if tables else ""
@@ -435,8 +473,22 @@ def open_store(url_or_path: str | Path, *, create: bool = False) -> Store:
     Migrations run only on a new store (``create``) or on one that carries this app's revision and is behind;
     an empty, foreign, damaged or newer file raises the matching error of :mod:`studyapp.errors` and is never
     written to. A store whose folder cannot be written opens read-only (:attr:`Store.readonly`).
+
+    A ``postgresql+psycopg://`` URL opens a server's database with the equivalent checks (see
+    :func:`open_postgres`); a ``sqlite:///`` URL is the same as its path.
     """
     url = str(url_or_path)
+    if "://" in url:
+        try:
+            parsed = make_url(url)
+        except Exception:
+            raise UserError(
+                f"{url!r} is not a database URL (expected e.g. postgresql+psycopg://HOST/NAME)"
+            ) from None
+        if parsed.get_backend_name() == "sqlite":
+            if not parsed.database or parsed.database == ":memory:":
+                raise UserError(f"{url}: a study store is a file; name it (sqlite:///PATH)")
+            url = parsed.database
     readonly = False
     location = url
     if "://" not in url:
@@ -459,14 +511,14 @@ def open_store(url_or_path: str | Path, *, create: bool = False) -> Store:
         engine = make_engine("", readonly_path=path) if readonly else make_engine(f"sqlite:///{path}")
         location = str(path.parent)
     else:
-        engine = make_engine(url)
-        if create:
-            migrate(engine)
-            return _store(engine, readonly=False, location=location)
-        from sqlalchemy import inspect as sa_inspect
-
-        tables = frozenset(sa_inspect(engine).get_table_names())
-        state = check_revision(location, current_revision(engine), tables)
+        backend = make_url(url).get_backend_name()
+        opener = SERVER_BACKENDS.get(backend)
+        if opener is None:
+            raise UserError(
+                f"{redacted(url)}: a {backend!r} store is not supported; the store is SQLite (study.db in the "
+                f"study folder) or a server of: {', '.join(sorted(SERVER_BACKENDS))}"
+            )
+        return opener(url, create=create)
     if state == "behind":
         # An older store of this app is upgraded in place; Alembic's batch mode keeps SQLite's constraints.
         try:
@@ -477,10 +529,178 @@ def open_store(url_or_path: str | Path, *, create: bool = False) -> Store:
     return _store(engine, readonly=readonly, location=location)
 
 
-def _store(engine: Engine, *, readonly: bool, location: str) -> Store:
+def _store(engine: Engine, *, readonly: bool, location: str, readonly_why: str = "") -> Store:
     factory = sessionmaker(bind=engine, expire_on_commit=False)
     _install_audit(factory)
-    return Store(engine=engine, sessions=factory, readonly=readonly, location=location)
+    return Store(
+        engine=engine, sessions=factory, readonly=readonly, location=location, readonly_why=readonly_why
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# PostgreSQL: the same checks, told apart by what the server says (unreachable, no such database, refused login,
+# a database without this app's tables, a newer revision, a user or server that may not write).
+
+
+def redacted(url: str | URL) -> str:
+    """The URL without its password: what is shown, logged and written into a study folder."""
+    u = make_url(url) if isinstance(url, str) else url
+    # URL.set(password=None) would keep the password (None there means "unchanged"): build it anew.
+    bare = URL.create(u.drivername, u.username, None, u.host, u.port, u.database, u.query)
+    return bare.render_as_string(hide_password=False)
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return lines[0] if lines else type(exc).__name__
+
+
+def classify_pg_error(exc: BaseException, location: str = "the study store") -> StateError | UserError:
+    """The app's error for a PostgreSQL (psycopg) error met while opening, reading or writing the store.
+
+    libpq reports connection failures as text, without an SQLSTATE, so those are told apart by their words;
+    errors the server raised inside a session carry one.
+    """
+    msg = str(exc)
+    low = msg.lower()
+    line = _first_line(exc).removeprefix("connection failed: ").removeprefix("connection is bad: ")
+    sqlstate = getattr(exc, "sqlstate", None) or ""
+    if sqlstate.startswith("23"):
+        return StateError(f"{location} refused the change ({line}); nothing was written")
+    if "database" in low and "does not exist" in low:
+        return NotAStudyError(
+            f"{location}: the server has no such database ({line.split('FATAL:')[-1].strip()}). Create an empty "
+            "one (`createdb NAME`) and a study in it with `studyapp init --study NEW_FOLDER --db URL`"
+        )
+    if "role" in low and "does not exist" in low:
+        return StateError(f"{location}: the server knows no such user ({line.split('FATAL:')[-1].strip()})")
+    if "password" in low or "authentication failed" in low:
+        return StateError(
+            f"{location}: the server refused the login ({line.split('FATAL:')[-1].strip()}). studyapp never "
+            "keeps a password in the study folder: put it in ~/.pgpass (or the file $PGPASSFILE names) or "
+            "$PGPASSWORD, or give the whole URL in $STUDYAPP_DB"
+        )
+    if sqlstate == "25006" or "read-only transaction" in low:
+        return ReadOnlyStudyError(f"{location} is read-only ({line}); this command writes to the study")
+    if sqlstate == "42501" or "permission denied" in low:
+        return ReadOnlyStudyError(f"{location}: this user may not write the study ({line})")
+    if sqlstate in ("40001", "40P01", "55P03"):
+        return StoreLockedError(
+            f"{location}: another writer holds what this change needs ({line}); try again"
+        )
+    if not sqlstate and any(
+        w in low
+        for w in (
+            "connection refused",
+            "no such file or directory",
+            "could not translate host name",
+            "timeout expired",
+            "could not connect",
+            "server closed the connection",
+            "connection to server",
+            "network is unreachable",
+            "no route to host",
+        )
+    ):
+        return StateError(
+            f"cannot reach the PostgreSQL server of {location} ({line}). Check that the server runs and that "
+            "this machine may connect to it (host, port, pg_hba.conf); nothing was written"
+        )
+    return StateError(f"{location}: {line}")
+
+
+def classify_db_error(exc: BaseException, location: str | None = None) -> StateError | UserError | None:
+    """The app's error for a database error of either backend (a SQLAlchemy wrapper is unwrapped); None when
+    `exc` is not a database error at all."""
+    from sqlalchemy.exc import DBAPIError
+
+    if isinstance(exc, DBAPIError) and exc.orig is not None:
+        exc = exc.orig
+    if isinstance(exc, sqlite3.Error):
+        return classify_sqlite_error(exc, Path(location) if location else None)
+    try:
+        import psycopg
+    except ImportError:  # pragma: no cover - psycopg is a dependency
+        return None
+    if isinstance(exc, psycopg.Error):
+        return classify_pg_error(exc, location or "the study store")
+    return None
+
+
+def _pg_probe(conn: Any) -> tuple[frozenset[str], str | None, bool, str]:
+    """(tables, this app's revision, whether a study is in it, why it cannot be written or "") of a database."""
+    tables = frozenset(inspect(conn).get_table_names())
+    revision = None
+    if "alembic_version" in tables:
+        rows = conn.execute(text("SELECT version_num FROM alembic_version")).all()
+        revision = rows[0][0] if len(rows) == 1 else None
+    has_study = False
+    if "studies" in tables and revision is not None:
+        has_study = bool(conn.execute(text("SELECT EXISTS (SELECT 1 FROM studies)")).scalar())
+    why = ""
+    if conn.execute(text("SELECT pg_is_in_recovery()")).scalar():
+        why = "the server is a standby that only serves reads"
+    elif conn.execute(text("SELECT current_setting('default_transaction_read_only')")).scalar() == "on":
+        why = "this user's or database's transactions are read-only (default_transaction_read_only)"
+    elif {"attempts", "trials", "audit_log"} <= tables:
+        may = conn.execute(
+            text(
+                "SELECT has_table_privilege('attempts', 'INSERT') AND has_table_privilege('trials', 'UPDATE') "
+                "AND has_table_privilege('audit_log', 'INSERT')"
+            )
+        ).scalar()
+        if not may:
+            why = f"the user {conn.execute(text('SELECT current_user')).scalar()!r} may only read the study"
+    return tables, revision, has_study, why
+
+
+def open_postgres(url: str, *, create: bool = False) -> Store:
+    """Open (or, with ``create``, prepare) the PostgreSQL store at `url`; see :func:`open_store`.
+
+    A new study goes into an empty database, or into one that carries this app's schema and no study yet (made
+    ready by an administrator); a database holding a study, another application's tables or a newer revision
+    is refused unchanged.
+    """
+    location = redacted(url)
+    engine = make_engine(url)
+    try:
+        try:
+            with engine.connect() as conn:
+                tables, revision, has_study, readonly_why = _pg_probe(conn)
+        except Exception as exc:
+            translated = classify_db_error(exc, location)
+            if translated is None:
+                raise
+            raise translated from None
+        if create:
+            if readonly_why:
+                raise ReadOnlyStudyError(f"{location} is read-only ({readonly_why}); no study can be created")
+            if tables:
+                check_revision(location, revision, tables, kind="PostgreSQL database")
+                if has_study:
+                    raise StateError(
+                        f"{location} already holds a study; a new study needs a database of its own "
+                        "(`createdb NAME`). To give another rig a folder for that study, use `studyapp init "
+                        "--study NEW_FOLDER --db URL --join`"
+                    )
+            migrate(engine)
+            return _store(engine, readonly=False, location=location)
+        state = check_revision(location, revision, tables, kind="PostgreSQL database")
+        if readonly_why and state == "behind":
+            raise ReadOnlyStudyError(
+                f"{location} needs upgrading to this version's schema, but it is read-only ({readonly_why}); "
+                "open it once as a user that may write there"
+            )
+        if state == "behind":
+            migrate(engine)
+        return _store(engine, readonly=bool(readonly_why), location=location, readonly_why=readonly_why)
+    except BaseException:
+        engine.dispose()
+        raise
+
+
+# Server backends by SQLAlchemy backend name; SQLite (a path) is handled by open_store itself.
+SERVER_BACKENDS = {"postgresql": open_postgres}
 
 
 __all__ = [
@@ -488,11 +708,15 @@ __all__ = [
     "Probe",
     "Store",
     "check_revision",
+    "classify_db_error",
+    "classify_pg_error",
     "classify_sqlite_error",
     "current_revision",
     "head_revision",
     "make_engine",
     "migrate",
+    "open_postgres",
     "open_store",
     "probe_sqlite",
+    "redacted",
 ]

@@ -8,6 +8,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 
 from sqlalchemy import (
+    BigInteger,
     Boolean,
     CheckConstraint,
     DateTime,
@@ -55,7 +56,8 @@ class Study(Base):
     protocol_kind: Mapped[str] = mapped_column(String(30))
     protocol_text: Mapped[str] = mapped_column(Text)
     protocol_sha256: Mapped[str] = mapped_column(String(64))
-    seed: Mapped[int] = mapped_column(Integer)
+    # 64-bit: BIGINT on PostgreSQL, whose INTEGER is 32-bit (SQLite's INTEGER holds 64 bits as it is).
+    seed: Mapped[int] = mapped_column(BigInteger().with_variant(Integer(), "sqlite"))
     software_version: Mapped[str] = mapped_column(String(50))
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     balance_json: Mapped[str] = mapped_column(Text)  # what the design achieved, frozen with the schedule

@@ -4,8 +4,11 @@ Revision ID: 0001
 Revises:
 Create Date: 2026-12-12
 
-Tables, constraints, and the SQLite triggers that keep the audit trail append-only and refuse attempts
-for withdrawn or unenrolled participants (checks a CHECK constraint cannot express across tables).
+Tables, constraints, and the triggers that keep the audit trail append-only and refuse attempts for
+withdrawn or unenrolled participants (checks a CHECK constraint cannot express across tables), in SQLite's
+dialect and in PostgreSQL's (plpgsql functions; there TRUNCATE of the audit trail is refused as well).
+The schedule seed is a BIGINT on PostgreSQL (its INTEGER is 32-bit; SQLite's INTEGER already holds 64 bits,
+so the SQLite schema is unchanged).
 """
 
 import sqlalchemy as sa
@@ -68,7 +71,7 @@ def upgrade() -> None:
         sa.Column("protocol_kind", sa.String(length=30), nullable=False),
         sa.Column("protocol_text", sa.Text(), nullable=False),
         sa.Column("protocol_sha256", sa.String(length=64), nullable=False),
-        sa.Column("seed", sa.Integer(), nullable=False),
+        sa.Column("seed", sa.BigInteger().with_variant(sa.Integer(), "sqlite"), nullable=False),
         sa.Column("software_version", sa.String(length=50), nullable=False),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.Column("balance_json", sa.Text(), nullable=False),
@@ -332,17 +335,78 @@ TRIGGERS = {
 }
 
 
+# The same rules in PostgreSQL's dialect. SQLSTATE 23000 (integrity_constraint_violation) so that a refused
+# change surfaces as an IntegrityError, as SQLite's RAISE(ABORT) does.
+PG_FUNCTIONS = {
+    "audit_log_append_only": """
+        CREATE FUNCTION audit_log_append_only() RETURNS trigger LANGUAGE plpgsql AS $$
+        BEGIN
+            RAISE EXCEPTION 'audit_log is append-only' USING ERRCODE = 'integrity_constraint_violation';
+        END $$""",
+    "attempts_need_active_participant": """
+        CREATE FUNCTION attempts_need_active_participant() RETURNS trigger LANGUAGE plpgsql AS $$
+        BEGIN
+            IF NOT EXISTS (
+                SELECT 1 FROM trials t
+                JOIN conditions c ON c.id = t.condition_id
+                JOIN participants p ON p.slot_id = c.slot_id
+                WHERE t.id = NEW.trial_id AND p.withdrawn_at IS NULL) THEN
+                RAISE EXCEPTION 'no attempt for a withdrawn or unenrolled participant'
+                    USING ERRCODE = 'integrity_constraint_violation';
+            END IF;
+            RETURN NEW;
+        END $$""",
+}
+PG_TRIGGERS = {
+    "audit_log_no_update": (
+        "audit_log",
+        "CREATE TRIGGER audit_log_no_update BEFORE UPDATE ON audit_log "
+        "FOR EACH ROW EXECUTE FUNCTION audit_log_append_only()",
+    ),
+    "audit_log_no_delete": (
+        "audit_log",
+        "CREATE TRIGGER audit_log_no_delete BEFORE DELETE ON audit_log "
+        "FOR EACH ROW EXECUTE FUNCTION audit_log_append_only()",
+    ),
+    "audit_log_no_truncate": (
+        "audit_log",
+        "CREATE TRIGGER audit_log_no_truncate BEFORE TRUNCATE ON audit_log "
+        "FOR EACH STATEMENT EXECUTE FUNCTION audit_log_append_only()",
+    ),
+    "attempts_need_active_participant": (
+        "attempts",
+        "CREATE TRIGGER attempts_need_active_participant BEFORE INSERT ON attempts "
+        "FOR EACH ROW EXECUTE FUNCTION attempts_need_active_participant()",
+    ),
+}
+
+
 def _create_triggers() -> None:
-    if op.get_bind().dialect.name != "sqlite":
-        return  # other dialects (PostgreSQL) get their own trigger migration when a site needs one
-    for sql in TRIGGERS.values():
-        op.execute(sql)
+    dialect = op.get_bind().dialect.name
+    if dialect == "sqlite":
+        for sql in TRIGGERS.values():
+            op.execute(sql)
+    elif dialect == "postgresql":
+        for sql in PG_FUNCTIONS.values():
+            op.execute(sql)
+        for _table, sql in PG_TRIGGERS.values():
+            op.execute(sql)
+    else:
+        raise NotImplementedError(
+            f"no audit-trail triggers for {dialect}; the store supports sqlite, postgresql"
+        )
 
 
 def downgrade() -> None:
-    if op.get_bind().dialect.name == "sqlite":
+    dialect = op.get_bind().dialect.name
+    if dialect == "sqlite":
         for name in TRIGGERS:
             op.execute(f"DROP TRIGGER IF EXISTS {name}")
+    elif dialect == "postgresql":
+        for name, (table, _sql) in PG_TRIGGERS.items():
+            op.execute(f"DROP TRIGGER IF EXISTS {name} ON {table}")
+        for name in PG_FUNCTIONS:
+            op.execute(f"DROP FUNCTION IF EXISTS {name}()")
     with op.batch_alter_table("safety_events", schema=None) as batch_op:
         batch_op.drop_index(batch_op.f("ix_safety_events_attempt_id"))
 
