@@ -17,7 +17,7 @@ from datetime import UTC, date, datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import func, inspect, select
+from sqlalchemy import func, inspect, make_url, select, text
 from sqlalchemy.orm import Session, selectinload
 
 from protocols.design import build_schedule
@@ -31,7 +31,7 @@ from studyapp.errors import (
     StateError,
     UserError,
 )
-from studyapp.store.db import Store, open_store
+from studyapp.store.db import Store, open_store, redacted
 from studyapp.store.models import (
     Attempt,
     Condition,
@@ -43,7 +43,10 @@ from studyapp.store.models import (
     Trial,
 )
 
-DB_NAME = "study.db"
+DB_NAME = "study.db"  # the embedded store (SQLite) of a study folder
+# A study whose store is a server holds this file instead: one line, the SQLAlchemy URL without a password.
+STORE_URL_FILE = "store.url"
+DB_ENV = "STUDYAPP_DB"  # a server URL: `init`'s default for --db, and an override of store.url (e.g. with a password)
 SEXES = ("f", "m", "x")
 HANDEDNESS = ("left", "right", "ambidextrous")
 
@@ -94,78 +97,233 @@ class StudyHandle:
 # Creating and opening
 
 
-def create_study(path: Path, protocol: str | Path, seed: int, *, actor: str | None = None) -> StudyHandle:
-    """Create a study folder with its store and frozen schedule. All or nothing: on any error no folder is left."""
+def server_url(db: str | None) -> str | None:
+    """The server URL a study's store lives at, checked; None for the embedded default (SQLite in the folder).
+
+    Only a server URL is taken (``postgresql+psycopg://USER@HOST:PORT/NAME``): SQLite needs no URL, its store
+    is ``study.db`` inside the study folder.
+    """
+    if db is None or not db.strip():
+        return None
+    db = db.strip()
+    try:
+        url = make_url(db)
+    except Exception:
+        raise UserError(
+            f"--db {db!r} is not a database URL; expected postgresql+psycopg://USER@HOST/NAME"
+        ) from None
+    backend = url.get_backend_name()
+    if backend == "sqlite":
+        raise UserError(
+            f"--db {redacted(url)}: SQLite is the default and needs no URL (the store is {DB_NAME} inside the "
+            "study folder); --db names a PostgreSQL server's database"
+        )
+    if backend != "postgresql":
+        raise UserError(
+            f"--db {redacted(url)}: the store is SQLite (the default) or PostgreSQL, not {backend}"
+        )
+    if not url.database:
+        raise UserError(f"--db {redacted(url)} names no database; add it: .../NAME")
+    if url.drivername == "postgresql":
+        url = url.set(drivername="postgresql+psycopg")  # psycopg 3 is the driver installed with the app
+    return url.render_as_string(hide_password=False)
+
+
+def _write_store_url(folder: Path, url: str) -> None:
+    """The folder's note of which database holds its store: the URL without its password, never a password."""
+    (folder / STORE_URL_FILE).write_text(
+        "# The store of this study folder (studyapp). No password is kept here: libpq reads it from ~/.pgpass\n"
+        "# (or the file $PGPASSFILE names) or $PGPASSWORD; $STUDYAPP_DB may give the whole URL instead.\n"
+        f"{redacted(url)}\n",
+        encoding="utf-8",
+    )
+
+
+def _same_database(a: str, b: str) -> bool:
+    def where(u: Any) -> tuple[Any, ...]:
+        # A host name, or the socket folder libpq takes from ?host=...
+        return (u.host or u.query.get("host") or "", u.port or 5432, u.database)
+
+    return where(make_url(a)) == where(make_url(b))
+
+
+def store_url_of(path: Path) -> str | None:
+    """The server URL of a study folder (its store.url, or $STUDYAPP_DB naming the same database), or None when
+    the folder has no store.url (its store is study.db)."""
+    f = Path(path) / STORE_URL_FILE
+    try:
+        lines = f.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DamagedStoreError(f"{f} cannot be read ({exc}); it names the study's database") from None
+    entries = [ln.strip() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+    if len(entries) != 1:
+        raise DamagedStoreError(
+            f"{f} should name one database URL, it holds {len(entries)} lines; write the study's URL back "
+            "(postgresql+psycopg://USER@HOST/NAME)"
+        )
+    try:
+        recorded = server_url(entries[0])
+    except UserError as exc:
+        raise DamagedStoreError(f"{f}: {exc}") from None
+    assert recorded is not None
+    override = server_url(os.environ.get(DB_ENV))
+    if override is None:
+        return recorded
+    if not _same_database(override, recorded):
+        raise UserError(
+            f"${DB_ENV} names {redacted(override)}, but the study folder {path} belongs to {redacted(recorded)}; "
+            f"unset {DB_ENV} or point it at the study's own database"
+        )
+    return override
+
+
+def _create_lock(s: Session) -> None:
+    """On a server, two `init`s into one empty database take turns, and the second finds the first's study."""
+    if s.get_bind().dialect.name == "postgresql":
+        s.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": STUDY_CREATE_LOCK})
+    if s.scalar(select(func.count()).select_from(Study)):
+        raise StateError("this database already holds a study; a new study needs a database of its own")
+
+
+STUDY_CREATE_LOCK = 0x5354_4352  # "STCR"
+
+
+def create_study(
+    path: Path, protocol: str | Path, seed: int, *, actor: str | None = None, db: str | None = None
+) -> StudyHandle:
+    """Create a study folder with its store and frozen schedule. All or nothing: on any error no folder is left.
+
+    ``db``: the URL of a PostgreSQL database (empty, or prepared with this app's schema) to hold the store; the
+    folder then keeps recordings, reports and protocol.toml, and a ``store.url`` file naming the database
+    (without its password). Default: the embedded SQLite store, ``study.db`` in the folder.
+    """
     path = Path(path)
     seed = check_seed(seed)
+    url = server_url(db)
     try:
         proto = load_protocol(protocol)
     except ProtocolError as exc:
         raise UserError(str(exc)) from None
-    if path.exists() and (not path.is_dir() or any(path.iterdir())):
-        raise UserError(f"{path} already exists and is not an empty folder; choose a new study folder")
-    if path.parent.exists() and not path.parent.is_dir():
-        raise UserError(f"{path.parent} is a file, not a folder to create the study in")
+    _check_new_folder(path)
     schedule = build_schedule(proto, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     # Build in a sibling temp folder and rename into place, so an interrupted init never leaves a half study.
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.init-", dir=path.parent))
+    placed = False
     try:
         (tmp / "recordings").mkdir()
         (tmp / "reports").mkdir()
         (tmp / "protocol.toml").write_text(proto.text, encoding="utf-8")
-        store = open_store(tmp / DB_NAME, create=True)
+        if url is not None:
+            _write_store_url(tmp, url)
+        store = open_store(url if url is not None else tmp / DB_NAME, create=True)
         try:
             with store.session(actor=actor or default_actor(), reason="study created") as s:
-                study = Study(
-                    name=path.name,
-                    protocol_name=proto.name,
-                    protocol_kind=proto.spec.kind,
-                    protocol_text=proto.text,
-                    protocol_sha256=proto.sha256,
-                    seed=seed,
-                    software_version=__version__,
-                    balance_json=json.dumps(asdict(schedule.balance), sort_keys=True),
-                )
-                s.add(study)
-                s.flush()
-                for pos, method in enumerate(proto.spec.methods, start=1):
-                    s.add(
-                        MethodCode(
-                            study_id=study.id, method=method, position=pos, code=schedule.method_codes[method]
-                        )
-                    )
-                for slot in schedule.slots:
-                    slot_row = ParticipantSlot(study_id=study.id, slot=slot.slot, body_model=slot.body_model)
-                    s.add(slot_row)
-                    for block in slot.blocks:
-                        cond = Condition(
-                            slot=slot_row,
-                            block=block.index,
-                            garment=block.garment,
-                            motion=block.motion,
-                            params_json=json.dumps(block.params, sort_keys=True),
-                            motion_seed=block.motion_seed,
-                        )
-                        s.add(cond)
-                        for order, method in enumerate(block.methods, start=1):
-                            s.add(Trial(condition=cond, order=order, method=method, status="pending"))
+                _create_lock(s)
+                _fill_study(s, path.name, proto, seed, schedule)
+                if url is not None:
+                    # The folder is put in place before the rows commit; a failed commit removes it again.
+                    s.flush()
+                    _place(tmp, path)
+                    placed = True
         finally:
             store.close()
-        if path.exists():
-            path.rmdir()
-        os.replace(tmp, path)
+        if not placed:
+            _place(tmp, path)
+            placed = True
+    except BaseException:
+        shutil.rmtree(path if placed else tmp, ignore_errors=True)
+        raise
+    return open_study(path)
+
+
+def join_study(path: Path, db: str) -> StudyHandle:
+    """A study folder for this machine (another rig, a dry-run host) on a study whose store is already on a
+    server: recordings/, reports/, the frozen protocol.toml and store.url. Nothing in the database changes."""
+    path = Path(path)
+    url = server_url(db)
+    if url is None:
+        raise UserError("--join needs --db URL: the server database that holds the study")
+    _check_new_folder(path)
+    store = open_store(url)
+    try:
+        with store.read() as s:
+            study = s.scalars(select(Study)).one_or_none()
+            if study is None:
+                raise NotAStudyError(
+                    f"{store.location} holds no study to join; create one with `studyapp init`"
+                )
+            frozen_text = study.protocol_text
+    finally:
+        store.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.init-", dir=path.parent))
+    try:
+        (tmp / "recordings").mkdir()
+        (tmp / "reports").mkdir()
+        (tmp / "protocol.toml").write_text(frozen_text, encoding="utf-8")
+        _write_store_url(tmp, url)
+        _place(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return open_study(path)
 
 
+def _check_new_folder(path: Path) -> None:
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise UserError(f"{path} already exists and is not an empty folder; choose a new study folder")
+    if path.parent.exists() and not path.parent.is_dir():
+        raise UserError(f"{path.parent} is a file, not a folder to create the study in")
+
+
+def _place(tmp: Path, path: Path) -> None:
+    if path.exists():
+        path.rmdir()
+    os.replace(tmp, path)
+
+
+def _fill_study(s: Session, name: str, proto: Protocol, seed: int, schedule: Any) -> None:
+    study = Study(
+        name=name,
+        protocol_name=proto.name,
+        protocol_kind=proto.spec.kind,
+        protocol_text=proto.text,
+        protocol_sha256=proto.sha256,
+        seed=seed,
+        software_version=__version__,
+        balance_json=json.dumps(asdict(schedule.balance), sort_keys=True),
+    )
+    s.add(study)
+    s.flush()
+    for pos, method in enumerate(proto.spec.methods, start=1):
+        s.add(MethodCode(study_id=study.id, method=method, position=pos, code=schedule.method_codes[method]))
+    for slot in schedule.slots:
+        slot_row = ParticipantSlot(study_id=study.id, slot=slot.slot, body_model=slot.body_model)
+        s.add(slot_row)
+        for block in slot.blocks:
+            cond = Condition(
+                slot=slot_row,
+                block=block.index,
+                garment=block.garment,
+                motion=block.motion,
+                params_json=json.dumps(block.params, sort_keys=True),
+                motion_seed=block.motion_seed,
+            )
+            s.add(cond)
+            for order, method in enumerate(block.methods, start=1):
+                s.add(Trial(condition=cond, order=order, method=method, status="pending"))
+
+
 def open_study(path: Path) -> StudyHandle:
     """Open a study folder, or raise the app's error saying what the folder or its store is instead.
 
-    Nothing is written: an empty, foreign, damaged or newer store is refused as it is (see
-    :func:`studyapp.store.db.open_store`); a folder that cannot be written opens read-only.
+    The store is the folder's study.db (SQLite) or the database its store.url names (PostgreSQL; $STUDYAPP_DB
+    may give the same database's URL with a password). Nothing is written: an empty, foreign, damaged or newer
+    store is refused as it is (see :func:`studyapp.store.db.open_store`); a folder that cannot be written, or a
+    database this user may only read, opens read-only.
     """
     path = Path(path)
     if not path.exists():
@@ -173,26 +331,35 @@ def open_study(path: Path) -> StudyHandle:
     if not path.is_dir():
         raise UserError(f"{path} is a file, not a study folder")
     db = path / DB_NAME
-    if not db.exists():
-        raise NotAStudyError(f"{path} is not a study folder (no {DB_NAME}); create one with `studyapp init`")
-    store = open_store(db)
+    url = store_url_of(path)
+    if url is not None and db.exists():
+        raise DamagedStoreError(
+            f"{path} holds both {DB_NAME} and {STORE_URL_FILE}; a study folder has one store. Move away the one "
+            "that is not this study's"
+        )
+    if url is None and not db.exists():
+        raise NotAStudyError(
+            f"{path} is not a study folder (no {DB_NAME} or {STORE_URL_FILE}); create one with `studyapp init`"
+        )
+    store = open_store(url if url is not None else db)
+    where = store.location if url is not None else str(db)
     try:
         with store.read() as s:
             if "studies" not in inspect(s.connection()).get_table_names():
-                raise NotAStudyError(f"{db} holds no study")
+                raise NotAStudyError(f"{where} holds no study")
             study = s.scalars(select(Study)).one_or_none()
             if study is None:
-                raise NotAStudyError(f"{db} holds no study")
+                raise NotAStudyError(f"{where} holds no study")
             try:
                 proto = parse_protocol(study.protocol_text, source=f"{path.name}/protocol (frozen)")
             except ProtocolError as exc:
                 raise DamagedStoreError(
-                    f"{db}: the frozen protocol text no longer validates ({exc})"
+                    f"{where}: the frozen protocol text no longer validates ({exc})"
                 ) from None
             if proto.sha256 != study.protocol_sha256:
                 raise DamagedStoreError(
-                    f"{db}: the frozen protocol text does not match its own recorded sha256; restore "
-                    "study.db from a backup"
+                    f"{where}: the frozen protocol text does not match its own recorded sha256; restore "
+                    f"{DB_NAME if url is None else 'the database'} from a backup"
                 )
             return StudyHandle(path=path, store=store, study_id=study.id, protocol=proto)
     except BaseException:
@@ -473,8 +640,10 @@ def schedule_rows(study: StudyHandle, participant: str | None = None) -> list[di
 # Attempts and outcomes
 
 
-def _trial(s: Session, study: StudyHandle, trial_id: int) -> Trial:
-    t = s.get(Trial, trial_id)
+def _trial(s: Session, study: StudyHandle, trial_id: int, *, for_update: bool = False) -> Trial:
+    # for_update: the trial's row stays locked to the end of the transaction (SELECT ... FOR UPDATE on
+    # PostgreSQL; SQLite's writers are serialised by BEGIN IMMEDIATE already, and it has no FOR UPDATE).
+    t = s.get(Trial, trial_id, with_for_update=for_update)
     if t is None or t.condition.slot.study_id != study.study_id:
         raise UserError(f"no trial {trial_id} in this study (see `studyapp schedule` for trial ids)")
     return t
@@ -490,51 +659,105 @@ def start_attempt(
     rerun: bool = False,
     actor: str | None = None,
 ) -> int:
-    """Open a new attempt of a trial (the runner calls this); returns the attempt id.
+    """Open a new attempt of a trial; returns the attempt id. No lock is taken: a caller that runs the attempt
+    should use :func:`open_attempt`, which takes the attempt's lock before the attempt is committed as running.
 
     A completed trial (or one still waiting for its outcome) is only run again with ``rerun=True``; every
-    earlier attempt is kept, and one left waiting for an outcome is marked aborted.
+    earlier attempt is kept, and one left waiting for an outcome is marked aborted. Safe against concurrent
+    writers: two processes never open attempts of one trial at once (the second gets StateError "running
+    right now", or the trial's new status).
     """
+    attempt_id, _ = _open_attempt(
+        study, trial_id, backend=backend, tier=tier, simulated=simulated, rerun=rerun, actor=actor, lock=False
+    )
+    return attempt_id
+
+
+def open_attempt(
+    study: StudyHandle,
+    trial_id: int,
+    *,
+    backend: str,
+    tier: str | None = None,
+    simulated: bool = False,
+    rerun: bool = False,
+    actor: str | None = None,
+) -> tuple[int, Any]:
+    """Open a new attempt of a trial holding its lock: returns ``(attempt_id, lock)``. Close the lock once the
+    attempt is concluded (or interrupted); a runner that dies drops it, and recovery then finds the attempt dead.
+
+    The lock is taken before the attempt commits as running, so no recovery or ``status`` ever sees this live
+    attempt without its lock (as it could between :func:`start_attempt` and :func:`hold_attempt_lock`).
+    Refusals as for :func:`start_attempt`.
+    """
+    attempt_id, lock = _open_attempt(
+        study, trial_id, backend=backend, tier=tier, simulated=simulated, rerun=rerun, actor=actor, lock=True
+    )
+    return attempt_id, lock
+
+
+def _open_attempt(
+    study: StudyHandle,
+    trial_id: int,
+    *,
+    backend: str,
+    tier: str | None,
+    simulated: bool,
+    rerun: bool,
+    actor: str | None,
+    lock: bool,
+) -> tuple[int, Any]:
     check_protocol_file(study)  # the one gate every trial passes: never run against an edited protocol
-    with study.session(actor=actor, reason="attempt started") as s:
-        t = _trial(s, study, trial_id)
-        participant = t.condition.slot.participant
-        if participant is None:
-            raise StateError(
-                f"trial {trial_id} belongs to slot {t.condition.slot.slot}, which nobody is enrolled in"
-            )
-        if participant.withdrawn_at is not None:
-            raise StateError(f"{participant.pseudonym} is withdrawn; no new attempts")
-        if t.status == "running":
-            raise StateError(f"trial {trial_id} is running right now")
-        if t.status in ("completed", "awaiting_outcome"):
-            if not rerun:
-                # No command reruns a finished trial (its attempts are all kept); say what can be done instead.
-                what = (
-                    "enter its measured outcome with `studyapp outcome enter`"
-                    if t.status == "awaiting_outcome"
-                    else "correct its outcome with `studyapp outcome edit` (audited)"
+    held = None
+    try:
+        with study.session(actor=actor, reason="attempt started") as s:
+            # The trial's row is locked before its status is read: a second writer waits here, then sees
+            # "running" (or what the first made of it), so two never open attempts of one trial at once.
+            t = _trial(s, study, trial_id, for_update=True)
+            participant = t.condition.slot.participant
+            if participant is None:
+                raise StateError(
+                    f"trial {trial_id} belongs to slot {t.condition.slot.slot}, which nobody is enrolled in"
                 )
-                raise StateError(f"trial {trial_id} is {t.status} and is not run again; {what}")
-            for other in t.attempts:
-                if other.status == "awaiting_outcome":
-                    other.status = "aborted"
-        number = 1 + max((a.number for a in t.attempts), default=0)
-        a = Attempt(
-            trial_id=t.id,
-            number=number,
-            status="running",
-            backend=backend,
-            tier=tier,
-            simulated=simulated,
-            operator=actor or default_actor(),
-        )
-        s.add(a)
-        t.status = "running"
-        s.flush()
-        # Known before the first sample is written, so an interrupted attempt still points at its partial data.
-        a.recording_path = f"recordings/a{a.id:06d}"
-        return a.id
+            if participant.withdrawn_at is not None:
+                raise StateError(f"{participant.pseudonym} is withdrawn; no new attempts")
+            if t.status == "running":
+                raise StateError(f"trial {trial_id} is running right now")
+            if t.status in ("completed", "awaiting_outcome"):
+                if not rerun:
+                    # No command reruns a finished trial (its attempts are all kept); say what can be done instead.
+                    what = (
+                        "enter its measured outcome with `studyapp outcome enter`"
+                        if t.status == "awaiting_outcome"
+                        else "correct its outcome with `studyapp outcome edit` (audited)"
+                    )
+                    raise StateError(f"trial {trial_id} is {t.status} and is not run again; {what}")
+                for other in t.attempts:
+                    if other.status == "awaiting_outcome":
+                        other.status = "aborted"
+            number = 1 + max((a.number for a in t.attempts), default=0)
+            a = Attempt(
+                trial_id=t.id,
+                number=number,
+                status="running",
+                backend=backend,
+                tier=tier,
+                simulated=simulated,
+                operator=actor or default_actor(),
+            )
+            s.add(a)
+            t.status = "running"
+            s.flush()
+            # Known before the first sample is written, so an interrupted attempt still points at its partial data.
+            a.recording_path = f"recordings/a{a.id:06d}"
+            if lock:
+                held = hold_attempt_lock(study, a.id)  # before the commit: never visible running and unlocked
+            attempt_id = a.id
+    except BaseException:
+        if held is not None:
+            held.close()
+        raise
+    return attempt_id, held
 
 
 def finish_attempt(
@@ -638,8 +861,15 @@ def conclude_attempt(
         )
 
 
+# Attempt locks: a live runner holds its attempt's lock for the attempt's life, and the lock goes when the runner
+# does (killed, crashed, power lost), so recovery can tell a dead runner's attempt from a live one. SQLite studies
+# use a flock file per attempt in recordings/ (one machine); PostgreSQL studies a session-level advisory lock on
+# the server, so a runner on another machine is seen alive too.
+
+
 def attempt_lock_path(study: StudyHandle, attempt_id: int) -> Path:
-    """The file a live runner holds an exclusive lock on while its attempt runs (the kernel drops it on death)."""
+    """The file a live runner holds an exclusive lock on while its attempt runs (the kernel drops it on death).
+    SQLite studies only; a PostgreSQL study's attempt locks are advisory locks on the server."""
     return study.path / "recordings" / f".a{attempt_id:06d}.lock"
 
 
@@ -677,46 +907,153 @@ class AttemptLock:
         self.close()
 
 
-def hold_attempt_lock(study: StudyHandle, attempt_id: int):  # -> AttemptLock; keep it open while running
-    import fcntl
+class _FlockAttemptLocks:
+    """SQLite studies: an flock on recordings/.aNNNNNN.lock."""
 
-    path = attempt_lock_path(study, attempt_id)
-    f = open(path, "a+")  # noqa: SIM115 - the caller owns the lock's lifetime
-    try:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BaseException:
-        f.close()
-        raise
-    return AttemptLock(path, f)
+    def hold(self, study: StudyHandle, attempt_id: int) -> AttemptLock:
+        import fcntl
+
+        path = attempt_lock_path(study, attempt_id)
+        f = open(path, "a+")  # noqa: SIM115 - the caller owns the lock's lifetime
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BaseException:
+            f.close()
+            raise
+        return AttemptLock(path, f)
+
+    def alive(self, study: StudyHandle, attempt_id: int) -> bool:
+        import fcntl
+
+        try:
+            fd = os.open(attempt_lock_path(study, attempt_id), os.O_RDONLY)
+        except FileNotFoundError:
+            return False
+        except OSError:
+            return True  # cannot look: do not call a runner dead on a guess
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        finally:
+            os.close(fd)  # closing drops the shared lock we may have taken
+        return False
+
+    def forget(self, study: StudyHandle, attempt_id: int) -> None:
+        attempt_lock_path(study, attempt_id).unlink(missing_ok=True)
+
+
+# The advisory-lock key space of attempt locks: (ATTEMPT_LOCK_CLASS, attempt id), PostgreSQL's two-int4 form.
+# Advisory locks are per database and a study has a database of its own, so attempt ids do not collide.
+ATTEMPT_LOCK_CLASS = 0x5354_4154  # "STAT"
+# How soon the server notices a runner's machine gone without a goodbye (power cut, cable): TCP keepalives on
+# the lock's connection (idle 30 s, then 3 probes 10 s apart); ignored on a local socket, where the kernel tells.
+PG_LOCK_KEEPALIVES = {"tcp_keepalives_idle": 30, "tcp_keepalives_interval": 10, "tcp_keepalives_count": 3}
+
+
+class AdvisoryAttemptLock:
+    """A held attempt lock of a PostgreSQL study: a session-level advisory lock on a connection of its own, out of
+    the pool, in autocommit (no transaction stays open for the attempt's life). ``close()`` releases the lock and
+    closes the connection; a runner that dies drops its connection, and the server drops the lock with it."""
+
+    def __init__(self, conn: Any, attempt_id: int) -> None:
+        self._conn = conn
+        self.attempt_id = attempt_id
+
+    @property
+    def closed(self) -> bool:
+        return self._conn.closed
+
+    def close(self) -> None:
+        if self._conn.closed:
+            return
+        try:
+            self._conn.execute(
+                text("SELECT pg_advisory_unlock(CAST(:c AS integer), CAST(:a AS integer))"),
+                {"c": ATTEMPT_LOCK_CLASS, "a": self.attempt_id},
+            )
+        except Exception:
+            pass  # closing the connection below releases it as well
+        finally:
+            self._conn.close()  # detached from the pool: this really closes it
+
+    def __enter__(self) -> AdvisoryAttemptLock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _AdvisoryAttemptLocks:
+    """PostgreSQL studies: pg_try_advisory_lock(ATTEMPT_LOCK_CLASS, attempt id) held by the runner's session."""
+
+    def hold(self, study: StudyHandle, attempt_id: int) -> AdvisoryAttemptLock:
+        import errno
+
+        conn = study.store.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
+        try:
+            conn.detach()  # its own session, never handed back to the pool with the lock on it
+            for name, value in PG_LOCK_KEEPALIVES.items():
+                conn.execute(text(f"SET {name} = {int(value)}"))
+            got = conn.execute(
+                text("SELECT pg_try_advisory_lock(CAST(:c AS integer), CAST(:a AS integer))"),
+                {"c": ATTEMPT_LOCK_CLASS, "a": attempt_id},
+            ).scalar()
+            if not got:
+                raise BlockingIOError(
+                    errno.EAGAIN, f"attempt {attempt_id} is held by another runner ({study.store.location})"
+                )
+        except BaseException:
+            conn.close()
+            raise
+        return AdvisoryAttemptLock(conn, attempt_id)
+
+    def alive(self, study: StudyHandle, attempt_id: int) -> bool:
+        # Reads pg_locks only: takes no lock, so it never gets in the way of a runner taking its own.
+        with study.store.engine.connect() as conn:
+            return bool(
+                conn.execute(
+                    text(
+                        "SELECT EXISTS (SELECT 1 FROM pg_locks WHERE locktype = 'advisory' AND granted "
+                        "AND database = (SELECT oid FROM pg_database WHERE datname = current_database()) "
+                        "AND classid::bigint = :c AND objid::bigint = :a AND objsubid = 2)"
+                    ),
+                    {"c": ATTEMPT_LOCK_CLASS, "a": attempt_id},
+                ).scalar()
+            )
+
+    def forget(self, study: StudyHandle, attempt_id: int) -> None:
+        pass  # nothing outlives the runner's session
+
+
+_ATTEMPT_LOCKS: dict[str, Any] = {"sqlite": _FlockAttemptLocks(), "postgresql": _AdvisoryAttemptLocks()}
+
+
+def _attempt_locks(study: StudyHandle) -> Any:
+    return _ATTEMPT_LOCKS[study.store.engine.dialect.name]
+
+
+def hold_attempt_lock(study: StudyHandle, attempt_id: int):  # -> AttemptLock | AdvisoryAttemptLock
+    """Take attempt `attempt_id`'s lock; keep the returned object open while the attempt runs, ``close()`` it
+    after. Raises BlockingIOError when another runner holds it. Prefer :func:`open_attempt`, which takes it before
+    the attempt commits."""
+    return _attempt_locks(study).hold(study, attempt_id)
 
 
 def attempt_alive(study: StudyHandle, attempt_id: int) -> bool:
     """Whether a runner still holds this attempt's lock. Reads only: nothing is created, locked for long or written.
 
-    No lock file, or one nobody holds, means the runner is gone (killed, crashed, power lost).
+    No lock file (SQLite) or no advisory lock (PostgreSQL), or one nobody holds, means the runner is gone
+    (killed, crashed, power lost).
     """
-    import fcntl
-
-    try:
-        fd = os.open(attempt_lock_path(study, attempt_id), os.O_RDONLY)
-    except FileNotFoundError:
-        return False
-    except OSError:
-        return True  # cannot look: do not call a runner dead on a guess
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    finally:
-        os.close(fd)  # closing drops the shared lock we may have taken
-    return False
+    return _attempt_locks(study).alive(study, attempt_id)
 
 
 def recover_interrupted(study: StudyHandle, *, actor: str | None = None) -> list[int]:
     """Mark attempts whose runner died (killed, crashed, power lost) as interrupted; their trials are pending again.
 
-    An attempt is only taken for dead when nobody holds its lock, so a runner still at work elsewhere is left
-    alone. The interrupted attempt and its partial recording are kept. Returns the recovered attempt ids.
+    An attempt is only taken for dead when nobody holds its lock, so a runner still at work elsewhere (another
+    process, or on PostgreSQL another machine) is left alone. The interrupted attempt and its partial recording are kept. Returns the recovered attempt ids.
     """
     recovered = []
     with study.session(actor=actor or "recovery", reason="runner died mid-attempt; marked interrupted") as s:
@@ -726,6 +1063,9 @@ def recover_interrupted(study: StudyHandle, *, actor: str | None = None) -> list
             .join(Condition)
             .join(ParticipantSlot)
             .where(ParticipantSlot.study_id == study.study_id, Attempt.status == "running")
+            # Locked, so a runner concluding one of them meanwhile waits (it is alive, holding its lock) or has
+            # finished first (its row no longer matches): never an ended attempt marked interrupted over.
+            .with_for_update(of=Attempt)
         ).all()
         for a in running:
             if attempt_alive(study, a.id):
@@ -733,7 +1073,7 @@ def recover_interrupted(study: StudyHandle, *, actor: str | None = None) -> list
             _mark_interrupted(a)
             recovered.append(a.id)
     for attempt_id in recovered:
-        attempt_lock_path(study, attempt_id).unlink(missing_ok=True)
+        _attempt_locks(study).forget(study, attempt_id)
     return recovered
 
 
