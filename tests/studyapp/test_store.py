@@ -1,4 +1,5 @@
-"""The store: migrations, durability settings and the constraints that reject impossible values."""
+"""The store: migrations, durability settings and the constraints that reject impossible values, on SQLite and
+on PostgreSQL (a throwaway server the session's fixture starts; see tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -20,9 +21,12 @@ from studyapp.store.db import (
 from studyapp.store.models import Base
 from studyapp.study import StudyHandle, enter_outcome, finish_attempt, start_attempt, withdraw
 
+both_backends = pytest.mark.parametrize("store_backend", ["sqlite", "postgresql"], indirect=True)
 
-def test_empty_database_upgrades_to_head_with_every_table(tmp_path: Path) -> None:
-    engine = make_engine(f"sqlite:///{tmp_path / 'empty.db'}")
+
+@both_backends
+def test_empty_database_upgrades_to_head_with_every_table(tmp_path: Path, store_backend) -> None:
+    engine = make_engine(store_backend.empty_url(tmp_path))
     assert current_revision(engine) is None
     migrate(engine)
     assert current_revision(engine) == head_revision(engine)
@@ -44,11 +48,12 @@ def test_revision_chain_is_linear(tmp_path: Path) -> None:
     engine.dispose()
 
 
-def test_migrated_schema_matches_the_models(tmp_path: Path) -> None:
+@both_backends
+def test_migrated_schema_matches_the_models(tmp_path: Path, store_backend) -> None:
     from alembic.autogenerate import compare_metadata
     from alembic.migration import MigrationContext
 
-    engine = make_engine(f"sqlite:///{tmp_path / 'y.db'}")
+    engine = make_engine(store_backend.empty_url(tmp_path))
     migrate(engine)
     with engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
@@ -81,6 +86,7 @@ def _trial_of(study: StudyHandle, slot: int) -> int:
         ).scalar_one()
 
 
+@both_backends
 @pytest.mark.parametrize(
     "sql",
     [
@@ -109,6 +115,7 @@ def test_schema_rejects_impossible_values(enrolled_study: StudyHandle, sql: str)
         _raw(enrolled_study, sql)
 
 
+@both_backends
 def test_schema_refuses_an_attempt_for_a_withdrawn_participant(enrolled_study: StudyHandle) -> None:
     trial = _trial_of(enrolled_study, 2)
     withdraw(enrolled_study, "P02", "felt unwell", actor="t")
@@ -116,31 +123,61 @@ def test_schema_refuses_an_attempt_for_a_withdrawn_participant(enrolled_study: S
         _raw(
             enrolled_study,
             "INSERT INTO attempts (trial_id, number, status, accepted, backend, simulated, started_at) "
-            "VALUES (:t, 1, 'running', 0, 'real', 0, '2026-01-01')",
+            "VALUES (:t, 1, 'running', false, 'real', false, '2026-01-01')",
             t=trial,
         )
 
 
+@both_backends
 def test_schema_refuses_an_attempt_for_an_unenrolled_slot(enrolled_study: StudyHandle) -> None:
     with pytest.raises(IntegrityError, match="withdrawn or unenrolled"):
         _raw(
             enrolled_study,
             "INSERT INTO attempts (trial_id, number, status, accepted, backend, simulated, started_at) "
-            "VALUES (:t, 1, 'running', 0, 'real', 0, '2026-01-01')",
+            "VALUES (:t, 1, 'running', false, 'real', false, '2026-01-01')",
             t=_trial_of(enrolled_study, 5),
         )
 
 
+@both_backends
 def test_audit_log_is_append_only(enrolled_study: StudyHandle) -> None:
     with pytest.raises(IntegrityError, match="append-only"):
         _raw(enrolled_study, "UPDATE audit_log SET actor = 'someone else'")
     with pytest.raises(IntegrityError, match="append-only"):
         _raw(enrolled_study, "DELETE FROM audit_log")
+    if enrolled_study.store.dialect == "postgresql":  # SQLite has no TRUNCATE
+        with pytest.raises(IntegrityError, match="append-only"):
+            _raw(enrolled_study, "TRUNCATE audit_log")
+    with enrolled_study.store.engine.connect() as conn:
+        assert conn.execute(text("SELECT count(*) FROM audit_log")).scalar() > 0
 
 
+@both_backends
 def test_a_change_without_an_actor_is_refused(enrolled_study: StudyHandle) -> None:
     from studyapp.store.models import Participant
 
     with pytest.raises(PermissionError, match="actor"), enrolled_study.store.session(actor=None) as s:
         p = s.query(Participant).first()
         p.height_cm = 170.0
+
+
+def test_postgres_connections_read_timestamps_in_utc(postgres_server) -> None:
+    """Whatever the server's time zone, the app's PostgreSQL connections read and write timestamps in UTC."""
+    engine = make_engine(postgres_server.url(postgres_server.template))
+    with engine.connect() as conn:
+        assert conn.exec_driver_sql("SHOW timezone").scalar() == "UTC"
+    engine.dispose()
+
+
+@both_backends
+def test_a_big_seed_round_trips(tmp_path: Path, store_backend) -> None:
+    """The schedule seed's whole range (up to 2**63 - 1) is stored: BIGINT on PostgreSQL, whose INTEGER is 32-bit."""
+    from studyapp.study import SEED_LIMIT, create_study, open_study
+
+    create_study(
+        tmp_path / "s", "canonical_motion", seed=SEED_LIMIT - 1, actor="t", db=store_backend.url
+    ).close()
+    from studyapp.store.models import Study
+
+    with open_study(tmp_path / "s") as study, study.read() as s:
+        assert s.query(Study).one().seed == SEED_LIMIT - 1

@@ -1,4 +1,5 @@
-"""Headless study operations: enrolment, withdrawal, attempts, outcomes and the audit trail of edits."""
+"""Headless study operations: enrolment, withdrawal, attempts, their locks and recovery, outcomes and the audit
+trail of edits, on both store backends (SQLite and PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -11,16 +12,22 @@ from studyapp.errors import StateError, UserError
 from studyapp.store.models import AuditEntry, Participant
 from studyapp.study import (
     StudyHandle,
+    attempt_alive,
     create_study,
     edit_outcome,
     enrol,
     enter_outcome,
     finish_attempt,
+    hold_attempt_lock,
     list_participants,
+    open_attempt,
+    recover_interrupted,
     schedule_rows,
     start_attempt,
     withdraw,
 )
+
+pytestmark = pytest.mark.parametrize("store_backend", ["sqlite", "postgresql"], indirect=True)
 
 
 def _first_trial(study: StudyHandle, participant: str) -> int:
@@ -48,14 +55,16 @@ def test_create_study_freezes_protocol_and_schedule(canonical_study: StudyHandle
     assert (canonical_study.path / "recordings").is_dir() and (canonical_study.path / "reports").is_dir()
 
 
-def test_create_study_refuses_an_existing_folder_and_leaves_nothing(tmp_path, dump_store) -> None:
+def test_create_study_refuses_an_existing_folder_and_leaves_nothing(tmp_path, store_backend) -> None:
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "x").write_text("data")
     with pytest.raises(UserError, match="already exists"):
-        create_study(tmp_path / "busy", "canonical_motion", seed=1)
+        create_study(tmp_path / "busy", "canonical_motion", seed=1, db=store_backend.url)
     with pytest.raises(UserError, match="no protocol named"):
-        create_study(tmp_path / "new", "no_such_protocol", seed=1)
+        create_study(tmp_path / "new", "no_such_protocol", seed=1, db=store_backend.url)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["busy"]  # no half-made study, no temp folder
+    if store_backend.url is not None:  # and the database is as it was: no study in it, a new one can be made
+        create_study(tmp_path / "new", "canonical_motion", seed=1, db=store_backend.url).close()
 
 
 def test_enrolment_fills_slots_in_order_with_slot_pseudonyms(
@@ -203,3 +212,62 @@ def test_withdrawal_keeps_trials_and_blocks_new_attempts(enrolled_study: StudyHa
     with pytest.raises(UserError, match="no participant 'P07'"):
         withdraw(enrolled_study, "P07", "x", actor="op")
     assert [p.withdrawn for p in list_participants(enrolled_study)] == [True, False]
+
+
+def test_start_attempt_refuses_a_trial_that_is_running(enrolled_study: StudyHandle) -> None:
+    trial = _first_trial(enrolled_study, "P01")
+    a = start_attempt(enrolled_study, trial, backend="sim", actor="op")
+    with pytest.raises(StateError, match="running right now"):
+        start_attempt(enrolled_study, trial, backend="sim", actor="other")
+    with pytest.raises(StateError, match="running right now"):
+        open_attempt(enrolled_study, trial, backend="sim", actor="other")
+    rows = [r for r in schedule_rows(enrolled_study) if r["trial_id"] == trial]
+    assert rows[0]["attempts"] == 1 and a > 0
+
+
+def test_open_attempt_holds_the_lock_before_the_attempt_commits(enrolled_study: StudyHandle) -> None:
+    """No moment where a recovery or `status` sees the new attempt running with nobody holding its lock: at the
+    commit that makes it visible, open_attempt's lock is held already (start_attempt's caller locks later)."""
+    from sqlalchemy import event, text
+
+    seen: list[tuple[int, bool]] = []
+
+    def look(_session) -> None:  # after each commit, from another connection: what a recovery would see
+        with enrolled_study.store.engine.connect() as conn:
+            running = conn.execute(text("SELECT id FROM attempts WHERE status = 'running'")).scalars().all()
+        seen.extend((a, attempt_alive(enrolled_study, a)) for a in running)
+
+    event.listen(enrolled_study.store.sessions, "after_commit", look)
+    trials = [r["trial_id"] for r in schedule_rows(enrolled_study, "P01")]
+    attempt, lock = open_attempt(enrolled_study, trials[0], backend="sim", actor="op")
+    try:
+        assert seen == [(attempt, True)]
+        assert recover_interrupted(enrolled_study, actor="t") == []
+    finally:
+        lock.close()
+    assert lock.closed and not attempt_alive(enrolled_study, attempt)
+    seen.clear()
+    bare = start_attempt(enrolled_study, trials[1], backend="sim", actor="op")  # the gap open_attempt closes
+    event.remove(enrolled_study.store.sessions, "after_commit", look)
+    assert (bare, False) in seen
+
+
+def test_recovery_spares_a_live_runner_and_marks_a_dead_ones_attempt(enrolled_study: StudyHandle) -> None:
+    from studyapp.store.models import Attempt
+
+    trials = [r["trial_id"] for r in schedule_rows(enrolled_study, "P01")]
+    live, lock = open_attempt(enrolled_study, trials[0], backend="sim", actor="op")
+    dead = start_attempt(enrolled_study, trials[1], backend="sim", actor="op")  # nobody ever locked it
+    with pytest.raises(BlockingIOError):
+        hold_attempt_lock(enrolled_study, live)  # a second runner cannot take a held attempt
+    assert recover_interrupted(enrolled_study, actor="t") == [dead]
+    lock.close()  # the runner goes without concluding: now it is dead too
+    assert recover_interrupted(enrolled_study, actor="t") == [live]
+    assert recover_interrupted(enrolled_study, actor="t") == []
+    with enrolled_study.read() as s:
+        assert {s.get(Attempt, a).status for a in (live, dead)} == {"interrupted"}
+        assert {s.get(Attempt, a).trial.status for a in (live, dead)} == {"pending"}
+    again, lock = open_attempt(enrolled_study, trials[0], backend="sim", actor="op")  # its trial runs again
+    lock.close()
+    rows = {r["trial_id"]: r for r in schedule_rows(enrolled_study, "P01")}
+    assert rows[trials[0]]["attempts"] == 2 and again > live
