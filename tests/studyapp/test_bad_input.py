@@ -311,7 +311,6 @@ def _checkpoint_cases(tmp_path: Path) -> dict[str, bytes]:
 )
 @pytest.mark.parametrize("action", ["info", "bundle"])
 def test_a_damaged_checkpoint_is_refused(tmp_path: Path, capsys, case: str, action: str) -> None:
-    pytest.importorskip("torch")
     content = _checkpoint_cases(tmp_path)[case]
     bad = tmp_path / "bad.pt"
     bad.write_bytes(content)
@@ -322,7 +321,6 @@ def test_a_damaged_checkpoint_is_refused(tmp_path: Path, capsys, case: str, acti
 
 
 def test_load_checkpoint_raises_one_error_for_any_damaged_file(tmp_path: Path) -> None:
-    pytest.importorskip("torch")
     from policies.checkpoint import load_checkpoint
 
     for name, content in _checkpoint_cases(tmp_path).items():

@@ -256,7 +256,6 @@ def _p01_view(study_dir: Path) -> tuple[list, list]:
 
 
 def test_a_dry_run_beside_a_real_participant_runs_only_virtual_trials(tmp_path: Path, capsys) -> None:
-    pytest.importorskip("pybullet")
     from studyapp.runner.methods import BUNDLED_DIR
 
     if not (BUNDLED_DIR / "dp3.pt").is_file():

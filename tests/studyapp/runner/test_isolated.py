@@ -13,7 +13,6 @@ from studyapp.runner.methods import BUNDLED_DIR, PolicyAdapter
 CKPT = BUNDLED_DIR / "dp3.pt"
 
 
-@pytest.mark.skipif(not CKPT.is_file(), reason="no bundled dp3 checkpoint")
 def test_process_policy_matches_in_process_policy() -> None:
     import torch
 

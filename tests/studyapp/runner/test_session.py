@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import pytest
 
-from studyapp.runner.methods import BUNDLED_DIR
 from studyapp.runner.session import dry_run, pending_trials
 from studyapp.store.models import Attempt
 from studyapp.study import list_participants, schedule_rows
 
 
-@pytest.mark.skipif(not (BUNDLED_DIR / "dp3.pt").is_file(), reason="no bundled checkpoints")
 def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_study) -> None:
     study = canonical_study
     before = len(pending_trials(study))  # nobody enrolled yet: nothing is runnable
@@ -36,7 +34,6 @@ def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_s
             assert rows[a.trial_id]["status"] == "completed"
 
 
-@pytest.mark.skipif(not (BUNDLED_DIR / "dp3.pt").is_file(), reason="no bundled checkpoints")
 def test_dry_run_on_a_process_pool_commits_like_in_process(canonical_study) -> None:
     # two spawned workers, each with its own simulator and store connection (the path `dryrun --workers 2` takes)
     summary = dry_run(canonical_study, workers=2, limit=2, tier="fast")
@@ -67,7 +64,6 @@ def test_pool_workers_leave_when_their_parent_is_gone(tmp_path) -> None:
     assert done.returncode == 3 and time.monotonic() - t0 < 20
 
 
-@pytest.mark.skipif(not (BUNDLED_DIR / "bc_lstm.pt").is_file(), reason="no bundled checkpoints")
 def test_dry_run_of_one_method_runs_only_its_trials(canonical_study) -> None:
     from studyapp.errors import UserError
 

@@ -72,7 +72,8 @@ def test_a_good_approach_dresses_through_the_whole_stack(canonical_study, sim) -
     assert rec["meta"]["adaptation"]["max_region_speed_m_s"] == AdapterConfig().max_region_speed_m_s
     assert rec["meta"]["adaptation"]["registration"]["max_rmse_m"] == AdapterConfig().registration.max_rmse_m
     assert rec["streams"]["clouds"]["points_base"].shape[1:] == (1024, 3)
-    assert res.loop["sim"]["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # T_a = 1 here: a chunk every action
+    # T_a = 1 here: a chunk every action
+    assert res.loop["sim"]["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)
 
 
 def test_the_adaptation_in_its_own_process_adapts_every_trial(canonical_study, sim) -> None:
@@ -106,12 +107,6 @@ def test_a_misaligned_approach_does_not_dress(canonical_study, sim) -> None:
     assert res.dressing_ratio is not None and res.dressing_ratio < 0.3
 
 
-@pytest.mark.skipif(
-    not (
-        __import__("studyapp.runner.methods", fromlist=["BUNDLED_DIR"]).BUNDLED_DIR / "diff_mpc.pt"
-    ).is_file(),
-    reason="no bundled Diff-MPC checkpoint",
-)
 def test_diff_mpc_runs_a_simulated_trial_through_the_runner(canonical_study, sim) -> None:
     from studyapp.runner.methods import make_loader
     from studyapp.runner.trial import END_REASONS
