@@ -38,6 +38,9 @@ MIGRATIONS_DIR = Path(__file__).parent / "migrations"
 BUSY_TIMEOUT_MS = 10_000  # how long a writer queues behind another (dry-run workers commit in turn)
 SQLITE_HEADER = b"SQLite format 3\x00"
 PG_CONNECT_TIMEOUT_S = 10  # an unreachable server is reported after this long, not after the OS's TCP timeout
+# A writer waiting on another's row lock gives up after this long with StoreLockedError, as SQLite's busy timeout.
+PG_LOCK_TIMEOUT_MS = BUSY_TIMEOUT_MS
+PG_MIGRATION_WAIT_S = 300  # a migration waits this long for another process's migration of the same store
 # Key of the transaction-level advisory lock that makes two processes migrating one PostgreSQL store take turns.
 PG_MIGRATION_LOCK = 0x5354_4D47  # "STMG"
 
@@ -67,7 +70,7 @@ def make_engine(url: str, *, readonly_path: Path | None = None) -> Engine:
             connect_args={
                 "connect_timeout": PG_CONNECT_TIMEOUT_S,
                 "application_name": "studyapp",
-                "options": "-c timezone=UTC",
+                "options": f"-c timezone=UTC -c lock_timeout={int(PG_LOCK_TIMEOUT_MS)}",
             },
         )
     else:
@@ -127,6 +130,7 @@ def migrate(engine: Engine, revision: str = "head") -> None:
     cfg = alembic_config(engine)
     with engine.begin() as conn:
         if conn.dialect.name == "postgresql":
+            conn.execute(text(f"SET LOCAL lock_timeout = '{int(PG_MIGRATION_WAIT_S)}s'"))
             conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": PG_MIGRATION_LOCK})
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, revision)
@@ -584,7 +588,7 @@ def classify_pg_error(exc: BaseException, location: str = "the study store") -> 
         return ReadOnlyStudyError(f"{location} is read-only ({line}); this command writes to the study")
     if sqlstate == "42501" or "permission denied" in low:
         return ReadOnlyStudyError(f"{location}: this user may not write the study ({line})")
-    if sqlstate in ("40001", "40P01", "55P03"):
+    if sqlstate in ("40001", "40P01", "55P03"):  # serialisation failure, deadlock, lock timeout
         return StoreLockedError(
             f"{location}: another writer holds what this change needs ({line}); try again"
         )

@@ -426,3 +426,29 @@ def test_a_second_attempt_of_a_trial_waits_for_the_first_to_end(pg_study: StudyH
     second = start_attempt(pg_study, trial, backend="sim", actor="b")
     with pg_study.read() as s:
         assert [a.number for a in s.get(Trial, trial).attempts] == [1, 2] and second > first
+
+
+def test_a_writer_stuck_behind_another_gives_up_as_locked(pg_study: StudyHandle, monkeypatch) -> None:
+    """As SQLite's busy timeout: a writer waiting on a row another transaction holds gives up after the lock
+    timeout, and the error is the app's StoreLockedError (what the CLI prints), with nothing written."""
+    from sqlalchemy.exc import OperationalError
+
+    import studyapp.store.db as db
+    from studyapp.errors import StoreLockedError
+
+    monkeypatch.setattr(db, "PG_LOCK_TIMEOUT_MS", 300)
+    trial = schedule_rows(pg_study, "P01")[2]["trial_id"]
+    holder = create_engine(pg_study.store.engine.url)
+    try:
+        with holder.connect() as conn, conn.begin():
+            conn.exec_driver_sql(f"SELECT id FROM trials WHERE id = {trial} FOR UPDATE")
+            with open_study(pg_study.path) as other:
+                t0 = time.monotonic()
+                with pytest.raises(OperationalError) as caught:
+                    start_attempt(other, trial, backend="sim", actor="b")
+                assert time.monotonic() - t0 < 5
+        assert isinstance(db.classify_db_error(caught.value, pg_study.store.location), StoreLockedError)
+    finally:
+        holder.dispose()
+    with pg_study.read() as s:
+        assert s.query(Attempt).filter_by(trial_id=trial).count() == 0
