@@ -1,9 +1,10 @@
 """`studyapp demo`: the main job on a fresh machine — the embedded default study, in simulation.
 
-It creates (once) a canonical-protocol study under ./studies/demo, enrols a virtual participant and walks the
-headless flow a session follows: the schedule, the participant's next pending trial run in the pybullet
-simulation through the real controller with the bundled checkpoint, progress, and the export. The TUI is the
-face a later issue puts over this same study.
+It opens the same embedded default study the terminal app opens (studyapp.default_study: a canonical-protocol
+study in the user's data directory, created once with a virtual participant) and walks the headless flow a
+session follows: the schedule, the participant's next pending trial run in the pybullet simulation through the
+real controller with the bundled checkpoint, progress, and the export. `./dev start` runs this when it has no
+terminal for the app.
 """
 
 from __future__ import annotations
@@ -11,35 +12,31 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-DEFAULT_STUDY = Path("studies") / "demo"
-DEMO_SEED = 20261212
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="open the embedded default study (simulation) and walk the session flow")
     p.add_argument(
-        "--study", type=Path, default=DEFAULT_STUDY, metavar="DIR", help=f"default: {DEFAULT_STUDY}"
+        "--study",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="default: the embedded default study in the user's data directory ($STUDYAPP_DATA_DIR overrides it)",
     )
     p.add_argument("--trials", type=int, default=1, metavar="K", help="pending trials to run now (default 1)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from studyapp.app_lock import StudyLock
+    from studyapp.default_study import open_default_study
     from studyapp.export import write_export
-    from studyapp.study import create_study, enrol, list_participants, open_study, schedule_rows
+    from studyapp.study import schedule_rows
 
-    if (args.study / "study.db").exists():
-        study = open_study(args.study)
-        print(f"opened the demo study {args.study}")
-    else:
-        study = create_study(args.study, "canonical_motion", DEMO_SEED, actor="demo")
-        print(f"created the demo study {args.study} (canonical motion protocol, seed {DEMO_SEED})")
-    with study:
-        if not list_participants(study):
-            info = enrol(study, sex="x", height_cm=172, arm_length_cm=74, simulated=True, actor="demo")
-            print(
-                f"enrolled virtual participant {info.pseudonym} (simulated: ratings will be flagged as such)"
-            )
+    opened = open_default_study(args.study, actor="demo")
+    for line in opened.messages():
+        print(line)
+    study = opened.study
+    with study, StudyLock(study.path, "demo"):  # refused while the app has this study open (one writer)
         rows = schedule_rows(study)
         mine = [r for r in rows if r["participant_id"] == "P01"]
         print(
@@ -67,8 +64,9 @@ def run(args: argparse.Namespace) -> int:
         out = study.reports_dir / "trials.csv"
         write_export(study, out)
         print(f"exported the tidy trial table to {out}")
+    where = study.path
     print(
-        "\nnext: studyapp schedule --study studies/demo | studyapp participant add --study studies/demo ... |"
-        " studyapp export --study studies/demo --out trials.csv"
+        f"\nnext: studyapp tui (the app, on this study) | studyapp schedule --study {where} |"
+        f" studyapp export --study {where} --out trials.csv"
     )
     return 0

@@ -70,6 +70,7 @@ class StudyApp(App):
         self._session_lock = threading.Lock()
         self._sink: Callable[[Any], None] | None = None
         self._quit_after_trial = False
+        self.active_stop: Any = None  # the running trial's StopRequest (set by the live view)
         self.sub_title = study.path.name
 
     # -- start-up ---------------------------------------------------------------------------------------------
@@ -156,9 +157,12 @@ class StudyApp(App):
         self._sink = sink
 
     def stop_trial(self) -> None:
-        stop = getattr(self.screen, "stop", None)
-        if stop is not None:
-            stop.request()
+        if self.active_stop is not None:
+            self.active_stop.request()
+
+    def on_unmount(self) -> None:
+        # However the app ends, a robot still moving is stopped (the worker thread then returns and exits).
+        self.stop_trial()
 
     def trial_ended(self) -> None:
         self.trial_running = False

@@ -36,12 +36,15 @@ class HelpScreen(ModalScreen[None]):
         table = self.query_one(DataTable)
         table.add_columns("key", "does", "now")
         seen = set()
-        for _key, active in self.under.active_bindings.items():
+        # this screen's keys first, then the app's, then the widgets' own (scrolling, focus)
+        order = {self.under: 0, self.app: 1}
+        bindings = sorted(self.under.active_bindings.values(), key=lambda a: order.get(a.node, 2))
+        for active in bindings:
             b = active.binding
-            if b.action in seen and not b.show:
+            if b.action in seen:
                 continue
             seen.add(b.action)
-            label = b.description or b.action
+            label = b.description or b.action.replace("_", " ")
             table.add_row(self.app.get_key_display(b), label, "" if active.enabled else "(not now)")
         table.add_row("ctrl+p", "command palette", "")
 

@@ -80,12 +80,15 @@ class LiveTrialScreen(Screen[str]):
 
     def on_mount(self) -> None:
         self.app.trial_running = True
+        self.app.active_stop = self.stop
         self.app.refresh_bindings()
         self.throttle = EventThrottle(lambda batch: self.post_message(RunnerEvents(batch)), interval_s=0.1)
         self.app.set_event_sink(self.throttle)
         self.query_one(Log).write_line(f"trial {self.row['trial_id']}: preflight (loading the method)…")
         self._draw()
         self._cue_timer = self.set_interval(0.25, self._draw_cue)
+        # the throttle's trailing samples (a runner that went quiet) are fetched at the same 10 Hz
+        self._flush_timer = self.set_interval(0.1, self.throttle.flush)
         self._run(self.row["trial_id"])
 
     @work(thread=True, exclusive=True, group="trial", exit_on_error=False)
@@ -121,6 +124,7 @@ class LiveTrialScreen(Screen[str]):
         self.result = message.result
         self.error = message.error
         self.app.set_event_sink(None)
+        self.app.active_stop = None
         self.state.phase = "ended"
         log = self.query_one(Log)
         if message.error:
@@ -172,10 +176,8 @@ class LiveTrialScreen(Screen[str]):
         corr = CORRECTION_WORDS.get(s.correction or "", s.correction or "–")
         if s.correction_mm is not None:
             corr += f" {s.correction_mm:.1f} mm {s.correction_deg or 0.0:.1f}°"
-        rates = (
-            f"loop {_hz(s.tick_hz)} · TA {_hz(s.fresh_correction_hz)} · chunks {_hz(s.chunk_hz)}"
-            f" · late {s.late_ticks if s.late_ticks is not None else '–'}"
-        )
+        late = s.late_ticks if s.late_ticks is not None else "–"
+        rates = f"loop {_hz(s.tick_hz)} · TA {_hz(s.fresh_correction_hz)} · chunk {_hz(s.chunk_hz)} Hz · late {late}"
         self.query_one("#figures", Static).update(f"stall {stall}\ncorrection {corr}\n{rates}")
 
     def _draw_cue(self) -> None:
@@ -219,4 +221,4 @@ class LiveTrialScreen(Screen[str]):
 
 
 def _hz(value: float | None) -> str:
-    return "–" if value is None else f"{value:.1f} Hz"
+    return "–" if value is None else f"{value:.1f}"

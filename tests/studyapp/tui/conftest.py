@@ -86,11 +86,12 @@ class ScriptedSession:
 
         from studyapp.runner import events as ev
         from studyapp.runner.trial import AttemptResult
-        from studyapp.study import finish_attempt, start_attempt
+        from studyapp.study import finish_attempt, schedule_rows, start_attempt
 
+        code = next(r["method_code"] for r in schedule_rows(self.study) if r["trial_id"] == trial_id)
         attempt = start_attempt(self.study, trial_id, backend="fake", actor=self.operator)
         limits = ev.Limits(max_tool_force_n=120.0, max_joint_momentum_kgms=20.0, stall_timeout_s=5.0)
-        self.on_event(ev.TrialStarted(trial_id=trial_id, attempt_id=attempt, method_code="C", pacing="realtime",
+        self.on_event(ev.TrialStarted(trial_id=trial_id, attempt_id=attempt, method_code=code, pacing="realtime",
                                       control_rate_hz=60.0, limits=limits))  # fmt: skip
         rates = ev.LoopRates(tick_hz=60.0, fresh_correction_hz=52.5, chunk_hz=3.8, late_ticks=0, stale_commands=0,
                              ticks=600)  # fmt: skip

@@ -1,0 +1,79 @@
+"""The main screens pinned with pytest-textual-snapshot at 80x24 and 120x40: a study made with a fixed seed, a
+fixed operator, no clock on screen, and the live view fed a scripted run of runner events (the same every time).
+Update after an intended change with `pytest tests/studyapp/tui/test_snapshots.py --snapshot-update`."""
+
+from __future__ import annotations
+
+import pytest
+
+from studyapp.tui.app import StudyApp
+from studyapp.tui.screens.live import LiveTrialScreen
+from studyapp.tui.screens.session import SessionScreen
+
+from .conftest import scripted_factory, wait_for
+
+SIZES = [(80, 24), (120, 40)]
+
+
+def make_app(study) -> StudyApp:
+    return StudyApp(study, operator="JS", session_factory=scripted_factory(), simulated_backend=False)
+
+
+async def _session(pilot) -> None:
+    pilot.app.action_session("P01")
+    await wait_for(
+        pilot, lambda: isinstance(pilot.app.screen, SessionScreen) and pilot.app.screen.checks.get("backend")
+    )
+    await pilot.press("g", "y")
+
+
+async def _live(pilot) -> None:
+    await _session(pilot)
+    await pilot.press("s")
+    app = pilot.app
+    await wait_for(
+        pilot, lambda: isinstance(app.screen, LiveTrialScreen) and app.screen.state.telemetry_samples == 40
+    )
+    await pilot.pause(0.3)  # the cue's timer draws once more
+
+
+async def _stopped(pilot) -> None:
+    await _live(pilot)
+    await pilot.press("space")
+    await wait_for(pilot, lambda: pilot.app.screen.done)
+
+
+async def _outcome(pilot) -> None:
+    await _stopped(pilot)
+    await pilot.press("o")
+    await pilot.pause()
+
+
+async def _participants(pilot) -> None:
+    await pilot.press("p")
+
+
+async def _enrol(pilot) -> None:
+    await pilot.press("p", "a")
+
+
+async def _help(pilot) -> None:
+    await pilot.press("f1")
+
+
+SCREENS = {
+    "dashboard": None,
+    "participants": _participants,
+    "enrol": _enrol,
+    "session": _session,
+    "live": _live,
+    "stopped": _stopped,
+    "outcome": _outcome,
+    "help": _help,
+}
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+@pytest.mark.parametrize("screen", list(SCREENS))
+def test_screen(snap_compare, enrolled, screen, size) -> None:
+    assert snap_compare(make_app(enrolled), terminal_size=size, run_before=SCREENS[screen])
