@@ -202,6 +202,12 @@ def create_study(
     path = Path(path)
     seed = check_seed(seed)
     url = server_url(db)
+    override = server_url(os.environ.get(DB_ENV))
+    if url is not None and override is not None and not _same_database(url, override):
+        raise UserError(
+            f"--db names {redacted(url)} but ${DB_ENV} names {redacted(override)}; every later command would "
+            f"take ${DB_ENV}'s. Unset it or make the two name the same database"
+        )
     try:
         proto = load_protocol(protocol)
     except ProtocolError as exc:

@@ -452,3 +452,10 @@ def test_a_writer_stuck_behind_another_gives_up_as_locked(pg_study: StudyHandle,
         holder.dispose()
     with pg_study.read() as s:
         assert s.query(Attempt).filter_by(trial_id=trial).count() == 0
+
+
+def test_init_refuses_a_db_that_studyapp_db_contradicts(tmp_path: Path, store_backend, monkeypatch) -> None:
+    monkeypatch.setenv("STUDYAPP_DB", store_backend.empty_url(tmp_path))
+    with pytest.raises(UserError, match="every later command would take"):
+        create_study(tmp_path / "s", "canonical_motion", seed=1, actor="t", db=store_backend.url)
+    assert not (tmp_path / "s").exists()
