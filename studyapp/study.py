@@ -512,6 +512,9 @@ def enrol(
             ) from None
         consent_obtained_by = consent_obtained_by or actor or default_actor()
     with study.session(actor=actor, reason="participant enrolled") as s:
+        # Two rigs enrolling at once on one PostgreSQL study take turns here, so they never pick the same slot
+        # (SQLite serialises its writers anyway; FOR UPDATE is a no-op there).
+        s.execute(select(Study.id).where(Study.id == study.study_id).with_for_update())
         slot = s.scalars(
             select(ParticipantSlot)
             .where(ParticipantSlot.study_id == study.study_id, ~ParticipantSlot.participant.has())

@@ -65,17 +65,13 @@ def translate_error(exc: BaseException) -> UserError | StateError | None:
     or 3 (the study's state). Anything not recognised here keeps its traceback: it is a defect to report.
     """
     import errno
-    import sqlite3
 
-    if "sqlalchemy" in sys.modules:
-        from sqlalchemy.exc import DBAPIError
+    if "studyapp.store.db" in sys.modules:  # a database error of either backend (SQLite, PostgreSQL)
+        from studyapp.store.db import classify_db_error
 
-        if isinstance(exc, DBAPIError) and isinstance(exc.orig, sqlite3.Error):
-            exc = exc.orig
-    if isinstance(exc, sqlite3.Error):
-        from studyapp.store.db import classify_sqlite_error
-
-        return classify_sqlite_error(exc)
+        known = classify_db_error(exc)
+        if known is not None:
+            return known
     if isinstance(exc, UnicodeDecodeError):
         return UserError(f"a file that should be text is not ({exc.reason} at byte {exc.start})")
     if isinstance(exc, OSError) and exc.errno is not None:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from studyapp.errors import StateError
 from studyapp.runner.trial import (
     AttemptResult,
     Execution,
@@ -36,7 +37,7 @@ from studyapp.runner.trial import (
     commit_execution,
     plan_trial,
 )
-from studyapp.study import StudyHandle, hold_attempt_lock, interrupt_attempt, start_attempt
+from studyapp.study import StudyHandle, interrupt_attempt, open_attempt
 
 ENGINES = ("local", "ray")
 MAX_TRIES = 2  # a trial whose worker was lost is run once more; both attempts are kept
@@ -334,8 +335,12 @@ def run_sweep(
             except PreflightError as exc:
                 report(trial, skipped=str(exc))
                 continue
-            attempt = start_attempt(study, trial, backend="sim", tier=tier, simulated=True, actor=actor)
-            running[attempt] = (trial, tries, hold_attempt_lock(study, attempt))
+            try:
+                attempt, lock = open_attempt(study, trial, backend="sim", tier=tier, simulated=True, actor=actor)
+            except StateError as exc:  # another driver has it (several writing one PostgreSQL study)
+                report(trial, skipped=str(exc))
+                continue
+            running[attempt] = (trial, tries, lock)
             engine.submit(
                 TrialJob(
                     plan=plan,

@@ -41,8 +41,7 @@ from studyapp.study import (
     SimulatedOutcome,
     StudyHandle,
     conclude_attempt,
-    hold_attempt_lock,
-    start_attempt,
+    open_attempt,
 )
 
 # Dressing is complete when the opening is within this distance of the shoulder joint (the shoulder cap and the
@@ -511,7 +510,8 @@ class TrialRunner:
         controller = ex.prepare(plan, loaded)
         if stop.is_set():  # stopped while the trial was being prepared: it never started, nothing is written
             raise PreflightError(f"{stop.reason} before the trial started")
-        attempt_id = start_attempt(
+        # the attempt's lock is taken before it commits as running: no recovery ever sees it without one
+        attempt_id, lock = open_attempt(
             self.study,
             trial_id,
             backend=ex.backend.name,
@@ -520,9 +520,11 @@ class TrialRunner:
             rerun=rerun,
             actor=self.operator,
         )
-        with hold_attempt_lock(self.study, attempt_id):
+        try:
             done = ex.execute(plan, loaded, controller, attempt_id, self.study.path, stop)
             return commit_execution(self.study, trial_id, attempt_id, done, actor=self.operator)
+        finally:
+            lock.close()
 
 
 def plan_trial(study: StudyHandle, trial_id: int) -> TrialPlan:
