@@ -42,6 +42,9 @@ class ExpertConfig:
     vertical_offset_m: float = 0.0
     tilt_rad: float = 0.0  # deliberate misorientation about the opening's x axis
     lookahead_s: float = 1.0 / 15.0  # aim where a moving arm will be one control period ahead (0: off)
+    # plan on the arm as first seen and never look again: the same expert as if the arm were still (the
+    # feasibility ceiling's counterpart: what a policy that ignores the motion could at best do)
+    static_plan: bool = False
 
     def __post_init__(self) -> None:
         for name in ("pre_insertion_distance_m", "align_speed_mps", "align_angular_speed_rad_s", "advance_speed_mps",
@@ -65,6 +68,7 @@ class ScriptedExpert:
         self._s_cmd: float | None = None
         self._last_t: float | None = None
         self._last_lm: ArmLandmarks | None = None
+        self._first_lm: ArmLandmarks | None = None
 
     def _predict(self, lm: ArmLandmarks) -> ArmLandmarks:
         """Extrapolate the landmarks linearly by ``lookahead_s`` from the last two observations."""
@@ -147,7 +151,11 @@ class ScriptedExpert:
         c = self.config
         dt = 1.0 / 15.0 if self._last_t is None else max(1e-3, state.timestamp_s - self._last_t)
         self._last_t = state.timestamp_s
-        lm = self._predict(lm)
+        if c.static_plan:
+            self._first_lm = self._first_lm or lm
+            lm = self._first_lm
+        else:
+            lm = self._predict(lm)
         L = lm.arm_length_m
         s_end = L - c.end_margin_m
         if self.phase == "align":
@@ -335,9 +343,12 @@ class ExpertOutcome:
 
 
 def run_expert_trial(world, expert: ScriptedExpert, max_steps: int = 500, *, camera: bool = False,
-                     stop_when_done: bool = True, on_step=None) -> ExpertOutcome:  # fmt: skip
+                     stop_when_done: bool = True, on_step=None, end_on_invalid_contact: bool = True,
+                     complete_ratio: float | None = None) -> ExpertOutcome:  # fmt: skip
     """Drive ``world`` (a reset :class:`~hardware.sim.world.PyBulletWorld`) with ``expert`` through the contracts
-    until the expert is done, the robot stops itself, the world faults or ``max_steps`` pass."""
+    until the expert is done, the robot stops itself, the world faults or ``max_steps`` pass; also at the first
+    invalid contact (unless ``end_on_invalid_contact`` is off: the paper's simulation rule) and when the ratio
+    reaches ``complete_ratio`` (the runner's completion line), if given."""
     expert.reset()
     peak_f = peak_p = max_ratio = 0.0
     steps = 0
@@ -357,7 +368,9 @@ def run_expert_trial(world, expert: ScriptedExpert, max_steps: int = 500, *, cam
         peak_f = max(peak_f, st.tool_force_magnitude_n)
         peak_p = max(peak_p, st.joint_momentum_kgms)
         max_ratio = max(max_ratio, gt.dressing_ratio)
-        if fault or st.is_protective_stopped or gt.invalid_contact:
+        if fault or st.is_protective_stopped or (gt.invalid_contact and end_on_invalid_contact):
+            break
+        if complete_ratio is not None and gt.dressing_ratio >= complete_ratio:
             break
         if stop_when_done and expert.done:
             break

@@ -3,7 +3,9 @@
 One ``p.connect(p.DIRECT)`` client per world. ``reset(seed, scenario)`` rebuilds everything from scratch
 (``saveState`` does not restore soft bodies), so a trial is reproducible from its seed. The robot, the
 participant's arm and the hoop are kinematic: the robot's TCP follows targets within its speed limits, the arm
-follows its motion pattern, and only the cloth is simulated. Every advance checks the cloth for explosion and
+follows its motion pattern, and only the cloth is simulated. In the fast tier the held opening is compliant: it
+hangs from the gripper through fabric slack and a spring (:class:`RobotConfig`), sits exactly at the TCP while
+nothing touches it, and is pushed by the participant's arm; that spring's pull is the tool force. Every advance checks the cloth for explosion and
 deep penetration; a fault freezes the world and is reported as ``simulator_fault`` (not a method's failure).
 """
 
@@ -37,6 +39,8 @@ from hardware.sim.geometry import (
     capsule_mesh,
     frame_from_z,
     normalize,
+    point_at_arclength,
+    polyline_ring_crossings,
     pose,
     quat_xyzw_from_matrix,
     rotation_exp,
@@ -64,8 +68,16 @@ class RobotConfig:
     protective_stop_force_n: float = 120.0
     protective_stop_momentum_kgms: float = 20.0
     gripper_length_m: float = 0.10  # hoop top to flange
-    gripper_radius_m: float = 0.03
+    gripper_radius_m: float = 0.03  # half the drawn jaw's width (its half-thickness is 0.8 of this)
     contact_stiffness_n_per_m: float = 2500.0  # penalty contact of hoop and gripper (uncalibrated)
+    # The compliant opening (fast tier): the gripper holds the hem through loose fabric. Within the slack the
+    # fabric's own weight and stiffness pull it back gently; past the slack the cloth stretches (a stiff spring).
+    # Rest length zero at the TCP: with nothing touching it the opening is exactly where the rigid hoop was, so
+    # still-arm observations are unchanged. 120 N (the protective stop) is reached 13.6 cm from the rest.
+    compliant_opening: bool = True
+    opening_slack_m: float = 0.06
+    opening_slack_stiffness_n_per_m: float = 100.0
+    opening_stiffness_n_per_m: float = 1500.0
     invalid_hoop_penetration_m: float = (
         0.02  # the held opening jammed into the body this deep = invalid contact
     )
@@ -80,6 +92,9 @@ class RobotConfig:
             "gripper_length_m",
             "gripper_radius_m",
             "contact_stiffness_n_per_m",
+            "opening_slack_m",
+            "opening_slack_stiffness_n_per_m",
+            "opening_stiffness_n_per_m",
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)!r}")
@@ -129,8 +144,13 @@ class Scenario:
     start_jitter_m: float = 0.04
     start_jitter_rad: float = 0.15
     start_motion_on_insertion: bool = False
+    # start the motion at this simulated time whether or not the hand is in (None: only when started, or on
+    # insertion): the paper's insertion success depends on speed, so insertion must be possible to fail
+    motion_onset_s: float | None = None
 
     def __post_init__(self) -> None:
+        if self.motion_onset_s is not None and not (0.0 <= self.motion_onset_s <= 600.0):
+            raise ValueError(f"motion_onset_s: expected 0 .. 600 s or None, got {self.motion_onset_s}")
         if isinstance(self.garment, str):
             garment(self.garment)  # validates the name
         if isinstance(self.body_model, str):
@@ -224,7 +244,7 @@ class SimParticipantArm:
             seed=seed,
         )
         w = self._w
-        w._motion = MotionTrajectory(spec, w._q_arm, w._kin.arm_length_m)
+        w._motion = w._trajectory(spec, w._q_arm)
         w._motion_start_s = None
 
     def start_motion(self) -> None:
@@ -235,7 +255,7 @@ class SimParticipantArm:
 
     def stop_motion(self) -> None:
         w = self._w
-        w._motion = MotionTrajectory(MotionSpec(), w._q_arm, w._kin.arm_length_m)
+        w._motion = w._trajectory(MotionSpec(), w._q_arm)
         w._motion_start_s = None
 
     @property
@@ -360,7 +380,7 @@ class PyBulletWorld:
         self._kin = ArmKinematics(self.body, mount, roll)
         self._q_arm = np.array([q_s, q_e], dtype=float)
         self._q_motion_origin = self._q_arm.copy()
-        self._motion = MotionTrajectory(sc.motion, self._q_arm, self._kin.arm_length_m)
+        self._motion = self._trajectory(sc.motion, self._q_arm)
         self._motion_start_s = None
         self._arm = self._kin.pose(self._q_arm)
 
@@ -390,6 +410,9 @@ class PyBulletWorld:
         self._fault: str | None = None
         self._invalid: str | None = None
         self._tracker = DressingTracker(self._kin.arm_length_m)
+        self._delta = np.zeros(3)  # the compliant opening's displacement from the TCP, base frame
+        self._hold_force = np.zeros(3)  # the fabric's pull on the gripper
+        self._dislodged_s: float | None = None
 
         self._build_bodies()
         if self.tier == "cloth":
@@ -403,6 +426,12 @@ class PyBulletWorld:
         self._built = True
         self.timings_s = {"physics": 0.0, "render": 0.0}
         self._update_after_motion(0.0)
+
+    def _trajectory(self, spec: MotionSpec, q0: np.ndarray) -> MotionTrajectory:
+        b = self.body
+        return MotionTrajectory(
+            spec, q0, self._kin.arm_length_m, (b.upper_arm_length_m, b.forearm_length_m + b.hand_length_m)
+        )
 
     def _ik_start(self, T: np.ndarray) -> np.ndarray:
         base = math.atan2(T[1, 3], T[0, 3])
@@ -696,6 +725,10 @@ class PyBulletWorld:
         return self._fault
 
     def _advance_arm(self) -> None:
+        sc = self.scenario
+        onset = None if sc is None else sc.motion_onset_s
+        if onset is not None and self._motion_start_s is None and self._t >= onset - 1e-9:
+            self.participant.start_motion()
         if self._motion_start_s is not None:
             self._q_arm = self._motion.q(self._t - self._motion_start_s)
             self._arm = self._kin.pose(self._q_arm)
@@ -733,35 +766,40 @@ class PyBulletWorld:
         """Ground truth, contact forces, protective stops and the fault guard after the world moved."""
         arm, kin, T, rc = self._arm, self._kin, self._T_tcp, self.config.robot
         gm = self.garment_model
-        gm.after_advance(T, kin, arm, self._tracker.state.crossing_s_m)
-        if elapsed > 0:
-            fault = gm.check_fault(kin, arm, elapsed)
-            if fault:
-                self._fault = fault
-                self._protective_stop = self._protective_stop or "simulator fault"
-        ring = gm.hem_ring(T)
-        state = self._tracker.update(self._t, arm.centreline(), ring, T[:3, 2])
-        # the fast sleeve lies along the arm from the crossing just found
-        gm.after_advance(T, kin, arm, state.crossing_s_m)
 
         def sdf(pts: np.ndarray) -> np.ndarray:
             return kin.participant_sdf(pts, arm)
 
         # the tool (hoop + gripper) lies within this sphere; farther from the participant, there is no contact
         reach = self.spec.opening_radius_m + rc.gripper_length_m + rc.gripper_radius_m + 0.01
-        force = gm.pull_force_n(self._tcp_velocity)
+        near = float(sdf(T[:3, 3][None])[0]) <= reach + float(np.linalg.norm(self._delta))
+        self._settle_opening(sdf, T, near)
+        T_open = self.T_base_opening
+        gm.after_advance(T_open, kin, arm, self._tracker.state.crossing_s_m)
+        if elapsed > 0:
+            fault = gm.check_fault(kin, arm, elapsed)
+            if fault:
+                self._fault = fault
+                self._protective_stop = self._protective_stop or "simulator fault"
+        ring = gm.hem_ring(T_open)
+        was_in = self._tracker.state.inserted
+        state = self._tracker.update(self._t, arm.centreline(), ring, T_open[:3, 2])
+        if was_in and not state.inserted and self._dislodged_s is None:
+            self._dislodged_s = self._t  # the hand came back out, or the opening slid off the arm
+        # the fast sleeve lies along the arm from the crossing just found
+        gm.after_advance(T_open, kin, arm, state.crossing_s_m)
+
+        force = gm.pull_force_n(self._tcp_velocity) + self._hold_force
         hoop_pen = grip_pen = 0.0
-        if float(sdf(T[:3, 3][None])[0]) <= reach:
-            hoop = hoop_points(self.spec, T)
-            weight = 2 * math.pi * self.spec.opening_radius_m / hoop.shape[0] / 0.04  # share of a 4 cm patch
-            hoop_c = penalty_contact(
-                sdf, hoop, self.spec.hoop_tube_radius_m, rc.contact_stiffness_n_per_m, weight
+        if near:
+            hoop_c = self._hoop_contact(sdf, T_open)
+            if not self._compliant:  # the rigid hoop pushes on the tool directly
+                force = force + hoop_c.force_n
+            gpts = self._gripper_points(T)  # 3 sample rows share what one row of 6 at weight 0.5 carried
+            grip_c = penalty_contact(
+                sdf, gpts, 0.8 * rc.gripper_radius_m, rc.contact_stiffness_n_per_m, 3.0 / gpts.shape[0]
             )
-            g0 = T[:3, 3] + T[:3, 0] * (self.spec.opening_radius_m + 0.01)
-            g1 = T[:3, 3] + T[:3, 0] * (self.spec.opening_radius_m + rc.gripper_length_m)
-            gpts = g0 + np.linspace(0.0, 1.0, 6)[:, None] * (g1 - g0)
-            grip_c = penalty_contact(sdf, gpts, rc.gripper_radius_m, rc.contact_stiffness_n_per_m, 0.5)
-            force = force + hoop_c.force_n + grip_c.force_n
+            force = force + grip_c.force_n
             hoop_pen, grip_pen = hoop_c.max_penetration_m, grip_c.max_penetration_m
         self._tool_force = force
         if self._invalid is None:
@@ -788,6 +826,128 @@ class PyBulletWorld:
             and self._motion_start_s is None
         ):
             self.participant.start_motion()
+
+    # ---- the tool's contact geometry and the compliant opening
+    @property
+    def _compliant(self) -> bool:
+        return self.config.robot.compliant_opening and self.tier == "fast"
+
+    def _gripper_points(self, T: np.ndarray) -> np.ndarray:
+        """(18, 3) centres of the spheres (radius: the jaw's half-thickness) that cover the drawn jaw, a box from
+        the hoop's top (R) to R + gripper length along the TCP's x, 2 gripper radii wide: nothing reaches into the
+        opening below R."""
+        rc = self.config.robot
+        r = 0.8 * rc.gripper_radius_m
+        R = self.spec.opening_radius_m
+        xs = np.linspace(R + r, R + rc.gripper_length_m - r, 6)
+        ys = np.array([-(rc.gripper_radius_m - r), 0.0, rc.gripper_radius_m - r])
+        local = (xs[:, None, None] * T[:3, 0] + ys[None, :, None] * T[:3, 1]).reshape(-1, 3)
+        return T[:3, 3] + local
+
+    def _hoop_contact(self, sdf, T_open: np.ndarray):
+        rc = self.config.robot
+        hoop = hoop_points(self.spec, T_open)
+        weight = 2 * math.pi * self.spec.opening_radius_m / hoop.shape[0] / 0.04  # share of a 4 cm patch
+        return penalty_contact(sdf, hoop, self.spec.hoop_tube_radius_m, rc.contact_stiffness_n_per_m, weight)
+
+    def _hold_force_on_opening(self, delta: np.ndarray) -> tuple[np.ndarray, float]:
+        """The fabric's pull on the opening at displacement ``delta`` (3,), and its stiffness there."""
+        rc = self.config.robot
+        x = float(np.linalg.norm(delta))
+        if x < 1e-12:
+            return np.zeros(3), rc.opening_slack_stiffness_n_per_m
+        s, ks, k = rc.opening_slack_m, rc.opening_slack_stiffness_n_per_m, rc.opening_stiffness_n_per_m
+        mag = ks * min(x, s) + k * max(0.0, x - s)
+        return -mag * delta / x, (ks if x <= s else k)
+
+    def _settle_opening(self, sdf, T: np.ndarray, near: bool) -> None:
+        """Quasi-static: where the fabric's pull balances the participant's push on the opening (the cloth's own
+        dynamics are not modelled). With the arm through the opening the arm is rigid: the opening moves just
+        enough to keep the limb inside it (the least displacement, so the least pull); otherwise the rim is
+        pushed by the penalty contact, found by a damped fixed-point iteration from the last displacement."""
+        if not self._compliant or not near:
+            self._delta = np.zeros(3)
+            self._hold_force = np.zeros(3)
+            return
+        delta = self._held_by_the_arm(T)
+        if delta is None:
+            delta = self._pushed_by_contact(sdf, T)
+        self._delta = delta
+        self._hold_force = -self._hold_force_on_opening(delta)[0]  # on the gripper: toward the opening
+
+    def _held_by_the_arm(self, T: np.ndarray) -> np.ndarray | None:
+        """The least displacement (3,) that keeps the limb inside the opening, the arm being through it; None
+        when it is not (before insertion, or the centreline misses the opening's plane)."""
+        st = self._tracker.state
+        if not st.inserted or st.crossing_s_m is None:
+            return None
+        n = T[:3, 2]
+        line = self._arm.centreline()
+        crossings = polyline_ring_crossings(line, hoop_points(self.spec, T), n)
+        if not crossings:
+            return None
+        s_m, _, p = min(crossings, key=lambda c: abs(c[0] - st.crossing_s_m))
+        if abs(s_m - st.crossing_s_m) > 0.1:
+            return None
+        _, tangent = point_at_arclength(line, s_m)
+        b = self.body
+        if s_m < b.hand_length_m:
+            r_limb = b.hand_radius_m
+        elif s_m < b.hand_length_m + b.forearm_length_m:
+            r_limb = b.forearm_radius_m
+        else:
+            r_limb = b.upper_arm_radius_m
+        # the limb's section in the opening's plane is an ellipse: its half-width along the tilt grows
+        cos_t = max(abs(float(tangent @ n)), 0.5)
+        room = max(0.0, self.spec.opening_radius_m - self.spec.hoop_tube_radius_m - r_limb / cos_t)
+        e = p - T[:3, 3]
+        e = e - float(e @ n) * n
+        dist = float(np.linalg.norm(e))
+        if dist <= room:
+            return np.zeros(3)
+        return (dist - room) * e / dist
+
+    def _pushed_by_contact(self, sdf, T: np.ndarray) -> np.ndarray:
+        rc = self.config.robot
+        weight = 2 * math.pi * self.spec.opening_radius_m / 32 / 0.04
+        delta = self._delta.copy()
+        for _ in range(16):
+            T_open = self._shifted(T, delta)
+            pen = np.maximum(self.spec.hoop_tube_radius_m - sdf(hoop_points(self.spec, T_open)), 0.0)
+            contact = self._hoop_contact(sdf, T_open).force_n
+            hold, k_hold = self._hold_force_on_opening(delta)
+            residual = contact + hold
+            if float(np.linalg.norm(residual)) < 0.05:
+                break
+            k = k_hold + rc.contact_stiffness_n_per_m * weight * int(np.count_nonzero(pen))
+            step = residual / k
+            size = float(np.linalg.norm(step))
+            if size > 0.01:  # at most 1 cm an iteration: contact appears and vanishes between iterations
+                step *= 0.01 / size
+            delta = delta + step
+            if size < 1e-5:
+                break
+        return delta
+
+    @staticmethod
+    def _shifted(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        out = T.copy()
+        out[:3, 3] = T[:3, 3] + delta
+        return out
+
+    @property
+    def T_base_opening(self) -> np.ndarray:
+        """The held opening's frame: the TCP's, displaced by the compliant opening's give (4, 4)."""
+        return self._shifted(self._T_tcp, self._delta)
+
+    @property
+    def opening_displacement_m(self) -> np.ndarray:
+        return self._delta.copy()
+
+    @property
+    def garment_dislodged_s(self) -> float | None:
+        """When the garment came off the arm after insertion (the hand back out, or the opening slid off)."""
+        return self._dislodged_s
 
     # ---- readouts
     def _robot_state(self) -> RobotState:
@@ -826,7 +986,7 @@ class PyBulletWorld:
             invalid_contact=self._invalid is not None,
             invalid_contact_kind=self._invalid,
             landmarks=self._landmarks(),
-            opening_center_base=self.garment_model.hem_ring(self._T_tcp).mean(axis=0),
+            opening_center_base=self.garment_model.hem_ring(self.T_base_opening).mean(axis=0),
             simulator_fault=self._fault,
         )
 

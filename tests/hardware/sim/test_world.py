@@ -20,7 +20,6 @@ from hardware.contracts import (
 )
 from hardware.sim import ur10e
 from hardware.sim.anthropometry import BODY_MODELS
-from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
 from hardware.sim.expert import ExpertConfig, ScriptedExpert, run_expert_trial
 from hardware.sim.garments import GARMENTS, garment
 from hardware.sim.motions import MotionSpec
@@ -56,13 +55,68 @@ def test_good_approach_dresses_every_garment_on_every_body(fast_world, garment_n
 
 
 @pytest.mark.parametrize("garment_name", sorted(GARMENTS))
-def test_misaligned_approach_snags_on_the_hand_and_does_not_dress(fast_world, garment_name: str) -> None:
+def test_misaligned_approach_meets_the_hand_and_does_not_dress(fast_world, garment_name: str) -> None:
     fast_world.reset(5, Scenario(garment=garment_name, body_model="male_heavy"))
-    # the opening's rim meets the hand: it snags, the force rises, the trial stops and nothing is dressed
-    out = run_expert_trial(fast_world, _expert(garment(garment_name).opening_radius_m + 0.02))
+    # the opening's rim meets the hand: the compliant opening is pushed aside (the rigid hoop jammed and
+    # protective-stopped here), the hand goes past it and nothing is dressed
+    pushed: list[float] = []
+    out = run_expert_trial(
+        fast_world,
+        _expert(garment(garment_name).opening_radius_m + 0.02),
+        on_step=lambda _k, w, _f: pushed.append(float(np.linalg.norm(w.opening_displacement_m))),
+    )
     assert not out.dressed and out.dressing_ratio == 0.0 and not out.insertion_success
-    assert out.peak_force_n > 40.0
-    assert out.invalid_contact == "garment_body" or out.protective_stop
+    assert max(pushed) > 0.01  # the hand pushed the rim by more than a centimetre
+    assert out.invalid_contact is None or out.invalid_contact == "garment_body"
+
+
+def test_opening_sits_at_the_tcp_while_nothing_touches_it(fast_world) -> None:
+    # the bundled policies were trained on the rigid hoop: with a still arm and no contact nothing has moved
+    fast_world.reset(3, Scenario(garment="shirt"))
+    for _ in range(5):
+        fast_world.robot.send_pose_target(fast_world.robot.get_state().T_base_tcp)
+        fast_world.step()
+        np.testing.assert_array_equal(fast_world.T_base_opening, fast_world.robot.get_state().T_base_tcp)
+    gt = fast_world.ground_truth.get()
+    np.testing.assert_allclose(
+        gt.opening_center_base, fast_world.robot.get_state().T_base_tcp[:3, 3], atol=1e-9
+    )
+
+
+def test_arm_pulls_the_opening_and_the_pull_is_the_tool_force(fast_world) -> None:
+    # the sleeve on the forearm, the robot holding still while the arm lifts: the arm drags the opening, the
+    # fabric's spring pulls back on the gripper, and a pull past slack + 13.6 cm reaches the 120 N stop
+    rc = fast_world.config.robot
+    fast_world.reset(4, Scenario(garment="shirt", shoulder_rad=0.0, elbow_rad=0.3,
+                                 motion=MotionSpec(pattern="displace_180", speed_rad_s=1.0, ramp_s=0.0)))  # fmt: skip
+    expert = _expert()
+    for _ in range(400):
+        fast_world.robot.send_pose_target(
+            expert.act(fast_world.robot.get_state(), fast_world.participant.landmarks())
+        )
+        fast_world.step()
+        if fast_world.ground_truth.get().dressing_ratio > 0.3:
+            break
+    assert fast_world.ground_truth.get().dressing_ratio > 0.3
+    fast_world.participant.start_motion()
+    hold = fast_world.robot.get_state().T_base_tcp
+    forces, pulls = [], []
+    for _ in range(30):
+        fast_world.robot.send_pose_target(hold)
+        fast_world.step()
+        st = fast_world.robot.get_state()
+        forces.append(st.tool_force_magnitude_n)
+        pulls.append(float(np.linalg.norm(fast_world.opening_displacement_m)))
+        if st.is_protective_stopped:
+            break
+    assert max(pulls) > rc.opening_slack_m  # dragged past the slack
+    k = int(np.argmax(pulls))
+    expected = rc.opening_slack_stiffness_n_per_m * rc.opening_slack_m + rc.opening_stiffness_n_per_m * (
+        pulls[k] - rc.opening_slack_m
+    )
+    assert forces[k] == pytest.approx(
+        expected, abs=3.0
+    )  # the spring's pull (+ the sleeve's weight) is the force
 
 
 def test_opening_that_misses_the_arm_entirely_dresses_nothing(fast_world) -> None:
@@ -165,9 +219,8 @@ def test_arm_is_static_until_insertion_then_moves_within_range_and_speed(fast_wo
     first_in = inserted.index(True)
     assert np.ptp(qs[: first_in + 1], axis=0).max() == 0.0  # static before insertion
     assert moving_flags[first_in] and np.ptp(qs[first_in:], axis=0).max() > 0.1
-    lo = np.array([SHOULDER_RANGE_RAD[0], ELBOW_RANGE_RAD[0]])
-    hi = np.array([SHOULDER_RANGE_RAD[1], ELBOW_RANGE_RAD[1]])
-    assert np.all(qs >= lo - 1e-9) and np.all(qs <= hi + 1e-9)
+    traj = participant.motion  # the benchmark's patterns move beyond the posture ranges (motions.py)
+    assert np.all(qs >= traj.lo - 1e-9) and np.all(qs <= traj.hi + 1e-9)
     dt = fast_world.config.control_dt_s
     assert np.linalg.norm(np.diff(qs, axis=0), axis=1).max() / dt <= speed * 1.02
 
