@@ -18,12 +18,28 @@ class SimBackend:
     name = "sim"
     simulated = True
 
-    def __init__(self, tier: str = "fast", *, camera_every: int = 1) -> None:
+    def __init__(
+        self,
+        tier: str = "fast",
+        *,
+        camera_every: int = 1,
+        motion_delay_s: float = 0.0,
+        motion_ramp_s: float | None = None,
+        motion_onset_s: float | None = None,
+    ) -> None:
+        """``motion_delay_s``: the arm starts moving this long after the runner starts the motion phase (at
+        insertion), ramping up to speed over ``motion_ramp_s`` (None: the motions' default, 0.4 s);
+        ``motion_onset_s``: start it at this simulated time instead, inserted or not (insertion can then fail
+        under motion, as the paper's insertion-success panel needs)."""
         from dataclasses import replace
 
+        from hardware.sim.motions import DEFAULT_RAMP_S
         from hardware.sim.world import PyBulletWorld, WorldConfig
 
         self.tier = tier
+        self.motion_delay_s = float(motion_delay_s)
+        self.motion_ramp_s = DEFAULT_RAMP_S if motion_ramp_s is None else float(motion_ramp_s)
+        self.motion_onset_s = motion_onset_s
         config = WorldConfig(tier=tier)
         # The runner never sees the camera's segmentation labels: not rendering them saves ~10 % of a frame.
         config = replace(config, camera=replace(config.camera, with_labels=False))
@@ -54,6 +70,8 @@ class SimBackend:
             amplitude_cm=scenario.amplitude_cm,
             frequency_hz=scenario.frequency_hz,
             seed=scenario.motion_seed,
+            delay_s=self.motion_delay_s,
+            ramp_s=self.motion_ramp_s,
         )
         ws = WorldScenario(
             garment=scenario.garment,
@@ -65,6 +83,7 @@ class SimBackend:
             else _in_range(scenario.shoulder_deg, SHOULDER_RANGE_RAD),
             elbow_rad=None if scenario.elbow_deg is None else _in_range(scenario.elbow_deg, ELBOW_RANGE_RAD),
             start_motion_on_insertion=False,  # the runner starts the motion phase itself
+            motion_onset_s=self.motion_onset_s,
         )
         self.world.reset(scenario.motion_seed, ws)
         self.world.robot.connect()
@@ -114,6 +133,11 @@ class SimBackend:
 
     def start_motion(self) -> None:
         self.world.participant.start_motion()
+
+    def garment_dislodged_s(self) -> float | None:
+        """When the sleeve came off the arm after insertion (the hand back out, or the opening slid off), if it
+        did: the simulator can tell, the runner's end rules do not read it yet (bench motion counts it)."""
+        return self.world.garment_dislodged_s
 
     def shoulder_estimate_base(self) -> np.ndarray:
         """Where the adaptation's shoulder source starts: the simulator's landmark (the rig: its calibration)."""
