@@ -59,6 +59,7 @@ END_REASONS = (
     "step_cap",
     "device_fault",
     "simulator_fault",
+    "garment_dislodged",  # simulation: the sleeve came off the arm after insertion (hand back out, slid off)
 )
 
 
