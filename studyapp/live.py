@@ -214,61 +214,14 @@ def open_trial_session(
     tier: str = "fast",
     realtime: bool = True,
 ) -> Any:
-    """A headless trial session (``.run_trial(trial_id, stop)``, ``.close()``) on the study, real-time paced.
-
-    studyapp.runner.session.TrialSession where it exists; until then the same thing built from a TrialRunner
-    exactly as `studyapp run` builds it.
-    """
+    """The runner's TrialSession on the study, real-time paced (what the app runs its trials through)."""
+    from studyapp.runner.session import TrialSession
     from studyapp.runner.trial import LoopSettings
 
     settings = LoopSettings(pacing="realtime" if realtime else "lockstep")
-    try:
-        from studyapp.runner.session import TrialSession  # type: ignore[attr-defined]
-    except ImportError:
-        return RunnerSession(study, backend_name=backend_name, tier=tier, settings=settings,
-                             on_event=on_event, operator=operator)  # fmt: skip
     return TrialSession(
         study, backend_name=backend_name, tier=tier, settings=settings, on_event=on_event, operator=operator
     )
-
-
-class RunnerSession:
-    """TrialSession's interface over a TrialRunner (the backend, the loader and the adapters run_participant uses)."""
-
-    def __init__(self, study, *, backend_name, tier, settings, on_event, operator) -> None:
-        from studyapp.runner.methods import make_loader
-        from studyapp.runner.session import make_adapter_factory, make_backend
-        from studyapp.runner.trial import TrialRunner
-
-        isolate = settings.pacing == "realtime"
-        self.backend = make_backend(backend_name, tier=tier)
-        self._adapters = make_adapter_factory(isolate=isolate)
-        self.runner = TrialRunner(study, self.backend, make_loader(study.path, isolate=isolate), self._adapters,
-                                  settings=settings, on_event=on_event, operator=operator)  # fmt: skip
-
-    @property
-    def simulated(self) -> bool:
-        return bool(self.backend.simulated)
-
-    def preflight(self, trial_id: int) -> None:
-        self.runner.preflight(trial_id)
-
-    def run_trial(self, trial_id: int, stop: Any = None) -> Any:
-        return self.runner.run_trial(trial_id, stop)
-
-    def close(self) -> None:
-        try:
-            self.backend.close()
-        finally:
-            close = getattr(self._adapters, "close", None)
-            if close is not None:
-                close()
-
-    def __enter__(self) -> RunnerSession:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def session_preflight(session: Any, trial_id: int) -> None:

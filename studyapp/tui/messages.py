@@ -28,10 +28,11 @@ class TrialDone(Message):
 class PreflightChecked(Message):
     """The background preflight (backend connected, checkpoint loaded) of one trial finished."""
 
-    def __init__(self, trial_id: int, error: str | None) -> None:
+    def __init__(self, trial_id: int, error: str | None, which: str | None = None) -> None:
         super().__init__()
         self.trial_id = trial_id
         self.error = error
+        self.which = which  # the checklist item the error belongs to
 
 
 class ReportMade(Message):

@@ -66,6 +66,7 @@ class SessionScreen(Screen):
         self.checks: dict[str, bool | None] = {}
         self.check_notes: dict[str, str] = {}
         self._checked_trial: int | None = None
+        self.refused: str | None = None  # the session may not run this participant here (not a tick to undo)
 
     def compose(self) -> ComposeResult:
         yield Header()
@@ -120,6 +121,7 @@ class SessionScreen(Screen):
         """A fresh checklist for the current trial; backend and checkpoint are checked in the background."""
         assert self.current is not None
         self._checked_trial = self.current["trial_id"]
+        self.refused = None
         simulated = self.app.simulated_backend
         self.checks = {
             "backend": None,
@@ -138,31 +140,33 @@ class SessionScreen(Screen):
     @work(thread=True, exclusive=True, group="preflight", exit_on_error=False)
     def _preflight(self, trial_id: int) -> None:
         from studyapp.live import session_preflight
+        from studyapp.runner.session import check_can_run
 
+        try:
+            # a real participant on a simulated backend (or a changed protocol file) is refused before anything
+            check_can_run(self.app.study, self.pseudonym, simulated_backend=self.app.simulated_backend)
+        except Exception as exc:
+            self.post_message(PreflightChecked(trial_id, describe(exc), which="participant"))
+            return
         try:
             session_preflight(self.app.trial_session(), trial_id)
         except Exception as exc:
-            self.post_message(PreflightChecked(trial_id, describe(exc)))
+            text = describe(exc)
+            which = "checkpoint" if "checkpoint" in text or "not available" in text else "backend"
+            self.post_message(PreflightChecked(trial_id, text, which=which))
             return
         self.post_message(PreflightChecked(trial_id, None))
 
     def on_preflight_checked(self, message: PreflightChecked) -> None:
         if message.trial_id != self._checked_trial:
             return
-        if message.error is None:
-            self.checks["backend"] = self.checks["checkpoint"] = True
-            self.check_notes["backend"] = self.check_notes["checkpoint"] = ""
-        else:
-            failed = (
-                "checkpoint"
-                if "checkpoint" in message.error or "not available" in message.error
-                else "backend"
-            )
-            self.checks[failed] = False
-            other = "checkpoint" if failed == "backend" else "backend"
-            self.checks[other] = None
-            self.check_notes[failed] = message.error
-            self.check_notes[other] = ""
+        for name in ("backend", "checkpoint"):
+            self.checks[name] = True if message.error is None else None
+            self.check_notes[name] = ""
+        if message.error is not None and message.which is not None:
+            self.checks[message.which] = False
+            self.check_notes[message.which] = message.error
+            self.refused = message.error if message.which == "participant" else None
         self._draw_card()
         self.refresh_bindings()
 
@@ -225,6 +229,7 @@ class SessionScreen(Screen):
             self.current is not None
             and self.current["status"] == "pending"
             and all(self.checks.get(c) for c in CHECKS)
+            and not self.refused
             and not self.app.trial_running
         )
 
@@ -251,6 +256,9 @@ class SessionScreen(Screen):
         return None
 
     def action_tick(self, name: str) -> None:
+        if name == "participant" and self.refused:
+            self.notify(self.refused, title="cannot run this participant here", severity="warning")
+            return
         self.checks[name] = not self.checks.get(name)
         self._draw_card()
         self.refresh_bindings()

@@ -159,3 +159,20 @@ async def _session(study) -> None:
         await pilot.pause()
         assert again.screen.current["trial_id"] == second
         assert "1/28 done" in str(again.screen.query_one("#who").render())
+
+
+def test_a_real_participant_is_refused_on_the_simulated_backend(enrolled) -> None:
+    asyncio.run(_refused(enrolled))
+
+
+async def _refused(study) -> None:
+    app = StudyApp(study, operator="JS", session_factory=fake_factory(), simulated_backend=True)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        app.action_session("P01")
+        await pilot.pause()
+        session = app.screen
+        await wait_for(pilot, lambda: session.checks["participant"] is False, what="the refusal")
+        assert "real participant" in session.check_notes["participant"]
+        await pilot.press("y")  # ticking it by hand does not undo the refusal
+        assert session.checks["participant"] is False and session.check_action("start", ()) is None
