@@ -17,6 +17,10 @@ BENCHES: dict[str, tuple[str, str]] = {
         "one simulated trial through the runner: achieved rates, latencies, misses",
     ),
     "sim": ("studyapp.bench.sim", "one 500-step simulated trial: physics, rendering and point-cloud time"),
+    "motion": (
+        "studyapp.bench.motion",
+        "per arm speed and method on the same sim-benchmark scenarios: ratio, insertion, completions, ends",
+    ),
     "dryrun": (
         "studyapp.bench.dryrun",
         "a sweep's trials per hour on each engine (this process, a pool of 2, Ray x2) and a cluster projection",

@@ -1,0 +1,331 @@
+"""`studyapp bench motion`: the paper's Fig. 5 question on the simulator as it stands - per arm speed (0, 1, 2 rad/s)
+and method, on the same N scenarios of the sim benchmark's design, the mean dressing ratio, insertion success,
+completions and how the trials ended. Besides the protocol's methods, two privileged references: ``expert`` (the
+scripted expert on the true arm state, re-planning every control tick: the feasibility ceiling) and
+``expert_static_plan`` (the same expert planning on the arm as first seen: what ignoring the motion costs).
+
+Every trial runs through the real runner (studyapp.runner.trial.TrialRunner: controller, adaptation, safety
+supervisor, end rules, recorder) on the simulated backend, in lockstep. Each method gets its own throwaway study of
+the sim_benchmark protocol with the same seed, so all see the same scenarios; the scenarios are the first N
+conditions of each speed in the schedule. Each scenario's peak arm speeds at the hand and elbow are computed from
+its motion, and a scenario whose hand outruns the robot's 1 m/s TCP limit is flagged: no robot within that limit
+could follow the opening there, so its cell says how many such scenarios it holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+PROTOCOL = Path(__file__).resolve().parents[2] / "protocols" / "builtin" / "sim_benchmark.toml"
+EXPERTS = ("expert", "expert_static_plan")
+DEFAULT_METHODS = ("expert", "expert_static_plan", "ours", "ours_no_ta", "dp3", "dp3_ta")
+SPEEDS_RAD_S = (0.0, 1.0, 2.0)
+TCP_LIMIT_MPS = 1.0  # the UR10e's TCP speed limit (hardware.sim.world.RobotConfig)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trials", type=int, default=20, help="scenarios per speed (default 20)")
+    parser.add_argument("--tier", choices=["fast", "cloth"], default="fast")
+    parser.add_argument("--seed", type=int, default=1, help="the throwaway studies' seed (the scenarios)")
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(DEFAULT_METHODS),
+        help=f"methods (default: {' '.join(DEFAULT_METHODS)}); any of the protocol's and {', '.join(EXPERTS)}",
+    )
+    parser.add_argument(
+        "--speeds", nargs="+", type=float, default=list(SPEEDS_RAD_S), help="joint speeds, rad/s"
+    )
+    parser.add_argument(
+        "--motion-delay-s", type=float, default=0.0, help="the arm starts this long after insertion"
+    )
+    parser.add_argument(
+        "--motion-onset-s",
+        type=float,
+        default=None,
+        help="start the motion at this simulated time, inserted or not (default: at insertion)",
+    )
+    parser.add_argument("--progress", action="store_true", help="one line per trial on stderr")
+
+
+class _NoNetwork:
+    """The expert's stand-in network: one action, the pose it is at (the expert replaces it)."""
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+    def predict_poses(self, points_base, T_base_tcp, image=None, history=None):
+        return T_base_tcp[None].copy()  # (1, 4, 4)
+
+
+def _expert_loader(method: str, backend):
+    """The scripted expert as the runner's policy: one action per chunk, so it re-plans every control tick."""
+    from hardware.sim.expert import ExpertConfig, ScriptedExpert
+    from studyapp.bench.loop import _TimedExpert
+    from studyapp.runner.trial import LoadedMethod
+
+    policy = _TimedExpert(_NoNetwork(), backend)
+    policy.expert = ScriptedExpert(ExpertConfig(static_plan=method == "expert_static_plan"))
+    loaded = LoadedMethod(
+        policy=policy,
+        use_adaptation=False,
+        checkpoint_sha256=None,
+        prediction_horizon=1,
+        execution_horizon=1,
+    )
+    return lambda _m: loaded
+
+
+def scenario_rows(study, trials: int, speeds: list[float], method: str) -> list[dict[str, Any]]:
+    """The first ``trials`` conditions of each speed (schedule order), as the rows of ``method``'s trials."""
+    from studyapp.study import schedule_rows
+
+    rows = schedule_rows(study)
+    out: list[dict[str, Any]] = []
+    for speed in speeds:
+        seen: list[tuple[int, int]] = []
+        for r in rows:
+            if float(r["params"].get("speed_rad_s", -1.0)) != float(speed) or r["method"] != method:
+                continue
+            key = (r["participant_slot"], r["block"])
+            if key not in seen:
+                seen.append(key)
+                out.append(r)
+            if len(seen) >= trials:
+                break
+    return out
+
+
+def _recording_figures(study, attempt_id: int) -> dict[str, Any]:
+    from studyapp.store.models import Attempt
+
+    with study.read() as s:
+        rel = s.get(Attempt, attempt_id).recording_path
+    path = study.path / rel
+    summary = json.loads((path / "summary.json").read_text()) if (path / "summary.json").exists() else {}
+    kinds: Counter[str] = Counter()
+    events = path / "events.jsonl"
+    if events.exists():
+        for line in events.read_text(encoding="utf-8").splitlines():
+            try:
+                ev = json.loads(line)
+            except json.JSONDecodeError:
+                break
+            if ev.get("kind") == "invalid_contact":
+                kinds[str(ev.get("contact"))] += 1
+    return {"invalid_contacts": int(summary.get("invalid_contacts", 0)), "contact_kinds": dict(kinds)}
+
+
+def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any]]:
+    """One method's trials on its own throwaway study; a row per trial."""
+    from hardware.sim.motions import peak_speeds
+    from studyapp.runner.methods import make_loader
+    from studyapp.runner.session import enrol_virtual_participants, make_adapter_factory
+    from studyapp.runner.sim_backend import SimBackend
+    from studyapp.runner.trial import LoopSettings, TrialRunner
+    from studyapp.study import create_study
+
+    out = []
+    with tempfile.TemporaryDirectory(prefix="bench-motion-") as tmp:
+        study = create_study(Path(tmp) / "study", PROTOCOL, args.seed, actor="bench")
+        with study:
+            protocol_methods = list(study.protocol.spec.methods)
+            if method not in EXPERTS and method not in protocol_methods:
+                from studyapp.errors import UserError
+
+                raise UserError(
+                    f"--methods: {method!r} is neither {' nor '.join(EXPERTS)} nor one of the protocol's "
+                    f"({', '.join(protocol_methods)})"
+                )
+            enrol_virtual_participants(study, actor="bench")
+            rows = scenario_rows(
+                study, args.trials, args.speeds, protocol_methods[0] if method in EXPERTS else method
+            )
+            backend = SimBackend(
+                args.tier, motion_delay_s=args.motion_delay_s, motion_onset_s=args.motion_onset_s
+            )
+            adapters = make_adapter_factory(isolate=False)
+            loader = _expert_loader(method, backend) if method in EXPERTS else make_loader(study.path)
+            runner = TrialRunner(
+                study, backend, loader, adapters, settings=LoopSettings(pacing="lockstep"), operator="bench"
+            )
+            try:
+                for i, row in enumerate(rows):
+                    t0 = time.perf_counter()
+                    res = runner.run_trial(row["trial_id"])
+                    speeds = peak_speeds(backend.world.participant.motion)
+                    fig = _recording_figures(study, res.attempt_id)
+                    out.append(
+                        {
+                            "method": method,
+                            "speed_rad_s": float(row["params"]["speed_rad_s"]),
+                            "scenario": i,
+                            "motion": row["motion"],
+                            "garment": row["garment"],
+                            "body_model": row["params"].get("body_model"),
+                            "termination_reason": res.termination_reason,
+                            "dressing_ratio": float(res.dressing_ratio or 0.0),
+                            "insertion_success": bool(res.insertion_success),
+                            "garment_dislodged": backend.garment_dislodged_s() is not None,
+                            "peak_hand_mps": speeds["hand_mps"],
+                            "peak_elbow_mps": speeds["elbow_mps"],
+                            "beyond_robot": speeds["hand_mps"] > TCP_LIMIT_MPS,
+                            "wall_s": time.perf_counter() - t0,
+                            **fig,
+                        }
+                    )
+                    log(out[-1])
+            finally:
+                backend.close()
+                for owner in (adapters, loader):
+                    close = getattr(owner, "close", None)
+                    if close is not None:
+                        close()
+    return out
+
+
+def cells(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (speed, method): the issue's figures, plus contacts, dislodged sleeves and flagged scenarios."""
+    groups: dict[tuple[float, str], list[dict[str, Any]]] = {}
+    for t in trials:
+        groups.setdefault((t["speed_rad_s"], t["method"]), []).append(t)
+    out = []
+    for (speed, method), ts in groups.items():
+        n = len(ts)
+        followable = [t for t in ts if not t["beyond_robot"]]
+        kinds: Counter[str] = Counter()
+        for t in ts:
+            kinds.update(t["contact_kinds"])
+        out.append(
+            {
+                "speed_rad_s": speed,
+                "method": method,
+                "n": n,
+                "mean_ratio": sum(t["dressing_ratio"] for t in ts) / n,
+                "insertion_rate": sum(t["insertion_success"] for t in ts) / n,
+                "completed": sum(t["termination_reason"] == "dressing_complete" for t in ts),
+                "ends": dict(Counter(t["termination_reason"] for t in ts)),
+                "trials_with_invalid_contact": sum(t["invalid_contacts"] > 0 for t in ts),
+                "invalid_contact_kinds": dict(kinds),
+                "garment_dislodged": sum(t["garment_dislodged"] for t in ts),
+                "beyond_robot": n - len(followable),
+                "mean_ratio_followable": (
+                    sum(t["dressing_ratio"] for t in followable) / len(followable) if followable else None
+                ),
+            }
+        )
+    return out
+
+
+def pattern_speed_table(speeds: list[float], grid: int = 3) -> list[dict[str, Any]]:
+    """Per benchmark pattern and speed: the peak hand and elbow speeds (m/s) over a grid of postures (``grid`` x
+    ``grid`` over both 45 degree ranges) and the four body models, and the share of those a robot within the
+    1 m/s TCP limit could not follow at the hand."""
+    import numpy as np
+
+    from hardware.sim.anthropometry import body_model
+    from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
+    from hardware.sim.motions import MotionSpec, MotionTrajectory, peak_speeds
+    from protocols.vocabulary import BODY_MODELS, SIM_PATTERNS
+
+    postures = [
+        np.array([qs, qe])
+        for qs in np.linspace(*SHOULDER_RANGE_RAD, grid)
+        for qe in np.linspace(*ELBOW_RANGE_RAD, grid)
+    ]
+    out = []
+    for pattern in SIM_PATTERNS:
+        for speed in speeds:
+            if speed == 0.0:
+                continue
+            hand, elbow = [], []
+            for name in BODY_MODELS:
+                b = body_model(name)
+                lengths = (b.upper_arm_length_m, b.forearm_length_m + b.hand_length_m)
+                for q0 in postures:
+                    traj = MotionTrajectory(
+                        MotionSpec(pattern=pattern, speed_rad_s=speed), q0, b.arm_length_m, lengths
+                    )
+                    pk = peak_speeds(traj, duration_s=6.0, dt_s=0.01)
+                    hand.append(pk["hand_mps"])
+                    elbow.append(pk["elbow_mps"])
+            out.append(
+                {
+                    "pattern": pattern,
+                    "speed_rad_s": speed,
+                    "peak_hand_mps_median": float(np.median(hand)),
+                    "peak_hand_mps_max": float(np.max(hand)),
+                    "peak_elbow_mps_max": float(np.max(elbow)),
+                    "beyond_robot_share": float(np.mean(np.array(hand) > TCP_LIMIT_MPS)),
+                    "beyond_robot": bool(np.median(hand) > TCP_LIMIT_MPS),
+                }
+            )
+    return out
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from studyapp.errors import UserError
+
+    if not 1 <= args.trials <= 70:
+        raise UserError(f"--trials: expected 1..70 (the protocol's scenarios per speed), got {args.trials}")
+    bad = [s for s in args.speeds if s not in SPEEDS_RAD_S]
+    if bad:
+        raise UserError(f"--speeds: the protocol's speeds are {SPEEDS_RAD_S}, got {bad}")
+
+    def log(t: dict[str, Any]) -> None:
+        if args.progress:
+            print(json.dumps(t), file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    trials: list[dict[str, Any]] = []
+    wall: dict[str, float] = {}
+    for method in args.methods:
+        tm = time.perf_counter()
+        trials += run_method(method, args, log)
+        wall[method] = time.perf_counter() - tm
+    return {
+        "tier": args.tier,
+        "seed": args.seed,
+        "trials_per_speed": args.trials,
+        "motion_delay_s": args.motion_delay_s,
+        "motion_onset_s": args.motion_onset_s,
+        "tcp_limit_mps": TCP_LIMIT_MPS,
+        "cells": cells(trials),
+        "pattern_speeds": pattern_speed_table(list(args.speeds)),
+        "trials": trials,
+        "wall_s": time.perf_counter() - t0,
+        "wall_s_per_method": wall,
+    }
+
+
+def format_text(r: dict[str, Any]) -> str:
+    lines = [
+        f"bench motion: {r['trials_per_speed']} scenarios per speed, tier {r['tier']}, seed {r['seed']}, "
+        f"{r['wall_s']:.0f} s wall; a scenario is flagged when the hand outruns the {r['tcp_limit_mps']} m/s TCP limit",
+        f"  {'speed':>5} {'method':<20} {'n':>3} {'ratio':>6} {'insert':>6} {'done':>4} {'contact':>7} "
+        f"{'dislodged':>9} {'flagged':>7}  ends",
+    ]
+    for c in sorted(r["cells"], key=lambda c: (c["speed_rad_s"], c["method"])):
+        ends = ", ".join(f"{k} {v}" for k, v in sorted(c["ends"].items()))
+        lines.append(
+            f"  {c['speed_rad_s']:>5.1f} {c['method']:<20} {c['n']:>3} {c['mean_ratio']:>6.3f} "
+            f"{c['insertion_rate']:>6.2f} {c['completed']:>4} {c['trials_with_invalid_contact']:>7} "
+            f"{c['garment_dislodged']:>9} {c['beyond_robot']:>7}  {ends}"
+        )
+    lines.append(
+        "  peak speed at the hand (median / max over postures and bodies, m/s); * = median beyond the TCP limit"
+    )
+    for p in r.get("pattern_speeds", []):
+        lines.append(
+            f"  {p['pattern']:<14} {p['speed_rad_s']:>3.1f} rad/s  hand {p['peak_hand_mps_median']:.2f} / "
+            f"{p['peak_hand_mps_max']:.2f}  elbow max {p['peak_elbow_mps_max']:.2f}  beyond the limit in "
+            f"{100 * p['beyond_robot_share']:.0f} %{' *' if p['beyond_robot'] else ''}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,93 @@
+"""bench motion: every method meets the same scenarios, the cells count what happened, and the expert runs
+through the real runner as a policy."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from studyapp.bench import BENCHES
+from studyapp.bench import motion as bench_motion
+from studyapp.errors import UserError
+
+
+def _args(**kw) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    bench_motion.add_arguments(parser)
+    args = parser.parse_args([])
+    for k, v in kw.items():
+        setattr(args, k, v)
+    return args
+
+
+def test_registered_with_the_issue_defaults() -> None:
+    assert BENCHES["motion"][0] == "studyapp.bench.motion"
+    args = _args()
+    assert args.speeds == [0.0, 1.0, 2.0] and args.tier == "fast"
+    assert {"expert", "expert_static_plan", "ours", "ours_no_ta", "dp3", "dp3_ta"} == set(args.methods)
+
+
+def test_every_method_gets_the_same_scenarios(tmp_path: Path) -> None:
+    from studyapp.runner.session import enrol_virtual_participants
+    from studyapp.study import create_study
+
+    picked = {}
+    for method in ("ours", "dp3"):
+        study = create_study(tmp_path / method, bench_motion.PROTOCOL, 5, actor="t")
+        with study:
+            enrol_virtual_participants(study, actor="t")
+            rows = bench_motion.scenario_rows(study, 3, [0.0, 2.0], method)
+        assert [r["method"] for r in rows] == [method] * 6
+        assert [r["params"]["speed_rad_s"] for r in rows] == [0.0] * 3 + [2.0] * 3
+        picked[method] = [
+            (r["garment"], r["motion"], r["motion_seed"], r["params"]["shoulder_deg"]) for r in rows
+        ]
+    assert picked["ours"] == picked["dp3"]
+    assert len(set(picked["ours"])) == 6  # six different scenarios
+
+
+def test_cells_count_ratio_insertion_completion_ends_and_flags() -> None:
+    def trial(method, speed, reason, ratio, inserted, beyond=False, contacts=0):
+        return {"method": method, "speed_rad_s": speed, "termination_reason": reason, "dressing_ratio": ratio,
+                "insertion_success": inserted, "garment_dislodged": False, "beyond_robot": beyond,
+                "invalid_contacts": contacts, "contact_kinds": {"gripper_body": contacts} if contacts else {}}  # fmt: skip
+
+    cells = bench_motion.cells(
+        [
+            trial("ours", 1.0, "dressing_complete", 0.94, True),
+            trial("ours", 1.0, "step_cap", 0.2, True, contacts=2),
+            trial("ours", 1.0, "safety_force", 0.0, False, beyond=True),
+            trial("dp3", 1.0, "step_cap", 0.0, False),
+        ]
+    )
+    ours = next(c for c in cells if c["method"] == "ours")
+    assert ours["n"] == 3 and ours["completed"] == 1
+    assert ours["mean_ratio"] == pytest.approx((0.94 + 0.2) / 3)
+    assert ours["insertion_rate"] == pytest.approx(2 / 3)
+    assert ours["ends"] == {"dressing_complete": 1, "step_cap": 1, "safety_force": 1}
+    assert ours["trials_with_invalid_contact"] == 1 and ours["invalid_contact_kinds"] == {"gripper_body": 2}
+    assert ours["beyond_robot"] == 1 and ours["mean_ratio_followable"] == pytest.approx(0.57)
+    assert next(c for c in cells if c["method"] == "dp3")["n"] == 1
+
+
+def test_refuses_unknown_methods_and_speeds() -> None:
+    with pytest.raises(UserError, match="--speeds"):
+        bench_motion.run(_args(speeds=[0.5]))
+    with pytest.raises(UserError, match="--trials"):
+        bench_motion.run(_args(trials=0))
+    with pytest.raises(UserError, match="moonwalker"):
+        bench_motion.run(_args(methods=["moonwalker"], trials=1, speeds=[0.0]))
+
+
+@pytest.mark.slow
+def test_expert_dresses_a_still_arm_through_the_runner() -> None:
+    # ~20-40 s: the scripted expert as the runner's policy, one action per chunk, on the first still scenario
+    out = bench_motion.run(_args(trials=1, speeds=[0.0], methods=["expert"]))
+    (cell,) = out["cells"]
+    assert cell["method"] == "expert" and cell["n"] == 1 and cell["speed_rad_s"] == 0.0
+    assert cell["ends"] == {"dressing_complete": 1} and cell["insertion_rate"] == 1.0
+    assert cell["mean_ratio"] > 0.9
+    (t,) = out["trials"]
+    assert t["peak_hand_mps"] == 0.0 and not t["beyond_robot"]
