@@ -14,15 +14,17 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from studyapp.runner.events import (
+    PhaseChanged,
+    PreflightFailed,
+    RunnerEvent,
+    SafetyStop,
+    Telemetry,
+    TrialFinished,
+    TrialStarted,
+)
+
 HISTORY = 120  # telemetry samples kept for the plots (12 s at the runner's 10 Hz telemetry)
-
-
-def _get(e: Any, name: str, default: Any = None) -> Any:
-    """A field of a typed runner event (studyapp.runner.events), or of the older RunnerEvent's ``data``."""
-    if name in getattr(type(e), "__dataclass_fields__", {}) and name != "data":
-        return getattr(e, name)
-    data = getattr(e, "data", None)
-    return data.get(name, default) if isinstance(data, dict) else default
 
 
 @dataclass
@@ -63,58 +65,51 @@ class LiveState:
     def running(self) -> bool:
         return self.phase in ("preflight", "static_insertion", "motion")
 
-    def apply(self, e: Any) -> None:
-        kind = e.kind
-        t = float(_get(e, "t_s", 0.0) or 0.0)
-        if kind == "trial_started":
-            self.trial_id = _get(e, "trial_id")
-            self.attempt_id = _get(e, "attempt_id")
-            self.method_code = _get(e, "method_code")
-            self.pacing = _get(e, "pacing")
+    def apply(self, e: RunnerEvent) -> None:
+        """Fold one runner event (studyapp.runner.events) into the state."""
+        t = float(e.t_s)
+        if isinstance(e, TrialStarted):
+            self.trial_id, self.attempt_id = e.trial_id, e.attempt_id
+            self.method_code, self.pacing = e.method_code, e.pacing
             self.phase = "static_insertion"
-            self._limits(_get(e, "limits"))
+            self._limits(e.limits)
             self._log(t, f"trial {self.trial_id} started (method {self.method_code or '?'})")
-        elif kind == "phase":
-            self.phase = _get(e, "phase") or "motion"
+        elif isinstance(e, PhaseChanged):
+            self.phase = e.phase
             if self.phase == "motion":
                 self.t_motion_s = t
                 self._log(t, "sleeve inserted: the arm starts its motion")
-        elif kind == "telemetry":
+        elif isinstance(e, Telemetry):
             self.telemetry_samples += 1
-            self.t_s = t
-            self.phase = _get(e, "phase") or self.phase
-            self.dressing_ratio = _get(e, "dressing_ratio")
-            self.force_n = float(_get(e, "tool_force_n", 0.0))
-            self.momentum_kgms = float(_get(e, "joint_momentum_kgms", 0.0))
+            self.t_s, self.phase, self.dressing_ratio = t, e.phase, e.dressing_ratio
+            self.force_n, self.momentum_kgms = float(e.tool_force_n), float(e.joint_momentum_kgms)
             self.force_history.append(self.force_n)
             self.momentum_history.append(self.momentum_kgms)
-            self._limits(_get(e, "limits"))
-            self.stall_s = _get(e, "stall_s")
-            self.correction = _get(e, "correction")
-            self.correction_mm = _get(e, "correction_mm")
-            self.correction_deg = _get(e, "correction_deg")
-            rates = _get(e, "rates")
-            if rates is not None:
-                self.tick_hz = rates.tick_hz
-                self.fresh_correction_hz = rates.fresh_correction_hz
-                self.chunk_hz = rates.chunk_hz
-                self.late_ticks = rates.late_ticks
-        elif kind == "safety":
-            reason = _get(e, "reason") or _get(e, "kind")
-            self.safety = f"{reason}: {_get(e, 'message', '')}"
+            self._limits(e.limits)
+            self.stall_s = e.stall_s
+            self.correction, self.correction_mm, self.correction_deg = (
+                e.correction,
+                e.correction_mm,
+                e.correction_deg,
+            )
+            r = e.rates
+            self.tick_hz, self.fresh_correction_hz, self.chunk_hz = (
+                r.tick_hz,
+                r.fresh_correction_hz,
+                r.chunk_hz,
+            )
+            self.late_ticks = r.late_ticks
+        elif isinstance(e, SafetyStop):
+            self.safety = f"{e.reason}: {e.message}"
             self._log(t, f"SAFETY STOP {self.safety}")
-        elif kind == "trial_finished":
-            self.t_s = t
-            self.phase = "ended"
-            self.end_reason = _get(e, "reason")
-            ratio = _get(e, "dressing_ratio")
-            if ratio is not None:
-                self.dressing_ratio = ratio
-            self.loop = dict(_get(e, "loop", {}) or {})
+        elif isinstance(e, TrialFinished):
+            self.t_s, self.phase, self.end_reason = t, "ended", e.reason
+            if e.dressing_ratio is not None:
+                self.dressing_ratio = e.dressing_ratio
+            self.loop = dict(e.loop)
             self._log(t, f"ended: {self.end_reason}")
-        elif kind == "preflight_failed":
-            self.phase = "ended"
-            self.preflight_error = _get(e, "reason")
+        elif isinstance(e, PreflightFailed):
+            self.phase, self.preflight_error = "ended", e.reason
             self._log(t, f"preflight failed: {self.preflight_error}")
 
     def _limits(self, limits: Any) -> None:

@@ -16,14 +16,23 @@ from typing import Any
 
 import numpy as np
 
+CHILD_LOG_ENV = "STUDYAPP_CHILD_LOG"  # a file the children write their output to (the TUI sets it)
+
 
 def _child_start(niceness: int) -> None:
     """First thing in a child: Ctrl-C at the terminal reaches the whole process group, and it is the operator's
     stop for the control loop to handle (the robot stops in that cycle); a child that died of it would take the
-    trial down with a broken pipe instead. The parent ends its children itself."""
+    trial down with a broken pipe instead. The parent ends its children itself. Under a full-screen face (the
+    TUI) the children's output would land on the screen: it goes to the file $STUDYAPP_CHILD_LOG names."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    log = os.environ.get(CHILD_LOG_ENV)
+    if log:
+        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
     if niceness:
         os.nice(niceness)
 

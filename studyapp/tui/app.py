@@ -7,6 +7,7 @@ change it only through them, always with the operator as the actor.
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -210,6 +211,10 @@ def run_app(study_dir: Path | None = None, operator: str | None = None) -> int:
                     "their trials are pending again"
                 )
             prepare_for_child_processes()
+            # the policy and adaptation processes write to a log in the study folder, not over the screen
+            from studyapp.runner.isolated import CHILD_LOG_ENV
+
+            os.environ.setdefault(CHILD_LOG_ENV, str(study.path / "runner-children.log"))
             app = StudyApp(study, operator=operator, start_messages=messages)
             try:
                 app.run()
