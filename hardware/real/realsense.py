@@ -180,7 +180,7 @@ class RealSenseCamera:
         self._pointcloud = rs.pointcloud()
         self._align = rs.align(rs.stream.depth) if c.with_rgb else None
         self._playback = (device, playback, sync, started)
-        self._pipeline = _PlaybackHandle(started)
+        self._pipeline = _PlaybackHandle(playback, sync, started)
         self._replay_offset_s = None
 
     def _set_intrinsics(self, vsp) -> None:
@@ -309,12 +309,17 @@ class RealSenseCamera:
 
 
 class _PlaybackHandle:
-    """What disconnect() stops for a replay: the recording's started sensors."""
+    """What disconnect() stops for a replay: the recording's started sensors. A frame-by-frame playback blocks
+    until its frames are taken, so stopping it mid-file could wait forever: it is switched to real time and
+    the syncer drained first (measured: stopping a paused playback hangs; this does not)."""
 
-    def __init__(self, sensors) -> None:
-        self.sensors = sensors
+    def __init__(self, playback, sync, sensors) -> None:
+        self.playback, self.sync, self.sensors = playback, sync, sensors
 
     def stop(self) -> None:
+        self.playback.set_real_time(True)
+        while self.sync.try_wait_for_frames(50)[0]:
+            pass
         for sensor in self.sensors:
             sensor.stop()
             sensor.close()

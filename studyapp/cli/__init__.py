@@ -34,6 +34,8 @@ COMMAND_MODULES = [
     "studyapp.cli.train",
     "studyapp.cli.checkpoint",
     "studyapp.cli.bench",
+    "studyapp.cli.hardware",
+    "studyapp.cli.calibrate",
 ]
 
 

@@ -125,3 +125,50 @@ def load_current(path: Path, max_age: timedelta, *, camera_serial: str | None = 
             f"the calibration ({path}) is of camera {cal.camera_serial}, the lab's camera is {camera_serial}"
         )
     return cal
+
+
+def sphere_centre_camera(camera, *, radius_m: float, frames: int = 5) -> np.ndarray:
+    """Where the camera sees the calibration sphere's centre (camera frame): the nearest blob in each of
+    ``frames`` frames, fitted as a sphere, the median of the centres. ``camera`` streams with the identity as
+    its extrinsics (points in the camera's optical frame). Refuses a fit whose radius is off by > 30 %."""
+    from hardware.calibration import fit_sphere, nearest_blob
+
+    centres = []
+    for _ in range(frames):
+        pts = camera.get_frame().points_base
+        blob = nearest_blob(pts, depth_band_m=1.5 * radius_m)
+        c, r, _ = fit_sphere(blob)
+        if abs(r - radius_m) > 0.3 * radius_m:
+            raise UserError(
+                f"the nearest object is not the {radius_m * 100:.1f} cm sphere (fitted radius {r * 100:.1f} cm): "
+                "hold it closest to the camera, nothing in front of it"
+            )
+        centres.append(c)
+    return np.median(np.asarray(centres), axis=0)
+
+
+def read_pairs(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A CSV with columns base_x, base_y, base_z, camera_x, camera_y, camera_z (metres), one pair per row."""
+    import csv
+
+    cols = ("base_x", "base_y", "base_z", "camera_x", "camera_y", "camera_z")
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except FileNotFoundError:
+        raise UserError(f"--pairs {path}: no such file") from None
+    if not rows or any(c not in rows[0] for c in cols):
+        raise UserError(f"{path}: expected a header with {', '.join(cols)}")
+    try:
+        data = np.array([[float(r[c]) for c in cols] for r in rows])
+    except ValueError as exc:
+        raise UserError(f"{path}: {exc}") from None
+    if not np.all(np.isfinite(data)):
+        raise UserError(f"{path}: contains non-finite values")
+    return data[:, :3], data[:, 3:]
+
+
+def write_pairs(path: Path, base: np.ndarray, camera: np.ndarray) -> None:
+    lines = ["base_x,base_y,base_z,camera_x,camera_y,camera_z"]
+    lines += [",".join(f"{v:.6f}" for v in (*b, *c)) for b, c in zip(base, camera, strict=True)]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -7,3 +7,4 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "hardware" / "real"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "hardware"))
+sys.path.insert(0, str(Path(__file__).parent))

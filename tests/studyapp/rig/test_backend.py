@@ -6,15 +6,14 @@ from __future__ import annotations
 
 import json
 import threading
-import tomllib
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from rig_fixtures import _calibrate, _lab
 from synthetic_scene import STAMPS_MS, T_BASE_CAMERA, record_synthetic
 
 from hardware.real.realsense import RealSenseCamera, RealSenseConfig
-from studyapp.lab_settings import TEMPLATE, parse_lab_settings
 from studyapp.rig import calibration as cal
 from studyapp.rig.backend import KinematicArm, ReplayBackend, RigBackend, RigNotReady, shoulder_from_cloud
 from studyapp.rig.safety import ProtocolLimits
@@ -40,19 +39,6 @@ class _Arm(KinematicArm):
     def get_state(self):
         s = super().get_state()
         return replace(s, is_protective_stopped=self.stopped, safety_message="protective stop" * self.stopped)
-
-
-def _lab(tmp_path, **robot_safety):
-    data = tomllib.loads(TEMPLATE)
-    data["robot"]["safety"].update(robot_safety)
-    data["camera"]["crop_min_m"], data["camera"]["crop_max_m"] = [-0.5, -1.0, -0.1], [1.5, 1.0, 0.5]
-    return parse_lab_settings(data, source=tmp_path / "lab.toml")
-
-
-def _calibrate(tmp_path, lab) -> None:
-    base = np.random.default_rng(0).uniform(0, 1, (8, 3))
-    camera = (base - T_BASE_CAMERA[:3, 3]) @ T_BASE_CAMERA[:3, :3]
-    cal.save(cal.solve(base, camera, camera_serial=lab.camera.serial), lab.calibration_path())
 
 
 def _rig(tmp_path, arm=None, lab=None, **kw):
