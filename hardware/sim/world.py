@@ -413,6 +413,7 @@ class PyBulletWorld:
         self._delta = np.zeros(3)  # the compliant opening's displacement from the TCP, base frame
         self._hold_force = np.zeros(3)  # the fabric's pull on the gripper
         self._dislodged_s: float | None = None
+        self._deepest_s_m = 0.0  # the farthest the opening has been along the arm (from the hand tip)
 
         self._build_bodies()
         if self.tier == "cloth":
@@ -782,10 +783,15 @@ class PyBulletWorld:
                 self._fault = fault
                 self._protective_stop = self._protective_stop or "simulator fault"
         ring = gm.hem_ring(T_open)
-        was_in = self._tracker.state.inserted
+        before = self._tracker.state
         state = self._tracker.update(self._t, arm.centreline(), ring, T_open[:3, 2])
-        if was_in and not state.inserted and self._dislodged_s is None:
-            self._dislodged_s = self._t  # the hand came back out, or the opening slid off the arm
+        # dislodged: the sleeve has been past the hand and is off the arm now (the hand came back out through it,
+        # or it slid off); an opening that never got past the hand may come off and go back on as insertion goes on
+        if state.crossing_s_m is not None:
+            self._deepest_s_m = max(self._deepest_s_m, state.crossing_s_m)
+        past_hand = self._deepest_s_m > self.body.hand_length_m
+        if before.inserted and past_hand and not state.inserted and self._dislodged_s is None:
+            self._dislodged_s = self._t
         # the fast sleeve lies along the arm from the crossing just found
         gm.after_advance(T_open, kin, arm, state.crossing_s_m)
 

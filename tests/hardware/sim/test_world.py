@@ -70,6 +70,27 @@ def test_misaligned_approach_meets_the_hand_and_does_not_dress(fast_world, garme
     assert out.invalid_contact is None or out.invalid_contact == "garment_body"
 
 
+def test_pulling_the_sleeve_back_off_the_arm_dislodges_it(fast_world) -> None:
+    fast_world.reset(4, Scenario(garment="shirt", shoulder_rad=0.0, elbow_rad=0.3))
+    expert = _expert()
+    for _ in range(400):
+        fast_world.robot.send_pose_target(
+            expert.act(fast_world.robot.get_state(), fast_world.participant.landmarks())
+        )
+        fast_world.step()
+        if fast_world.ground_truth.get().dressing_ratio > 0.3:
+            break
+    assert fast_world.garment_dislodged_s is None  # dressing so far: nothing came off
+    lm = fast_world.participant.landmarks()
+    off = fast_world.robot.get_state().T_base_tcp.copy()
+    off[:3, 3] = lm.hand_tip + 0.15 * (lm.hand_tip - lm.wrist) / np.linalg.norm(lm.hand_tip - lm.wrist)
+    for _ in range(40):  # back out along the arm, past the hand tip
+        fast_world.robot.send_pose_target(off)
+        fast_world.step()
+    assert not fast_world.ground_truth.get().inserted
+    assert fast_world.garment_dislodged_s is not None
+
+
 def test_opening_sits_at_the_tcp_while_nothing_touches_it(fast_world) -> None:
     # the bundled policies were trained on the rigid hoop: with a still arm and no contact nothing has moved
     fast_world.reset(3, Scenario(garment="shirt"))
