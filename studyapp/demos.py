@@ -288,3 +288,261 @@ def record_sim_demos(
             summary.data_hash = store.data_hash()
     summary.wall_s = time.perf_counter() - t0
     return summary
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Live teleoperation of the simulated robot (the paper's 180 demonstrations were collected this way)
+
+LIVE_TELEOPS = ("spacemouse", "keyboard")
+BUTTON_DONE, BUTTON_DISCARD, BUTTON_QUIT = 0, 1, 2  # SpaceMouse: left / right button; both at once: quit
+
+
+@dataclass(frozen=True, kw_only=True)
+class TeleopScales:
+    """Full deflection -> these TCP speeds (the lab's [spacemouse] settings on the rig)."""
+
+    linear_scale_mps: float = 0.10
+    angular_scale_rad_s: float = 0.5
+
+
+def twist_target(T_base_tcp, twist, dt_s: float, scales: TeleopScales):
+    """The TCP target a base-frame twist in [-1, 1] asks for over one control period (translation added in the
+    base frame, rotation applied about the TCP's position in the base frame). (4, 4)."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    twist = np.asarray(twist, dtype=float)
+    T = np.array(T_base_tcp, dtype=float)
+    out = np.eye(4)
+    out[:3, 3] = T[:3, 3] + twist[:3] * scales.linear_scale_mps * dt_s
+    out[:3, :3] = Rotation.from_rotvec(twist[3:] * scales.angular_scale_rad_s * dt_s).as_matrix() @ T[:3, :3]
+    return out
+
+
+class LiveView:
+    """What the operator looks at: the rendered camera frame, in a window where a display exists, else written
+    to ``path`` (open it in an image viewer that reloads) about twice a second."""
+
+    def __init__(self, path: Path, *, every_s: float = 0.5) -> None:
+        self.path, self.every_s = path, every_s
+        self._t = 0.0
+        self._window = None
+        if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+            try:
+                import matplotlib.pyplot as plt
+
+                plt.ion()
+                _fig, ax = plt.subplots(num="studyapp demos: camera")
+                ax.set_axis_off()
+                self._window = (plt, ax, None)
+            except Exception:  # no GUI backend: fall back to the file
+                self._window = None
+
+    def show(self, rgb, text: str) -> None:
+        now = time.monotonic()
+        if rgb is None or now - self._t < self.every_s:
+            return
+        self._t = now
+        if self._window is not None:
+            plt, ax, im = self._window
+            if im is None:
+                im = ax.imshow(rgb)
+                self._window = (plt, ax, im)
+            else:
+                im.set_data(rgb)
+            ax.set_title(text)
+            plt.pause(0.001)
+        else:
+            import matplotlib.image
+
+            matplotlib.image.imsave(self.path, rgb)
+
+
+def make_live_teleop(teleop: str, lab=None):  # -> (hardware.contracts.Teleop, TeleopScales)
+    """The device for ``--teleop spacemouse|keyboard`` (the same adapters as on the rig)."""
+    if teleop == "spacemouse":
+        from hardware.real.spacemouse import SpaceMouseConfig, SpaceMouseTeleop
+
+        cfg = lab.spacemouse_config() if lab is not None else SpaceMouseConfig()
+        scales = (
+            TeleopScales(
+                linear_scale_mps=lab.spacemouse.linear_scale_mps,
+                angular_scale_rad_s=lab.spacemouse.angular_scale_rad_s,
+            )
+            if lab is not None
+            else TeleopScales()
+        )
+        return SpaceMouseTeleop(cfg), scales
+    if teleop == "keyboard":
+        from hardware.real.keyboard import KeyboardTeleop
+
+        return KeyboardTeleop(), TeleopScales()
+    raise UserError(f"--teleop: expected one of {LIVE_TELEOPS}, got {teleop!r}")
+
+
+def record_teleop_demos(
+    out: Path,
+    episodes: int,
+    *,
+    teleop: str = "spacemouse",
+    device=None,
+    scales: TeleopScales | None = None,
+    lab=None,
+    seed: int = 0,
+    tier: str = "fast",
+    store_images: bool = True,
+    operator: str | None = None,
+    max_steps: int | None = None,
+    num_points: int = 1024,
+    realtime: bool = True,
+    view: LiveView | None = None,
+    progress: Callable[[DemoSummary], None] | None = None,
+) -> DemoSummary:
+    """A person drives the simulated robot live with the SpaceMouse or the keyboard; the same store, episode
+    rule and static arm as the scripted recordings. Each step: the camera frame and the robot state are
+    recorded with the target the operator's twist asks for (the label), the target is sent, the world steps,
+    and (``realtime``) the loop waits out the control period. An episode ends kept when the sleeve is on (or on
+    the *done* button if the ground truth says dressed), discarded on an invalid contact, the *discard* button
+    or the step cap; the *quit* button (keyboard q, or both SpaceMouse buttons) ends the session."""
+    import numpy as np
+
+    from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
+    from policies.dataset import DemoStore, EpisodeInfo, StoreLockedError
+
+    episodes = whole("--episodes", episodes, lo=1)
+    max_steps = whole("--max-steps", MAX_STEPS if max_steps is None else max_steps, lo=1, hi=MAX_STEPS)
+    num_points = whole("--num-points", num_points, lo=16)
+    out = Path(out)
+    check_demo_store_path(out)
+    if device is None:
+        device, default_scales = make_live_teleop(teleop, lab)
+        scales = scales or default_scales
+    scales = scales or TeleopScales()
+    operator = operator or f"{teleop} ({getpass.getuser()})"
+    summary = DemoSummary()
+    t0 = time.perf_counter()
+    from hardware.contracts import DeviceError
+
+    try:
+        device.connect()
+    except DeviceError as exc:
+        hint = "; try --teleop keyboard" if teleop == "spacemouse" else ""
+        raise StateError(f"{exc}{hint}") from None
+    try:
+        with PyBulletWorld(WorldConfig(tier=tier)) as world:
+            world.reset(seed, Scenario())
+            if (out / "index.json").exists():
+                try:
+                    store = DemoStore.open(out, mode="a")
+                except StoreLockedError as exc:
+                    raise StateError(str(exc)) from None
+            else:
+                store = DemoStore.create(
+                    out, store_settings(world, store_images=store_images, num_points=num_points)
+                )
+            view = view if view is not None else (LiveView(out / "live_view.png") if realtime else None)
+            dt = world.config.control_dt_s
+            with store:
+                attempt = len(store.episodes)
+                quit_ = False
+                while summary.kept < episodes and not quit_:
+                    k = attempt
+                    attempt += 1
+                    garment = V.GARMENTS[k % len(V.GARMENTS)]
+                    body = V.BODY_MODELS[(k // len(V.GARMENTS)) % len(V.BODY_MODELS)]
+                    ep_seed = seed * SEED_STRIDE + k
+                    world.reset(ep_seed, Scenario(garment=garment, body_model=body))
+                    lm = world.participant.landmarks()
+                    writer = store.begin_episode(
+                        EpisodeInfo(
+                            garment=garment,
+                            body_model=body,
+                            arm_config={
+                                "shoulder_rad": float(lm.joint_positions_rad[0]),
+                                "elbow_rad": float(lm.joint_positions_rad[1]),
+                                "seed": float(ep_seed),
+                            },
+                            source="sim",
+                            operator=operator,
+                        )
+                    )
+                    complete = 1.0 - COMPLETE_MARGIN_M / lm.arm_length_m
+                    reason, pressed = "step_cap", ()
+                    gt = world.ground_truth.get()
+                    for _ in range(max_steps):
+                        t_step = time.monotonic()
+                        if (
+                            world.participant.is_moving
+                        ):  # the static-arm rule: demonstrations hold the arm still
+                            raise RuntimeError("the participant's arm moved during a demonstration")
+                        frame = world.camera.get_frame()
+                        state = world.robot.get_state()
+                        cmd = device.get_state()
+                        edges = [
+                            b and not (i < len(pressed) and pressed[i]) for i, b in enumerate(cmd.buttons)
+                        ]
+                        pressed = cmd.buttons
+                        both = len(cmd.buttons) > 1 and all(cmd.buttons[:2])
+                        if both or (len(edges) > BUTTON_QUIT and edges[BUTTON_QUIT]):
+                            reason, quit_ = "operator_quit", True
+                            break
+                        if len(edges) > BUTTON_DISCARD and edges[BUTTON_DISCARD]:
+                            reason = "operator_discard"
+                            break
+                        if edges and edges[BUTTON_DONE]:
+                            reason = "dressing_complete" if gt.dressing_ratio >= complete else "operator_done"
+                            break
+                        target = twist_target(state.T_base_tcp, cmd.twist, dt, scales)
+                        writer.add_step(
+                            points_base=frame.points_base,
+                            T_base_tcp=state.T_base_tcp,
+                            T_base_target=target,
+                            t_s=frame.timestamp_s,
+                            image=frame.rgb if store_images else None,
+                            signals={
+                                "progress_ratio": gt.dressing_ratio,
+                                "invalid_contact": float(gt.invalid_contact),
+                                "tool_force_n": float(np.linalg.norm(state.tool_force_n)),
+                            },
+                        )
+                        world.robot.send_pose_target(target)
+                        fault = world.step()
+                        gt = world.ground_truth.get()
+                        if view is not None:
+                            view.show(frame.rgb, f"{garment} on {body}: {gt.dressing_ratio:.0%}")
+                        if fault:
+                            reason = "simulator_fault"
+                            break
+                        if gt.invalid_contact:
+                            reason = "invalid_contact"
+                            break
+                        if gt.dressing_ratio >= complete:
+                            reason = "dressing_complete"
+                            break
+                        if realtime:
+                            time.sleep(max(0.0, dt - (time.monotonic() - t_step)))
+                    summary.reasons[reason] = summary.reasons.get(reason, 0) + 1
+                    if reason == "dressing_complete" and gt.insertion_success and writer.n_steps > 0:
+                        summary.steps += writer.n_steps
+                        writer.end(
+                            {
+                                "dressing_ratio": float(gt.dressing_ratio),
+                                "insertion_success": True,
+                                "termination_reason": reason,
+                                "seed": ep_seed,
+                                "tier": tier,
+                                "teleop": teleop,
+                                "motion": "static",
+                            }
+                        )
+                        summary.kept += 1
+                    else:
+                        writer.discard()
+                        summary.discarded += 1
+                    if progress is not None:
+                        progress(summary)
+                summary.data_hash = store.data_hash()
+    finally:
+        device.disconnect()
+    summary.wall_s = time.perf_counter() - t0
+    return summary

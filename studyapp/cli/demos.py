@@ -13,15 +13,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     dsub.required = True
     rec = dsub.add_parser("record", help="record demonstrations into an episode store (created or appended)")
     rec.add_argument(
-        "--backend", choices=["sim"], default="sim", help="sim (the rig's SpaceMouse comes later)"
+        "--backend",
+        choices=["sim"],
+        default="sim",
+        help="sim: the pybullet robot (driven by the expert, or live by a person with --teleop spacemouse|keyboard)",
     )
     rec.add_argument(
         "--teleop",
-        choices=["scripted", "dart", "exploratory"],
+        choices=["scripted", "dart", "exploratory", "spacemouse", "keyboard"],
         default="scripted",
         help="scripted: the simulator's expert, successes only; dart: the expert executed with injected "
-        "noise and labelled with its clean targets (recovery data, DART), successes only; exploratory: the expert with perturbations "
-        "and excursions, every episode kept (Diff-MPC's model-based data)",
+        "noise and labelled with its clean targets (recovery data, DART), successes only; exploratory: the expert "
+        "with perturbations and excursions, every episode kept (Diff-MPC's model-based data); spacemouse / "
+        "keyboard: you drive the simulated robot live (left button / space: done, right button / x: discard, "
+        "both buttons / q: quit), successes only",
+    )
+    rec.add_argument(
+        "--lab",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="lab settings for the SpaceMouse (deadzone, scales, axis yaw); default: the built-in values",
     )
     rec.add_argument("--episodes", type=int, required=True, metavar="N", help="episodes to keep")
     rec.add_argument(
@@ -59,7 +71,10 @@ def _angle_range(text: str) -> tuple[float, float]:
 def _record(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from studyapp.demos import record_sim_demos
+    from studyapp.demos import LIVE_TELEOPS, record_sim_demos
+
+    if args.teleop in LIVE_TELEOPS:
+        return _record_live(args)
 
     bar = None  # made at the first episode, so an argument error is not printed across a progress bar
 
@@ -89,6 +104,42 @@ def _record(args: argparse.Namespace) -> int:
     print(
         f"kept {s.kept} episodes ({s.steps} steps), discarded {s.discarded} ({s.reasons}) in {s.wall_s:.0f} s "
         f"({s.wall_s / max(s.kept, 1):.1f} s per kept episode)"
+    )
+    print(f"data hash {s.data_hash}")
+    return 0
+
+
+def _record_live(args: argparse.Namespace) -> int:
+    from studyapp.demos import record_teleop_demos
+
+    lab = None
+    if args.lab is not None:
+        from studyapp.lab_settings import load_lab_settings
+
+        lab = load_lab_settings(args.lab)
+    print(
+        f"driving the simulated robot with the {args.teleop}: done = left button / space, discard = right button "
+        "/ x, quit = both buttons / q; the camera view is a window, or live_view.png in the store without a display",
+        file=sys.stderr,
+    )
+
+    def progress(s) -> None:
+        print(f"  kept {s.kept}/{args.episodes}, discarded {s.discarded} ({s.reasons})", file=sys.stderr)
+
+    s = record_teleop_demos(
+        args.out,
+        args.episodes,
+        teleop=args.teleop,
+        lab=lab,
+        seed=args.seed,
+        tier=args.tier,
+        store_images=not args.no_images,
+        max_steps=args.max_steps,
+        num_points=args.num_points,
+        progress=progress,
+    )
+    print(
+        f"kept {s.kept} episodes ({s.steps} steps), discarded {s.discarded} ({s.reasons}) in {s.wall_s:.0f} s"
     )
     print(f"data hash {s.data_hash}")
     return 0
