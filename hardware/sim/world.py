@@ -5,7 +5,8 @@ One ``p.connect(p.DIRECT)`` client per world. ``reset(seed, scenario)`` rebuilds
 participant's arm and the hoop are kinematic: the robot's TCP follows targets within its speed limits, the arm
 follows its motion pattern, and only the cloth is simulated. In the fast tier the held opening is compliant: it
 hangs from the gripper through fabric slack and a spring (:class:`RobotConfig`), sits exactly at the TCP while
-nothing touches it, and is pushed by the participant's arm; that spring's pull is the tool force. Every advance checks the cloth for explosion and
+nothing touches it, and is dragged by the participant's arm once the arm is through it; that spring's pull is
+the tool force. Every advance checks the cloth for explosion and
 deep penetration; a fault freezes the world and is reported as ``simulator_fault`` (not a method's failure).
 """
 
@@ -411,6 +412,7 @@ class PyBulletWorld:
         self._invalid: str | None = None
         self._tracker = DressingTracker(self._kin.arm_length_m)
         self._delta = np.zeros(3)  # the compliant opening's displacement from the TCP, base frame
+        self._arm_holds_opening = False
         self._hold_force = np.zeros(3)  # the fabric's pull on the gripper
         self._dislodged_s: float | None = None
         self._deepest_s_m = 0.0  # the farthest the opening has been along the arm (from the hand tip)
@@ -774,7 +776,7 @@ class PyBulletWorld:
         # the tool (hoop + gripper) lies within this sphere; farther from the participant, there is no contact
         reach = self.spec.opening_radius_m + rc.gripper_length_m + rc.gripper_radius_m + 0.01
         near = float(sdf(T[:3, 3][None])[0]) <= reach + float(np.linalg.norm(self._delta))
-        self._settle_opening(sdf, T, near)
+        self._settle_opening(T, near)
         T_open = self.T_base_opening
         gm.after_advance(T_open, kin, arm, self._tracker.state.crossing_s_m)
         if elapsed > 0:
@@ -799,7 +801,7 @@ class PyBulletWorld:
         hoop_pen = grip_pen = 0.0
         if near:
             hoop_c = self._hoop_contact(sdf, T_open)
-            if not self._compliant:  # the rigid hoop pushes on the tool directly
+            if not self._arm_holds_opening:  # the rigid hoop pushes on the tool directly
                 force = force + hoop_c.force_n
             gpts = self._gripper_points(T)  # 3 sample rows share what one row of 6 at weight 0.5 carried
             grip_c = penalty_contact(
@@ -866,20 +868,15 @@ class PyBulletWorld:
         mag = ks * min(x, s) + k * max(0.0, x - s)
         return -mag * delta / x, (ks if x <= s else k)
 
-    def _settle_opening(self, sdf, T: np.ndarray, near: bool) -> None:
-        """Quasi-static: where the fabric's pull balances the participant's push on the opening (the cloth's own
-        dynamics are not modelled). With the arm through the opening the arm is rigid: the opening moves just
-        enough to keep the limb inside it (the least displacement, so the least pull); otherwise the rim is
-        pushed by the penalty contact, found by a damped fixed-point iteration from the last displacement."""
-        if not self._compliant or not near:
-            self._delta = np.zeros(3)
-            self._hold_force = np.zeros(3)
-            return
-        delta = self._held_by_the_arm(T)
-        if delta is None:
-            delta = self._pushed_by_contact(sdf, T)
-        self._delta = delta
-        self._hold_force = -self._hold_force_on_opening(delta)[0]  # on the gripper: toward the opening
+    def _settle_opening(self, T: np.ndarray, near: bool) -> None:
+        """Quasi-static, with the arm through the opening: the arm is rigid, so the opening moves just enough to
+        keep the limb inside it (the least displacement, so the least pull). Before insertion the rim meets the
+        hand as the rigid hoop did (the cloth tier's anchored hem does too, and a misaligned approach must snag
+        there in both tiers). The cloth's own dynamics are not modelled."""
+        delta = self._held_by_the_arm(T) if (self._compliant and near) else None
+        self._arm_holds_opening = delta is not None
+        self._delta = np.zeros(3) if delta is None else delta
+        self._hold_force = -self._hold_force_on_opening(self._delta)[0]  # on the gripper: toward the opening
 
     def _held_by_the_arm(self, T: np.ndarray) -> np.ndarray | None:
         """The least displacement (3,) that keeps the limb inside the opening, the arm being through it; None
@@ -912,28 +909,6 @@ class PyBulletWorld:
         if dist <= room:
             return np.zeros(3)
         return (dist - room) * e / dist
-
-    def _pushed_by_contact(self, sdf, T: np.ndarray) -> np.ndarray:
-        rc = self.config.robot
-        weight = 2 * math.pi * self.spec.opening_radius_m / 32 / 0.04
-        delta = self._delta.copy()
-        for _ in range(16):
-            T_open = self._shifted(T, delta)
-            pen = np.maximum(self.spec.hoop_tube_radius_m - sdf(hoop_points(self.spec, T_open)), 0.0)
-            contact = self._hoop_contact(sdf, T_open).force_n
-            hold, k_hold = self._hold_force_on_opening(delta)
-            residual = contact + hold
-            if float(np.linalg.norm(residual)) < 0.05:
-                break
-            k = k_hold + rc.contact_stiffness_n_per_m * weight * int(np.count_nonzero(pen))
-            step = residual / k
-            size = float(np.linalg.norm(step))
-            if size > 0.01:  # at most 1 cm an iteration: contact appears and vanishes between iterations
-                step *= 0.01 / size
-            delta = delta + step
-            if size < 1e-5:
-                break
-        return delta
 
     @staticmethod
     def _shifted(T: np.ndarray, delta: np.ndarray) -> np.ndarray:

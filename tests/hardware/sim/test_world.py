@@ -55,19 +55,14 @@ def test_good_approach_dresses_every_garment_on_every_body(fast_world, garment_n
 
 
 @pytest.mark.parametrize("garment_name", sorted(GARMENTS))
-def test_misaligned_approach_meets_the_hand_and_does_not_dress(fast_world, garment_name: str) -> None:
+def test_misaligned_approach_snags_on_the_hand_and_does_not_dress(fast_world, garment_name: str) -> None:
     fast_world.reset(5, Scenario(garment=garment_name, body_model="male_heavy"))
-    # the opening's rim meets the hand: the compliant opening is pushed aside (the rigid hoop jammed and
-    # protective-stopped here), the hand goes past it and nothing is dressed
-    pushed: list[float] = []
-    out = run_expert_trial(
-        fast_world,
-        _expert(garment(garment_name).opening_radius_m + 0.02),
-        on_step=lambda _k, w, _f: pushed.append(float(np.linalg.norm(w.opening_displacement_m))),
-    )
+    # the opening's rim meets the hand: it snags, the force rises, the trial stops and nothing is dressed (the
+    # opening yields only once the arm is through it, as the cloth tier's anchored hem does before)
+    out = run_expert_trial(fast_world, _expert(garment(garment_name).opening_radius_m + 0.02))
     assert not out.dressed and out.dressing_ratio == 0.0 and not out.insertion_success
-    assert max(pushed) > 0.01  # the hand pushed the rim by more than a centimetre
-    assert out.invalid_contact is None or out.invalid_contact == "garment_body"
+    assert out.peak_force_n > 40.0
+    assert out.invalid_contact == "garment_body" or out.protective_stop
 
 
 def test_pulling_the_sleeve_back_off_the_arm_dislodges_it(fast_world) -> None:
