@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+from pathlib import Path
 
 from policies.controller import HANDOVERS
 from studyapp.cli._common import add_study_arg, open_from, print_runner_event
@@ -14,7 +15,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run a participant's pending trials in schedule order")
     add_study_arg(p)
     p.add_argument("--participant", required=True, metavar="ID")
-    p.add_argument("--backend", default="sim", help="sim (the real rig adapter comes with the rig issue)")
+    p.add_argument(
+        "--backend",
+        default="sim",
+        choices=["sim", "real", "replay"],
+        help="sim (pybullet, virtual participants only), real (the UR10e, D435i and SpaceMouse of the lab "
+        "settings: see `studyapp hardware check`), replay (the camera side of a trial from --recording)",
+    )
+    p.add_argument(
+        "--recording",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="with --backend replay: a camera recording",
+    )
     p.add_argument("--tier", choices=["fast", "cloth"], default="fast", help="simulation fidelity")
     p.add_argument("--limit", type=int, default=None, metavar="K", help="at most K trials")
     _add_pacing(p, default="realtime")
@@ -93,6 +107,7 @@ def _run(args: argparse.Namespace) -> int:
                 backend_name=args.backend,
                 tier=args.tier,
                 settings=LoopSettings(pacing=args.pacing, handover=args.handover),
+                recording=args.recording,
                 on_event=print_runner_event,
                 stop=stop,
                 limit=args.limit,

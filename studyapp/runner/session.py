@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from protocols import vocabulary as V
@@ -33,7 +34,8 @@ BACKENDS: dict[str, str] = {
     "real": "studyapp.rig.backend:make_rig_backend",  # the UR10e, D435i and the lab settings
     "replay": "studyapp.rig.backend:make_replay_backend",  # the camera side of a trial from a recording
 }
-SIMULATED_BACKENDS = frozenset({"sim"})  # their outcomes are the simulator's: virtual participants only
+# Their outcomes are not a real person's (the simulator's; a replayed camera's): virtual participants only.
+SIMULATED_BACKENDS = frozenset({"sim", "replay"})
 
 
 def make_backend(name: str, **kwargs: Any):  # -> TrialBackend
@@ -205,13 +207,21 @@ class TrialSession:
         settings: LoopSettings | None = None,
         on_event: Callable[[RunnerEvent], None] | None = None,
         operator: str | None = None,
+        recording: Path | None = None,
     ) -> None:
         from studyapp.runner.methods import make_loader
 
         self.study = study
         self.settings = settings or LoopSettings(pacing="realtime")
         isolate = self.settings.pacing == "realtime"
-        self.backend = make_backend(backend_name, tier=tier)
+        # The rig compares the robot's safety configuration with this study's protocol and records the camera
+        # into its folder; a replay reads the camera side of a trial from ``recording``.
+        options: dict[str, Any] = {}
+        if backend_name == "real":
+            options["study"] = study
+        elif backend_name == "replay":
+            options["recording"] = recording
+        self.backend = make_backend(backend_name, tier=tier, **options)
         self.adapters = make_adapter_factory(isolate=isolate)
         self.runner = TrialRunner(
             study,
@@ -285,6 +295,7 @@ def run_participant(
     stop: StopRequest | None = None,
     limit: int | None = None,
     operator: str | None = None,
+    recording: Path | None = None,
 ) -> RunSummary:
     """Run a participant's pending trials in schedule order, one after the other (``settings`` None: lockstep,
     as a walk-through; `studyapp run` passes real time)."""
@@ -298,6 +309,7 @@ def run_participant(
         settings=settings or LoopSettings(),
         on_event=on_event,
         operator=operator,
+        recording=recording,
     ) as session:
         for trial in pending_trials(study, participant):
             if stop is not None and stop.is_set():
