@@ -149,6 +149,10 @@ class StudyApp(App):
                 )
             return self._session
 
+    def open_session(self) -> Any | None:
+        """The session if one is open (never builds one: safe on the UI thread)."""
+        return self._session
+
     def _runner_event(self, event: Any) -> None:  # on the runner's thread: never block here
         sink = self._sink
         if sink is not None:

@@ -44,6 +44,9 @@ class LiveTrialScreen(Screen[str]):
         Binding("x", "stop", "Stop", show=False, priority=True),
         Binding("escape", "escape", "Stop/Back", show=False, priority=True),
         Binding("o", "outcome", "Enter outcome"),
+        # On the rig the operator tells the runner what the paper's operator saw (the simulator knows itself)
+        Binding("i", "confirm('insertion')", "Hand in sleeve"),
+        Binding("k", "confirm('dressed')", "Dressed"),
         Binding("enter", "close", "Back"),
     ]
 
@@ -196,7 +199,26 @@ class LiveTrialScreen(Screen[str]):
             return self.done
         if action == "outcome":
             return self.done and self.result is not None and not self.result.committed
+        if action == "confirm":  # rig only (hidden in simulation); greyed once the trial ended
+            if self._operator_confirms() is None:
+                return False
+            return None if self.done else True
         return True
+
+    def _operator_confirms(self):  # the backend of this session, where insertion and dressing are confirmed
+        backend = getattr(self.app.open_session(), "backend", None)
+        return backend if hasattr(backend, "confirm_insertion") else None
+
+    def action_confirm(self, what: str) -> None:
+        backend = self._operator_confirms()
+        if backend is None or self.done:
+            return
+        if what == "insertion":
+            backend.confirm_insertion()
+            self.query_one(Log).write_line("operator: the hand is through the sleeve opening")
+        else:
+            backend.confirm_dressed()
+            self.query_one(Log).write_line("operator: the sleeve is on up to the shoulder")
 
     def action_stop(self) -> None:
         if self.done or self.stop.is_set():

@@ -176,3 +176,67 @@ async def _refused(study) -> None:
         assert "real participant" in session.check_notes["participant"]
         await pilot.press("y")  # ticking it by hand does not undo the refusal
         assert session.checks["participant"] is False and session.check_action("start", ()) is None
+
+
+def test_on_the_rig_the_operator_confirms_insertion_and_dressing_from_the_live_view(enrolled) -> None:
+    asyncio.run(_rig_confirmations(enrolled))
+
+
+async def _rig_confirmations(study) -> None:
+    from .conftest import FakeSession
+
+    class Confirmations:  # the rig backend's operator hooks (studyapp.rig.backend.RigBackend)
+        def __init__(self) -> None:
+            self.calls: list[str] = []
+
+        def confirm_insertion(self) -> None:
+            self.calls.append("insertion")
+
+        def confirm_dressed(self) -> None:
+            self.calls.append("dressed")
+
+    rig = Confirmations()
+
+    def factory(study, *, operator, on_event):
+        session = FakeSession(study, operator=operator, on_event=on_event, speed_mps=0.02)
+        session.backend = rig
+        return session
+
+    app = make_app(study, factory=factory)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.pause()
+        app.action_session("P01")
+        await pilot.pause()
+        session = app.screen
+        await wait_for(
+            pilot, lambda: session.checks["backend"] and session.checks["checkpoint"], what="preflight"
+        )
+        await pilot.press("g", "y", "s")
+        live = app.screen
+        assert isinstance(live, LiveTrialScreen)
+        await wait_for(pilot, lambda: live.state.telemetry_samples >= 2, what="telemetry")
+        assert live.check_action("confirm", ("insertion",)) is True
+        await pilot.press("i", "k")
+        assert rig.calls == ["insertion", "dressed"]
+        await pilot.press("space")
+        await wait_for(pilot, lambda: live.done, what="the stop")
+        assert live.check_action("confirm", ("dressed",)) is None  # greyed once the trial ended
+
+
+def test_in_simulation_there_is_nothing_for_the_operator_to_confirm(enrolled) -> None:
+    async def go() -> None:
+        app = make_app(enrolled)
+        async with app.run_test(size=(80, 24)) as pilot:
+            await pilot.pause()
+            app.action_session("P01")
+            await pilot.pause()
+            session = app.screen
+            await wait_for(pilot, lambda: session.checks["backend"], what="preflight")
+            await pilot.press("g", "y", "s")
+            live = app.screen
+            await wait_for(pilot, lambda: live.state.telemetry_samples >= 1, what="telemetry")
+            assert live.check_action("confirm", ("insertion",)) is False  # hidden: the simulator knows itself
+            await pilot.press("space")
+            await wait_for(pilot, lambda: live.done, what="the stop")
+
+    asyncio.run(go())
