@@ -27,10 +27,20 @@ from studyapp.tui.screens.reports import ReportsScreen
 SessionFactory = Callable[..., Any]  # (study, *, operator, on_event) -> a TrialSession
 
 
-def default_session_factory(study: StudyHandle, *, operator: str, on_event: Callable[[Any], None]) -> Any:
-    from studyapp.live import open_trial_session
+def session_factory_for(backend_name: str = "sim", tier: str = "fast") -> SessionFactory:
+    """The app's trials on this backend: sim (pybullet), real (the rig of the lab settings)."""
 
-    return open_trial_session(study, operator=operator, on_event=on_event, backend_name="sim", tier="fast")
+    def make(study: StudyHandle, *, operator: str, on_event: Callable[[Any], None]) -> Any:
+        from studyapp.live import open_trial_session
+
+        return open_trial_session(
+            study, operator=operator, on_event=on_event, backend_name=backend_name, tier=tier
+        )
+
+    return make
+
+
+default_session_factory = session_factory_for("sim")
 
 
 class StudyApp(App):
@@ -191,7 +201,7 @@ def prepare_for_child_processes() -> None:
     resource_tracker.ensure_running()
 
 
-def run_app(study_dir: Path | None = None, operator: str | None = None) -> int:
+def run_app(study_dir: Path | None = None, operator: str | None = None, backend: str = "sim") -> int:
     """Open the study (the embedded default one when none is given), take its writer lock and run the app."""
     from studyapp.app_lock import StudyLock
     from studyapp.study import default_actor, open_study, recover_interrupted
@@ -219,7 +229,15 @@ def run_app(study_dir: Path | None = None, operator: str | None = None) -> int:
             from studyapp.runner.isolated import CHILD_LOG_ENV
 
             os.environ.setdefault(CHILD_LOG_ENV, str(study.path / "runner-children.log"))
-            app = StudyApp(study, operator=operator, start_messages=messages)
+            from studyapp.runner.session import SIMULATED_BACKENDS
+
+            app = StudyApp(
+                study,
+                operator=operator,
+                start_messages=messages,
+                session_factory=session_factory_for(backend),
+                simulated_backend=backend in SIMULATED_BACKENDS,
+            )
             try:
                 app.run()
             finally:
