@@ -22,6 +22,14 @@ STATIC_PROTOCOL = Path(__file__).resolve().parents[2] / "protocols" / "examples"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tier", choices=["fast", "cloth"], default="fast")
+    parser.add_argument(
+        "--backend",
+        choices=["sim", "real", "replay"],
+        default="sim",
+        help="sim (default), real (the rig of the lab settings: the robot moves, with no participant), or "
+        "replay (the camera side from --recording)",
+    )
+    parser.add_argument("--recording", type=Path, default=None, metavar="FILE", help="with --backend replay")
     parser.add_argument("--method", default="ours", help="method key (default ours: policy + TA)")
     parser.add_argument("--pacing", choices=["realtime", "lockstep"], default="realtime")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
@@ -141,7 +149,10 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
             trial = next(r for r in schedule_rows(study, "P01") if r["method"] == args.method)
             isolate = isolate and args.pacing == "realtime"
             loaded, weights = _loaded(args.method, study.path, isolate=isolate)
-            backend = make_backend("sim", tier=args.tier)
+            options = {"real": {"study": study}, "replay": {"recording": args.recording}}.get(
+                args.backend, {}
+            )
+            backend = make_backend(args.backend, tier=args.tier, **options)
             adapters = make_adapter_factory(isolate=isolate)
             if loaded.checkpoint_sha256 is None:
                 import dataclasses
@@ -170,6 +181,7 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
         "method": args.method,
         "weights": weights,
         "tier": args.tier,
+        "backend": args.backend,
         "pacing": args.pacing,
         "inference_in": "process" if isolate else "thread",
         "handover": getattr(args, "handover", "bridge") if args.pacing == "realtime" else None,
@@ -197,7 +209,8 @@ def _f(v: Any, fmt: str = ".1f") -> str:
 def format_text(r: dict[str, Any]) -> str:
     m = r["machine"]
     lines = [
-        f"bench loop: one {r['tier']} simulated trial of {r['method']}, {r['pacing']} pacing, weights: {r['weights']}",
+        f"bench loop: one trial of {r['method']} on the {r.get('backend', 'sim')} backend ({r['tier']} tier in "
+        f"simulation), {r['pacing']} pacing, weights: {r['weights']}",
         f"  machine: {m['platform']}, {m['cpus']} CPUs, torch threads {m['torch_threads']}; reference "
         f"(robust_laplacian, 1024 points) {_f(m.get('reference_laplacian_1024_ms'), '.1f')} ms (SPEC: 17 ms)",
         "  every rate and latency below is by the wall clock (perf_counter_ns); [sim] by the simulator's clock",

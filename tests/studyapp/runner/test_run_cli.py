@@ -105,3 +105,9 @@ def test_bench_loop_json_reports_wall_clock_figures(capsys) -> None:
     assert r["tick_period_ms_p50"] > 0 and r["tick_period_ms_max"] >= r["tick_period_ms_p50"]
     assert r["adaptation_rate_hz"] is None  # no adaptation in this method
     assert 0 <= r["late_tick_fraction"] <= 1 and r["stale_commands"] >= 0
+
+
+def test_bench_loop_on_the_replay_backend_needs_its_recording(capsys) -> None:
+    assert main(["bench", "loop", "--backend", "replay"]) == 2
+    err = capsys.readouterr().err
+    assert "--backend replay needs --recording FILE" in err and "Traceback" not in err
