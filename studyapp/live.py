@@ -122,6 +122,30 @@ class LiveState:
         self.log.append(f"{t:6.2f} s  {text}")
 
 
+class Batch(list):
+    """A batch of runner events, numbered in the order the throttle took it (``seq`` from 0)."""
+
+    seq: int = 0
+
+
+class InOrder:
+    """Hands batches on in the order they were taken. Batches are posted from two threads (the runner's, and the
+    UI's flush timer), and Textual queues a post from another thread later than one from its own, so a later
+    batch can arrive first; it waits here until the ones before it have come."""
+
+    def __init__(self) -> None:
+        self._next = 0
+        self._early: dict[int, Batch] = {}
+
+    def accept(self, batch: Batch) -> list[Batch]:
+        self._early[batch.seq] = batch
+        ready = []
+        while self._next in self._early:
+            ready.append(self._early.pop(self._next))
+            self._next += 1
+        return ready
+
+
 class EventThrottle:
     """Called on the runner's thread: passes events on in batches, telemetry at most every ``interval_s``.
 
@@ -135,7 +159,13 @@ class EventThrottle:
         self.interval_s = interval_s
         self._buffer: list[Any] = []
         self._last = 0.0
+        self._taken = 0
         self._lock = threading.Lock()
+
+    def _take(self) -> Batch:
+        batch = Batch(self._buffer)
+        batch.seq, self._taken, self._buffer = self._taken, self._taken + 1, []
+        return batch
 
     def __call__(self, event: Any) -> None:
         now = time.monotonic()
@@ -143,13 +173,13 @@ class EventThrottle:
             self._buffer.append(event)
             if event.kind == "telemetry" and now - self._last < self.interval_s:
                 return
-            batch, self._buffer, self._last = self._buffer, [], now
+            batch, self._last = self._take(), now
         self.emit(batch)
 
     def flush(self) -> None:
         with self._lock:
-            batch, self._buffer = self._buffer, []
-        if batch:
+            batch = self._take() if self._buffer else None
+        if batch is not None:
             self.emit(batch)
 
 

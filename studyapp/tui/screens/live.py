@@ -14,7 +14,7 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import Screen
 from textual.widgets import Footer, Header, Log, ProgressBar, Sparkline, Static
 
-from studyapp.live import EventThrottle, LiveState, motion_cue
+from studyapp.live import EventThrottle, InOrder, LiveState, motion_cue
 from studyapp.tui.guard import describe
 from studyapp.tui.messages import RunnerEvents, TrialDone
 
@@ -85,6 +85,7 @@ class LiveTrialScreen(Screen[str]):
         self.app.trial_running = True
         self.app.active_stop = self.stop
         self.app.refresh_bindings()
+        self.in_order = InOrder()
         self.throttle = EventThrottle(lambda batch: self.post_message(RunnerEvents(batch)), interval_s=0.1)
         self.app.set_event_sink(self.throttle)
         self.query_one(Log).write_line(f"trial {self.row['trial_id']}: preflight (loading the method)…")
@@ -116,8 +117,9 @@ class LiveTrialScreen(Screen[str]):
     def on_runner_events(self, message: RunnerEvents) -> None:
         log = self.query_one(Log)
         before = len(self.state.log)
-        for e in message.events:
-            self.state.apply(e)
+        for batch in self.in_order.accept(message.events):  # a later batch may overtake an earlier one
+            for e in batch:
+                self.state.apply(e)
         for line in self.state.log[before:]:
             log.write_line(line)
         self._draw()

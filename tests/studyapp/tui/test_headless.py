@@ -142,3 +142,26 @@ def test_a_background_thread_can_post_while_the_lock_is_held() -> None:
         t.join()
     throttle.flush()
     assert len(got) == 400
+
+
+def test_batches_taken_by_two_threads_are_applied_in_the_order_they_were_taken() -> None:
+    # The runner's thread and the UI's flush timer both take batches; Textual queues the runner thread's post
+    # later than the UI's own, so a later batch can arrive first (a snapshot once showed a stale 18 % that way).
+    from studyapp.live import EventThrottle, InOrder
+
+    posted: list = []
+    throttle = EventThrottle(posted.append, interval_s=10.0)
+
+    class E:
+        def __init__(self, kind: str, n: int) -> None:
+            self.kind, self.n = kind, n
+
+    throttle(E("phase", 0))  # taken at once: batch 0
+    throttle(E("telemetry", 1))
+    throttle.flush()  # batch 1
+    throttle(E("telemetry", 2))
+    throttle(E("trial_finished", 3))  # batch 2
+    assert [b.seq for b in posted] == [0, 1, 2]
+    order = InOrder()
+    applied = [e.n for b in (posted[1], posted[2], posted[0]) for batch in order.accept(b) for e in batch]
+    assert applied == [0, 1, 2, 3]  # batch 1 and 2 waited for batch 0
