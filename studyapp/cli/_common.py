@@ -28,7 +28,9 @@ def print_runner_event(e) -> None:
     """How the command line shows a trial as it runs (the TUI renders the same events its own way)."""
     if e.kind == "trial_started":
         # the blinded code only: a participant may see the screen (exports and reports reveal the method)
-        print(f"\ntrial {e.trial_id}: method {e.method_code or '?'} (attempt id {e.attempt_id}) ...", flush=True)
+        print(
+            f"\ntrial {e.trial_id}: method {e.method_code or '?'} (attempt id {e.attempt_id}) ...", flush=True
+        )
     elif e.kind == "phase":
         print(f"  {e.t_s:5.2f} s  sleeve inserted; the arm starts its motion", flush=True)
     elif e.kind == "safety":

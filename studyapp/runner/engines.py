@@ -336,7 +336,9 @@ def run_sweep(
                 report(trial, skipped=str(exc))
                 continue
             try:
-                attempt, lock = open_attempt(study, trial, backend="sim", tier=tier, simulated=True, actor=actor)
+                attempt, lock = open_attempt(
+                    study, trial, backend="sim", tier=tier, simulated=True, actor=actor
+                )
             except StateError as exc:  # another driver has it (several writing one PostgreSQL study)
                 report(trial, skipped=str(exc))
                 continue
