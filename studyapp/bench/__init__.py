@@ -16,6 +16,10 @@ BENCHES: dict[str, tuple[str, str]] = {
         "studyapp.bench.loop",
         "one simulated trial through the runner: achieved rates, latencies, misses",
     ),
+    "tui": (
+        "studyapp.bench.tui",
+        "the app's cost to the loop: one real-time trial without the app and with its live view drawing",
+    ),
     "sim": ("studyapp.bench.sim", "one 500-step simulated trial: physics, rendering and point-cloud time"),
     "motion": (
         "studyapp.bench.motion",
