@@ -1,7 +1,12 @@
 """The live trial view: phase, dressing progress, force and momentum against their limits (plots), the stall
 timer, the adaptation correction (trusted or held), achieved loop rates, an event log, and the participant's
-motion cue. The runner runs in a thread worker; its events arrive as messages at <= 10 Hz and only update the
-widgets. Space (or x, or escape) stops the robot in the cycle the request arrives, at every moment."""
+motion cue. The runner runs in a thread worker; its events arrive as messages at <= 5 Hz and only update the
+widgets. Space (or x, or escape) stops the robot in the cycle the request arrives, at every moment.
+
+Drawing shares the control thread's process (and, on two cores, its CPU), so it is kept cheap: every widget of
+the view has a fixed size, a widget is updated only when its text changed, and updates ask for no layout pass
+(Textual's layout and full-screen render were most of the app's cost while a trial ran: measured by
+``studyapp bench tui``)."""
 
 from __future__ import annotations
 
@@ -13,6 +18,8 @@ from textual.binding import Binding, BindingType
 from textual.containers import Horizontal, Vertical
 from textual.screen import Screen
 from textual.widgets import Footer, Header, Log, ProgressBar, Sparkline, Static
+
+DRAW_INTERVAL_S = 0.2  # runner events reach the view in batches at this interval (any non-telemetry at once)
 
 from studyapp.live import EventThrottle, InOrder, LiveState, motion_cue
 from studyapp.tui.guard import describe
@@ -61,6 +68,7 @@ class LiveTrialScreen(Screen[str]):
         self.result: Any = None
         self.error: str | None = None
         self.done = False
+        self._shown: dict[str, Any] = {}  # what each widget shows now (a widget is updated only on a change)
 
     def compose(self) -> ComposeResult:
         yield Header()
@@ -86,13 +94,15 @@ class LiveTrialScreen(Screen[str]):
         self.app.active_stop = self.stop
         self.app.refresh_bindings()
         self.in_order = InOrder()
-        self.throttle = EventThrottle(lambda batch: self.post_message(RunnerEvents(batch)), interval_s=0.1)
+        self.throttle = EventThrottle(
+            lambda batch: self.post_message(RunnerEvents(batch)), interval_s=DRAW_INTERVAL_S
+        )
         self.app.set_event_sink(self.throttle)
         self.query_one(Log).write_line(f"trial {self.row['trial_id']}: preflight (loading the method)…")
         self._draw()
         self._cue_timer = self.set_interval(0.25, self._draw_cue)
-        # the throttle's trailing samples (a runner that went quiet) are fetched at the same 10 Hz
-        self._flush_timer = self.set_interval(0.1, self.throttle.flush)
+        # the throttle's trailing samples (a runner that went quiet) are fetched at the same rate
+        self._flush_timer = self.set_interval(DRAW_INTERVAL_S, self.throttle.flush)
         self._run(self.row["trial_id"])
 
     @work(thread=True, exclusive=True, group="trial", exit_on_error=False)
@@ -146,7 +156,14 @@ class LiveTrialScreen(Screen[str]):
         self.app.trial_ended()
         self.refresh_bindings()
 
-    # -- drawing (only what the state says; called per batch, <= ~10 Hz) ---------------------------------------
+    # -- drawing (only what the state says; called per batch, <= ~5 Hz) ----------------------------------------
+    def _show(self, widget_id: str, text: str, *, layout: bool = False) -> None:
+        """Show ``text`` in a Static: nothing is redrawn when it did not change, and no layout pass unless asked
+        (the view's Statics have fixed sizes; the status line's length changes only when the trial ends)."""
+        if self._shown.get(widget_id) != text:
+            self._shown[widget_id] = text
+            self.query_one(f"#{widget_id}", Static).update(text, layout=layout)
+
     def _draw(self) -> None:
         s = self.state
         if self.done:
@@ -164,17 +181,22 @@ class LiveTrialScreen(Screen[str]):
             head = "[b red]STOPPING[/b red] · the robot halts in this cycle"
         else:
             head = f"[b]{s.phase.replace('_', ' ').upper()}[/b] · t {s.t_s:5.1f} s"
-        self.query_one("#status", Static).update(
-            f"Trial {self.row['trial_id']} · method [b]{self.row['method_code']}[/b] · {head}"
+        running = not (self.done or self.stop.is_set())
+        self._show(
+            "status",
+            f"Trial {self.row['trial_id']} · method [b]{self.row['method_code']}[/b] · {head}",
+            layout=not running,
         )
-        self.query_one("#progress", ProgressBar).update(progress=max(0.0, min(1.0, s.dressing_ratio or 0.0)))
-        self.query_one("#force-label", Static).update(
-            f"tool force {_vs_limit(s.force_n, s.max_force_n, 'N')}"
+        progress = round(max(0.0, min(1.0, s.dressing_ratio or 0.0)), 3)
+        if self._shown.get("progress") != progress:
+            self._shown["progress"] = progress
+            self.query_one("#progress", ProgressBar).update(progress=progress)
+        self._show("force-label", f"tool force {_vs_limit(s.force_n, s.max_force_n, 'N')}")
+        self._show(
+            "momentum-label", f"joint momentum {_vs_limit(s.momentum_kgms, s.max_momentum_kgms, 'kg m/s')}"
         )
-        self.query_one("#momentum-label", Static).update(
-            f"joint momentum {_vs_limit(s.momentum_kgms, s.max_momentum_kgms, 'kg m/s')}"
-        )
-        if s.force_history:
+        if s.force_history and self._shown.get("history") != s.telemetry_samples:
+            self._shown["history"] = s.telemetry_samples
             self.query_one("#force", Sparkline).data = list(s.force_history)
             self.query_one("#momentum", Sparkline).data = list(s.momentum_history)
         stall = _vs_limit(s.stall_s, s.stall_timeout_s, "s") if s.stall_s is not None else "–"
@@ -183,14 +205,14 @@ class LiveTrialScreen(Screen[str]):
             corr += f" {s.correction_mm:.1f} mm {s.correction_deg or 0.0:.1f}°"
         late = s.late_ticks if s.late_ticks is not None else "–"
         rates = f"loop {_hz(s.tick_hz)} · TA {_hz(s.fresh_correction_hz)} · chunk {_hz(s.chunk_hz)} Hz · late {late}"
-        self.query_one("#figures", Static).update(f"stall {stall}\ncorrection {corr}\n{rates}")
+        self._show("figures", f"stall {stall}\ncorrection {corr}\n{rates}")
 
     def _draw_cue(self) -> None:
         s = self.state
         cue = motion_cue(self.row["motion"], s.phase, s.t_s, s.t_motion_s)
-        self.query_one("#cue-headline", Static).update(cue.headline)
-        self.query_one("#cue-beat", Static).update(cue.beat)
-        self.query_one("#cue-detail", Static).update(cue.detail)
+        self._show("cue-headline", cue.headline)
+        self._show("cue-beat", cue.beat)
+        self._show("cue-detail", cue.detail)
 
     # -- keys -------------------------------------------------------------------------------------------------
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
