@@ -19,8 +19,10 @@ episodes with the arm moving, at most ``max_steps`` steps each, and *every* epis
 
 from __future__ import annotations
 
+import functools
 import getpass
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -48,6 +50,7 @@ class DemoSummary:
     wall_s: float = 0.0
     reasons: dict[str, int] = field(default_factory=dict)
     data_hash: str = ""
+    last_reason: str = ""  # how the latest episode ended (a key of ``reasons``)
 
 
 def store_settings(world: Any, *, store_images: bool, num_points: int = 1024):  # -> StoreSettings
@@ -70,6 +73,24 @@ def store_settings(world: Any, *, store_images: bool, num_points: int = 1024):  
             "renderer": "ER_TINY_RENDERER",
             "images": store_images,
         },
+    )
+
+
+def _episode_info(garment: str, body: str, lm: Any, ep_seed: int, operator: str):  # -> EpisodeInfo
+    """What an episode of a simulated recording is: its garment, body model, the arm's posture as the reset
+    world has it (``lm``: its ArmLandmarks) and the scenario seed, and who drove it."""
+    from policies.dataset import EpisodeInfo
+
+    return EpisodeInfo(
+        garment=garment,
+        body_model=body,
+        arm_config={
+            "shoulder_rad": float(lm.joint_positions_rad[0]),
+            "elbow_rad": float(lm.joint_positions_rad[1]),
+            "seed": float(ep_seed),
+        },
+        source="sim",
+        operator=operator,
     )
 
 
@@ -113,7 +134,7 @@ def record_sim_demos(
     from hardware.sim.expert import DARTExpert, ExploratoryExpert, ScriptedExpert
     from hardware.sim.motions import MotionSpec
     from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
-    from policies.dataset import DemoStore, EpisodeInfo, StoreLockedError
+    from policies.dataset import DemoStore, StoreLockedError
 
     episodes = whole("--episodes", episodes, lo=1)
     if teleop not in TELEOPS:
@@ -209,18 +230,7 @@ def record_sim_demos(
                     else ScriptedExpert()
                 )
                 lm = world.participant.landmarks()
-                info = EpisodeInfo(
-                    garment=garment,
-                    body_model=body,
-                    arm_config={
-                        "shoulder_rad": float(lm.joint_positions_rad[0]),
-                        "elbow_rad": float(lm.joint_positions_rad[1]),
-                        "seed": float(ep_seed),
-                    },
-                    source="sim",
-                    operator=operator,
-                )
-                writer = store.begin_episode(info)
+                writer = store.begin_episode(_episode_info(garment, body, lm, ep_seed, operator))
                 reason = "step_cap"
                 gt = world.ground_truth.get()
                 complete = 1.0 - COMPLETE_MARGIN_M / lm.arm_length_m
@@ -358,6 +368,55 @@ class LiveView:
             matplotlib.image.imsave(self.path, rgb)
 
 
+class TeleopControl:
+    """The operator's requests to a live recording, from another thread (the terminal app's keys); the loop
+    takes at most one at each control step. ``done`` ends the episode (kept when the sleeve is on, as the done
+    button), ``drop`` discards it (the discard button), ``redo`` discards it and starts the same scenario again,
+    ``stop`` ends the session (the episode under way is discarded; it stays requested once asked)."""
+
+    REQUESTS = ("done", "drop", "redo", "stop")
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._pending: str | None = None
+        self._stop = threading.Event()
+
+    def request(self, what: str) -> None:
+        if what not in self.REQUESTS:
+            raise ValueError(f"request: expected one of {self.REQUESTS}, got {what!r}")
+        with self._lock:
+            self._pending = what
+        if what == "stop":
+            self._stop.set()
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop.is_set()
+
+    def take(self) -> str | None:
+        """The pending request (then cleared), ``"stop"`` for good once the session was asked to stop."""
+        with self._lock:
+            what, self._pending = self._pending, None
+        return "stop" if self._stop.is_set() else what
+
+
+@dataclass(frozen=True, kw_only=True)
+class TeleopStep:
+    """One control step of a live recording as the operator sees it (``step`` 0: the episode has begun)."""
+
+    episode: int  # 1-based count of this session's episodes, kept, discarded and re-recorded alike
+    garment: str
+    body_model: str
+    seed: int
+    step: int  # steps recorded in this episode
+    duration_s: float  # the episode's recorded length: steps x the control period
+    twist: Any  # (6,) the device's twist, [-1, 1]
+    buttons: tuple[bool, ...]
+    dressing_ratio: float
+    kept: int
+    discarded: int
+
+
 def make_live_teleop(teleop: str, lab=None):  # -> (hardware.contracts.Teleop, TeleopScales)
     """The device for ``--teleop spacemouse|keyboard`` (the same adapters as on the rig)."""
     if teleop == "spacemouse":
@@ -397,17 +456,23 @@ def record_teleop_demos(
     realtime: bool = True,
     view: LiveView | None = None,
     progress: Callable[[DemoSummary], None] | None = None,
+    control: TeleopControl | None = None,
+    on_step: Callable[[TeleopStep], None] | None = None,
 ) -> DemoSummary:
     """A person drives the simulated robot live with the SpaceMouse or the keyboard; the same store, episode
     rule and static arm as the scripted recordings. Each step: the camera frame and the robot state are
     recorded with the target the operator's twist asks for (the label), the target is sent, the world steps,
     and (``realtime``) the loop waits out the control period. An episode ends kept when the sleeve is on (or on
     the *done* button if the ground truth says dressed), discarded on an invalid contact, the *discard* button
-    or the step cap; the *quit* button (keyboard q, or both SpaceMouse buttons) ends the session."""
+    or the step cap; the *quit* button (keyboard q, or both SpaceMouse buttons) ends the session.
+
+    ``control`` takes the same requests from another thread (and *redo*: the same scenario again); ``on_step``
+    is called on this thread after each step (and as each episode begins) with what the operator should see:
+    keep it short, the control period is waiting."""
     import numpy as np
 
     from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
-    from policies.dataset import DemoStore, EpisodeInfo, StoreLockedError
+    from policies.dataset import DemoStore, StoreLockedError
 
     episodes = whole("--episodes", episodes, lo=1)
     max_steps = whole("--max-steps", MAX_STEPS if max_steps is None else max_steps, lo=1, hi=MAX_STEPS)
@@ -445,30 +510,28 @@ def record_teleop_demos(
             with store:
                 attempt = len(store.episodes)
                 quit_ = False
-                while summary.kept < episodes and not quit_:
+                n_episode = 0
+                while summary.kept < episodes and not quit_ and not (control is not None and control.stopped):
                     k = attempt
                     attempt += 1
+                    n_episode += 1
                     garment = V.GARMENTS[k % len(V.GARMENTS)]
                     body = V.BODY_MODELS[(k // len(V.GARMENTS)) % len(V.BODY_MODELS)]
                     ep_seed = seed * SEED_STRIDE + k
                     world.reset(ep_seed, Scenario(garment=garment, body_model=body))
                     lm = world.participant.landmarks()
-                    writer = store.begin_episode(
-                        EpisodeInfo(
-                            garment=garment,
-                            body_model=body,
-                            arm_config={
-                                "shoulder_rad": float(lm.joint_positions_rad[0]),
-                                "elbow_rad": float(lm.joint_positions_rad[1]),
-                                "seed": float(ep_seed),
-                            },
-                            source="sim",
-                            operator=operator,
-                        )
-                    )
+                    writer = store.begin_episode(_episode_info(garment, body, lm, ep_seed, operator))
                     complete = 1.0 - COMPLETE_MARGIN_M / lm.arm_length_m
                     reason, pressed = "step_cap", ()
                     gt = world.ground_truth.get()
+
+                    this_episode = functools.partial(
+                        TeleopStep, episode=n_episode, garment=garment, body_model=body, seed=ep_seed
+                    )
+                    if on_step is not None:
+                        on_step(this_episode(step=0, duration_s=0.0, twist=np.zeros(6), buttons=(),
+                                             dressing_ratio=float(gt.dressing_ratio), kept=summary.kept,
+                                             discarded=summary.discarded))  # fmt: skip
                     for _ in range(max_steps):
                         t_step = time.monotonic()
                         if (
@@ -483,13 +546,17 @@ def record_teleop_demos(
                         ]
                         pressed = cmd.buttons
                         both = len(cmd.buttons) > 1 and all(cmd.buttons[:2])
-                        if both or (len(edges) > BUTTON_QUIT and edges[BUTTON_QUIT]):
+                        asked = control.take() if control is not None else None
+                        if asked == "stop" or both or (len(edges) > BUTTON_QUIT and edges[BUTTON_QUIT]):
                             reason, quit_ = "operator_quit", True
                             break
-                        if len(edges) > BUTTON_DISCARD and edges[BUTTON_DISCARD]:
+                        if asked == "redo":
+                            reason = "operator_redo"
+                            break
+                        if asked == "drop" or (len(edges) > BUTTON_DISCARD and edges[BUTTON_DISCARD]):
                             reason = "operator_discard"
                             break
-                        if edges and edges[BUTTON_DONE]:
+                        if asked == "done" or (edges and edges[BUTTON_DONE]):
                             reason = "dressing_complete" if gt.dressing_ratio >= complete else "operator_done"
                             break
                         target = twist_target(state.T_base_tcp, cmd.twist, dt, scales)
@@ -510,6 +577,11 @@ def record_teleop_demos(
                         gt = world.ground_truth.get()
                         if view is not None:
                             view.show(frame.rgb, f"{garment} on {body}: {gt.dressing_ratio:.0%}")
+                        if on_step is not None:
+                            on_step(this_episode(step=writer.n_steps, duration_s=writer.n_steps * dt,
+                                                 twist=cmd.twist, buttons=tuple(cmd.buttons),
+                                                 dressing_ratio=float(gt.dressing_ratio), kept=summary.kept,
+                                                 discarded=summary.discarded))  # fmt: skip
                         if fault:
                             reason = "simulator_fault"
                             break
@@ -522,6 +594,9 @@ def record_teleop_demos(
                         if realtime:
                             time.sleep(max(0.0, dt - (time.monotonic() - t_step)))
                     summary.reasons[reason] = summary.reasons.get(reason, 0) + 1
+                    summary.last_reason = reason
+                    if reason == "operator_redo":
+                        attempt = k  # the same garment, body and posture once more
                     if reason == "dressing_complete" and gt.insertion_success and writer.n_steps > 0:
                         summary.steps += writer.n_steps
                         writer.end(
