@@ -194,6 +194,17 @@ class EMA:
 # ---------------------------------------------------------------------------------------------- training
 
 
+@dataclass(frozen=True, kw_only=True)
+class StepProgress:
+    """Where a training run stands after one optimiser step (what ``train(on_step=...)`` is given)."""
+
+    epoch: int  # the epoch this step belongs to, 1-based
+    epochs: int  # the epochs the run goes to
+    step: int  # global optimiser steps done
+    steps_total: int
+    loss: float  # this batch's loss
+
+
 @dataclass
 class TrainResult:
     out: Path
@@ -273,6 +284,7 @@ def train(
     show_progress: bool = False,
     log: Callable[[str], None] | None = None,
     on_epoch: Callable[[int, float], None] | None = None,
+    on_step: Callable[[StepProgress], None] | None = None,
 ) -> TrainResult:
     """Train ``method`` on the store at ``demos``; write the checkpoint ``out`` (every
     ``checkpoint_every_epochs`` and at the end) with ``out``.loss.csv / .loss.png beside it.
@@ -283,6 +295,7 @@ def train(
     override the cloud size and batch (cheaper CPU configurations of the same networks; both are
     recorded in the checkpoint's configuration, and run time then samples that many points). ``on_epoch(epoch, mean_loss)`` runs
     after each epoch's checkpoint; an exception there (or Ctrl-C) stops with that checkpoint on disk.
+    ``on_step(StepProgress)`` runs after every optimiser step (keep it cheap).
     """
     import torch
 
@@ -470,6 +483,9 @@ def train(
                 if total_bar is not None:
                     total_bar.update(1)
                     total_bar.set_postfix(loss=f"{losses[-1]:.4f}", epoch=epoch + 1)
+                if on_step is not None:
+                    on_step(StepProgress(epoch=epoch + 1, epochs=epochs_target, step=global_step,
+                                         steps_total=steps_per_epoch * epochs_target, loss=losses[-1]))  # fmt: skip
             epoch += 1
             epoch_rows.append(
                 {

@@ -57,26 +57,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "with a fresh optimiser and schedule over --epochs; recorded in the new checkpoint",
     )
     parser.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    parser.add_argument(
+        "--progress-json",
+        action="store_true",
+        help="instead of progress bars, one JSON object per line on stderr (events start, step, epoch, log, "
+        "done) for a program that shows the progress (the terminal app's training panel)",
+    )
     parser.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from policies.methods import METHOD_CONFIGS, trainable_methods
+    from studyapp.training_jobs import check_train_request
 
-    if args.method not in METHOD_CONFIGS:
-        raise UserError(
-            f"--method: unknown method {args.method!r}; trainable: {', '.join(trainable_methods())}"
-        )
-    config = METHOD_CONFIGS[args.method]
-    if not config.available:
-        raise UserError(f"--method {args.method}: not available yet ({config.unavailable_reason})")
-    if not config.owns_weights:
-        raise UserError(
-            f"--method {args.method} runs {config.weights_of!r}'s weights "
-            f"(TA {'on' if config.adaptation else 'off'}); train --method {config.weights_of}"
-        )
-    if not (args.demos / "index.json").is_file():
-        raise UserError(f"--demos: {args.demos} is not a demonstration store (no index.json)")
+    check_train_request(args.method, args.demos, args.epochs)
     if args.init_from is not None:
         if args.resume:
             raise UserError(
@@ -92,8 +85,6 @@ def _run(args: argparse.Namespace) -> int:
         raise UserError(f"--out: {args.out} exists; pass --resume to continue it or --force to overwrite")
     if args.resume and not args.out.is_file():
         raise UserError(f"--resume: no checkpoint at {args.out}")
-    if args.epochs is not None and args.epochs < 1:
-        raise UserError(f"--epochs: expected >= 1, got {args.epochs}")
     for flag, value in (("--num-points", args.num_points), ("--batch-size", args.batch_size)):
         if value is not None and value < 1:
             raise UserError(f"{flag}: expected >= 1, got {value}")
@@ -123,6 +114,7 @@ def _run(args: argparse.Namespace) -> int:
         config = dataclasses.replace(
             base, diffusion=dataclasses.replace(base.diffusion, prediction_type=args.prediction_type)
         )
+    emit = _json_lines(args) if args.progress_json else None
     try:
         result = train(
             config=config,
@@ -137,11 +129,15 @@ def _run(args: argparse.Namespace) -> int:
             profile=args.profile,
             num_points=args.num_points,
             batch_size=args.batch_size,
-            show_progress=True,
-            log=lambda msg: print(msg, file=sys.stderr),
+            show_progress=emit is None,
+            log=(lambda msg: print(msg, file=sys.stderr)) if emit is None else emit.log,
+            on_step=emit.step if emit is not None else None,
+            on_epoch=emit.epoch if emit is not None else None,
         )
     except TrainingError as exc:
         raise UserError(str(exc)) from exc
+    if emit is not None:
+        emit.done(result)
     last = f"{result.epoch_losses[-1]:.5f}" if result.epoch_losses else "-"
     print(f"{result.method}: {result.epochs_done} epochs, {result.global_step} steps, last epoch loss {last}")
     print(f"  checkpoint  {result.out}")
@@ -149,3 +145,45 @@ def _run(args: argparse.Namespace) -> int:
     print(f"  data hash   {result.data_hash}")
     print(f"  wall time   {result.wall_s:.1f} s")
     return 0
+
+
+class _json_lines:
+    """--progress-json: the run's progress as JSON lines on stderr (studyapp.training_jobs reads them). Steps
+    at most ten a second (and the last one); every epoch; the result at the end."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        import time
+
+        self._clock = time.perf_counter
+        self._t0 = self._clock()
+        self._last_step_t = -1.0
+        self.epochs = args.epochs
+        self._write(
+            event="start", method=args.method, demos=str(args.demos), out=str(args.out), epochs=args.epochs
+        )
+
+    def _write(self, **record: object) -> None:
+        import json
+
+        print(json.dumps(record), file=sys.stderr, flush=True)
+
+    def log(self, message: str) -> None:
+        self._write(event="log", message=message)
+
+    def step(self, p) -> None:  # policies.train.StepProgress
+        now = self._clock()
+        self.epochs = p.epochs
+        if now - self._last_step_t >= 0.1 or p.step == p.steps_total:
+            self._last_step_t = now
+            self._write(event="step", epoch=p.epoch, epochs=p.epochs, step=p.step, steps_total=p.steps_total,
+                        loss=p.loss, elapsed_s=round(now - self._t0, 3))  # fmt: skip
+
+    def epoch(self, epoch: int, loss: float) -> None:
+        self._write(event="epoch", epoch=epoch, epochs=self.epochs, loss=loss,
+                    elapsed_s=round(self._clock() - self._t0, 3))  # fmt: skip
+
+    def done(self, result) -> None:  # policies.train.TrainResult
+        self._write(event="done", method=result.method, out=str(result.out), epochs_done=result.epochs_done,
+                    global_step=result.global_step,
+                    last_loss=result.epoch_losses[-1] if result.epoch_losses else None,
+                    data_hash=result.data_hash, wall_s=round(result.wall_s, 3), curve_png=str(result.curve_png))  # fmt: skip
