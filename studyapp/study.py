@@ -793,13 +793,30 @@ def finish_attempt(
 
 @dataclass(frozen=True, kw_only=True)
 class SafetyRecord:
-    """A safety event of an attempt, as the supervisor reported it."""
+    """A safety event of an attempt, as the supervisor reported it: the one copy of a verdict's fields that the
+    recording's event, the runner's SafetyStop and the store's row are all made from."""
 
     t_s: float
     kind: str
     value: float | None
     limit: float | None
     message: str
+
+    @classmethod
+    def of(cls, verdict: Any) -> SafetyRecord:
+        """The record of a supervisor's verdict (studyapp.runner.safety.SafetyVerdict, or anything with its
+        fields)."""
+        return cls(
+            t_s=float(verdict.t_s),
+            kind=str(verdict.kind),
+            value=verdict.value,
+            limit=verdict.limit,
+            message=str(verdict.message),
+        )
+
+    def event_data(self) -> dict[str, Any]:
+        """The recording's ``safety`` event besides its time (the event's own ``kind`` is "safety")."""
+        return {"safety_kind": self.kind, "value": self.value, "limit": self.limit, "message": self.message}
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -97,6 +97,18 @@ class SafetyStop:
     limit: float | None
     message: str
 
+    @classmethod
+    def of(cls, trial_id: int, record: Any) -> SafetyStop:
+        """The event of a safety record (studyapp.study.SafetyRecord: the verdict's fields, copied once)."""
+        return cls(
+            trial_id=trial_id,
+            t_s=record.t_s,
+            reason=record.kind,
+            value=record.value,
+            limit=record.limit,
+            message=record.message,
+        )
+
 
 @dataclass(frozen=True, kw_only=True)
 class TrialFinished:

@@ -35,7 +35,8 @@ from studyapp.runner.events import (
     Telemetry,
 )
 from studyapp.runner.recording import Recorder
-from studyapp.runner.safety import SafetySample, SafetySupervisor, SafetyVerdict
+from studyapp.runner.safety import SafetySample, SafetySupervisor
+from studyapp.study import SafetyRecord
 
 TICK_PARTS = ("sense", "safety", "control", "record", "truth", "advance")
 
@@ -368,7 +369,7 @@ class ControlLoop:
         )
         self.s = LoopState(correction="off" if not use_adaptation else "repeated")
         self.timer = LoopTimer(window_ticks=round(control_rate_hz))
-        self.safety_verdicts: list[SafetyVerdict] = []
+        self.safety_records: list[SafetyRecord] = []  # the attempt's safety events, as the store keeps them
         self._sent: np.ndarray | None = None  # what the backend really sent this tick
 
     # -- the tick ------------------------------------------------------------------------------------------------
@@ -478,25 +479,11 @@ class ControlLoop:
         self.b.stop_robot()  # in this same cycle, before anything else
         s.reason = verdict.kind
         self.rec.flush()  # the telemetry window around the event is on disk before anything else happens
-        self.rec.event(
-            "safety",
-            verdict.t_s,
-            safety_kind=verdict.kind,
-            value=verdict.value,
-            limit=verdict.limit,
-            message=verdict.message,
-        )
-        self.safety_verdicts.append(verdict)
-        self.on_event(
-            SafetyStop(
-                trial_id=self.trial_id,
-                t_s=verdict.t_s,
-                reason=verdict.kind,
-                value=verdict.value,
-                limit=verdict.limit,
-                message=verdict.message,
-            )
-        )
+        # the one copy of the verdict's fields: the recording's event, the live stop and the store's row
+        record = SafetyRecord.of(verdict)
+        self.rec.event("safety", record.t_s, **record.event_data())
+        self.safety_records.append(record)
+        self.on_event(SafetyStop.of(self.trial_id, record))
         return True
 
     def check_operator_stop(self) -> bool:

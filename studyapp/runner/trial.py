@@ -37,7 +37,6 @@ from studyapp.runner.virtual_participant import TrialMeasures, rate
 from studyapp.store.models import Condition, Trial
 from studyapp.study import (
     AttemptEnd,
-    SafetyRecord,
     SimulatedOutcome,
     StudyHandle,
     conclude_attempt,
@@ -442,10 +441,7 @@ class TrialExecutor:
             recording_path=rec_rel,
             recording_sha256=sha,
             checkpoint=checkpoint,
-            safety_events=tuple(
-                SafetyRecord(t_s=v.t_s, kind=v.kind, value=v.value, limit=v.limit, message=v.message)
-                for v in loop.safety_verdicts
-            ),
+            safety_events=tuple(loop.safety_records),
             outcome=outcome,
         )
         return Execution(
