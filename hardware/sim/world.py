@@ -415,6 +415,7 @@ class PyBulletWorld:
         self._arm_holds_opening = False
         self._hold_force = np.zeros(3)  # the fabric's pull on the gripper
         self._dislodged_s: float | None = None
+        self._off_arm = False  # the sleeve, once past the hand, is off the arm now (until it goes back on)
         self._deepest_s_m = 0.0  # the farthest the opening has been along the arm (from the hand tip)
 
         self._build_bodies()
@@ -792,8 +793,12 @@ class PyBulletWorld:
         if state.crossing_s_m is not None:
             self._deepest_s_m = max(self._deepest_s_m, state.crossing_s_m)
         past_hand = self._deepest_s_m > self.body.hand_length_m
-        if before.inserted and past_hand and not state.inserted and self._dislodged_s is None:
-            self._dislodged_s = self._t
+        if before.inserted and past_hand and not state.inserted:
+            self._off_arm = True
+            if self._dislodged_s is None:
+                self._dislodged_s = self._t
+        elif state.inserted:
+            self._off_arm = False  # the hand went back in through the opening
         # the fast sleeve lies along the arm from the crossing just found
         gm.after_advance(T_open, kin, arm, state.crossing_s_m)
 
@@ -927,8 +932,14 @@ class PyBulletWorld:
 
     @property
     def garment_dislodged_s(self) -> float | None:
-        """When the garment came off the arm after insertion (the hand back out, or the opening slid off)."""
+        """When the garment first came off the arm after insertion (the hand back out, or the opening slid off)."""
         return self._dislodged_s
+
+    @property
+    def garment_off_arm(self) -> bool:
+        """The garment, once past the hand, is off the arm now; False again once the hand is back in through the
+        opening (a runner that ends on it may wait a moment: a pulled opening can come off for a few steps)."""
+        return self._off_arm
 
     # ---- readouts
     def _robot_state(self) -> RobotState:

@@ -56,6 +56,7 @@ class GroundTruth:
     invalid_contact: bool
     invalid_contact_kind: str | None = None  # "garment_body" | "gripper_body" where the simulator knows
     fault: str | None = None  # simulator fault (explosion, deep penetration): not the method's failure
+    dislodged: bool = False  # the garment, once past the hand, is off the arm now (hand back out, slid off)
 
 
 class TrialBackend(Protocol):

@@ -67,6 +67,7 @@ class LoopState:
     last_frame_s: float | None = None
     last_state_s: float | None = None
     gt: GroundTruth | None = None
+    dislodged_since_s: float | None = None  # the garment has been off the arm since (the backend's clock)
     in_contact: bool = False  # an invalid contact is going on (counted once per onset)
     invalid_contacts: int = 0
     peak_force_n: float = 0.0
@@ -298,6 +299,13 @@ def timed_predict(
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# How long the garment must stay off the arm before the trial ends on it. On the scripted expert (bench motion,
+# seed 101, 8 scenarios at each of 0, 1, 2 rad/s) the simulator never saw it come off, not even for a step, so
+# there is no flicker to absorb; and a sleeve that slid off sideways cannot go back on (only a hand going back
+# in through the opening counts as in). The grace lets a hand that slipped back out over its tip go back in.
+DISLODGED_GRACE_S = 0.2
+
+
 @dataclass(frozen=True, kw_only=True)
 class EndRules:
     """When a trial ends besides safety and the operator: the protocol's rules and the trial's caps."""
@@ -305,17 +313,29 @@ class EndRules:
     complete_ratio: float  # the dressing ratio at which the sleeve counts as on
     end_on_invalid_contact: bool  # the protocol's termination.end_on_invalid_contact
     max_duration_s: float | None  # simulation's step cap, in seconds of the backend's clock
+    dislodged_grace_s: float = DISLODGED_GRACE_S
 
     def truth(self, gt: GroundTruth, state: LoopState) -> str | None:
         """The ground truth's end, if any: a simulator fault, an invalid contact (where the protocol ends on
-        one), or the sleeve on."""
+        one), the sleeve on, or the sleeve off the arm for longer than the grace period."""
         if gt.fault:
             return "simulator_fault"
         if gt.invalid_contact and self.end_on_invalid_contact:
             return "invalid_contact"
         if gt.dressing_ratio >= self.complete_ratio:
             return "dressing_complete"
+        if self.dislodged(gt, state):
+            return "garment_dislodged"
         return None
+
+    def dislodged(self, gt: GroundTruth, state: LoopState) -> bool:
+        """Whether the garment has been off the arm for the grace period (``state`` keeps since when)."""
+        if not gt.dislodged:
+            state.dislodged_since_s = None
+            return False
+        if state.dislodged_since_s is None:
+            state.dislodged_since_s = state.now_s
+        return state.now_s - state.dislodged_since_s >= self.dislodged_grace_s - 1e-9
 
     def capped(self, state: LoopState, simulated: bool) -> bool:
         return self.max_duration_s is not None and simulated and state.now_s >= self.max_duration_s
@@ -570,6 +590,8 @@ class ControlLoop:
                 s.reason = end
                 if end == "simulator_fault":
                     self.rec.event("simulator_fault", s.now_s, fault=gt.fault)
+                if end == "garment_dislodged":
+                    self.rec.event("garment_dislodged", s.now_s, off_since_s=s.dislodged_since_s)
                 if end != "dressing_complete":
                     b.stop_robot()
                 return

@@ -135,8 +135,8 @@ class SimBackend:
         self.world.participant.start_motion()
 
     def garment_dislodged_s(self) -> float | None:
-        """When the sleeve came off the arm after insertion (the hand back out, or the opening slid off), if it
-        did: the simulator can tell, the runner's end rules do not read it yet (bench motion counts it)."""
+        """When the sleeve first came off the arm after insertion (the hand back out, or the opening slid off),
+        if it did (bench motion counts it); the end rules read ``GroundTruth.dislodged``, whether it is off now."""
         return self.world.garment_dislodged_s
 
     def shoulder_estimate_base(self) -> np.ndarray:
@@ -151,6 +151,7 @@ class SimBackend:
             invalid_contact=bool(gt.invalid_contact),
             invalid_contact_kind=gt.invalid_contact_kind,
             fault=self._fault or gt.simulator_fault,
+            dislodged=self.world.garment_off_arm,
         )
 
 

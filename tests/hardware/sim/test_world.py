@@ -76,6 +76,7 @@ def test_pulling_the_sleeve_back_off_the_arm_dislodges_it(fast_world) -> None:
         if fast_world.ground_truth.get().dressing_ratio > 0.3:
             break
     assert fast_world.garment_dislodged_s is None  # dressing so far: nothing came off
+    assert not fast_world.garment_off_arm
     lm = fast_world.participant.landmarks()
     off = fast_world.robot.get_state().T_base_tcp.copy()
     off[:3, 3] = lm.hand_tip + 0.15 * (lm.hand_tip - lm.wrist) / np.linalg.norm(lm.hand_tip - lm.wrist)
@@ -84,6 +85,7 @@ def test_pulling_the_sleeve_back_off_the_arm_dislodges_it(fast_world) -> None:
         fast_world.step()
     assert not fast_world.ground_truth.get().inserted
     assert fast_world.garment_dislodged_s is not None
+    assert fast_world.garment_off_arm  # and off it now: the runner's end rules read this
 
 
 def test_opening_sits_at_the_tcp_while_nothing_touches_it(fast_world) -> None:

@@ -30,6 +30,8 @@ class Faults:
     robot_disconnect_at_s: float | None = None
     invalid_contact_at_s: float | None = None
     sim_fault_at_s: float | None = None
+    dislodged_at_s: float | None = None  # the garment comes off the arm then ...
+    dislodged_for_s: float | None = None  # ... and goes back on this much later (None: stays off)
     connect_fails: bool = False
 
 
@@ -126,7 +128,14 @@ class FakeWorld:
             invalid_contact=self._due(self.faults.invalid_contact_at_s),
             invalid_contact_kind="gripper_body" if self._due(self.faults.invalid_contact_at_s) else None,
             fault="explosion" if self._due(self.faults.sim_fault_at_s) else None,
+            dislodged=self._off_arm(),
         )
+
+    def _off_arm(self) -> bool:
+        f = self.faults
+        if not self._due(f.dislodged_at_s):
+            return False
+        return f.dislodged_for_s is None or self.t < f.dislodged_at_s + f.dislodged_for_s
 
     def close(self) -> None:
         self.connected = False

@@ -152,6 +152,30 @@ def test_operator_stop_at_any_moment(study, world, fakes) -> None:
     assert events[-1].reason == "operator_stop" and events[-1].attempt_id == res.attempt_id
 
 
+def test_a_garment_off_the_arm_ends_the_trial_after_the_grace_period(study, fakes) -> None:
+    from studyapp.runner.loop import DISLODGED_GRACE_S
+
+    world = fakes["FakeWorld"](faults=fakes["Faults"](dislodged_at_s=0.5))
+    res = runner(study, world, fakes).run_trial(first_trial(study))
+    assert res.termination_reason == "garment_dislodged"
+    # stopped once it stayed off for the grace period, within a control cycle of it
+    assert 0.5 + DISLODGED_GRACE_S - 1e-9 <= world.stopped_at[0] <= 0.5 + DISLODGED_GRACE_S + 2 / 60 + 1e-9
+    with study.session() as s:
+        rec = read_recording(study.path / s.get(Attempt, res.attempt_id).recording_path)
+    ends = [e for e in rec["events"] if e["kind"] == "garment_dislodged"]
+    assert len(ends) == 1 and ends[0]["off_since_s"] == pytest.approx(0.5, abs=1 / 60 + 1e-9)
+
+
+def test_a_momentary_detection_of_the_garment_off_the_arm_does_not_end_the_trial(study, fakes) -> None:
+    from studyapp.runner.loop import DISLODGED_GRACE_S
+
+    world = fakes["FakeWorld"](
+        faults=fakes["Faults"](dislodged_at_s=0.5, dislodged_for_s=DISLODGED_GRACE_S / 2)
+    )
+    res = runner(study, world, fakes).run_trial(first_trial(study))
+    assert res.termination_reason == "dressing_complete"
+
+
 def test_step_cap_in_simulation(study, fakes) -> None:
     world = fakes["FakeWorld"](speed_mps=0.003)  # steady (no stall) but far too slow to finish
     policy = fakes["TowardShoulder"](step_m=0.05)
