@@ -333,11 +333,12 @@ class LiveView:
     """What the operator looks at: the rendered camera frame, in a window where a display exists, else written
     to ``path`` (open it in an image viewer that reloads) about twice a second."""
 
-    def __init__(self, path: Path, *, every_s: float = 0.5) -> None:
+    def __init__(self, path: Path, *, every_s: float = 0.5, window: bool = True) -> None:
         self.path, self.every_s = path, every_s
         self._t = 0.0
         self._window = None
-        if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        # window=False: the file only (a terminal app records from a worker thread, where no GUI may open)
+        if window and (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             try:
                 import matplotlib.pyplot as plt
 
@@ -439,6 +440,15 @@ def make_live_teleop(teleop: str, lab=None):  # -> (hardware.contracts.Teleop, T
     raise UserError(f"--teleop: expected one of {LIVE_TELEOPS}, got {teleop!r}")
 
 
+def check_teleop_request(out: Path, episodes: Any, max_steps: Any) -> tuple[int, int]:
+    """What a live recording refuses before it starts (the CLI and the app's form ask the same): the episodes
+    to keep and the step cap, as whole numbers, and a store path that is, or can become, a store."""
+    episodes = whole("--episodes", episodes, lo=1)
+    max_steps = whole("--max-steps", MAX_STEPS if max_steps is None else max_steps, lo=1, hi=MAX_STEPS)
+    check_demo_store_path(Path(out))
+    return episodes, max_steps
+
+
 def record_teleop_demos(
     out: Path,
     episodes: int,
@@ -474,11 +484,9 @@ def record_teleop_demos(
     from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
     from policies.dataset import DemoStore, StoreLockedError
 
-    episodes = whole("--episodes", episodes, lo=1)
-    max_steps = whole("--max-steps", MAX_STEPS if max_steps is None else max_steps, lo=1, hi=MAX_STEPS)
+    episodes, max_steps = check_teleop_request(out, episodes, max_steps)
     num_points = whole("--num-points", num_points, lo=16)
     out = Path(out)
-    check_demo_store_path(out)
     if device is None:
         device, default_scales = make_live_teleop(teleop, lab)
         scales = scales or default_scales

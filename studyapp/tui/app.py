@@ -19,6 +19,7 @@ from textual.binding import Binding, BindingType
 from studyapp.study import StudyHandle
 from studyapp.tui.commands import StudyCommands
 from studyapp.tui.screens.dashboard import DashboardScreen
+from studyapp.tui.screens.demos import DemosScreen
 from studyapp.tui.screens.help import HelpScreen
 from studyapp.tui.screens.operator import OperatorScreen
 from studyapp.tui.screens.participants import ParticipantsScreen
@@ -50,6 +51,7 @@ class StudyApp(App):
         "dashboard": DashboardScreen,
         "participants": ParticipantsScreen,
         "reports": ReportsScreen,
+        "demos": DemosScreen,
     }
     COMMANDS = App.COMMANDS | {StudyCommands}
     BINDINGS: ClassVar[list[BindingType]] = [
@@ -57,6 +59,7 @@ class StudyApp(App):
         Binding("d", "go('dashboard')", "Dashboard"),
         Binding("p", "go('participants')", "Participants"),
         Binding("r", "go('reports')", "Reports"),
+        Binding("t", "go('demos')", "Demos/training"),
         Binding("ctrl+o", "change_operator", "Operator", show=False),
         Binding("ctrl+q", "quit", "Quit"),
     ]
@@ -82,6 +85,7 @@ class StudyApp(App):
         self._sink: Callable[[Any], None] | None = None
         self._quit_after_trial = False
         self.active_stop: Any = None  # the running trial's StopRequest (set by the live view)
+        self.demos_recording = False  # a teleoperated recording holds the keys (set by the demos screen)
         self.sub_title = study.path.name
 
     # -- start-up ---------------------------------------------------------------------------------------------
@@ -135,8 +139,8 @@ class StudyApp(App):
         self.push_screen(HelpScreen(self.screen))
 
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
-        if action in ("go", "change_operator") and self.trial_running:
-            return None  # the live trial view stays in front until the trial has ended
+        if action in ("go", "change_operator") and (self.trial_running or self.demos_recording):
+            return None  # the live trial view (or a recording) stays in front until it has ended
         if action == "go" and parameters and parameters[0] == self.current_mode:
             return None
         return True

@@ -18,6 +18,8 @@ class StudyCommands(Provider):
             ("Reports", "generate the report and read its tables", partial(app.run_action, "go('reports')")),
             ("Generate the report", "tables, figures and statistics, in the background",
              partial(app.run_action, "make_report")),
+            ("Demonstrations and training", "record teleoperated demonstrations, train and bundle a policy",
+             partial(app.run_action, "go('demos')")),
             ("Change operator", "who is at the keyboard (recorded as the actor of every change)",
              partial(app.run_action, "change_operator")),
             ("Help", "every key of this screen", partial(app.run_action, "help")),

@@ -14,6 +14,8 @@ FLOW = (
     "A day's session: Participants (p) -> enrol (a) -> enter opens the session -> the preflight checklist "
     "(g garment on, y participant ready) -> s starts the trial -> space stops it at any moment -> o enters "
     "the outcome, read back before commit -> e corrects a value later (with a reason, audited). "
+    "Demonstrations and training (t): n records on the simulated robot (keyboard w/s a/d r/f move, u/o i/k j/l "
+    "turn; space done, x drop, e re-record, esc stop), g trains in a background process, c cancels, b bundles. "
     "ctrl+p opens the command palette. Every action has a CLI equivalent (studyapp --help)."
 )
 
