@@ -187,3 +187,22 @@ async def _demos(pilot) -> None:
 
 def test_screen_demos_80x24(snap_compare, study) -> None:
     assert snap_compare(make_app(study), terminal_size=(80, 24), run_before=_demos)
+
+
+def test_a_spacemouse_that_is_not_there_is_a_notification_not_a_crash(study) -> None:
+    asyncio.run(_no_spacemouse(study))
+
+
+async def _no_spacemouse(study) -> None:
+    app = make_app(study)
+    async with app.run_test(size=(80, 24)) as pilot:
+        await pilot.press("t")
+        screen = app.screen
+        screen.query_one("#device").value = "spacemouse"
+        await pilot.press("n")
+        await wait_for(pilot, lambda: not screen.recording, timeout_s=30, what="the refusal")
+        (note,) = [n for n in app._notifications if n.severity == "error"]
+        assert note.title == "recording stopped" and "try --teleop keyboard" in note.message
+        assert not app.demos_recording and not screen.query_one("#store").disabled
+        await pilot.press("d")  # the app's keys are the app's again
+        assert app.current_mode == "dashboard"
