@@ -9,8 +9,8 @@ import sqlite3
 from pathlib import Path
 
 import pytest
+from cli_support import cli
 
-from studyapp.cli import main
 from studyapp.export import COLUMNS, IDENTIFYING
 from studyapp.study import finish_attempt, open_study, schedule_rows, start_attempt
 
@@ -30,15 +30,6 @@ def snapshot(folder: Path) -> tuple[dict[str, str], list[str]]:
     finally:
         con.close()
     return files, dump
-
-
-def cli(capsys, *argv: str) -> tuple[int, str, str]:
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:  # argparse's own refusals
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def assert_refused(capsys, folder: Path | None, argv: list, code: int, message: str) -> str:

@@ -4,7 +4,6 @@ every file of the folder byte for byte as it was (an empty or foreign file is ne
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -14,33 +13,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_support import cli, file_hashes, sqlite_dump
 
 from studyapp.cli import main
 from studyapp.study import finish_attempt, open_study, schedule_rows, start_attempt
-
-
-def file_hashes(folder: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir")
-        for p in sorted(folder.rglob("*"))
-    }
-
-
-def dump(folder: Path) -> list[str]:
-    con = sqlite3.connect(folder / "study.db")
-    try:
-        return list(con.iterdump())
-    finally:
-        con.close()
-
-
-def cli(capsys, *argv: object) -> tuple[int, str, str]:
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")
@@ -204,11 +180,11 @@ def test_a_zero_byte_store_is_never_migrated_into(study: Path, capsys) -> None:
 
 
 def test_a_good_store_opens_and_reading_leaves_it_byte_for_byte(study: Path, tmp_path: Path, capsys) -> None:
-    before, rows = file_hashes(study), dump(study)
+    before, rows = file_hashes(study), sqlite_dump(study)
     for name in ("status", "schedule", "participant list", "history", "verify", "export"):
         got, _out, err = cli(capsys, *command(name, study, tmp_path))
         assert got == 0, (name, err)
-    assert file_hashes(study) == before and dump(study) == rows
+    assert file_hashes(study) == before and sqlite_dump(study) == rows
     assert (tmp_path / "t.csv").is_file()
 
 
@@ -229,11 +205,11 @@ def test_a_store_locked_by_another_writer_is_reported_as_locked(
     other = sqlite3.connect(study / "study.db", isolation_level=None)
     other.execute("BEGIN IMMEDIATE")  # another process's write transaction, held
     try:
-        before, rows = file_hashes(study), dump(study)
+        before, rows = file_hashes(study), sqlite_dump(study)
         got, _out, err = cli(capsys, *command(name, study, tmp_path))
         assert got == 3 and "Traceback" not in err and err.count("\n") == 1, err
         assert "locked by another process" in err and "Try again" in err
-        assert file_hashes(study) == before and dump(study) == rows
+        assert file_hashes(study) == before and sqlite_dump(study) == rows
         # reading goes on beside the writer (WAL): status still works
         got, out, err = cli(capsys, *command("status", study, tmp_path))
         assert got == 0 and "trials 252" in out, err
@@ -331,11 +307,11 @@ def test_a_read_only_study_folder_reads_and_refuses_writes_by_name(
 ) -> None:
     out = tmp_path / "out"
     out.mkdir()
-    before, rows = file_hashes(study), dump(study)
+    before, rows = file_hashes(study), sqlite_dump(study)
     reading = ["status", "schedule", "participant list", "history", "verify", "export"]
     writing = ["participant add", "withdraw", "outcome enter", "protocol restore"]
     (study / "protocol.toml").write_text("edited")  # so that restore has something to write
-    before, rows = file_hashes(study), dump(study)
+    before, rows = file_hashes(study), sqlite_dump(study)
     results = _read_only(study, [command(n, study, out) for n in reading + writing])
     for name, (code, _stdout, err) in zip(reading + writing, results, strict=True):
         assert "Traceback" not in err, (name, err)
@@ -345,16 +321,16 @@ def test_a_read_only_study_folder_reads_and_refuses_writes_by_name(
             assert code == 3 and err.count("\n") == 1 and "read-only" in err, (name, err)
     assert "[read-only folder]" in results[0][1]
     assert (out / "t.csv").is_file()  # an export from a read-only study to a writable place works
-    assert file_hashes(study) == before and dump(study) == rows
+    assert file_hashes(study) == before and sqlite_dump(study) == rows
 
 
 def test_a_dry_run_of_a_read_only_study_is_refused_by_name(tmp_path: Path, capsys, read_only_mounts) -> None:
     d = tmp_path / "fresh"  # nobody enrolled: the dry-run would enrol virtual participants, which is a write
     assert cli(capsys, "init", "--study", d, "--protocol", "capability", "--seed", "2")[0] == 0
-    before, rows = file_hashes(d), dump(d)
+    before, rows = file_hashes(d), sqlite_dump(d)
     [(code, _out, err)] = _read_only(d, [["dryrun", "--study", str(d), "--limit", "1"]])
     assert code == 3 and "Traceback" not in err and "read-only" in err, err
-    assert file_hashes(d) == before and dump(d) == rows
+    assert file_hashes(d) == before and sqlite_dump(d) == rows
 
 
 def test_export_to_a_read_only_file_system_is_refused(study: Path, tmp_path: Path, read_only_mounts) -> None:
@@ -410,11 +386,11 @@ def test_an_edited_or_missing_protocol_stops_trials_and_says_how_to_get_it_back(
 ) -> None:
     change, message = PROTOCOL_EDITS[edit]
     change(study / "protocol.toml")
-    before, rows = file_hashes(study), dump(study)
+    before, rows = file_hashes(study), sqlite_dump(study)
     got, _out, err = cli(capsys, *command("dryrun", study, tmp_path))
     assert got == 3 and "Traceback" not in err and err.count("\n") == 1, err
     assert "protocol.toml" in err and message in err and "studyapp protocol restore" in err
-    assert file_hashes(study) == before and dump(study) == rows
+    assert file_hashes(study) == before and sqlite_dump(study) == rows
     # the one gate every trial passes (what `run` meets as well): no attempt is opened
     from studyapp.errors import ProtocolChangedError
 
@@ -422,7 +398,7 @@ def test_an_edited_or_missing_protocol_stops_trials_and_says_how_to_get_it_back(
         trial = schedule_rows(s, "P01")[1]["trial_id"]
         with pytest.raises(ProtocolChangedError, match=r"protocol\.toml"):
             start_attempt(s, trial, backend="sim", actor="t")
-    assert dump(study) == rows
+    assert sqlite_dump(study) == rows
     got, out, _ = cli(capsys, *command("status", study, tmp_path))
     assert got == 0 and "PROTOCOL CHANGED" in out
     if edit == "a folder instead":

@@ -15,9 +15,9 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_support import cli
 from sqlalchemy import create_engine, make_url
 
-from studyapp.cli import main
 from studyapp.errors import NewerStoreError, NotAStudyError, ReadOnlyStudyError, StateError, UserError
 from studyapp.store.db import redacted
 from studyapp.store.models import Attempt, AuditEntry, Trial
@@ -34,15 +34,6 @@ from studyapp.study import (
 )
 
 pytestmark = pytest.mark.parametrize("store_backend", ["postgresql"], indirect=True)
-
-
-def cli(capsys, *argv: object) -> tuple[int, str, str]:
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def _sql(url: str, *statements: str) -> None:

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_support import cli, file_hashes, sqlite_dump
 
-from studyapp.cli import main
 from studyapp.runner.recording import MANIFEST, Recorder
 from studyapp.study import (
     attempt_lock_path,
@@ -26,30 +26,6 @@ from studyapp.study import (
     schedule_rows,
     start_attempt,
 )
-
-
-def file_hashes(folder: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir")
-        for p in sorted(folder.rglob("*"))
-    }
-
-
-def dump(folder: Path) -> list[str]:
-    con = sqlite3.connect(folder / "study.db")
-    try:
-        return list(con.iterdump())
-    finally:
-        con.close()
-
-
-def cli(capsys, *argv: object) -> tuple[int, str, str]:
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def _record(study, attempt_id: int, *, seal: bool = True) -> str | None:
@@ -87,13 +63,13 @@ def study(tmp_path: Path, capsys) -> Path:
 
 
 def test_verify_passes_on_intact_recordings_and_reads_only(study: Path, capsys) -> None:
-    before, rows = file_hashes(study), dump(study)
+    before, rows = file_hashes(study), sqlite_dump(study)
     code, out, err = cli(capsys, "verify", "--study", study)
     assert code == 0, err
     assert "2/2 sealed recordings match" in out and "1 unsealed" in out
     code, out, err = cli(capsys, "status", "--study", study)
     assert code == 0 and "recordings: 2/2 sealed ones match their checksums" in out and "FAILS" not in out
-    assert file_hashes(study) == before and dump(study) == rows
+    assert file_hashes(study) == before and sqlite_dump(study) == rows
 
 
 def _flip_byte(study: Path) -> None:
@@ -146,7 +122,7 @@ TAMPERING = {
 def test_verify_and_status_name_a_recording_that_fails(study: Path, capsys, how: str) -> None:
     tamper, message, only_with_checksums = TAMPERING[how]
     tamper(study)
-    before, rows = file_hashes(study), dump(study)
+    before, rows = file_hashes(study), sqlite_dump(study)
     code, out, err = cli(capsys, "verify", "--study", study)
     assert code == 3 and "Traceback" not in err and err.count("\n") == 1, err
     assert "1 of 2 sealed recordings fail" in err and "attempt 2" in err
@@ -158,7 +134,7 @@ def test_verify_and_status_name_a_recording_that_fails(study: Path, capsys, how:
     code, out, _ = cli(capsys, "status", "--study", study, "--json")
     failed = json.loads(out)["recordings"]["failed"]
     assert [f["attempt_id"] for f in failed] == [2]
-    assert file_hashes(study) == before and dump(study) == rows
+    assert file_hashes(study) == before and sqlite_dump(study) == rows
 
 
 # -- attempts whose runner is gone -------------------------------------------------------------------------------
@@ -176,14 +152,14 @@ def test_status_shows_an_attempt_whose_runner_died_as_interrupted_without_writin
     with open_study(study) as s:
         trial = schedule_rows(s, "P01")[3]["trial_id"]
         attempt = start_attempt(s, trial, backend="real", actor="op")  # its runner never took the lock: dead
-    before, rows = file_hashes(study), dump(study)
+    before, rows = file_hashes(study), sqlite_dump(study)
     st = _status(capsys, study)
     assert st["interrupted_unrecorded"] == [attempt]
     assert st["attempts_by_status"].get("running", 0) == 0 and st["attempts_by_status"]["interrupted"] == 2
     assert st["trials_by_status"].get("running", 0) == 0
     _code, out, _ = cli(capsys, "status", "--study", study)
     assert f"interrupted (runner gone, recorded at the next run): attempt {attempt}" in out
-    assert file_hashes(study) == before and dump(study) == rows  # shown, not written
+    assert file_hashes(study) == before and sqlite_dump(study) == rows  # shown, not written
     assert not attempt_lock_path(open_study(study), attempt).exists()
 
 
@@ -287,11 +263,11 @@ def test_a_dry_run_refuses_to_take_the_slots_of_participants_still_to_come(tmp_p
     assert cli(capsys, "init", "--study", d, "--protocol", "canonical_motion", "--seed", "3")[0] == 0
     add = ["participant", "add", "--study", d, "--sex", "f", "--height-cm", "165", "--arm-length-cm", "70"]
     assert cli(capsys, *add)[0] == 0
-    before, rows = file_hashes(d), dump(d)
+    before, rows = file_hashes(d), sqlite_dump(d)
     code, _out, err = cli(capsys, "dryrun", "--study", d, "--limit", "2")
     assert code == 3 and "Traceback" not in err and err.count("\n") == 1, err
     assert "real participants (P01)" in err and "8 free slot(s) are kept" in err and "dry-run copy" in err
-    assert file_hashes(d) == before and dump(d) == rows
+    assert file_hashes(d) == before and sqlite_dump(d) == rows
 
 
 def test_a_dry_run_refuses_where_every_slot_is_a_real_participant(tmp_path: Path, capsys) -> None:
@@ -311,10 +287,10 @@ def test_a_dry_run_refuses_where_every_slot_is_a_real_participant(tmp_path: Path
             "72",
         ]
         assert cli(capsys, *add)[0] == 0
-    before, rows = file_hashes(d), dump(d)
+    before, rows = file_hashes(d), sqlite_dump(d)
     code, _out, err = cli(capsys, "dryrun", "--study", d)
     assert code == 3 and "all 3 slots are held by real participants" in err and "Traceback" not in err, err
-    assert file_hashes(d) == before and dump(d) == rows
+    assert file_hashes(d) == before and sqlite_dump(d) == rows
     # the copy the message offers has the same schedule
     copy = tmp_path / "copy"
     assert cli(capsys, "init", "--study", copy, "--protocol", d / "protocol.toml", "--seed", "1")[0] == 0
