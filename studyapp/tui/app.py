@@ -103,8 +103,13 @@ class StudyApp(App):
             self.operator = name
             self.sub_title = f"{self.study.path.name} · operator {name}"
 
+    @property
+    def busy(self) -> bool:
+        """A trial runs or a demonstration is being recorded: that screen stays in front until it has ended."""
+        return self.trial_running or self.demos_recording
+
     def action_change_operator(self) -> None:
-        if not self.trial_running:
+        if not self.busy:
             self.push_screen(OperatorScreen(self.operator), self._set_operator)
 
     # -- navigation -------------------------------------------------------------------------------------------
@@ -114,7 +119,7 @@ class StudyApp(App):
     def action_session(self, pseudonym: str) -> None:
         from studyapp.tui.screens.session import SessionScreen
 
-        if self.trial_running:
+        if self.busy:
             return
         self.switch_mode("participants")
         if isinstance(self.screen, SessionScreen) and self.screen.pseudonym == pseudonym:
@@ -124,7 +129,7 @@ class StudyApp(App):
         self.push_screen(SessionScreen(pseudonym))
 
     def action_enrol(self) -> None:
-        if self.trial_running:
+        if self.busy:
             return
         self.switch_mode("participants")
         while len(self.screen_stack) > 1:
@@ -132,6 +137,8 @@ class StudyApp(App):
         self.call_after_refresh(self.screen.run_action, "enrol")
 
     def action_make_report(self) -> None:
+        if self.busy:
+            return
         self.switch_mode("reports")
         self.call_after_refresh(self.screen.run_action, "make_report")
 
@@ -139,7 +146,7 @@ class StudyApp(App):
         self.push_screen(HelpScreen(self.screen))
 
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
-        if action in ("go", "change_operator") and (self.trial_running or self.demos_recording):
+        if action in ("go", "change_operator", "session", "enrol", "make_report") and self.busy:
             return None  # the live trial view (or a recording) stays in front until it has ended
         if action == "go" and parameters and parameters[0] == self.current_mode:
             return None
@@ -150,6 +157,9 @@ class StudyApp(App):
             self._quit_after_trial = True
             self.notify("stopping the running trial first; the app closes when it has stopped", timeout=6)
             self.stop_trial()
+            return
+        if self.demos_recording:
+            self.notify("a demonstration is being recorded: stop it first (escape)", severity="warning")
             return
         self.exit(0)
 

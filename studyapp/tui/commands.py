@@ -25,7 +25,7 @@ class StudyCommands(Provider):
             ("Help", "every key of this screen", partial(app.run_action, "help")),
             ("Quit", "close the app (a running trial is stopped first)", partial(app.run_action, "quit")),
         ]  # fmt: skip
-        if not getattr(app, "trial_running", False):
+        if not getattr(app, "busy", False):
             from studyapp.study import list_participants
 
             for p in list_participants(app.study):

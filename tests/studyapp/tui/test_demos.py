@@ -114,6 +114,9 @@ async def _recording(study, monkeypatch) -> None:
         await pilot.press("n")
         assert screen.recording and app.demos_recording
         assert not app.check_action("go", ("dashboard",))  # the app's d/p/r wait for the recording
+        app.action_session("P01")  # nor does the palette open a session, or quit, over a recording
+        await app.action_quit()
+        assert app.screen is screen and app.is_running
         await wait_for(pilot, lambda: not screen.recording, timeout_s=60, what="the recording to end")
         assert _text(screen, "#rec-error") == ""
         s = screen.summary
