@@ -11,7 +11,8 @@ an untrusted estimate falls back to the identity and says why.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -349,6 +350,10 @@ def arm_centric_correction(
 # ----------------------------------------------------------------------------------------- the adapter
 
 
+# What a protocol or a sweep may set at run time: the correction's bound and the registration's trust gate.
+TUNABLE_AT_RUN_TIME = ("rho", "max_region_speed_m_s", "speed_slack_m")
+
+
 @dataclass(frozen=True, kw_only=True)
 class AdapterConfig:
     """The adaptation loop's settings.
@@ -411,6 +416,17 @@ class AdapterConfig:
                     f"{name}: expected a {'positive' if positive else 'non-negative'} number, got {value!r}"
                 )
             object.__setattr__(self, name, value)
+
+    def with_overrides(self, overrides: Mapping[str, float] | None) -> AdapterConfig:
+        """This configuration with a protocol's (or a sweep's) bound and trust gate; only those may be set."""
+        if not overrides:
+            return self
+        unknown = sorted(set(overrides) - set(TUNABLE_AT_RUN_TIME))
+        if unknown:
+            raise ValueError(
+                f"adapter overrides: {unknown} (expected any of {', '.join(TUNABLE_AT_RUN_TIME)})"
+            )
+        return replace(self, **{k: float(v) for k, v in overrides.items()})
 
 
 @dataclass(frozen=True)

@@ -149,11 +149,29 @@ class Safety(_Model):
     max_tool_force_n: float = Field(gt=0, le=120.0)
 
 
+class Adaptation(_Model):
+    """The trajectory adaptation's bound and trust gate for this protocol's trials; a key left out keeps the
+    adapter's own default (policies.adaptation.AdapterConfig). ``rho``: the bound on one correction's
+    ||Log T|| (metres and radians together); ``max_region_speed_m_s`` and ``speed_slack_m``: a registration
+    implying a faster arm region than this (plus the slack) is not trusted (0: no check)."""
+
+    rho: float | None = Field(default=None, ge=0, le=100)
+    max_region_speed_m_s: float | None = Field(default=None, ge=0, le=100)
+    speed_slack_m: float | None = Field(default=None, ge=0, le=1)
+    chosen_by: str | None = None  # where the values came from (the sweep, its seed), for the reader
+
+    def overrides(self) -> dict[str, float]:
+        """The keys set, as AdapterConfig fields."""
+        keys = ("rho", "max_region_speed_m_s", "speed_slack_m")
+        return {k: float(getattr(self, k)) for k in keys if getattr(self, k) is not None}
+
+
 class Control(_Model):
     chunk_rate_hz: float = Field(gt=0, le=100)
     adaptation_rate_hz: float = Field(gt=0, le=1000)
     prediction_horizon: int = Field(ge=1, le=64)
     execution_horizon: int = Field(ge=1, le=64)
+    adaptation: Adaptation = Adaptation()
 
     @model_validator(mode="after")
     def _horizons(self) -> Control:

@@ -28,12 +28,39 @@ EXPERTS = ("expert", "expert_static_plan")
 DEFAULT_METHODS = ("expert", "expert_static_plan", "ours", "ours_no_ta", "dp3", "dp3_ta")
 SPEEDS_RAD_S = (0.0, 1.0, 2.0)
 TCP_LIMIT_MPS = 1.0  # the UR10e's TCP speed limit (hardware.sim.world.RobotConfig)
+# The seed whose scenarios chose TA's bound and trust gate (the sweep recorded in sim_benchmark.toml); an
+# evaluation runs on other scenarios (bench motion's default seed 1, a study's own seed).
+TUNING_SEED = 101
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=20, help="scenarios per speed (default 20)")
     parser.add_argument("--tier", choices=["fast", "cloth"], default="fast")
-    parser.add_argument("--seed", type=int, default=1, help="the throwaway studies' seed (the scenarios)")
+    parser.add_argument(
+        "--skip",
+        type=int,
+        default=0,
+        help="leave out the first SKIP scenarios of each speed (extend a sweep)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=1,
+        help="the throwaway studies' seed, which draws the scenarios (default 1); tune on a seed kept apart "
+        f"from the evaluation's (the TA sweep used {TUNING_SEED})",
+    )
+    parser.add_argument(
+        "--rho", type=float, default=None, help="TA's bound on one correction (default: the protocol's)"
+    )
+    parser.add_argument(
+        "--max-region-speed",
+        type=float,
+        default=None,
+        help="TA's trust gate, m/s: a faster region is not trusted (0: off; default: the protocol's)",
+    )
+    parser.add_argument(
+        "--speed-slack", type=float, default=None, help="the trust gate's slack, m (default: the protocol's)"
+    )
     parser.add_argument(
         "--methods",
         nargs="+",
@@ -83,8 +110,11 @@ def _expert_loader(method: str, backend):
     return lambda _m: loaded
 
 
-def scenario_rows(study, trials: int, speeds: list[float], method: str) -> list[dict[str, Any]]:
-    """The first ``trials`` conditions of each speed (schedule order), as the rows of ``method``'s trials."""
+def scenario_rows(
+    study, trials: int, speeds: list[float], method: str, skip: int = 0
+) -> list[dict[str, Any]]:
+    """The first ``trials`` conditions of each speed (schedule order) after the first ``skip``, as the rows of
+    ``method``'s trials."""
     from studyapp.study import schedule_rows
 
     rows = schedule_rows(study)
@@ -97,8 +127,9 @@ def scenario_rows(study, trials: int, speeds: list[float], method: str) -> list[
             key = (r["participant_slot"], r["block"])
             if key not in seen:
                 seen.append(key)
-                out.append(r)
-            if len(seen) >= trials:
+                if len(seen) > skip:
+                    out.append(r)
+            if len(seen) >= skip + trials:
                 break
     return out
 
@@ -111,6 +142,7 @@ def _recording_figures(study, attempt_id: int) -> dict[str, Any]:
     path = study.path / rel
     summary = json.loads((path / "summary.json").read_text()) if (path / "summary.json").exists() else {}
     kinds: Counter[str] = Counter()
+    t_motion = None
     events = path / "events.jsonl"
     if events.exists():
         for line in events.read_text(encoding="utf-8").splitlines():
@@ -120,7 +152,62 @@ def _recording_figures(study, attempt_id: int) -> dict[str, Any]:
                 break
             if ev.get("kind") == "invalid_contact":
                 kinds[str(ev.get("contact"))] += 1
-    return {"invalid_contacts": int(summary.get("invalid_contacts", 0)), "contact_kinds": dict(kinds)}
+            if ev.get("kind") == "phase" and ev.get("phase") == "motion" and t_motion is None:
+                t_motion = float(ev["t_s"])
+    return {
+        "invalid_contacts": int(summary.get("invalid_contacts", 0)),
+        "contact_kinds": dict(kinds),
+        **_registration_counts(path, t_motion),
+    }
+
+
+def _registration_counts(path: Path, t_motion_s: float | None) -> dict[str, int]:
+    """TA's registrations in the recording's adaptation stream (fresh and held corrections; a held one was not
+    trusted), in all and in the motion phase: the share of the simulator's own frames the trust gates reject."""
+    import numpy as np
+
+    cols: dict[str, list[np.ndarray]] = {}
+    for chunk in sorted((path / "adaptation").glob("*.npz")):
+        with np.load(chunk) as c:
+            if "trusted" in c and "t_s" in c:
+                n = c["t_s"].size
+                for k, default in (("t_s", 0.0), ("trusted", True), ("lambda_", 1.0), ("converged", True),
+                                   ("fitness", 1.0), ("rmse_m", 0.0)):  # fmt: skip
+                    cols.setdefault(k, []).append(c[k].ravel() if k in c else np.full(n, default))
+    keys = ("registrations", "untrusted", "registrations_motion", "untrusted_motion", "bounded_motion")
+    if not cols:
+        return {**dict.fromkeys(keys, 0), "untrusted_motion_by": {}}
+    a = {k: np.concatenate(v) for k, v in cols.items()}
+    ok = a["trusted"].astype(bool)
+    moving = a["t_s"] >= t_motion_s if t_motion_s is not None else np.zeros_like(ok)
+    # bounded: the correction was cut short by rho (lambda < 1; a held correction is bounded as well)
+    bounded = moving & (a["lambda_"] < 1.0 - 1e-9)
+    counts = (ok.size, (~ok).sum(), moving.sum(), (~ok & moving).sum(), bounded.sum())
+    out: dict[str, Any] = {k: int(v) for k, v in zip(keys, counts, strict=True)}
+    out["untrusted_motion_by"] = _untrusted_by(a, ~ok & moving)
+    return out
+
+
+def _untrusted_by(a: dict[str, Any], rows) -> dict[str, int]:
+    """Which check rejected each untrusted registration, in the order policies.adaptation checks them (the
+    recording keeps the figures, not the reason's text): GICP's convergence, the inlier fraction, the RMS
+    residual, then the rest (implausible motion, the region-speed gate, too few points)."""
+    import numpy as np
+
+    from policies.adaptation import RegistrationConfig
+
+    cfg = RegistrationConfig()
+    left = rows.copy()
+    out = {}
+    for name, failed in (
+        ("not_converged", ~a["converged"].astype(bool)),
+        ("few_inliers", a["fitness"] < cfg.min_inlier_fraction),
+        ("rmse", ~(a["rmse_m"] <= cfg.max_rmse_m)),
+        ("other", np.ones_like(left)),
+    ):
+        out[name] = int((left & failed).sum())
+        left &= ~failed
+    return out
 
 
 def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any]]:
@@ -134,7 +221,8 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
 
     out = []
     with tempfile.TemporaryDirectory(prefix="bench-motion-") as tmp:
-        study = create_study(Path(tmp) / "study", PROTOCOL, args.seed, actor="bench")
+        protocol = protocol_with_adaptation(PROTOCOL, adaptation_overrides(args), Path(tmp))
+        study = create_study(Path(tmp) / "study", protocol, args.seed, actor="bench")
         with study:
             protocol_methods = list(study.protocol.spec.methods)
             if method not in EXPERTS and method not in protocol_methods:
@@ -146,7 +234,11 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
                 )
             enrol_virtual_participants(study, actor="bench")
             rows = scenario_rows(
-                study, args.trials, args.speeds, protocol_methods[0] if method in EXPERTS else method
+                study,
+                args.trials,
+                args.speeds,
+                protocol_methods[0] if method in EXPERTS else method,
+                skip=getattr(args, "skip", 0),
             )
             backend = SimBackend(
                 args.tier, motion_delay_s=args.motion_delay_s, motion_onset_s=args.motion_onset_s
@@ -191,6 +283,41 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
     return out
 
 
+def adaptation_overrides(args: argparse.Namespace) -> dict[str, float]:
+    """The TA settings the command line sets (AdapterConfig field names), over the protocol's."""
+    given = {
+        "rho": getattr(args, "rho", None),
+        "max_region_speed_m_s": getattr(args, "max_region_speed", None),
+        "speed_slack_m": getattr(args, "speed_slack", None),
+    }
+    return {k: float(v) for k, v in given.items() if v is not None}
+
+
+def protocol_with_adaptation(protocol: Path, overrides: dict[str, float], folder: Path) -> Path:
+    """The protocol itself, or a copy in ``folder`` whose [control.adaptation] also sets ``overrides``: the
+    throwaway study then records what its trials ran, and the runner configures TA from it as in any study."""
+    if not overrides:
+        return protocol
+    import tomllib
+
+    from protocols.schema import parse_protocol
+
+    text = protocol.read_text(encoding="utf-8")
+    table = tomllib.loads(text).get("control", {}).get("adaptation", {})
+    if table:  # a table cannot be given twice: drop the file's own, its keys are carried over below
+        start = text.index("[control.adaptation]")
+        rest = text[start + len("[control.adaptation]") :]
+        nxt = rest.find("\n[")
+        text = text[:start] + ("" if nxt < 0 else rest[nxt + 1 :])
+    merged = {**table, **overrides, "chosen_by": "bench motion --rho/--max-region-speed/--speed-slack"}
+    lines = [f"{k} = {json.dumps(v)}" for k, v in merged.items()]
+    text = text.rstrip("\n") + "\n\n[control.adaptation]\n" + "\n".join(lines) + "\n"
+    out = folder / protocol.name
+    out.write_text(text, encoding="utf-8")
+    parse_protocol(text, source=str(out))  # fails here, naming the key, rather than in the study
+    return out
+
+
 def cells(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (speed, method): the issue's figures, plus contacts, dislodged sleeves and flagged scenarios."""
     groups: dict[tuple[float, str], list[dict[str, Any]]] = {}
@@ -216,12 +343,24 @@ def cells(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "invalid_contact_kinds": dict(kinds),
                 "garment_dislodged": sum(t["garment_dislodged"] for t in ts),
                 "beyond_robot": n - len(followable),
+                "registrations_motion": sum(t.get("registrations_motion", 0) for t in ts),
+                "untrusted_share_motion": _share(ts, "untrusted_motion", "registrations_motion"),
+                "untrusted_share": _share(ts, "untrusted", "registrations"),
+                "bounded_share_motion": _share(ts, "bounded_motion", "registrations_motion"),
+                "untrusted_motion_by": dict(
+                    sum((Counter(t.get("untrusted_motion_by", {})) for t in ts), Counter())
+                ),
                 "mean_ratio_followable": (
                     sum(t["dressing_ratio"] for t in followable) / len(followable) if followable else None
                 ),
             }
         )
     return out
+
+
+def _share(ts: list[dict[str, Any]], part: str, whole: str) -> float | None:
+    total = sum(t.get(whole, 0) for t in ts)
+    return sum(t.get(part, 0) for t in ts) / total if total else None
 
 
 def pattern_speed_table(speeds: list[float], grid: int = 3) -> list[dict[str, Any]]:
@@ -273,8 +412,11 @@ def pattern_speed_table(speeds: list[float], grid: int = 3) -> list[dict[str, An
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from studyapp.errors import UserError
 
-    if not 1 <= args.trials <= 70:
-        raise UserError(f"--trials: expected 1..70 (the protocol's scenarios per speed), got {args.trials}")
+    if not 1 <= args.trials <= 70 - args.skip or args.skip < 0:
+        raise UserError(
+            f"--trials, --skip: expected 1 <= trials <= 70 - skip (the protocol's scenarios per speed), got "
+            f"{args.trials} and {args.skip}"
+        )
     bad = [s for s in args.speeds if s not in SPEEDS_RAD_S]
     if bad:
         raise UserError(f"--speeds: the protocol's speeds are {SPEEDS_RAD_S}, got {bad}")
@@ -296,6 +438,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "trials_per_speed": args.trials,
         "motion_delay_s": args.motion_delay_s,
         "motion_onset_s": args.motion_onset_s,
+        "adaptation_overrides": adaptation_overrides(args),
         "tcp_limit_mps": TCP_LIMIT_MPS,
         "cells": cells(trials),
         "pattern_speeds": pattern_speed_table(list(args.speeds)),
@@ -305,19 +448,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def _pct(share: float | None) -> str:
+    return "-" if share is None else f"{100 * share:.0f} %"
+
+
 def format_text(r: dict[str, Any]) -> str:
     lines = [
         f"bench motion: {r['trials_per_speed']} scenarios per speed, tier {r['tier']}, seed {r['seed']}, "
         f"{r['wall_s']:.0f} s wall; a scenario is flagged when the hand outruns the {r['tcp_limit_mps']} m/s TCP limit",
         f"  {'speed':>5} {'method':<20} {'n':>3} {'ratio':>6} {'insert':>6} {'done':>4} {'contact':>7} "
-        f"{'dislodged':>9} {'flagged':>7}  ends",
+        f"{'dislodged':>9} {'flagged':>7} {'untrust':>7}  ends",
     ]
+    if r.get("adaptation_overrides"):
+        lines.insert(1, f"  TA set by the command line: {r['adaptation_overrides']}")
     for c in sorted(r["cells"], key=lambda c: (c["speed_rad_s"], c["method"])):
         ends = ", ".join(f"{k} {v}" for k, v in sorted(c["ends"].items()))
         lines.append(
             f"  {c['speed_rad_s']:>5.1f} {c['method']:<20} {c['n']:>3} {c['mean_ratio']:>6.3f} "
             f"{c['insertion_rate']:>6.2f} {c['completed']:>4} {c['trials_with_invalid_contact']:>7} "
-            f"{c['garment_dislodged']:>9} {c['beyond_robot']:>7}  {ends}"
+            f"{c['garment_dislodged']:>9} {c['beyond_robot']:>7} {_pct(c.get('untrusted_share_motion')):>7}  {ends}"
         )
     lines.append(
         "  peak speed at the hand (median / max over postures and bodies, m/s); * = median beyond the TCP limit"

@@ -65,11 +65,13 @@ class IsolatedAdapters:
         self._adapter = None
         self.num_points = num_points or LoopSettings().observation_points
 
-    def __call__(self, scenario, backend):
+    def __call__(self, scenario, backend, config=None):
         from studyapp.runner.isolated import ProcessAdapter
 
+        if self._adapter is not None and config is not None and self._adapter.config != config:
+            self.close()  # the child runs the configuration it was started with: start one with this one
         if self._adapter is None:
-            self._adapter = ProcessAdapter(num_points=self.num_points)
+            self._adapter = ProcessAdapter(config, num_points=self.num_points)
         return self._adapter.start_trial(backend.shoulder_estimate_base())
 
     def close(self) -> None:

@@ -164,8 +164,9 @@ def make_sim_backend(tier: str = "fast", **kwargs) -> SimBackend:
     return SimBackend(tier, **kwargs)
 
 
-def adapter_for_scenario(scenario: Scenario, backend) -> object:
-    """The trajectory adapter for one trial, its shoulder source taken from the backend's estimate."""
+def adapter_for_scenario(scenario: Scenario, backend, config=None) -> object:
+    """The trajectory adapter for one trial, its shoulder source taken from the backend's estimate; ``config``
+    (an AdapterConfig) as the protocol sets it, None for the adapter's defaults."""
     from policies.adaptation import TrajectoryAdapter
 
-    return TrajectoryAdapter(shoulder_base_m=backend.shoulder_estimate_base())
+    return TrajectoryAdapter(shoulder_base_m=backend.shoulder_estimate_base(), config=config)

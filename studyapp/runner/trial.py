@@ -82,7 +82,9 @@ class LoadedMethod:
 
 
 MethodLoader = Callable[[str], LoadedMethod]  # raises PreflightError with a reason
-AdapterFactory = Callable[[Scenario, TrialBackend], MotionAdapter]  # called after the backend is prepared
+# Called after the backend is prepared, as ``factory(scenario, backend)``; where the protocol sets the adaptation's
+# bound or trust gate ([control.adaptation]) as ``factory(scenario, backend, config=AdapterConfig)``.
+AdapterFactory = Callable[..., MotionAdapter]
 
 
 class StopRequest:
@@ -306,13 +308,34 @@ class TrialExecutor:
                 raise PreflightError(
                     f"{plan.method} needs trajectory adaptation but no adapter is configured"
                 )
-            adapter = self.adapter_factory(plan.scenario, self.backend)
+            adapter = self._adapter(plan)
         handover = (
             Handover(self.settings.handover, control_period_s=1.0 / self.settings.control_rate_hz)
             if self.realtime
             else None
         )
         return Controller(cfg, adapter, handover=handover)
+
+    def _adapter(self, plan: TrialPlan) -> MotionAdapter:
+        """The trial's adapter, configured as the protocol says: a protocol that sets the bound or the trust gate
+        gets an adapter that runs them, or the trial does not start."""
+        assert self.adapter_factory is not None
+        overrides = self.control.adaptation.overrides()
+        if not overrides:
+            return self.adapter_factory(plan.scenario, self.backend)
+        from policies.adaptation import AdapterConfig
+
+        wanted = AdapterConfig().with_overrides(overrides)
+        adapter = self.adapter_factory(plan.scenario, self.backend, config=wanted)
+        runs = getattr(adapter, "config", None)
+        differ = {
+            k: getattr(runs, k, None) for k in overrides if getattr(runs, k, None) != getattr(wanted, k)
+        }
+        if differ:
+            raise PreflightError(
+                f"the adapter runs {differ}, the protocol's [control.adaptation] asks {overrides}"
+            )
+        return adapter
 
     def _recorder(
         self, path: Path, plan: TrialPlan, attempt_id: int, loaded: LoadedMethod, controller: Controller

@@ -385,3 +385,17 @@ def test_a_jump_no_arm_makes_is_not_trusted_and_the_last_correction_is_held():
     adapter.set_reference(f2.points_base, t_s=1.0)
     T4, _ = adapter.correction(np.zeros((0, 3)), t_s=1.02)
     np.testing.assert_array_equal(T4, np.eye(4))
+
+
+def test_only_the_bound_and_the_trust_gate_may_be_overridden_at_run_time() -> None:
+    from policies.adaptation import AdapterConfig
+
+    base = AdapterConfig()
+    assert base.with_overrides(None) is base and base.with_overrides({}) is base
+    cfg = base.with_overrides({"rho": 0.25, "max_region_speed_m_s": 0})
+    assert (cfg.rho, cfg.max_region_speed_m_s, cfg.speed_slack_m) == (0.25, 0.0, base.speed_slack_m)
+    assert cfg.tau_m2 == base.tau_m2  # the rest as it was
+    with pytest.raises(ValueError, match="tau_m2"):
+        base.with_overrides({"tau_m2": 1e-2})
+    with pytest.raises(ValueError, match="rho"):
+        base.with_overrides({"rho": -1.0})

@@ -95,3 +95,26 @@ def test_example_protocols_validate() -> None:
     for path in examples:
         proto = load_protocol(path)
         assert proto.name == path.stem
+
+
+def test_a_protocol_may_set_the_adaptations_bound_and_trust_gate() -> None:
+    text = load_protocol("sim_benchmark").text
+    assert (
+        load_protocol("canonical_motion").spec.control.adaptation.overrides() == {}
+    )  # the adapter's defaults
+    table = '\n[control.adaptation]\nrho = 0.25\nmax_region_speed_m_s = 0\nchosen_by = "a sweep"\n'
+    spec = parse_protocol(_without_adaptation(text) + table).spec
+    assert spec.control.adaptation.overrides() == {"rho": 0.25, "max_region_speed_m_s": 0.0}
+    with pytest.raises(ProtocolError, match=r"control\.adaptation\.lambda"):
+        parse_protocol(_without_adaptation(text) + "\n[control.adaptation]\nlambda = 1.0\n")
+    with pytest.raises(ProtocolError, match=r"control\.adaptation\.rho"):
+        parse_protocol(_without_adaptation(text) + "\n[control.adaptation]\nrho = -0.1\n")
+
+
+def _without_adaptation(text: str) -> str:
+    if "[control.adaptation]" not in text:
+        return text
+    start = text.index("[control.adaptation]")
+    rest = text[start + len("[control.adaptation]") :]
+    nxt = rest.find("\n[")
+    return text[:start] + ("" if nxt < 0 else rest[nxt + 1 :])

@@ -91,3 +91,64 @@ def test_expert_dresses_a_still_arm_through_the_runner() -> None:
     assert cell["mean_ratio"] > 0.9
     (t,) = out["trials"]
     assert t["peak_hand_mps"] == 0.0 and not t["beyond_robot"]
+
+
+def test_the_ta_overrides_make_a_protocol_that_records_them(tmp_path: Path) -> None:
+    from protocols.schema import load_protocol
+
+    assert bench_motion.adaptation_overrides(_args()) == {}
+    assert bench_motion.protocol_with_adaptation(bench_motion.PROTOCOL, {}, tmp_path) == bench_motion.PROTOCOL
+    over = bench_motion.adaptation_overrides(_args(rho=0.25, max_region_speed=0.0))
+    assert over == {"rho": 0.25, "max_region_speed_m_s": 0.0}
+    path = bench_motion.protocol_with_adaptation(bench_motion.PROTOCOL, over, tmp_path)
+    spec = load_protocol(path).spec
+    base = load_protocol(bench_motion.PROTOCOL).spec
+    assert spec.control.adaptation.overrides() == {**base.control.adaptation.overrides(), **over}
+    assert spec.design == base.design  # the same scenarios
+    # a second override replaces the first table (a TOML table may not be given twice)
+    (tmp_path / "again").mkdir()
+    again = bench_motion.protocol_with_adaptation(path, {"rho": 0.4}, tmp_path / "again")
+    assert load_protocol(again).spec.control.adaptation.rho == 0.4
+
+
+def test_the_tuning_seed_is_kept_apart_from_the_evaluations() -> None:
+    from studyapp.default_study import DEFAULT_SEED
+
+    assert bench_motion.TUNING_SEED not in (_args().seed, DEFAULT_SEED)
+
+
+def test_skip_extends_a_sweep_with_the_next_scenarios(tmp_path: Path) -> None:
+    from studyapp.runner.session import enrol_virtual_participants
+    from studyapp.study import create_study
+
+    study = create_study(tmp_path / "s", bench_motion.PROTOCOL, 5, actor="t")
+    with study:
+        enrol_virtual_participants(study, actor="t")
+        first = bench_motion.scenario_rows(study, 4, [1.0], "ours")
+        head = bench_motion.scenario_rows(study, 2, [1.0], "ours")
+        rest = bench_motion.scenario_rows(study, 2, [1.0], "ours", skip=2)
+    assert [r["trial_id"] for r in head + rest] == [r["trial_id"] for r in first]
+
+
+def test_registration_counts_split_the_untrusted_by_the_check_that_rejected_them(tmp_path: Path) -> None:
+    import numpy as np
+
+    (tmp_path / "adaptation").mkdir()
+    np.savez(
+        tmp_path / "adaptation" / "000000.npz",
+        t_s=np.array([0.0, 1.0, 1.1, 1.2, 1.3, 1.4]),
+        trusted=np.array([True, True, False, False, False, False]),
+        lambda_=np.array([1.0, 0.5, 1.0, 1.0, 1.0, 1.0]),
+        converged=np.array([True, True, False, True, True, True]),
+        fitness=np.array([1.0, 1.0, 1.0, 0.3, 0.9, 0.9]),
+        rmse_m=np.array([0.001, 0.001, 0.001, 0.001, 0.02, 0.001]),
+    )
+    c = bench_motion._registration_counts(tmp_path, t_motion_s=0.5)
+    assert (c["registrations"], c["untrusted"], c["registrations_motion"], c["untrusted_motion"]) == (
+        6,
+        4,
+        5,
+        4,
+    )
+    assert c["bounded_motion"] == 1
+    assert c["untrusted_motion_by"] == {"not_converged": 1, "few_inliers": 1, "rmse": 1, "other": 1}

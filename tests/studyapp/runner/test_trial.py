@@ -308,3 +308,54 @@ def test_realtime_can_ask_early_or_hold_instead(study, world, fakes) -> None:
     assert res.loop["sim"]["chunk_rate_hz"] <= 15 / 4 + 0.05
     with pytest.raises(ValueError, match="handover"):
         LoopSettings(handover="soon")
+
+
+@pytest.fixture
+def tuned_study(tmp_path):
+    """The canonical protocol with its adaptation's bound and trust gate set."""
+    from protocols.schema import load_protocol
+    from studyapp.study import create_study
+
+    path = tmp_path / "tuned.toml"
+    path.write_text(
+        load_protocol("canonical_motion").text
+        + "\n[control.adaptation]\nrho = 0.3\nmax_region_speed_m_s = 2.0\n"
+    )
+    study = create_study(tmp_path / "study", path, 7, actor="t")
+    enrol(study, sex="x", height_cm=170, arm_length_cm=70, simulated=True, actor="dry-run")
+    yield study
+    study.close()
+
+
+def test_the_protocols_adaptation_settings_reach_the_adapter(tuned_study, world, fakes) -> None:
+    seen = []
+
+    def factory(scenario, backend, config=None):
+        seen.append(config)
+        adapter = fakes["MeanShiftAdapter"]()
+        adapter.config = config
+        return adapter
+
+    load = fakes["loader_for"](fakes["TowardShoulder"](), True)
+    res = TrialRunner(tuned_study, world, load, factory, operator="t").run_trial(
+        first_trial(tuned_study, "ours")
+    )
+    assert len(seen) == 1 and (seen[0].rho, seen[0].max_region_speed_m_s) == (0.3, 2.0)
+    with tuned_study.session() as s:
+        meta = read_recording(tuned_study.path / s.get(Attempt, res.attempt_id).recording_path)["meta"]
+    assert meta["adaptation"]["rho"] == 0.3  # recorded with the trial
+
+
+def test_an_adapter_that_ignores_the_protocols_settings_does_not_start(tuned_study, world, fakes) -> None:
+    def factory(scenario, backend, config=None):
+        from policies.adaptation import AdapterConfig
+
+        adapter = fakes["MeanShiftAdapter"]()
+        adapter.config = AdapterConfig()  # the defaults, whatever the protocol says
+        return adapter
+
+    load = fakes["loader_for"](fakes["TowardShoulder"](), True)
+    with pytest.raises(PreflightError, match=r"control\.adaptation"):
+        TrialRunner(tuned_study, world, load, factory, operator="t").run_trial(
+            first_trial(tuned_study, "ours")
+        )
