@@ -215,6 +215,25 @@ def prepare_for_child_processes() -> None:
     resource_tracker.ensure_running()
 
 
+def preload_pybullet_quietly() -> None:
+    """Load pybullet now, its one line on stderr ("pybullet build time: ...") sent to /dev/null. Loaded later by
+    a worker (the simulator of a trial or a recording), that line lands over the app's screen: Textual draws on
+    stderr, so the descriptor cannot be redirected while the app runs."""
+    import sys
+
+    if "pybullet" in sys.modules:
+        return
+    sys.stderr.flush()
+    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        import pybullet  # noqa: F401
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
 def run_app(study_dir: Path | None = None, operator: str | None = None, backend: str = "sim") -> int:
     """Open the study (the embedded default one when none is given), take its writer lock and run the app."""
     from studyapp.app_lock import StudyLock
@@ -239,6 +258,7 @@ def run_app(study_dir: Path | None = None, operator: str | None = None, backend:
                     "their trials are pending again"
                 )
             prepare_for_child_processes()
+            preload_pybullet_quietly()
             # the policy and adaptation processes write to a log in the study folder, not over the screen
             from studyapp.runner.isolated import CHILD_LOG_ENV
 

@@ -341,6 +341,8 @@ class DemosScreen(Screen):
     def _job_finished(self, r: tj.JobExit) -> None:
         kind, self.job = self.job_kind, None
         status = self.query_one("#job-status", Static)
+        if r.cancelled or not r.ok:  # an unfinished job leaves no bar (an indeterminate one would pulse on)
+            self.query_one("#job-bar", ProgressBar).display = False
         if r.cancelled:
             self.trained = None if kind == "train" else self.trained
             status.update(f"{kind} cancelled (a training keeps the checkpoint of its last finished epoch)")
