@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import tempfile
 import time
@@ -305,10 +306,9 @@ def protocol_with_adaptation(protocol: Path, overrides: dict[str, float], folder
     text = protocol.read_text(encoding="utf-8")
     table = tomllib.loads(text).get("control", {}).get("adaptation", {})
     if table:  # a table cannot be given twice: drop the file's own, its keys are carried over below
-        start = text.index("[control.adaptation]")
-        rest = text[start + len("[control.adaptation]") :]
-        nxt = rest.find("\n[")
-        text = text[:start] + ("" if nxt < 0 else rest[nxt + 1 :])
+        start = re.search(r"^\[control\.adaptation\]", text, re.MULTILINE).start()
+        nxt = re.search(r"^\[", text[start + 1 :], re.MULTILINE)
+        text = text[:start] + ("" if nxt is None else text[start + 1 + nxt.start() :])
     merged = {**table, **overrides, "chosen_by": "bench motion --rho/--max-region-speed/--speed-slack"}
     lines = [f"{k} = {json.dumps(v)}" for k, v in merged.items()]
     text = text.rstrip("\n") + "\n\n[control.adaptation]\n" + "\n".join(lines) + "\n"

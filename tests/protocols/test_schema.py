@@ -111,10 +111,24 @@ def test_a_protocol_may_set_the_adaptations_bound_and_trust_gate() -> None:
         parse_protocol(_without_adaptation(text) + "\n[control.adaptation]\nrho = -0.1\n")
 
 
+def test_the_sim_benchmark_carries_the_ta_sweeps_choice() -> None:
+    from policies.adaptation import AdapterConfig
+
+    a = load_protocol("sim_benchmark").spec.control.adaptation
+    assert a.chosen_by and "seed 101" in a.chosen_by  # chosen on scenarios kept apart from the evaluation
+    chosen, default = AdapterConfig().with_overrides(a.overrides()), AdapterConfig()
+    assert chosen.rho > default.rho  # the sweep's finding: 0.08 cannot follow a hand at 1 rad/s
+    assert (chosen.max_region_speed_m_s, chosen.speed_slack_m) == (
+        default.max_region_speed_m_s,
+        default.speed_slack_m,
+    )
+
+
 def _without_adaptation(text: str) -> str:
-    if "[control.adaptation]" not in text:
+    import re
+
+    m = re.search(r"^\[control\.adaptation\]", text, re.MULTILINE)
+    if m is None:
         return text
-    start = text.index("[control.adaptation]")
-    rest = text[start + len("[control.adaptation]") :]
-    nxt = rest.find("\n[")
-    return text[:start] + ("" if nxt < 0 else rest[nxt + 1 :])
+    nxt = re.search(r"^\[", text[m.start() + 1 :], re.MULTILINE)
+    return text[: m.start()] + ("" if nxt is None else text[m.start() + 1 + nxt.start() :])

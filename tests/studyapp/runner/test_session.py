@@ -75,3 +75,24 @@ def test_dry_run_of_one_method_runs_only_its_trials(canonical_study) -> None:
     rows = {r["trial_id"]: r for r in schedule_rows(canonical_study)}
     assert {rows[r.trial_id]["method"] for r in ran} == {"bc_lstm"}
     assert {r["method"] for r in rows.values() if r["status"] != "pending"} == {"bc_lstm"}
+
+
+def test_the_isolated_adapters_run_the_configuration_they_are_handed() -> None:
+    import numpy as np
+
+    from policies.adaptation import AdapterConfig
+    from studyapp.runner.session import IsolatedAdapters
+
+    class Backend:
+        def shoulder_estimate_base(self):
+            return np.array([0.0, 0.3, 1.0])
+
+    factory = IsolatedAdapters(num_points=64)
+    try:
+        assert factory(None, Backend()).config == AdapterConfig()  # no protocol setting: the defaults
+        tuned = AdapterConfig().with_overrides({"rho": 0.25})
+        adapter = factory(None, Backend(), config=tuned)
+        assert adapter.config.rho == 0.25  # a child started with the protocol's configuration
+        assert factory(None, Backend(), config=tuned) is adapter  # and kept while it stays the same
+    finally:
+        factory.close()
