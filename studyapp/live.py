@@ -212,7 +212,7 @@ def motion_cue(motion: str | None, phase: str, t_s: float, t_motion_s: float | N
         return Cue(
             "Hold your arm still",
             "Hand open, pointing at the sleeve; the robot brings the sleeve to your hand.",
-            f"still for {t_s:4.1f} s",
+            f"still for {int(t_s)} s",  # whole seconds: the cue redraws once a second
         )
     if phase == "motion":
         text, halves = MOTION_CUES.get(motion or "", ("Move as instructed", ("now", "now")))

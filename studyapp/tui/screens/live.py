@@ -1,12 +1,13 @@
 """The live trial view: phase, dressing progress, force and momentum against their limits (plots), the stall
 timer, the adaptation correction (trusted or held), achieved loop rates, an event log, and the participant's
-motion cue. The runner runs in a thread worker; its events arrive as messages at <= 5 Hz and only update the
+motion cue. The runner runs in a thread worker; its events arrive as messages at <= 2 Hz and only update the
 widgets. Space (or x, or escape) stops the robot in the cycle the request arrives, at every moment.
 
 Drawing shares the control thread's process (and, on two cores, its CPU), so it is kept cheap: every widget of
 the view has a fixed size, a widget is updated only when its text changed, and updates ask for no layout pass
-(Textual's layout and full-screen render were most of the app's cost while a trial ran: measured by
-``studyapp bench tui``)."""
+(Textual's layout and full-screen render were most of the app's cost while a trial ran), and the view draws
+twice a second: on two cores, drawing at 5 Hz cost the loop ~17 % of its rate and at 2 Hz ~8 % (issue #17's
+note). The stop key does not wait for drawing."""
 
 from __future__ import annotations
 
@@ -19,11 +20,11 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import Screen
 from textual.widgets import Footer, Header, Log, ProgressBar, Sparkline, Static
 
-DRAW_INTERVAL_S = 0.2  # runner events reach the view in batches at this interval (any non-telemetry at once)
-
 from studyapp.live import EventThrottle, InOrder, LiveState, motion_cue
 from studyapp.tui.guard import describe
 from studyapp.tui.messages import RunnerEvents, TrialDone
+
+DRAW_INTERVAL_S = 0.5  # runner events reach the view in batches at this interval (any non-telemetry at once)
 
 CORRECTION_WORDS = {
     "fresh": "[green]fresh, trusted[/green]",
@@ -156,7 +157,7 @@ class LiveTrialScreen(Screen[str]):
         self.app.trial_ended()
         self.refresh_bindings()
 
-    # -- drawing (only what the state says; called per batch, <= ~5 Hz) ----------------------------------------
+    # -- drawing (only what the state says; called per batch, <= ~2 Hz) ----------------------------------------
     def _show(self, widget_id: str, text: str, *, layout: bool = False) -> None:
         """Show ``text`` in a Static: nothing is redrawn when it did not change, and no layout pass unless asked
         (the view's Statics have fixed sizes; the status line's length changes only when the trial ends)."""
