@@ -94,6 +94,36 @@ def _episode_info(garment: str, body: str, lm: Any, ep_seed: int, operator: str)
     )
 
 
+def _add_step(writer: Any, frame: Any, state: Any, label: Any, gt: Any, *, store_images: bool) -> None:
+    """One recorded step: the observation, the robot's state, its label (the target the step asked for) and what
+    the simulator knew at the observation's instant (``gt``, read before the world stepped)."""
+    import numpy as np
+
+    writer.add_step(
+        points_base=frame.points_base,
+        T_base_tcp=state.T_base_tcp,
+        T_base_target=label,
+        t_s=frame.timestamp_s,
+        image=frame.rgb if store_images else None,
+        signals={
+            "progress_ratio": gt.dressing_ratio,
+            "invalid_contact": float(gt.invalid_contact),
+            "tool_force_n": float(np.linalg.norm(state.tool_force_n)),
+        },
+    )
+
+
+def _world_end(fault: bool, gt: Any, complete: float) -> str | None:
+    """Why the world ends an episode after a step (a fault, an invalid contact, the sleeve on), or None."""
+    if fault:
+        return "simulator_fault"
+    if gt.invalid_contact:
+        return "invalid_contact"
+    if gt.dressing_ratio >= complete:
+        return "dressing_complete"
+    return None
+
+
 def check_demo_store_path(out: Path) -> None:
     """Refuse an --out that cannot be a demonstration store, before the simulator is started."""
     if out.exists() and not out.is_dir():
@@ -241,30 +271,14 @@ def record_sim_demos(
                     action = expert.act(state, world.participant.landmarks())
                     # DART executes a noisy target and labels the step with the clean one
                     target, label = action if isinstance(action, tuple) else (action, action)
-                    writer.add_step(
-                        points_base=frame.points_base,
-                        T_base_tcp=state.T_base_tcp,
-                        T_base_target=label,
-                        t_s=frame.timestamp_s,
-                        image=frame.rgb if store_images else None,
-                        signals={  # what the simulator knew at the observation's instant
-                            "progress_ratio": gt.dressing_ratio,
-                            "invalid_contact": float(gt.invalid_contact),
-                            "tool_force_n": float(np.linalg.norm(state.tool_force_n)),
-                        },
-                    )
+                    _add_step(writer, frame, state, label, gt, store_images=store_images)
                     world.robot.send_pose_target(target)
                     fault = world.step()
                     gt = world.ground_truth.get()
                     peak_ratio = max(peak_ratio, gt.dressing_ratio)
-                    if fault:
-                        reason = "simulator_fault"
-                        break
-                    if gt.invalid_contact:
-                        reason = "invalid_contact"
-                        break
-                    if gt.dressing_ratio >= complete:
-                        reason = "dressing_complete"
+                    ended = _world_end(fault, gt, complete)
+                    if ended is not None:
+                        reason = ended
                         break
                 summary.reasons[reason] = summary.reasons.get(reason, 0) + 1
                 keep = reason != "simulator_fault" if exploratory else reason == "dressing_complete"
@@ -568,18 +582,7 @@ def record_teleop_demos(
                             reason = "dressing_complete" if gt.dressing_ratio >= complete else "operator_done"
                             break
                         target = twist_target(state.T_base_tcp, cmd.twist, dt, scales)
-                        writer.add_step(
-                            points_base=frame.points_base,
-                            T_base_tcp=state.T_base_tcp,
-                            T_base_target=target,
-                            t_s=frame.timestamp_s,
-                            image=frame.rgb if store_images else None,
-                            signals={
-                                "progress_ratio": gt.dressing_ratio,
-                                "invalid_contact": float(gt.invalid_contact),
-                                "tool_force_n": float(np.linalg.norm(state.tool_force_n)),
-                            },
-                        )
+                        _add_step(writer, frame, state, target, gt, store_images=store_images)
                         world.robot.send_pose_target(target)
                         fault = world.step()
                         gt = world.ground_truth.get()
@@ -590,14 +593,9 @@ def record_teleop_demos(
                                                  twist=cmd.twist, buttons=tuple(cmd.buttons),
                                                  dressing_ratio=float(gt.dressing_ratio), kept=summary.kept,
                                                  discarded=summary.discarded))  # fmt: skip
-                        if fault:
-                            reason = "simulator_fault"
-                            break
-                        if gt.invalid_contact:
-                            reason = "invalid_contact"
-                            break
-                        if gt.dressing_ratio >= complete:
-                            reason = "dressing_complete"
+                        ended = _world_end(fault, gt, complete)
+                        if ended is not None:
+                            reason = ended
                             break
                         if realtime:
                             time.sleep(max(0.0, dt - (time.monotonic() - t_step)))
