@@ -68,19 +68,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for _ in range(args.repeats):
         for with_app in (False, True):
             runs.append({"app": with_app, **_trial(args, with_app=with_app, size=size)})
-    base = [r for r in runs if not r["app"]]
-    app = [r for r in runs if r["app"]]
+    base = _mean([r for r in runs if not r["app"]])
+    app = _mean([r for r in runs if r["app"]])
     return {
         "machine": {"cpus": os.cpu_count(), "reference_laplacian_1024_ms": reference},
         "method": "ours",
         "tier": args.tier,
         "size": f"{size[0]}x{size[1]}",
         "runs": runs,
-        "mean_without_app": _mean(base),
-        "mean_with_app": _mean(app),
-        "ratio_app_to_without": {
-            k: (_mean(app)[k] / _mean(base)[k]) if _mean(base).get(k) else None for k in FIGURES
-        },
+        "mean_without_app": base,
+        "mean_with_app": app,
+        "ratio_app_to_without": {k: app[k] / base[k] if base.get(k) and k in app else None for k in FIGURES},
     }
 
 

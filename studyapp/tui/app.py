@@ -146,8 +146,10 @@ class StudyApp(App):
         self.push_screen(HelpScreen(self.screen))
 
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
-        if action in ("go", "change_operator", "session", "enrol", "make_report") and self.busy:
-            return None  # the live trial view (or a recording) stays in front until it has ended
+        # greyed while busy: the live trial view (or a recording) stays in front until it has ended (the
+        # session, enrol and report actions refuse by themselves, on every path that calls them)
+        if action in ("go", "change_operator") and self.busy:
+            return None
         if action == "go" and parameters and parameters[0] == self.current_mode:
             return None
         return True
