@@ -207,12 +207,16 @@ class LocalPool:
             broken = False
             for f in done:
                 attempt = self._futures.pop(f)
+                value: JobResult | BaseException
                 try:
-                    yield attempt, f.result()
+                    value = f.result()
                 except BrokenProcessPool as exc:
                     # A process pool cannot replace a dead worker: every job it had in flight is lost with it.
                     broken = True
-                    yield attempt, WorkerLost(f"a pool worker died ({exc})")
+                    value = WorkerLost(f"a pool worker died ({exc})")
+                except Exception as exc:  # the trial's own error, reported like the other engines'
+                    value = exc
+                yield attempt, value
             if broken:
                 self._pool.shutdown(wait=False, cancel_futures=True)
                 self._pool = self._new_pool()

@@ -117,6 +117,29 @@ def test_a_killed_ray_worker_costs_one_interrupted_attempt_and_the_trial_runs_ag
         assert recover_interrupted(again) == []
 
 
+def test_a_trial_that_raises_in_a_pool_worker_comes_back_as_its_error_and_the_pool_goes_on(tmp_path) -> None:
+    # A seed-101 canonical dry-run once died here: a world that could not place the robot raised in the worker,
+    # the pool's results() let it out, and the whole sweep ended at trial 23 of 36 (the other engines already
+    # handed a trial's own exception to the driver, which records it and goes on).
+    from protocols.schema import ProtocolError
+    from studyapp.runner.engines import LocalPool, TrialJob, WorkerLost
+    from studyapp.runner.trial import plan_trial
+
+    with _study(tmp_path / "s") as study:
+        plan = plan_trial(study, pending_trials(study, virtual_only=True)[0])
+    pool = LocalPool(1)
+    try:
+        for attempt, text in ((1, "not = [a protocol"), (2, "schema_version = 1")):
+            pool.submit(TrialJob(plan=plan, attempt_id=attempt, protocol_text=text, protocol_source="bad.toml",
+                                 tier="fast", pacing="lockstep", checkpoints={}))  # fmt: skip
+        back = dict(pool.results())
+    finally:
+        pool.close()
+    assert sorted(back) == [1, 2]
+    assert all(isinstance(v, ProtocolError) and not isinstance(v, WorkerLost) for v in back.values()), back
+    assert "bad.toml" in str(back[1])
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
