@@ -114,24 +114,26 @@ def _expert_loader(method: str, backend):
 def scenario_rows(
     study, trials: int, speeds: list[float], method: str, skip: int = 0
 ) -> list[dict[str, Any]]:
-    """The first ``trials`` conditions of each speed (schedule order) after the first ``skip``, as the rows of
-    ``method``'s trials."""
+    """``trials`` conditions of each speed after the first ``skip``, as the rows of ``method``'s trials: taken
+    in turn from each body model (each body's own in schedule order), so that a few trials already span the
+    bodies (the schedule lists one virtual participant, one body, at a time)."""
     from studyapp.study import schedule_rows
 
     rows = schedule_rows(study)
     out: list[dict[str, Any]] = []
     for speed in speeds:
-        seen: list[tuple[int, int]] = []
+        by_body: dict[str, list[dict[str, Any]]] = {}
+        seen: set[tuple[int, int]] = set()
         for r in rows:
             if float(r["params"].get("speed_rad_s", -1.0)) != float(speed) or r["method"] != method:
                 continue
             key = (r["participant_slot"], r["block"])
             if key not in seen:
-                seen.append(key)
-                if len(seen) > skip:
-                    out.append(r)
-            if len(seen) >= skip + trials:
-                break
+                seen.add(key)
+                by_body.setdefault(str(r["params"].get("body_model")), []).append(r)
+        queues = list(by_body.values())
+        turns = [q[i] for i in range(max(map(len, queues), default=0)) for q in queues if i < len(q)]
+        out.extend(turns[skip : skip + trials])
     return out
 
 

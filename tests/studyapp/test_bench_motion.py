@@ -48,6 +48,20 @@ def test_every_method_gets_the_same_scenarios(tmp_path: Path) -> None:
     assert len(set(picked["ours"])) == 6  # six different scenarios
 
 
+def test_a_few_scenarios_already_span_the_body_models(tmp_path: Path) -> None:
+    from studyapp.runner.session import enrol_virtual_participants
+    from studyapp.study import create_study
+
+    study = create_study(tmp_path / "s", bench_motion.PROTOCOL, 1, actor="t")
+    with study:
+        enrol_virtual_participants(study, actor="t")
+        rows = bench_motion.scenario_rows(study, 8, [1.0], "ours")
+    bodies = [r["params"]["body_model"] for r in rows]
+    # the schedule lists 18 male_slim conditions at 1 rad/s before any other body (seed 1); taken in turn
+    assert len(set(bodies[:4])) == 4 and len(set(bodies)) == 4, bodies
+    assert all(bodies.count(b) == 2 for b in set(bodies)), bodies
+
+
 def test_cells_count_ratio_insertion_completion_ends_and_flags() -> None:
     def trial(method, speed, reason, ratio, inserted, beyond=False, contacts=0):
         return {"method": method, "speed_rad_s": speed, "termination_reason": reason, "dressing_ratio": ratio,
