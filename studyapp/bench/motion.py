@@ -81,6 +81,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="start the motion at this simulated time, inserted or not (default: at insertion)",
     )
     parser.add_argument("--progress", action="store_true", help="one line per trial on stderr")
+    parser.add_argument(
+        "--figure",
+        type=Path,
+        default=None,
+        metavar="PNG",
+        help="also draw Fig. 5 (the report's figure) of the methods run, to this file",
+    )
 
 
 class _NoNetwork:
@@ -360,6 +367,68 @@ def cells(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+# The comparisons the paper's claim is about: TA's gain, and Ours against the baseline it builds on.
+PAIRS = (("ours", "ours_no_ta"), ("ours", "dp3"), ("dp3_ta", "dp3"))
+
+
+def paired(trials: list[dict[str, Any]], a: str, b: str) -> list[dict[str, Any]]:
+    """Per speed: ``a`` - ``b`` in dressing ratio over the scenarios both ran (the same scenario index is the
+    same condition for every method): mean, the paired t 95 % CI (scipy), and how many scenarios each won."""
+    from scipy import stats
+
+    by = {(t["method"], t["speed_rad_s"], t["scenario"]): t["dressing_ratio"] for t in trials}
+    out = []
+    for speed in sorted({t["speed_rad_s"] for t in trials}):
+        keys = sorted(k[2] for k in by if k[0] == a and k[1] == speed and (b, speed, k[2]) in by)
+        if not keys:
+            continue
+        x = [by[(a, speed, k)] for k in keys]
+        y = [by[(b, speed, k)] for k in keys]
+        d = [u - v for u, v in zip(x, y, strict=True)]
+        mean = sum(d) / len(d)
+        if len(d) < 2:
+            lo = hi = None
+        elif max(d) - min(d) < 1e-12:  # no spread: the interval is the difference itself
+            lo = hi = mean
+        else:
+            ci = stats.ttest_rel(x, y).confidence_interval(0.95)
+            lo, hi = float(ci.low), float(ci.high)
+        out.append(
+            {
+                "speed_rad_s": speed,
+                "a": a,
+                "b": b,
+                "n": len(d),
+                "mean_diff": mean,
+                "ci95": [lo, hi],
+                "a_better": sum(v > 1e-9 for v in d),
+                "b_better": sum(v < -1e-9 for v in d),
+            }
+        )
+    return out
+
+
+def draw_fig5(trials: list[dict[str, Any]], path: Path) -> Path:
+    """Fig. 5 through the report's own figure (analysis.figures.fig5_sim_speed) from the policy methods' rows."""
+    import pandas as pd
+
+    from analysis.figures import fig5_sim_speed
+    from protocols.vocabulary import METHODS
+
+    rows = pd.DataFrame([t for t in trials if t["method"] in METHODS])
+    if rows.empty:
+        from studyapp.errors import UserError
+
+        raise UserError(
+            "--figure: Fig. 5 needs at least one of the protocol's methods (the experts are not drawn)"
+        )
+    methods = [m for m in METHODS if m in set(rows["method"])]
+    fig = fig5_sim_speed(rows, methods=methods, labels=METHODS, title="Arm-motion speed (bench motion)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    return path
+
+
 def _share(ts: list[dict[str, Any]], part: str, whole: str) -> float | None:
     total = sum(t.get(whole, 0) for t in ts)
     return sum(t.get(part, 0) for t in ts) / total if total else None
@@ -422,6 +491,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     bad = [s for s in args.speeds if s not in SPEEDS_RAD_S]
     if bad:
         raise UserError(f"--speeds: the protocol's speeds are {SPEEDS_RAD_S}, got {bad}")
+    figure = getattr(args, "figure", None)
+    if figure is not None and figure.suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise UserError(f"--figure: expected a .png, .pdf or .svg file, got {figure}")
 
     def log(t: dict[str, Any]) -> None:
         if args.progress:
@@ -434,7 +506,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         tm = time.perf_counter()
         trials += run_method(method, args, log)
         wall[method] = time.perf_counter() - tm
-    return {
+    result = {
         "tier": args.tier,
         "seed": args.seed,
         "trials_per_speed": args.trials,
@@ -443,11 +515,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "adaptation_overrides": adaptation_overrides(args),
         "tcp_limit_mps": TCP_LIMIT_MPS,
         "cells": cells(trials),
+        "paired": [row for a, b in PAIRS for row in paired(trials, a, b)],
         "pattern_speeds": pattern_speed_table(list(args.speeds)),
         "trials": trials,
         "wall_s": time.perf_counter() - t0,
         "wall_s_per_method": wall,
     }
+    if figure is not None:
+        result["figure"] = str(draw_fig5(trials, figure))
+    return result
 
 
 def _pct(share: float | None) -> str:
@@ -470,6 +546,15 @@ def format_text(r: dict[str, Any]) -> str:
             f"{c['insertion_rate']:>6.2f} {c['completed']:>4} {c['trials_with_invalid_contact']:>7} "
             f"{c['garment_dislodged']:>9} {c['beyond_robot']:>7} {_pct(c.get('untrusted_share_motion')):>7}  {ends}"
         )
+    for p in r.get("paired", []):
+        lo, hi = p["ci95"]
+        ci = "-" if lo is None else f"[{lo:+.3f}, {hi:+.3f}]"
+        lines.append(
+            f"  {p['speed_rad_s']:>5.1f} {p['a']} - {p['b']}: {p['mean_diff']:+.3f} (paired t 95 % CI {ci}, "
+            f"n {p['n']}; better in {p['a_better']} / {p['b_better']})"
+        )
+    if r.get("figure"):
+        lines.append(f"  Fig. 5: {r['figure']}")
     lines.append(
         "  peak speed at the hand (median / max over postures and bodies, m/s); * = median beyond the TCP limit"
     )

@@ -86,11 +86,48 @@ def test_cells_count_ratio_insertion_completion_ends_and_flags() -> None:
     assert next(c for c in cells if c["method"] == "dp3")["n"] == 1
 
 
+def _rows(method: str, speed: float, ratios: list[float]) -> list[dict]:
+    return [{"method": method, "speed_rad_s": speed, "scenario": i, "dressing_ratio": r, "insertion_success": r > 0}
+            for i, r in enumerate(ratios)]  # fmt: skip
+
+
+def test_paired_differences_match_scenario_for_scenario_with_the_paired_t_interval() -> None:
+    import numpy as np
+    from scipy import stats
+
+    a, b = [1.0, 0.8, 0.5, 1.0], [0.9, 0.8, 0.2, 0.6]
+    trials = _rows("ours", 1.0, a) + _rows("ours_no_ta", 1.0, b) + _rows("ours", 2.0, [0.5, 0.7])
+    trials += _rows("ours_no_ta", 2.0, [0.4, 0.6]) + _rows("ours_no_ta", 0.0, [1.0])  # no Ours at 0: no pair
+    rows = bench_motion.paired(trials, "ours", "ours_no_ta")
+    assert [r["speed_rad_s"] for r in rows] == [1.0, 2.0]
+    one = rows[0]
+    d = np.subtract(a, b)
+    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
+    assert one["n"] == 4 and one["mean_diff"] == pytest.approx(d.mean())
+    assert one["ci95"] == pytest.approx([d.mean() - half, d.mean() + half])
+    assert (one["a_better"], one["b_better"]) == (3, 0)
+    # the same difference in every scenario: no spread, the interval is the difference
+    assert rows[1]["mean_diff"] == pytest.approx(0.1) and rows[1]["ci95"] == pytest.approx([0.1, 0.1])
+
+
+def test_figure_is_the_reports_fig5_of_the_policy_methods(tmp_path: Path) -> None:
+    trials = (
+        _rows("ours", 0.0, [1.0, 1.0]) + _rows("ours", 1.0, [0.9, 0.4]) + _rows("expert", 1.0, [1.0, 1.0])
+    )
+    trials += _rows("dp3", 0.0, [1.0, 0.8]) + _rows("dp3", 1.0, [0.3, 0.2])
+    out = bench_motion.draw_fig5(trials, tmp_path / "fig5.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    with pytest.raises(UserError, match="--figure"):
+        bench_motion.draw_fig5(_rows("expert", 1.0, [1.0]), tmp_path / "none.png")
+
+
 def test_refuses_unknown_methods_and_speeds() -> None:
     with pytest.raises(UserError, match="--speeds"):
         bench_motion.run(_args(speeds=[0.5]))
     with pytest.raises(UserError, match="--trials"):
         bench_motion.run(_args(trials=0))
+    with pytest.raises(UserError, match="--figure"):
+        bench_motion.run(_args(figure=Path("fig5.txt"), trials=1, speeds=[0.0]))
     with pytest.raises(UserError, match="moonwalker"):
         bench_motion.run(_args(methods=["moonwalker"], trials=1, speeds=[0.0]))
 
