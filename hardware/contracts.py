@@ -266,7 +266,8 @@ class Teleop(Protocol):
 @dataclass(frozen=True, kw_only=True)
 class ArmLandmarks:
     """The dressing-side arm's skeleton, base frame, metres. The centreline runs hand tip -> wrist -> elbow ->
-    shoulder; ``arm_length_m`` is its length (the dressing ratio's denominator)."""
+    shoulder; ``arm_length_m`` is its length (the dressing ratio's denominator runs from the hand tip to the
+    shoulder line, :data:`hardware.sim.ground_truth.SHOULDER_LINE_M` short of the shoulder)."""
 
     timestamp_s: float
     shoulder: np.ndarray  # (3,)

@@ -135,7 +135,14 @@ class SimBenchmarkDesign(_Model):
 
 
 class Phases(_Model):
+    """``motion_delay_s``: once the hand is through the opening the participant is cued to start the motion
+    and starts it this long later (the cue counts it down; the simulated participant does the same);
+    ``motion_ramp_s``: the motion comes up to speed over this long. Left out: the motion starts in the tick
+    the hand is through, with the simulator's 0.4 s ramp."""
+
     sequence: list[Literal["static_insertion", "motion"]] = Field(min_length=1)
+    motion_delay_s: float | None = Field(default=None, ge=0, le=30)
+    motion_ramp_s: float | None = Field(default=None, ge=0, le=5)
 
 
 class Termination(_Model):
@@ -207,8 +214,13 @@ class Rating(_Model):
 
 
 class Outcomes(_Model):
+    """``shoulder_line_cm``: where the sleeve counts as fully on, this far from the shoulder joint along the
+    arm (the acromion, where a measured arm length ends). The simulator's dressing ratio is the covered length
+    over hand tip to this line, so it reaches 1 exactly when dressing is complete."""
+
     dressing_ratio: bool = True
     insertion_success: bool = True
+    shoulder_line_cm: float = Field(default=5.0, ge=0, le=15)
 
 
 class Consent(_Model):

@@ -31,7 +31,7 @@ from typing import Any
 
 from protocols import vocabulary as V
 from studyapp.errors import StateError, UserError
-from studyapp.runner.trial import COMPLETE_MARGIN_M  # a demonstration ends where a trial counts as dressed
+from studyapp.runner.trial import COMPLETE_RATIO  # a demonstration ends where a trial counts as dressed
 from studyapp.validation import whole
 
 MAX_STEPS = 500  # the protocol's simulation cap, in 15 Hz steps
@@ -113,13 +113,13 @@ def _add_step(writer: Any, frame: Any, state: Any, label: Any, gt: Any, *, store
     )
 
 
-def _world_end(fault: bool, gt: Any, complete: float) -> str | None:
+def _world_end(fault: bool, gt: Any) -> str | None:
     """Why the world ends an episode after a step (a fault, an invalid contact, the sleeve on), or None."""
     if fault:
         return "simulator_fault"
     if gt.invalid_contact:
         return "invalid_contact"
-    if gt.dressing_ratio >= complete:
+    if gt.dressing_ratio >= COMPLETE_RATIO:
         return "dressing_complete"
     return None
 
@@ -263,7 +263,6 @@ def record_sim_demos(
                 writer = store.begin_episode(_episode_info(garment, body, lm, ep_seed, operator))
                 reason = "step_cap"
                 gt = world.ground_truth.get()
-                complete = 1.0 - COMPLETE_MARGIN_M / lm.arm_length_m
                 peak_ratio = 0.0
                 for _ in range(max_steps):
                     frame = world.camera.get_frame()
@@ -276,7 +275,7 @@ def record_sim_demos(
                     fault = world.step()
                     gt = world.ground_truth.get()
                     peak_ratio = max(peak_ratio, gt.dressing_ratio)
-                    ended = _world_end(fault, gt, complete)
+                    ended = _world_end(fault, gt)
                     if ended is not None:
                         reason = ended
                         break
@@ -543,7 +542,6 @@ def record_teleop_demos(
                     world.reset(ep_seed, Scenario(garment=garment, body_model=body))
                     lm = world.participant.landmarks()
                     writer = store.begin_episode(_episode_info(garment, body, lm, ep_seed, operator))
-                    complete = 1.0 - COMPLETE_MARGIN_M / lm.arm_length_m
                     reason, pressed = "step_cap", ()
                     gt = world.ground_truth.get()
 
@@ -579,7 +577,11 @@ def record_teleop_demos(
                             reason = "operator_discard"
                             break
                         if asked == "done" or (edges and edges[BUTTON_DONE]):
-                            reason = "dressing_complete" if gt.dressing_ratio >= complete else "operator_done"
+                            reason = (
+                                "dressing_complete"
+                                if gt.dressing_ratio >= COMPLETE_RATIO
+                                else "operator_done"
+                            )
                             break
                         target = twist_target(state.T_base_tcp, cmd.twist, dt, scales)
                         _add_step(writer, frame, state, target, gt, store_images=store_images)
@@ -593,7 +595,7 @@ def record_teleop_demos(
                                                  twist=cmd.twist, buttons=tuple(cmd.buttons),
                                                  dressing_ratio=float(gt.dressing_ratio), kept=summary.kept,
                                                  discarded=summary.discarded))  # fmt: skip
-                        ended = _world_end(fault, gt, complete)
+                        ended = _world_end(fault, gt)
                         if ended is not None:
                             reason = ended
                             break

@@ -8,6 +8,7 @@ is the same for every method of the condition).
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -205,7 +206,11 @@ class Cue:
     beat: str  # "" outside the motion phase
 
 
-def motion_cue(motion: str | None, phase: str, t_s: float, t_motion_s: float | None) -> Cue:
+def motion_cue(
+    motion: str | None, phase: str, t_s: float, t_motion_s: float | None, delay_s: float = 0.0
+) -> Cue:
+    """``t_motion_s``: when the motion phase began (the hand went through); ``delay_s``: the protocol's
+    [phases] motion_delay_s, counted down before the participant starts moving."""
     if phase == "preflight":
         return Cue("Get ready", "Sit still, arm relaxed at your side; the trial is about to start.", "")
     if phase == "static_insertion":
@@ -216,7 +221,13 @@ def motion_cue(motion: str | None, phase: str, t_s: float, t_motion_s: float | N
         )
     if phase == "motion":
         text, halves = MOTION_CUES.get(motion or "", ("Move as instructed", ("now", "now")))
-        since = max(0.0, t_s - (t_motion_s or 0.0))
+        since = max(0.0, t_s - (t_motion_s or 0.0)) - delay_s
+        if since < 0.0:
+            return Cue(
+                f"Get ready: {text.lower()}",
+                "Keep your arm still until the count reaches zero.",
+                f"start in {math.ceil(-since)} s",  # whole seconds, like the still-arm count
+            )
         n = int(since // (BEAT_S / 2))
         half = halves[n % 2]
         dots = "●○" if n % 2 == 0 else "○●"

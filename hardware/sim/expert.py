@@ -34,7 +34,9 @@ class ExpertConfig:
     align_angular_speed_rad_s: float = 0.8
     advance_speed_mps: float = 0.10
     lead_m: float = 0.04  # the commanded point runs at most this far ahead of the TCP's own progress
-    end_margin_m: float = 0.03  # stop this short of the shoulder joint
+    # stop this short of the shoulder joint: 2 cm past the shoulder line (ground_truth.SHOULDER_LINE_M, 5 cm), so
+    # the opening crosses the line and the trial ends dressing_complete at ratio 1 before the expert stops
+    end_margin_m: float = 0.03
     align_tolerance_m: float = 0.012
     align_tolerance_rad: float = math.radians(6.0)
     elbow_blend_m: float = 0.08  # turn the opening over the elbow within +/- this arc length

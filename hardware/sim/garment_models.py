@@ -1,8 +1,8 @@
 """The two fidelity tiers of the garment, behind one small interface the world drives.
 
 * ``ClothGarment`` (tier ``cloth``, the reference): a pybullet mass-spring soft body (generated tube mesh),
-  its hem anchored node by node to a kinematic hoop carrier that follows the TCP, colliding with the arm and
-  torso. Its pull on the gripper is estimated from the stretch of the springs leaving the hem.
+  its hem anchored node by node to a kinematic hoop carrier that follows the held opening (the TCP displaced by
+  the world's compliant opening: a soft anchor), colliding with the arm and torso. Its pull on the gripper is estimated from the stretch of the springs leaving the hem.
 * ``FastGarment`` (tier ``fast``): a geometric sleeve. The opening is the same rigid hoop; the sleeve is a chain
   of rigid tube segments that hangs from the hoop, or lies along the arm from the crossing point toward the
   hand once the hand is in. It fails the way cloth does because the failure lives in what both tiers share:
@@ -217,7 +217,7 @@ class ClothGarment:
         V_local, F = spec.mesh()
         path = spec.mesh_path()
         pos, quat = T_base_tcp[:3, 3].tolist(), quat_xyzw_from_matrix(T_base_tcp[:3, :3])
-        # the hoop carrier: kinematic, no collision shape, follows the TCP
+        # the hoop carrier: kinematic, no collision shape, follows the held opening (the world places it)
         self.carrier = p.createMultiBody(0, -1, -1, pos, quat, physicsClientId=cid)
         k = spec.elastic_stiffness * params.stiffness_scale
         self.soft_id = p.loadSoftBody(

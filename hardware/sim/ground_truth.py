@@ -1,9 +1,11 @@
 """Ground truth shared by both fidelity tiers: dressing progress along the arm and the contact model. Numpy only.
 
 Dressing ratio: the arc length, from the hand tip, at which the arm centreline crosses the garment's opening,
-over the arm length (hand tip to shoulder) - counted only while the centreline passes *through* the
-opening and only after the hand went in through it (an opening pushed sideways through the forearm does
-not count). The opening is the rigid hoop (fast tier) or the simulated hem nodes (cloth tier).
+over the dressable length: hand tip to the *shoulder line*, :data:`SHOULDER_LINE_M` short of the shoulder
+joint (where the shoulder cap and the gripper leave no room to go further, and where a measured arm length
+ends). So the ratio reaches 1 exactly when the sleeve is fully on. It is counted only while the centreline
+passes *through* the opening and only after the hand went in through it (an opening pushed sideways through
+the forearm does not count). The opening is the rigid hoop (fast tier) or the simulated hem nodes (cloth tier).
 
 Contact: the hoop and the gripper are rigid and kinematic, so their contact with the (kinematic) participant is
 a penalty model - force proportional to penetration depth along the body's surface normal. The force is
@@ -19,6 +21,11 @@ import numpy as np
 
 from hardware.sim.geometry import polyline_ring_crossings, ring_frame
 
+# The shoulder line, measured along the arm from the shoulder joint: the sleeve is fully on (dressing ratio 1)
+# when the opening crosses the arm here. A protocol may set its own ([outcomes] shoulder_line_cm); this is the
+# builtin protocols' value and the demonstrations' end (they were recorded ending at this line).
+SHOULDER_LINE_M = 0.05
+
 
 @dataclass(frozen=True, kw_only=True)
 class DressingState:
@@ -32,10 +39,17 @@ class DressingState:
 class DressingTracker:
     """Tracks insertion and progress from successive (centreline, opening ring) observations."""
 
-    def __init__(self, arm_length_m: float) -> None:
+    def __init__(self, arm_length_m: float, shoulder_line_m: float = SHOULDER_LINE_M) -> None:
+        """``arm_length_m``: hand tip to shoulder joint; ``shoulder_line_m``: the shoulder line's distance from
+        the joint (the ratio's denominator is their difference)."""
         if arm_length_m <= 0:
             raise ValueError(f"arm_length_m: expected > 0, got {arm_length_m}")
+        if not (0.0 <= shoulder_line_m < 0.5 * arm_length_m):
+            raise ValueError(
+                f"shoulder_line_m: expected 0 .. half the arm length ({0.5 * arm_length_m:.2f} m), got {shoulder_line_m}"
+            )
         self.arm_length_m = float(arm_length_m)
+        self.dressable_length_m = float(arm_length_m - shoulder_line_m)
         self.reset()
 
     def reset(self) -> None:
@@ -73,7 +87,7 @@ class DressingTracker:
             dislodged = True
         self._prev_side = side
         s_cross = max(inside) if (self.inserted and inside) else None
-        ratio = 0.0 if s_cross is None else float(np.clip(s_cross / self.arm_length_m, 0.0, 1.0))
+        ratio = 0.0 if s_cross is None else float(np.clip(s_cross / self.dressable_length_m, 0.0, 1.0))
         self.state = DressingState(
             dressing_ratio=ratio,
             inserted=self.inserted,

@@ -3,10 +3,11 @@
 One ``p.connect(p.DIRECT)`` client per world. ``reset(seed, scenario)`` rebuilds everything from scratch
 (``saveState`` does not restore soft bodies), so a trial is reproducible from its seed. The robot, the
 participant's arm and the hoop are kinematic: the robot's TCP follows targets within its speed limits, the arm
-follows its motion pattern, and only the cloth is simulated. In the fast tier the held opening is compliant: it
+follows its motion pattern, and only the cloth is simulated. In both tiers the held opening is compliant: it
 hangs from the gripper through fabric slack and a spring (:class:`RobotConfig`), sits exactly at the TCP while
 nothing touches it, and is dragged by the participant's arm once the arm is through it; that spring's pull is
-the tool force. Every advance checks the cloth for explosion and
+the tool force. The fast tier's opening is the hoop itself; the cloth tier's hem is anchored node by node to a
+carrier that is that same displaced opening (a soft anchor, not one rigid to the gripper). Every advance checks the cloth for explosion and
 deep penetration; a fault freezes the world and is reported as ``simulator_fault`` (not a method's failure).
 """
 
@@ -47,9 +48,10 @@ from hardware.sim.geometry import (
     rotation_exp,
     rotation_log,
 )
-from hardware.sim.ground_truth import DressingTracker, penalty_contact
+from hardware.sim.ground_truth import SHOULDER_LINE_M, DressingTracker, penalty_contact
 from hardware.sim.motions import PREFERRED_PLANE_ROLL_RAD, MotionSpec, MotionTrajectory
 
+START_DRAWS = 8  # postures drawn before a scenario counts as out of the robot's reach
 TIERS = ("cloth", "fast")
 SKIN_RGBA = (0.87, 0.68, 0.56, 1.0)
 BODY_RGBA = (0.55, 0.55, 0.58, 1.0)
@@ -71,7 +73,7 @@ class RobotConfig:
     gripper_length_m: float = 0.10  # hoop top to flange
     gripper_radius_m: float = 0.03  # half the drawn jaw's width (its half-thickness is 0.8 of this)
     contact_stiffness_n_per_m: float = 2500.0  # penalty contact of hoop and gripper (uncalibrated)
-    # The compliant opening (fast tier): the gripper holds the hem through loose fabric. Within the slack the
+    # The compliant opening (both tiers): the gripper holds the hem through loose fabric. Within the slack the
     # fabric's own weight and stiffness pull it back gently; past the slack the cloth stretches (a stiff spring).
     # Rest length zero at the TCP: with nothing touching it the opening is exactly where the rigid hoop was, so
     # still-arm observations are unchanged. 120 N (the protective stop) is reached 13.6 cm from the rest.
@@ -148,10 +150,14 @@ class Scenario:
     # start the motion at this simulated time whether or not the hand is in (None: only when started, or on
     # insertion): the paper's insertion success depends on speed, so insertion must be possible to fail
     motion_onset_s: float | None = None
+    # the sleeve is fully on (dressing ratio 1) where the opening crosses the arm this far from the shoulder joint
+    shoulder_line_m: float = SHOULDER_LINE_M
 
     def __post_init__(self) -> None:
         if self.motion_onset_s is not None and not (0.0 <= self.motion_onset_s <= 600.0):
             raise ValueError(f"motion_onset_s: expected 0 .. 600 s or None, got {self.motion_onset_s}")
+        if not (0.0 <= self.shoulder_line_m <= 0.15):
+            raise ValueError(f"shoulder_line_m: expected 0 .. 0.15 m, got {self.shoulder_line_m}")
         if isinstance(self.garment, str):
             garment(self.garment)  # validates the name
         if isinstance(self.body_model, str):
@@ -360,7 +366,58 @@ class PyBulletWorld:
             p.setTimeStep(1e-6, physicsClientId=cid)
         p.setGravity(0, 0, -9.81 if self.tier == "cloth" else 0.0, physicsClientId=cid)
 
-        # participant posture (drawn in this fixed order so a seed means one trial)
+        # participant posture and robot start (drawn in this fixed order so a seed means one trial); a posture
+        # whose hand the robot cannot get in front of (a horizontal swing can bring the hand within ~20 cm of
+        # the robot's base axis) is drawn again from the same generator, so the seed still means one trial
+        self._T_flange_tcp = T_flange_tcp(self.spec, cfg.robot)
+        for draw in range(START_DRAWS):
+            T0 = self._draw_posture_and_start(sc, rng)
+            try:
+                self._q_robot = self._ik_start(T0)
+                break
+            except RuntimeError:
+                if draw == START_DRAWS - 1:
+                    raise RuntimeError(
+                        f"robot: no IK solution for a start pose in front of the hand in {START_DRAWS} draws "
+                        f"(last at {T0[:3, 3].round(3).tolist()}, the hand tip at "
+                        f"{self._arm.hand_tip.round(3).tolist()}): this scenario's posture is out of the robot's "
+                        "reach"
+                    ) from None
+        self._T_tcp = ur10e.forward(self._q_robot, self._T_flange_tcp)
+        self._target = self._T_tcp.copy()
+        self._qdot_robot = np.zeros(6)
+        self._tcp_velocity = np.zeros(3)
+        self._momentum = 0.0
+        self._tool_force = np.zeros(3)
+        self._protective_stop = ""
+        self._robot_message = ""
+        self._t = 0.0
+        self._fault: str | None = None
+        self._invalid: str | None = None
+        self._tracker = DressingTracker(self._kin.arm_length_m, sc.shoulder_line_m)
+        self._delta = np.zeros(3)  # the compliant opening's displacement from the TCP, base frame
+        self._arm_holds_opening = False
+        self._hold_force = np.zeros(3)  # the fabric's pull on the gripper
+        self._dislodged_s: float | None = None
+        self._off_arm = False  # the sleeve, once past the hand, is off the arm now (until it goes back on)
+        self._deepest_s_m = 0.0  # the farthest the opening has been along the arm (from the hand tip)
+
+        self._build_bodies()
+        if self.tier == "cloth":
+            self.garment_model = ClothGarment(p, cid, self.spec, self._T_tcp, cfg.cloth, cfg.guard)
+        else:
+            self.garment_model = FastGarment(p, cid, self.spec, self._T_tcp)
+        self._make_label_lut()
+        self.camera.reseed(seed)
+        self.robot.connect()
+        self.camera.connect()
+        self._built = True
+        self.timings_s = {"physics": 0.0, "render": 0.0}
+        self._update_after_motion(0.0)
+
+    def _draw_posture_and_start(self, sc: Scenario, rng: np.random.Generator) -> np.ndarray:
+        """The participant's posture (where the scenario leaves it open) and the robot's start pose (returned),
+        drawn from ``rng`` in a fixed order."""
         u = rng.uniform(size=8)
         pref = PREFERRED_PLANE_ROLL_RAD.get(sc.motion.pattern)
         roll = sc.plane_roll_rad
@@ -396,40 +453,7 @@ class PyBulletWorld:
         )
         R0 = frame_from_z(fore_in, np.array([0.0, 0.0, 1.0]))
         R0 = rotation_exp(sc.start_jitter_rad * u[4] * normalize(start_rot)) @ R0
-        self._T_flange_tcp = T_flange_tcp(self.spec, cfg.robot)
-        T0 = pose(R0, c0)
-        self._q_robot = self._ik_start(T0)
-        self._T_tcp = ur10e.forward(self._q_robot, self._T_flange_tcp)
-        self._target = self._T_tcp.copy()
-        self._qdot_robot = np.zeros(6)
-        self._tcp_velocity = np.zeros(3)
-        self._momentum = 0.0
-        self._tool_force = np.zeros(3)
-        self._protective_stop = ""
-        self._robot_message = ""
-        self._t = 0.0
-        self._fault: str | None = None
-        self._invalid: str | None = None
-        self._tracker = DressingTracker(self._kin.arm_length_m)
-        self._delta = np.zeros(3)  # the compliant opening's displacement from the TCP, base frame
-        self._arm_holds_opening = False
-        self._hold_force = np.zeros(3)  # the fabric's pull on the gripper
-        self._dislodged_s: float | None = None
-        self._off_arm = False  # the sleeve, once past the hand, is off the arm now (until it goes back on)
-        self._deepest_s_m = 0.0  # the farthest the opening has been along the arm (from the hand tip)
-
-        self._build_bodies()
-        if self.tier == "cloth":
-            self.garment_model = ClothGarment(p, cid, self.spec, self._T_tcp, cfg.cloth, cfg.guard)
-        else:
-            self.garment_model = FastGarment(p, cid, self.spec, self._T_tcp)
-        self._make_label_lut()
-        self.camera.reseed(seed)
-        self.robot.connect()
-        self.camera.connect()
-        self._built = True
-        self.timings_s = {"physics": 0.0, "render": 0.0}
-        self._update_after_motion(0.0)
+        return pose(R0, c0)
 
     def _trajectory(self, spec: MotionSpec, q0: np.ndarray) -> MotionTrajectory:
         b = self.body
@@ -713,7 +737,12 @@ class PyBulletWorld:
                 self._t += dt
                 self._advance_arm()
                 self._place_arm_bodies(self._arm, dt)
-                self.garment_model.before_substep(Ti)
+                # the hem's carrier is the held opening: the TCP displaced by the compliant opening's give, settled
+                # against the arm at this substep (the soft anchor: the cloth's hem is anchored to it node by
+                # node, and it hangs from the gripper through the same fabric slack and spring as the fast tier's
+                # hoop; settled once per advance it lagged a moving arm, which then left the hem behind)
+                self._settle_opening(Ti, True)
+                self.garment_model.before_substep(self._shifted(Ti, self._delta))
                 self._p.stepSimulation(physicsClientId=self._cid)
         else:  # nothing is integrated in the fast tier: only the end state of the period matters
             self._t += n * dt
@@ -843,7 +872,7 @@ class PyBulletWorld:
     # ---- the tool's contact geometry and the compliant opening
     @property
     def _compliant(self) -> bool:
-        return self.config.robot.compliant_opening and self.tier == "fast"
+        return self.config.robot.compliant_opening
 
     def _gripper_points(self, T: np.ndarray) -> np.ndarray:
         """(18, 3) centres of the spheres (radius: the jaw's half-thickness) that cover the drawn jaw, a box from

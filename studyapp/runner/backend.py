@@ -27,6 +27,13 @@ class Scenario:
     shoulder_deg: float | None = None
     elbow_deg: float | None = None
     max_duration_s: float | None = None  # simulation cap (500 execution steps)
+    # the protocol's [phases]: the participant starts the motion this long after the hand is through, ramping in
+    # over motion_ramp_s (None: the backend's own setting)
+    motion_delay_s: float | None = None
+    motion_ramp_s: float | None = None
+    shoulder_line_m: float | None = (
+        None  # the protocol's [outcomes] shoulder_line_cm (None: the simulator's own)
+    )
 
 
 @dataclass(frozen=True, kw_only=True)

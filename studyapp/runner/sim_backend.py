@@ -28,7 +28,8 @@ class SimBackend:
         motion_onset_s: float | None = None,
     ) -> None:
         """``motion_delay_s``: the arm starts moving this long after the runner starts the motion phase (at
-        insertion), ramping up to speed over ``motion_ramp_s`` (None: the motions' default, 0.4 s);
+        insertion), ramping up to speed over ``motion_ramp_s`` (None: the motions' default, 0.4 s), where the
+        scenario (the protocol's [phases]) does not say;
         ``motion_onset_s``: start it at this simulated time instead, inserted or not (insertion can then fail
         under motion, as the paper's insertion-success panel needs)."""
         from dataclasses import replace
@@ -70,8 +71,8 @@ class SimBackend:
             amplitude_cm=scenario.amplitude_cm,
             frequency_hz=scenario.frequency_hz,
             seed=scenario.motion_seed,
-            delay_s=self.motion_delay_s,
-            ramp_s=self.motion_ramp_s,
+            delay_s=self.motion_delay_s if scenario.motion_delay_s is None else scenario.motion_delay_s,
+            ramp_s=self.motion_ramp_s if scenario.motion_ramp_s is None else scenario.motion_ramp_s,
         )
         ws = WorldScenario(
             garment=scenario.garment,
@@ -84,6 +85,7 @@ class SimBackend:
             elbow_rad=None if scenario.elbow_deg is None else _in_range(scenario.elbow_deg, ELBOW_RANGE_RAD),
             start_motion_on_insertion=False,  # the runner starts the motion phase itself
             motion_onset_s=self.motion_onset_s,
+            **({} if scenario.shoulder_line_m is None else {"shoulder_line_m": scenario.shoulder_line_m}),
         )
         self.world.reset(scenario.motion_seed, ws)
         self.world.robot.connect()

@@ -43,9 +43,9 @@ from studyapp.study import (
     open_attempt,
 )
 
-# Dressing is complete when the opening is within this distance of the shoulder joint (the shoulder cap and the
-# gripper leave no room to go further): a ratio of 1 - 0.05 / arm length, 0.93-0.94 for adult arms.
-COMPLETE_MARGIN_M = 0.05
+# Dressing is complete when the opening reaches the protocol's shoulder line, where the simulator's ratio is 1
+# (hardware.sim.ground_truth). On the rig the ratio is the experimenter's measurement and ends nothing.
+COMPLETE_RATIO = 1.0
 
 END_REASONS = (
     "dressing_complete",
@@ -170,6 +170,9 @@ def scenario_for_trial(study: StudyHandle, trial_id: int) -> tuple[Scenario, str
                 shoulder_deg=params.get("shoulder_deg"),
                 elbow_deg=params.get("elbow_deg"),
                 max_duration_s=max_duration,
+                motion_delay_s=spec.phases.motion_delay_s,
+                motion_ramp_s=spec.phases.motion_ramp_s,
+                shoulder_line_m=spec.outcomes.shoulder_line_cm / 100.0,
             ),
             t.method,
         )
@@ -394,7 +397,7 @@ class TrialExecutor:
             ),
             supervisor=SafetySupervisor(self.limits),
             rules=EndRules(
-                complete_ratio=1.0 - COMPLETE_MARGIN_M / (plan.scenario.arm_length_cm / 100.0),
+                complete_ratio=COMPLETE_RATIO,
                 end_on_invalid_contact=self.end_on_invalid_contact,
                 max_duration_s=plan.scenario.max_duration_s,
             ),

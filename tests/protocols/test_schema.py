@@ -69,6 +69,13 @@ def _bad(old: str, new: str) -> str:
         ("motions_per_participant = 2", "motions_per_participant = 7", "motions_per_participant = 7 exceeds"),
         ("scores = [1.0, 0.8, 0.6, 0.4, 0.2, 0.0]", "scores = [1.0, 0.8]", "6 levels but 2 scores"),
         ('kind = "human"', 'kind = "humane"', "bad.toml: kind: "),
+        ('"motion"]\n', '"motion"]\nmotion_delay_s = 45.0\n', "bad.toml: phases.motion_delay_s: "),
+        ('"motion"]\n', '"motion"]\nmotion_ramp_s = -0.1\n', "bad.toml: phases.motion_ramp_s: "),
+        (
+            "insertion_success = true",
+            "insertion_success = true\nshoulder_line_cm = 40",
+            "bad.toml: outcomes.shoulder_line_cm: ",
+        ),
     ],
 )
 def test_bad_protocols_name_the_key(old: str, new: str, expected: str) -> None:
@@ -132,3 +139,11 @@ def _without_adaptation(text: str) -> str:
         return text
     nxt = re.search(r"^\[", text[m.start() + 1 :], re.MULTILINE)
     return text[: m.start()] + ("" if nxt is None else text[m.start() + 1 + nxt.start() :])
+
+
+def test_the_shoulder_line_defaults_to_the_simulators_and_a_protocol_may_set_the_motion_cue() -> None:
+    from hardware.sim.ground_truth import SHOULDER_LINE_M
+
+    spec = load_protocol("sim_benchmark").spec
+    assert spec.outcomes.shoulder_line_cm / 100.0 == SHOULDER_LINE_M  # one line: the demonstrations end there
+    assert spec.phases.motion_delay_s is None and spec.phases.motion_ramp_s is None

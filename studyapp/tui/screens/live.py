@@ -70,6 +70,7 @@ class LiveTrialScreen(Screen[str]):
         self.error: str | None = None
         self.done = False
         self._shown: dict[str, Any] = {}  # what each widget shows now (a widget is updated only on a change)
+        self._motion_delay_s = 0.0  # the protocol's count-down before the participant moves (set on mount)
 
     def compose(self) -> ComposeResult:
         yield Header()
@@ -91,6 +92,7 @@ class LiveTrialScreen(Screen[str]):
         yield Footer()
 
     def on_mount(self) -> None:
+        self._motion_delay_s = self.app.study.protocol.spec.phases.motion_delay_s or 0.0
         self.app.trial_running = True
         self.app.active_stop = self.stop
         self.app.refresh_bindings()
@@ -210,7 +212,7 @@ class LiveTrialScreen(Screen[str]):
 
     def _draw_cue(self) -> None:
         s = self.state
-        cue = motion_cue(self.row["motion"], s.phase, s.t_s, s.t_motion_s)
+        cue = motion_cue(self.row["motion"], s.phase, s.t_s, s.t_motion_s, self._motion_delay_s)
         self._show("cue-headline", cue.headline)
         self._show("cue-beat", cue.beat)
         self._show("cue-detail", cue.detail)

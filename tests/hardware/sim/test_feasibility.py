@@ -18,7 +18,6 @@ from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
 PATTERNS = ("displace_000", "rotate_cw", "displace_180", "rotate_ccw", "displace_045", "displace_270")
 GARMENTS = ("shirt", "vest", "windbreaker")
 BODIES = ("male_slim", "female_heavy", "male_heavy", "female_slim")
-COMPLETE_MARGIN_M = 0.05  # studyapp.runner.trial.COMPLETE_MARGIN_M (hardware never imports studyapp)
 MAX_STEPS = 500
 
 
@@ -39,7 +38,7 @@ def _dressed(world: PyBulletWorld, k: int, speed: float, *, static_plan: bool) -
             start_motion_on_insertion=True,
         ),
     )
-    line = 1.0 - COMPLETE_MARGIN_M / world.kinematics.arm_length_m
+    line = 1.0  # the shoulder line: studyapp.runner.trial.COMPLETE_RATIO (hardware never imports studyapp)
     out = run_expert_trial(
         world,
         ScriptedExpert(ExpertConfig(static_plan=static_plan)),

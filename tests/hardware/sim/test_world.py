@@ -320,3 +320,29 @@ def test_scenario_validation_names_the_field() -> None:
         Scenario(shoulder_rad=math.radians(40))
     with pytest.raises(ValueError, match="tier"):
         WorldConfig(tier="medium")
+
+
+def test_a_posture_the_robot_cannot_get_in_front_of_is_drawn_again_from_the_same_seed(fast_world) -> None:
+    # Found by a seed-101 canonical dry-run: a 162.9 cm participant's horizontal swing put the hand tip 19 cm from
+    # the robot's base axis and the start pose 22 cm beyond it, inside the robot's base (no IK solution), and the
+    # reset raised. The posture is now drawn again; a seed still means one trial.
+    from hardware.sim.anthropometry import body_model_for_participant
+
+    scenario = Scenario(garment="vest", body_model=body_model_for_participant("f", 162.9),
+                        motion=MotionSpec(pattern="side_to_side", speed_rad_s=1.0, seed=1136605519))  # fmt: skip
+    tips = []
+    for _ in range(2):
+        fast_world.reset(1136605519, scenario)
+        tips.append(fast_world.participant.landmarks().hand_tip.copy())
+        T = fast_world.robot.get_state().T_base_tcp
+        assert np.linalg.norm(T[:2, 3]) > 0.25  # the robot starts clear of its own base
+    np.testing.assert_array_equal(tips[0], tips[1])  # reproducible
+    assert np.linalg.norm(tips[0] - np.array([0.132, 0.142, 0.114])) > 0.05  # not the first, unreachable draw
+    # a fixed posture that no draw can move out of the robot's base raises, naming it
+    # (the horizontal plane, shoulder and elbow at the top of their ranges: the hand swung into the robot)
+    bad = Scenario(garment="vest", body_model=body_model_for_participant("f", 162.9), plane_roll_rad=math.pi / 2,
+                   shoulder_rad=math.radians(22.5), elbow_rad=math.radians(45.0),
+                   motion=MotionSpec(pattern="side_to_side"), mount_jitter_m=0.0, start_jitter_m=0.0,
+                   start_jitter_rad=0.0)  # fmt: skip
+    with pytest.raises(RuntimeError, match="out of the robot's reach"):
+        fast_world.reset(5, bad)

@@ -83,9 +83,6 @@ APPROACHES = {
 }
 
 
-COMPLIANCE_DIFFERS = {"vest": ("rim_on_hand",)}
-
-
 @pytest.mark.parametrize("garment_name", ["vest", "windbreaker"])
 def test_both_tiers_agree_on_which_scripted_approaches_succeed(garment_name: str) -> None:
     outcomes = {}
@@ -98,11 +95,9 @@ def test_both_tiers_agree_on_which_scripted_approaches_succeed(garment_name: str
                 outcomes[tier, name] = (out.dressed, out.insertion_success)
     fast = {n: outcomes["fast", n] for n in APPROACHES}
     cloth = {n: outcomes["cloth", n] for n in APPROACHES}
-    # Where the tiers part, by design until the cloth tier's hem anchors are soft too: the hand went into the vest's
-    # wide opening 12 cm off the gripper's line; the fast tier's opening gives (6 cm of slack) and is dragged on,
-    # the cloth tier's rigidly anchored hem is not. When the cloth gets soft anchors this should agree again.
-    for name in COMPLIANCE_DIFFERS.get(garment_name, ()):
-        assert fast.pop(name) == (True, True) and cloth.pop(name) == (False, True), name
+    # The tiers parted on the vest's rim_on_hand while the cloth's hem was anchored rigidly to the gripper (the hand
+    # went into the wide opening 12 cm off the gripper's line: the fast tier's opening gave and was dragged on, the
+    # cloth's did not). With the hem's carrier on the same compliant opening they agree.
     assert fast == cloth
     # the set is informative: some approaches succeed, some fail
     assert fast["good"][0] and not fast["misses_arm"][0]
@@ -120,6 +115,51 @@ def test_moving_arm_agrees_across_tiers_and_does_not_fault() -> None:
     assert results["cloth"].simulator_fault is None
     assert results["fast"].dressed == results["cloth"].dressed
     assert abs(results["fast"].dressing_ratio - results["cloth"].dressing_ratio) < 0.1
+
+
+def test_cloth_hem_hangs_from_the_compliant_opening_and_its_pull_is_the_tool_force() -> None:
+    # the fast tier's drag test on cloth: the sleeve on the forearm, the robot holding still while the arm lifts;
+    # the hem's carrier is the displaced opening, not the TCP, and the fabric spring's pull is on the gripper
+
+    with PyBulletWorld(WorldConfig(tier="cloth")) as world:
+        rc = world.config.robot
+        world.reset(4, Scenario(garment="shirt", shoulder_rad=0.0, elbow_rad=0.3,
+                                motion=MotionSpec(pattern="displace_180", speed_rad_s=1.0, ramp_s=0.0)))  # fmt: skip
+        expert = _expert()
+        for _ in range(400):
+            world.robot.send_pose_target(expert.act(world.robot.get_state(), world.participant.landmarks()))
+            world.step()
+            if world.ground_truth.get().dressing_ratio > 0.3:
+                break
+        assert world.ground_truth.get().dressing_ratio > 0.3
+        world.participant.start_motion()
+        hold = world.robot.get_state().T_base_tcp
+        pulls, carrier_off, forces = [], [], []
+        for _ in range(20):
+            world.robot.send_pose_target(hold)
+            fault = world.step()
+            assert fault is None, fault  # the cloth follows the dragged hem without exploding into the arm
+            st = world.robot.get_state()
+            pulls.append(float(np.linalg.norm(world.opening_displacement_m)))
+            forces.append(st.tool_force_magnitude_n)
+            pos, _ = world._p.getBasePositionAndOrientation(
+                world.garment_model.carrier, physicsClientId=world._cid
+            )
+            carrier_off.append(float(np.linalg.norm(np.asarray(pos) - hold[:3, 3])))
+            if st.is_protective_stopped:
+                break
+        assert st.is_protective_stopped and "tool force" in st.safety_message  # dragged until the 120 N stop
+        k = int(np.argmax(pulls))
+        assert pulls[k] > rc.opening_slack_m  # dragged past the slack
+        np.testing.assert_allclose(
+            carrier_off, pulls, atol=1e-6
+        )  # the hem's carrier is the displaced opening
+        spring = rc.opening_slack_stiffness_n_per_m * rc.opening_slack_m + rc.opening_stiffness_n_per_m * (
+            pulls[k] - rc.opening_slack_m
+        )
+        assert forces[k] == pytest.approx(
+            spring, abs=5.0
+        )  # the fabric spring's pull (+ the cloth's) is the force
 
 
 def test_same_seed_reproduces_the_cloth_exactly() -> None:

@@ -15,7 +15,7 @@ from studyapp.demos import SEED_STRIDE
 from studyapp.runner.methods import BUNDLED_DIR
 from studyapp.runner.recording import read_recording
 from studyapp.runner.session import dry_run
-from studyapp.runner.trial import COMPLETE_MARGIN_M
+from studyapp.runner.trial import COMPLETE_RATIO
 from studyapp.store.models import Attempt
 from studyapp.study import create_study, schedule_rows
 
@@ -28,7 +28,8 @@ DEMO_RECORDING_SEEDS = range(1, 8)
 @pytest.mark.slow
 def test_bundled_ours_dresses_held_out_still_arms(tmp_path: Path) -> None:
     # ~35 s a trial on a busy 2-core machine. Seed 1's first three Ours trials: male_slim in three postures
-    # (shoulder 38-44 deg / elbow 22 deg, and shoulder 23 / elbow 41), all dressed at 0.935-0.942 when written.
+    # (shoulder 38-44 deg / elbow 22 deg, and shoulder 23 / elbow 41), all dressed (0.935-0.942 of the arm to the
+    # shoulder joint when written, 1.0 to the shoulder line since).
     checkpoint = BUNDLED_DIR / "ours.pt"
     sha256 = hashlib.sha256(checkpoint.read_bytes()).hexdigest()  # no skip: a missing bundle fails
     study = create_study(tmp_path / "static", STATIC_PROTOCOL, seed=1, actor="t")
@@ -49,9 +50,9 @@ def test_bundled_ours_dresses_held_out_still_arms(tmp_path: Path) -> None:
             meta = rec["meta"]
             assert meta["method"] == "ours" and meta["checkpoint_sha256"] == sha256  # the bundle ran
             assert len(rec["streams"]["adaptation"]["t_s"]) > 10  # with its trajectory adaptation
-            # Dressed: the trial ended at the completion line, 1 - 5 cm / arm length (0.93-0.94 for adults).
+            # Dressed: the trial ended at the shoulder line, where the ratio is 1.
             assert res.termination_reason == "dressing_complete", (row["params"], res.termination_reason)
             assert res.insertion_success
-            assert res.dressing_ratio >= 1.0 - COMPLETE_MARGIN_M / 0.60, (row["params"], res.dressing_ratio)
+            assert res.dressing_ratio >= COMPLETE_RATIO, (row["params"], res.dressing_ratio)
     finally:
         study.close()

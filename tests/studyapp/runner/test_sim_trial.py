@@ -60,7 +60,7 @@ def test_a_good_approach_dresses_through_the_whole_stack(canonical_study, sim) -
     enrol(canonical_study, sex="m", height_cm=178, arm_length_cm=77, simulated=True, actor="t")
     res = _run(canonical_study, sim, "ours")
     assert res.termination_reason == "dressing_complete" and res.insertion_success
-    assert res.dressing_ratio > 0.9
+    assert res.dressing_ratio == 1.0  # complete is the shoulder line, where the ratio is 1
     with canonical_study.read() as s:
         path = canonical_study.path / s.get(Attempt, res.attempt_id).recording_path
     rec = read_recording(path)
@@ -98,6 +98,46 @@ def test_the_adaptation_in_its_own_process_adapts_every_trial(canonical_study, s
             assert np.all(ta["roi_size"] <= 96) and np.mean(ta["trusted"]) > 0.5
     finally:
         adapters.close()
+
+
+def test_the_protocols_motion_delay_and_shoulder_line_reach_the_simulated_participant(tmp_path, sim) -> None:
+    from pathlib import Path
+
+    from studyapp.runner.trial import scenario_for_trial
+    from studyapp.study import create_study
+
+    text = (
+        Path(__file__).resolve().parents[3] / "protocols" / "builtin" / "canonical_motion.toml"
+    ).read_text()
+    text = text.replace(
+        'sequence = ["static_insertion", "motion"]\n',
+        'sequence = ["static_insertion", "motion"]\nmotion_delay_s = 2.0\nmotion_ramp_s = 0.5\n',
+    )
+    text = text.replace("insertion_success = true\n", "insertion_success = true\nshoulder_line_cm = 8.0\n")
+    (tmp_path / "p.toml").write_text(text)
+    study = create_study(tmp_path / "s", tmp_path / "p.toml", seed=3, actor="t")
+    with study:
+        enrol(study, sex="m", height_cm=178, arm_length_cm=77, simulated=True, actor="t")
+        trial = next(r["trial_id"] for r in schedule_rows(study, "P01"))
+        scenario, _ = scenario_for_trial(study, trial)
+    assert (scenario.motion_delay_s, scenario.motion_ramp_s) == (2.0, 0.5)
+    assert scenario.shoulder_line_m == pytest.approx(0.08)
+    sim.prepare(scenario)
+    w = sim.world
+    assert (w.scenario.motion.delay_s, w.scenario.motion.ramp_s, w.scenario.shoulder_line_m) == (
+        2.0,
+        0.5,
+        0.08,
+    )
+    # the participant waits out the count-down after the runner starts the motion, then moves
+    q0 = w.participant.landmarks().joint_positions_rad.copy()
+    sim.start_motion()
+    for _ in range(25):  # 1.67 s
+        sim.advance(1 / 15)
+    assert np.allclose(w.participant.landmarks().joint_positions_rad, q0)
+    for _ in range(15):  # to 2.67 s
+        sim.advance(1 / 15)
+    assert not np.allclose(w.participant.landmarks().joint_positions_rad, q0, atol=1e-3)
 
 
 def test_a_misaligned_approach_does_not_dress(canonical_study, sim) -> None:

@@ -107,6 +107,15 @@ def test_the_motion_cue_depends_on_the_condition_and_clock_only() -> None:
     assert "still" in motion_cue("waving", "static_insertion", 0.5, None).headline.lower()
 
 
+def test_the_motion_cue_counts_down_the_protocols_delay_before_the_beat() -> None:
+    # the hand went through at t = 1.0 s; the protocol's participant starts moving 3 s later
+    wait = [motion_cue("waving", "motion", t, 1.0, delay_s=3.0) for t in (1.0, 2.5, 3.9)]
+    assert [c.beat for c in wait] == ["start in 3 s", "start in 2 s", "start in 1 s"]
+    assert all(c.headline.startswith("Get ready") and "wave" in c.headline for c in wait)
+    moving = motion_cue("waving", "motion", 4.2, 1.0, delay_s=3.0)
+    assert moving.headline.startswith("Now") and moving.beat == motion_cue("waving", "motion", 1.2, 1.0).beat
+
+
 def test_the_headless_modules_never_load_textual() -> None:
     mods = [
         "studyapp.default_study",
