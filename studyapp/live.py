@@ -79,7 +79,7 @@ class LiveState:
             self.phase = e.phase
             if self.phase == "motion":
                 self.t_motion_s = t
-                self._log(t, "sleeve inserted: the arm starts its motion")
+                self._log(t, "sleeve inserted: the motion phase begins (on the cue's count)")
         elif isinstance(e, Telemetry):
             self.telemetry_samples += 1
             self.t_s, self.phase, self.dressing_ratio = t, e.phase, e.dressing_ratio

@@ -32,7 +32,7 @@ def print_runner_event(e) -> None:
             f"\ntrial {e.trial_id}: method {e.method_code or '?'} (attempt id {e.attempt_id}) ...", flush=True
         )
     elif e.kind == "phase":
-        print(f"  {e.t_s:5.2f} s  sleeve inserted; the arm starts its motion", flush=True)
+        print(f"  {e.t_s:5.2f} s  sleeve inserted; the motion phase begins (on the cue's count)", flush=True)
     elif e.kind == "safety":
         print(f"  {e.t_s:5.2f} s  SAFETY {e.reason}: {e.message}", flush=True)
     elif e.kind == "trial_finished":
