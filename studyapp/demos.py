@@ -39,6 +39,7 @@ TELEOPS = ("scripted", "dart", "exploratory")
 SEED_STRIDE = 100_003  # episode seeds of recording seed s are s * SEED_STRIDE + attempt
 EXPLORATORY_MAX_STEPS = 200  # a clean demonstration takes ~130 steps; beyond this an episode teaches little
 EXPLORATORY_MOTION_SHARE = 0.25  # share of exploratory episodes with the arm moving (canonical motions)
+EXPLORATORY_MOTION_ONSET_S = (0.5, 4.0)  # such an arm starts moving at a time drawn from this range
 
 
 @dataclass
@@ -226,10 +227,13 @@ def record_sim_demos(
                 garment = V.GARMENTS[k % len(V.GARMENTS)]
                 body = V.BODY_MODELS[(k // len(V.GARMENTS)) % len(V.BODY_MODELS)]
                 rng = np.random.default_rng(ep_seed)
-                motion = MotionSpec(pattern="static")
+                motion, onset = MotionSpec(pattern="static"), None
                 if exploratory and rng.random() < EXPLORATORY_MOTION_SHARE:
                     pattern = V.CANONICAL_MOTIONS[int(rng.integers(len(V.CANONICAL_MOTIONS)))]
                     motion = MotionSpec(pattern=pattern, speed_rad_s=1.0, seed=int(rng.integers(1 << 30)))
+                    # started at a drawn time, inserted or not: an exploratory episode may never insert, and
+                    # a motion started only on insertion then never moved (Diff-MPC's model never saw one)
+                    onset = float(rng.uniform(*EXPLORATORY_MOTION_ONSET_S))
                 # posture left to the seed: uniformly within the 45 degree shoulder and elbow ranges, or within
                 # the sub-ranges asked for (drawn from a stream of their own: the expert's stays as it was)
                 posture = {}
@@ -240,7 +244,12 @@ def record_sim_demos(
                     if elbow_box:
                         posture["elbow_rad"] = float(box_rng.uniform(*elbow_box))
                 try:
-                    world.reset(ep_seed, Scenario(garment=garment, body_model=body, motion=motion, **posture))
+                    world.reset(
+                        ep_seed,
+                        Scenario(
+                            garment=garment, body_model=body, motion=motion, motion_onset_s=onset, **posture
+                        ),
+                    )
                 except RuntimeError as exc:  # e.g. no IK solution for this posture's start pose
                     summary.reasons["scenario_unreachable"] = (
                         summary.reasons.get("scenario_unreachable", 0) + 1

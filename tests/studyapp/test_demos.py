@@ -57,6 +57,38 @@ def _scripted(tmp_path: Path) -> Path:
     return out
 
 
+def test_exploratory_episodes_with_a_motion_move_the_arm_inserted_or_not(tmp_path: Path, monkeypatch) -> None:
+    # Diff-MPC learns its dynamics from these: its "moving" episodes never moved while the motion was started only
+    # on insertion (an exploratory episode may never insert). Seed 3's episodes 0 and 2 draw a motion.
+    from hardware.sim.world import PyBulletWorld
+    from studyapp.demos import EXPLORATORY_MOTION_ONSET_S
+
+    seen: list[dict] = []
+    reset, step = PyBulletWorld.reset, PyBulletWorld.step
+
+    def spy_reset(self, seed, scenario=None):
+        reset(self, seed, scenario)
+        if scenario is not None:
+            seen.append({"motion": scenario.motion.pattern, "onset": scenario.motion_onset_s, "q": []})
+
+    def spy_step(self):
+        out = step(self)
+        if seen:
+            seen[-1]["q"].append(self.participant.landmarks().joint_positions_rad.copy())
+        return out
+
+    monkeypatch.setattr(PyBulletWorld, "reset", spy_reset)
+    monkeypatch.setattr(PyBulletWorld, "step", spy_step)
+    record_sim_demos(tmp_path / "r", 3, seed=3, teleop="exploratory", max_steps=75, store_images=False,
+                     num_points=64)  # fmt: skip
+    moving = [e for e in seen if e["motion"] != "static"]
+    assert len(moving) == 2 and all(e["onset"] is None for e in seen if e["motion"] == "static")
+    for e in moving:
+        assert EXPLORATORY_MOTION_ONSET_S[0] <= e["onset"] <= EXPLORATORY_MOTION_ONSET_S[1]
+        q = np.array(e["q"])
+        assert np.ptp(q, axis=0).max() > 0.05, e["motion"]  # the arm moved (radians) within 5 s
+
+
 def test_exploratory_trajectories_are_all_kept_and_capped(tmp_path: Path) -> None:
     out = tmp_path / "rollouts"
     summary = record_sim_demos(
