@@ -69,7 +69,7 @@ def _bad(old: str, new: str) -> str:
         ("motions_per_participant = 2", "motions_per_participant = 7", "motions_per_participant = 7 exceeds"),
         ("scores = [1.0, 0.8, 0.6, 0.4, 0.2, 0.0]", "scores = [1.0, 0.8]", "6 levels but 2 scores"),
         ('kind = "human"', 'kind = "humane"', "bad.toml: kind: "),
-        ('"motion"]\n', '"motion"]\nmotion_delay_s = 45.0\n', "bad.toml: phases.motion_delay_s: "),
+        ("motion_delay_s = 3.0", "motion_delay_s = 45.0", "bad.toml: phases.motion_delay_s: "),
         ('"motion"]\n', '"motion"]\nmotion_ramp_s = -0.1\n', "bad.toml: phases.motion_ramp_s: "),
         (
             "insertion_success = true",
@@ -106,9 +106,7 @@ def test_example_protocols_validate() -> None:
 
 def test_a_protocol_may_set_the_adaptations_bound_and_trust_gate() -> None:
     text = load_protocol("sim_benchmark").text
-    assert (
-        load_protocol("canonical_motion").spec.control.adaptation.overrides() == {}
-    )  # the adapter's defaults
+    assert load_protocol("capability").spec.control.adaptation.overrides() == {}  # the adapter's defaults
     table = '\n[control.adaptation]\nrho = 0.25\nmax_region_speed_m_s = 0\nchosen_by = "a sweep"\n'
     spec = parse_protocol(_without_adaptation(text) + table).spec
     assert spec.control.adaptation.overrides() == {"rho": 0.25, "max_region_speed_m_s": 0.0}
@@ -116,6 +114,14 @@ def test_a_protocol_may_set_the_adaptations_bound_and_trust_gate() -> None:
         parse_protocol(_without_adaptation(text) + "\n[control.adaptation]\nlambda = 1.0\n")
     with pytest.raises(ProtocolError, match=r"control\.adaptation\.rho"):
         parse_protocol(_without_adaptation(text) + "\n[control.adaptation]\nrho = -0.1\n")
+
+
+def test_the_canonical_protocol_counts_the_participant_in_and_bounds_ta_as_the_sweep_chose() -> None:
+    spec = load_protocol("canonical_motion").spec
+    assert spec.phases.motion_delay_s == 3.0
+    assert spec.control.adaptation.overrides() == {"rho": 0.25}
+    assert "seed 101" in spec.control.adaptation.chosen_by  # chosen on tuning scenarios, not the evaluation's
+    assert spec.termination.end_on_invalid_contact  # the human study still ends on a contact
 
 
 def test_the_sim_benchmark_carries_the_ta_sweeps_choice() -> None:
