@@ -182,7 +182,7 @@ def _registration_counts(path: Path, t_motion_s: float | None) -> dict[str, int]
             if "trusted" in c and "t_s" in c:
                 n = c["t_s"].size
                 for k, default in (("t_s", 0.0), ("trusted", True), ("lambda_", 1.0), ("converged", True),
-                                   ("fitness", 1.0), ("rmse_m", 0.0)):  # fmt: skip
+                                   ("fitness", 1.0), ("rmse_m", 0.0), ("roi_size", 1 << 30)):  # fmt: skip
                     cols.setdefault(k, []).append(c[k].ravel() if k in c else np.full(n, default))
     keys = ("registrations", "untrusted", "registrations_motion", "untrusted_motion", "bounded_motion")
     if not cols:
@@ -200,8 +200,9 @@ def _registration_counts(path: Path, t_motion_s: float | None) -> dict[str, int]
 
 def _untrusted_by(a: dict[str, Any], rows) -> dict[str, int]:
     """Which check rejected each untrusted registration, in the order policies.adaptation checks them (the
-    recording keeps the figures, not the reason's text): GICP's convergence, the inlier fraction, the RMS
-    residual, then the rest (implausible motion, the region-speed gate, too few points)."""
+    recording keeps the figures, not the reason's text): a region too small to register (GICP never ran, and
+    the recording reads it as not converged), GICP's convergence, the inlier fraction, the RMS residual, then the
+    rest (implausible motion, the region-speed gate)."""
     import numpy as np
 
     from policies.adaptation import RegistrationConfig
@@ -210,6 +211,7 @@ def _untrusted_by(a: dict[str, Any], rows) -> dict[str, int]:
     left = rows.copy()
     out = {}
     for name, failed in (
+        ("too_few_points", a["roi_size"] < cfg.min_points),
         ("not_converged", ~a["converged"].astype(bool)),
         ("few_inliers", a["fitness"] < cfg.min_inlier_fraction),
         ("rmse", ~(a["rmse_m"] <= cfg.max_rmse_m)),

@@ -187,19 +187,27 @@ def test_registration_counts_split_the_untrusted_by_the_check_that_rejected_them
     (tmp_path / "adaptation").mkdir()
     np.savez(
         tmp_path / "adaptation" / "000000.npz",
-        t_s=np.array([0.0, 1.0, 1.1, 1.2, 1.3, 1.4]),
-        trusted=np.array([True, True, False, False, False, False]),
-        lambda_=np.array([1.0, 0.5, 1.0, 1.0, 1.0, 1.0]),
-        converged=np.array([True, True, False, True, True, True]),
-        fitness=np.array([1.0, 1.0, 1.0, 0.3, 0.9, 0.9]),
-        rmse_m=np.array([0.001, 0.001, 0.001, 0.001, 0.02, 0.001]),
+        t_s=np.array([0.0, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5]),
+        trusted=np.array([True, True, False, False, False, False, False]),
+        lambda_=np.array([1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0]),
+        # the last: a region of 5 points, never registered (the adapter records it as not converged, fitness 0)
+        converged=np.array([True, True, False, True, True, True, False]),
+        fitness=np.array([1.0, 1.0, 1.0, 0.3, 0.9, 0.9, 0.0]),
+        rmse_m=np.array([0.001, 0.001, 0.001, 0.001, 0.02, 0.001, np.nan]),
+        roi_size=np.array([96, 96, 96, 96, 96, 96, 5]),
     )
     c = bench_motion._registration_counts(tmp_path, t_motion_s=0.5)
     assert (c["registrations"], c["untrusted"], c["registrations_motion"], c["untrusted_motion"]) == (
-        6,
-        4,
+        7,
         5,
-        4,
+        6,
+        5,
     )
     assert c["bounded_motion"] == 1
-    assert c["untrusted_motion_by"] == {"not_converged": 1, "few_inliers": 1, "rmse": 1, "other": 1}
+    assert c["untrusted_motion_by"] == {
+        "too_few_points": 1,
+        "not_converged": 1,
+        "few_inliers": 1,
+        "rmse": 1,
+        "other": 1,
+    }
