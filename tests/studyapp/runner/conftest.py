@@ -160,7 +160,9 @@ class TowardShoulder:
 class MeanShiftAdapter:
     """Estimates the arm's motion as the shift of the cloud's mean (a stand-in for GICP on the ROI)."""
 
-    def __init__(self) -> None:
+    def __init__(self, config=None) -> None:
+        # the protocol's AdapterConfig, kept as the runner checks it is run (a stand-in: it bounds nothing)
+        self.config = config
         self.ref: np.ndarray | None = None
 
     def set_reference(self, points_base: np.ndarray, t_s: float | None = None) -> None:

@@ -28,7 +28,7 @@ study = open_study(sys.argv[1])
 trial = int(sys.argv[3])
 events = lambda e: print(e.kind, flush=True) if e.kind == "trial_started" else None
 # realtime pacing and a slow arm: the attempt takes many seconds, long enough to be killed in the middle
-runner = TrialRunner(study, FakeWorld(speed_mps=0.02), loader_for(TowardShoulder()), lambda s, b: MeanShiftAdapter(),
+runner = TrialRunner(study, FakeWorld(speed_mps=0.02), loader_for(TowardShoulder()), lambda s, b, **kw: MeanShiftAdapter(**kw),
                      settings=LoopSettings(pacing="realtime"), on_event=events, operator="child")
 runner.run_trial(trial)
 print("finished", flush=True)
@@ -45,7 +45,7 @@ def test_kill_mid_trial_then_resume(canonical_study, fakes, tmp_path: Path) -> N
         study,
         fakes["FakeWorld"](),
         fakes["loader_for"](fakes["TowardShoulder"]()),
-        lambda s, b: fakes["MeanShiftAdapter"](),
+        lambda s, b, **kw: fakes["MeanShiftAdapter"](**kw),
         operator="t",
     ).run_trial(done_trial)
     assert finished.committed
@@ -90,7 +90,7 @@ def test_kill_mid_trial_then_resume(canonical_study, fakes, tmp_path: Path) -> N
         study2,
         fakes["FakeWorld"](),
         fakes["loader_for"](fakes["TowardShoulder"]()),
-        lambda s, b: fakes["MeanShiftAdapter"](),
+        lambda s, b, **kw: fakes["MeanShiftAdapter"](**kw),
         operator="t",
     ).run_trial(killed_trial)
     assert res.committed
@@ -119,7 +119,7 @@ def test_recovery_leaves_a_live_runner_alone(canonical_study, fakes) -> None:
         study,
         fakes["FakeWorld"](),
         fakes["loader_for"](fakes["TowardShoulder"]()),
-        lambda s, b: fakes["MeanShiftAdapter"](),
+        lambda s, b, **kw: fakes["MeanShiftAdapter"](**kw),
         on_event=on_event,
         operator="t",
         settings=LoopSettings(),

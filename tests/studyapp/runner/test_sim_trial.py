@@ -109,10 +109,8 @@ def test_the_protocols_motion_delay_and_shoulder_line_reach_the_simulated_partic
     text = (
         Path(__file__).resolve().parents[3] / "protocols" / "builtin" / "canonical_motion.toml"
     ).read_text()
-    text = text.replace(
-        'sequence = ["static_insertion", "motion"]\n',
-        'sequence = ["static_insertion", "motion"]\nmotion_delay_s = 2.0\nmotion_ramp_s = 0.5\n',
-    )
+    assert "motion_delay_s = 3.0\n" in text  # the canonical protocol's count, set to another one here
+    text = text.replace("motion_delay_s = 3.0\n", "motion_delay_s = 2.0\nmotion_ramp_s = 0.5\n")
     text = text.replace("insertion_success = true\n", "insertion_success = true\nshoulder_line_cm = 8.0\n")
     (tmp_path / "p.toml").write_text(text)
     study = create_study(tmp_path / "s", tmp_path / "p.toml", seed=3, actor="t")

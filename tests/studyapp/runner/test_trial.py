@@ -29,7 +29,7 @@ def runner(study, world, fakes, policy=None, use_ta=True, **kw) -> TrialRunner:
         study,
         world,
         fakes["loader_for"](policy, use_ta),
-        lambda scenario, backend: fakes["MeanShiftAdapter"](),
+        lambda scenario, backend, **kw: fakes["MeanShiftAdapter"](**kw),
         operator="tester",
         **kw,
     )
@@ -317,10 +317,10 @@ def tuned_study(tmp_path):
     from studyapp.study import create_study
 
     path = tmp_path / "tuned.toml"
-    path.write_text(
-        load_protocol("canonical_motion").text
-        + "\n[control.adaptation]\nrho = 0.3\nmax_region_speed_m_s = 2.0\n"
-    )
+    text = load_protocol("canonical_motion").text
+    table = "[control.adaptation]\nrho = 0.25\n"  # the canonical protocol's own, set to other values here
+    assert table in text
+    path.write_text(text.replace(table, "[control.adaptation]\nrho = 0.3\nmax_region_speed_m_s = 2.0\n"))
     study = create_study(tmp_path / "study", path, 7, actor="t")
     enrol(study, sex="x", height_cm=170, arm_length_cm=70, simulated=True, actor="dry-run")
     yield study

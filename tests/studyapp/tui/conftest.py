@@ -30,7 +30,7 @@ class FakeSession:
 
         self.world = fakes.FakeWorld(speed_mps=speed_mps, simulated=simulated, name="fake")
         self.runner = TrialRunner(study, self.world, fakes.loader_for(fakes.TowardShoulder()),
-                                  lambda scenario, backend: fakes.MeanShiftAdapter(),
+                                  lambda scenario, backend, **kw: fakes.MeanShiftAdapter(**kw),
                                   settings=LoopSettings(pacing="realtime"), on_event=on_event,
                                   operator=operator)  # fmt: skip
         self.closed = False
