@@ -2,7 +2,8 @@
 
 * ``ClothGarment`` (tier ``cloth``, the reference): a pybullet mass-spring soft body (generated tube mesh),
   its hem anchored node by node to a kinematic hoop carrier that follows the held opening (the TCP displaced by
-  the world's compliant opening: a soft anchor), colliding with the arm and torso. Its pull on the gripper is estimated from the stretch of the springs leaving the hem.
+  the world's compliant opening: a soft anchor), colliding with the arm and torso. Its pull on the gripper is
+  estimated from the stretch of the springs leaving the hem.
 * ``FastGarment`` (tier ``fast``): a geometric sleeve. The opening is the same rigid hoop; the sleeve is a chain
   of rigid tube segments that hangs from the hoop, or lies along the arm from the crossing point toward the
   hand once the hand is in. It fails the way cloth does because the failure lives in what both tiers share:

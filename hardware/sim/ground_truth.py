@@ -45,8 +45,9 @@ class DressingTracker:
         if arm_length_m <= 0:
             raise ValueError(f"arm_length_m: expected > 0, got {arm_length_m}")
         if not (0.0 <= shoulder_line_m < 0.5 * arm_length_m):
+            half = 0.5 * arm_length_m
             raise ValueError(
-                f"shoulder_line_m: expected 0 .. half the arm length ({0.5 * arm_length_m:.2f} m), got {shoulder_line_m}"
+                f"shoulder_line_m: expected 0 .. half the arm length ({half:.2f} m), got {shoulder_line_m}"
             )
         self.arm_length_m = float(arm_length_m)
         self.dressable_length_m = float(arm_length_m - shoulder_line_m)

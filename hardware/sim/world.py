@@ -7,8 +7,9 @@ follows its motion pattern, and only the cloth is simulated. In both tiers the h
 hangs from the gripper through fabric slack and a spring (:class:`RobotConfig`), sits exactly at the TCP while
 nothing touches it, and is dragged by the participant's arm once the arm is through it; that spring's pull is
 the tool force. The fast tier's opening is the hoop itself; the cloth tier's hem is anchored node by node to a
-carrier that is that same displaced opening (a soft anchor, not one rigid to the gripper). Every advance checks the cloth for explosion and
-deep penetration; a fault freezes the world and is reported as ``simulator_fault`` (not a method's failure).
+carrier that is that same displaced opening (a soft anchor, not one rigid to the gripper). Every advance checks
+the cloth for explosion and deep penetration; a fault freezes the world and is reported as ``simulator_fault``
+(not a method's failure).
 """
 
 from __future__ import annotations

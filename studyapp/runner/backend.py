@@ -31,9 +31,8 @@ class Scenario:
     # over motion_ramp_s (None: the backend's own setting)
     motion_delay_s: float | None = None
     motion_ramp_s: float | None = None
-    shoulder_line_m: float | None = (
-        None  # the protocol's [outcomes] shoulder_line_cm (None: the simulator's own)
-    )
+    # the protocol's [outcomes] shoulder_line_cm, in metres (None: the simulator's own)
+    shoulder_line_m: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

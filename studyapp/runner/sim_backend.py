@@ -58,6 +58,7 @@ class SimBackend:
     def prepare(self, scenario: Scenario) -> None:
         from hardware.sim.anthropometry import body_model_for_participant
         from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
+        from hardware.sim.ground_truth import SHOULDER_LINE_M
         from hardware.sim.motions import MotionSpec
         from hardware.sim.world import Scenario as WorldScenario
 
@@ -85,7 +86,7 @@ class SimBackend:
             elbow_rad=None if scenario.elbow_deg is None else _in_range(scenario.elbow_deg, ELBOW_RANGE_RAD),
             start_motion_on_insertion=False,  # the runner starts the motion phase itself
             motion_onset_s=self.motion_onset_s,
-            **({} if scenario.shoulder_line_m is None else {"shoulder_line_m": scenario.shoulder_line_m}),
+            shoulder_line_m=SHOULDER_LINE_M if scenario.shoulder_line_m is None else scenario.shoulder_line_m,
         )
         self.world.reset(scenario.motion_seed, ws)
         self.world.robot.connect()

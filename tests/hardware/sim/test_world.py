@@ -8,6 +8,7 @@ import resource
 import numpy as np
 import pytest
 from conformance import check_depth_camera, check_robot_arm
+from sim_support import sleeve_on_the_forearm_then_the_arm_moves
 
 from hardware.contracts import (
     LABEL_ARM,
@@ -105,19 +106,7 @@ def test_arm_pulls_the_opening_and_the_pull_is_the_tool_force(fast_world) -> Non
     # the sleeve on the forearm, the robot holding still while the arm lifts: the arm drags the opening, the
     # fabric's spring pulls back on the gripper, and a pull past slack + 13.6 cm reaches the 120 N stop
     rc = fast_world.config.robot
-    fast_world.reset(4, Scenario(garment="shirt", shoulder_rad=0.0, elbow_rad=0.3,
-                                 motion=MotionSpec(pattern="displace_180", speed_rad_s=1.0, ramp_s=0.0)))  # fmt: skip
-    expert = _expert()
-    for _ in range(400):
-        fast_world.robot.send_pose_target(
-            expert.act(fast_world.robot.get_state(), fast_world.participant.landmarks())
-        )
-        fast_world.step()
-        if fast_world.ground_truth.get().dressing_ratio > 0.3:
-            break
-    assert fast_world.ground_truth.get().dressing_ratio > 0.3
-    fast_world.participant.start_motion()
-    hold = fast_world.robot.get_state().T_base_tcp
+    hold = sleeve_on_the_forearm_then_the_arm_moves(fast_world)
     forces, pulls = [], []
     for _ in range(30):
         fast_world.robot.send_pose_target(hold)

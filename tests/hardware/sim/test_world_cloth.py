@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from sim_support import sleeve_on_the_forearm_then_the_arm_moves
 
 from hardware.sim.anthropometry import BODY_MODELS
 from hardware.sim.expert import ExpertConfig, ScriptedExpert, run_expert_trial
@@ -120,20 +121,9 @@ def test_moving_arm_agrees_across_tiers_and_does_not_fault() -> None:
 def test_cloth_hem_hangs_from_the_compliant_opening_and_its_pull_is_the_tool_force() -> None:
     # the fast tier's drag test on cloth: the sleeve on the forearm, the robot holding still while the arm lifts;
     # the hem's carrier is the displaced opening, not the TCP, and the fabric spring's pull is on the gripper
-
     with PyBulletWorld(WorldConfig(tier="cloth")) as world:
         rc = world.config.robot
-        world.reset(4, Scenario(garment="shirt", shoulder_rad=0.0, elbow_rad=0.3,
-                                motion=MotionSpec(pattern="displace_180", speed_rad_s=1.0, ramp_s=0.0)))  # fmt: skip
-        expert = _expert()
-        for _ in range(400):
-            world.robot.send_pose_target(expert.act(world.robot.get_state(), world.participant.landmarks()))
-            world.step()
-            if world.ground_truth.get().dressing_ratio > 0.3:
-                break
-        assert world.ground_truth.get().dressing_ratio > 0.3
-        world.participant.start_motion()
-        hold = world.robot.get_state().T_base_tcp
+        hold = sleeve_on_the_forearm_then_the_arm_moves(world)
         pulls, carrier_off, forces = [], [], []
         for _ in range(20):
             world.robot.send_pose_target(hold)
@@ -151,9 +141,8 @@ def test_cloth_hem_hangs_from_the_compliant_opening_and_its_pull_is_the_tool_for
         assert st.is_protective_stopped and "tool force" in st.safety_message  # dragged until the 120 N stop
         k = int(np.argmax(pulls))
         assert pulls[k] > rc.opening_slack_m  # dragged past the slack
-        np.testing.assert_allclose(
-            carrier_off, pulls, atol=1e-6
-        )  # the hem's carrier is the displaced opening
+        # the hem's carrier is the displaced opening
+        np.testing.assert_allclose(carrier_off, pulls, atol=1e-6)
         spring = rc.opening_slack_stiffness_n_per_m * rc.opening_slack_m + rc.opening_stiffness_n_per_m * (
             pulls[k] - rc.opening_slack_m
         )
