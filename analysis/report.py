@@ -439,6 +439,83 @@ def _statistics_section(
         doc.paragraph("No contrasts: no other method with success data.")
 
 
+# Fig. 5's paired contrasts: the full method against its ablation and its point-cloud baseline, and TA on DP3.
+SPEED_CONTRASTS = (("ours", "ours_no_ta"), ("ours", "dp3"), ("dp3_ta", "dp3"))
+
+
+def _speed_section(doc: Document, outcomes: pd.DataFrame, layout: StudyLayout, out: Path) -> dict[str, Any]:
+    """Fig. 5's table (ratio mean ± sd and insertion rate per method and speed) and its paired contrasts.
+
+    A simulation benchmark runs every method of a speed on the same scenarios (one participant x block), so
+    Ours - Ours w/o TA and Ours - DP3 are paired differences per scenario, with the paired t 95% CI.
+    """
+    summary = st.speed_summary(outcomes, layout.methods)
+    speeds = sorted({r["speed_rad_s"] for r in summary})
+    rows = pd.DataFrame(
+        [
+            {
+                "method": r["method"],
+                "method_label": layout.label(r["method"]),
+                "speed_rad_s": r["speed_rad_s"],
+                "n": r["dressing_ratio"]["n"],
+                "ratio_mean": r["dressing_ratio"]["mean"],
+                "ratio_sd": r["dressing_ratio"]["sd"],
+                "insertion_rate": r["success"]["rate"],
+                "insertion_wilson_low": r["success"]["wilson_low"],
+                "insertion_wilson_high": r["success"]["wilson_high"],
+            }
+            for r in summary
+        ]
+    )
+    rows.to_csv(out / "table_speeds.csv", index=False, float_format="%.4f", lineterminator="\n")
+    by = {(r["method"], r["speed_rad_s"]): r for r in summary}
+    table = [
+        [layout.label(m)]
+        + [
+            f"{_mean_sd(by[(m, v)]['dressing_ratio'])} / {_rate(by[(m, v)]['success'])} "
+            f"(n {by[(m, v)]['dressing_ratio']['n']})"
+            for v in speeds
+        ]
+        for m in layout.methods
+    ]
+    header = ["Method", *(f"{v:g} rad/s: ratio / insertion" for v in speeds)]
+    doc.heading(2, "Fig. 5 table: dressing ratio (mean ± sd) and insertion success per arm speed")
+    doc.table(header, table)
+    contrasts: list[dict[str, Any]] = []
+    if {"participant", "block"} <= set(outcomes.columns):
+        for a, b in SPEED_CONTRASTS:
+            if a in layout.methods and b in layout.methods:
+                try:
+                    contrasts += st.paired_differences(outcomes, a, b)
+                except ValueError as exc:  # a condition run twice by one method: no one-to-one pairing
+                    doc.paragraph(f"{layout.label(a)} − {layout.label(b)} not paired: {exc}.")
+    if not contrasts:
+        doc.paragraph(
+            "No paired contrasts: no scenario (participant x block) was run by both methods of a pair."
+        )
+    else:
+        doc.paragraph(
+            "Paired differences in dressing ratio per speed, over the scenarios both methods ran (paired t 95% "
+            "CI; wins: scenarios where each method scored higher)."
+        )
+        doc.table(
+            ["Comparison", "Speed (rad/s)", "n", "Mean difference", "95% CI", "Wins"],
+            [
+                [
+                    f"{layout.label(c['a'])} − {layout.label(c['b'])}",
+                    f"{c['speed_rad_s']:g}",
+                    str(c["n"]),
+                    f"{c['mean_diff']:+.3f}",
+                    "—" if c["ci95"][0] is None else f"{c['ci95'][0]:+.3f} to {c['ci95'][1]:+.3f}",
+                    f"{c['a_better']} / {c['b_better']}",
+                ]
+                for c in contrasts
+            ],
+        )
+    files = [out / "table_speeds.csv"]
+    return {"summary": summary, "contrasts": contrasts, "files": files}
+
+
 def _simulated_ratings_section(
     doc: Document, rows: pd.DataFrame, layout: StudyLayout, figure: str | None
 ) -> dict:
@@ -657,6 +734,12 @@ def build_report(
         doc.heading(1, "Tables")
     for name, stem, caption, table in written_tables:
         _table_block(doc, table, f"{name}: {caption}", stem)
+    speed = None
+    if "speed_rad_s" in outcomes.columns and outcomes["speed_rad_s"].notna().any():
+        if not written_tables:
+            doc.heading(1, "Tables")
+        speed = _speed_section(doc, outcomes, layout, out)
+        files.extend(speed.pop("files"))
     doc.heading(1, "Figures")
     for png, caption in figures:
         doc.image(png, caption)
@@ -709,6 +792,7 @@ def build_report(
             for name, t in tables.items()
         },
         "statistics": _stat_json(statistics),
+        "speed": speed,
         "simulated_ratings": simulated_summary,
         "simulated_trials_headline": simulated_headline,
         "notes": notes,

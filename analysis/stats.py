@@ -144,6 +144,79 @@ def headline(outcomes: pd.DataFrame, methods: Sequence[str]) -> dict[str, Any]:
     }
 
 
+def speed_summary(outcomes: pd.DataFrame, methods: Sequence[str]) -> list[dict[str, Any]]:
+    """Fig. 5's numbers: per method (in order) and arm speed, the dressing ratio and the insertion success."""
+    rows = outcomes.loc[outcomes["speed_rad_s"].notna()]
+    out = []
+    for m in methods:
+        for speed in sorted(rows["speed_rad_s"].unique()):
+            sel = rows.loc[(rows["method"] == m) & (rows["speed_rad_s"] == speed)]
+            out.append(
+                {
+                    "method": m,
+                    "speed_rad_s": float(speed),
+                    "dressing_ratio": describe(sel["dressing_ratio"]),
+                    "success": success_summary(sel),
+                }
+            )
+    return out
+
+
+def paired_differences(
+    outcomes: pd.DataFrame,
+    a: str,
+    b: str,
+    *,
+    by: str = "speed_rad_s",
+    keys: Sequence[str] = ("participant", "block"),
+    value: str = "dressing_ratio",
+) -> list[dict[str, Any]]:
+    """Per level of ``by``: method ``a`` - ``b`` in ``value`` over the conditions (``keys``) both ran once.
+
+    In the simulation benchmark a participant x block is one scenario (body, garment, pattern, posture,
+    motion seed) that every method of a speed runs, so the trials are matched pairs. Returns, per level
+    with a pair: n, the mean difference, the paired t 95% CI (scipy's ``ttest_rel``; the difference itself
+    when it does not vary, None for one pair) and how many conditions each method won.
+    """
+    missing = [c for c in (*keys, by, value, "method") if c not in outcomes.columns]
+    if missing:
+        raise KeyError(f"columns {missing} not in the trial table")
+    rows = outcomes.loc[outcomes[value].notna() & outcomes["method"].isin([a, b])]
+    rows = rows.loc[rows[list(keys)].notna().all(axis=1)]  # a trial of no known condition pairs with none
+    if rows.duplicated([*keys, by, "method"]).any():
+        raise ValueError(f"{a!r} or {b!r} ran one condition ({', '.join(keys)}) more than once: no pairing")
+    cols = [*keys, by, value]
+    merged = rows.loc[rows["method"] == a, cols].merge(
+        rows.loc[rows["method"] == b, cols], on=[*keys, by], suffixes=("_a", "_b")
+    )
+    out = []
+    for level, grp in merged.groupby(by, sort=True):
+        x = grp[f"{value}_a"].astype(float).to_numpy()
+        y = grp[f"{value}_b"].astype(float).to_numpy()
+        d = x - y
+        mean = float(d.mean())
+        if d.size < 2:
+            lo = hi = None
+        elif np.ptp(d) < 1e-12:  # no spread: the interval is the difference itself
+            lo = hi = mean
+        else:
+            ci = sps.ttest_rel(x, y).confidence_interval(1 - ALPHA)
+            lo, hi = float(ci.low), float(ci.high)
+        out.append(
+            {
+                by: level.item() if isinstance(level, np.generic) else level,
+                "a": a,
+                "b": b,
+                "n": int(d.size),
+                "mean_diff": mean,
+                "ci95": [lo, hi],
+                "a_better": int((d > _ZERO_TOL).sum()),
+                "b_better": int((d < -_ZERO_TOL).sum()),
+            }
+        )
+    return out
+
+
 # ----------------------------------------------------------------------------------------------- multiplicity
 
 

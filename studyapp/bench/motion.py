@@ -375,39 +375,13 @@ PAIRS = (("ours", "ours_no_ta"), ("ours", "dp3"), ("dp3_ta", "dp3"))
 
 def paired(trials: list[dict[str, Any]], a: str, b: str) -> list[dict[str, Any]]:
     """Per speed: ``a`` - ``b`` in dressing ratio over the scenarios both ran (the same scenario index is the
-    same condition for every method): mean, the paired t 95 % CI (scipy), and how many scenarios each won."""
-    from scipy import stats
+    same condition for every method), through the report's own paired contrast (analysis.stats)."""
+    import pandas as pd
 
-    by = {(t["method"], t["speed_rad_s"], t["scenario"]): t["dressing_ratio"] for t in trials}
-    out = []
-    for speed in sorted({t["speed_rad_s"] for t in trials}):
-        keys = sorted(k[2] for k in by if k[0] == a and k[1] == speed and (b, speed, k[2]) in by)
-        if not keys:
-            continue
-        x = [by[(a, speed, k)] for k in keys]
-        y = [by[(b, speed, k)] for k in keys]
-        d = [u - v for u, v in zip(x, y, strict=True)]
-        mean = sum(d) / len(d)
-        if len(d) < 2:
-            lo = hi = None
-        elif max(d) - min(d) < 1e-12:  # no spread: the interval is the difference itself
-            lo = hi = mean
-        else:
-            ci = stats.ttest_rel(x, y).confidence_interval(0.95)
-            lo, hi = float(ci.low), float(ci.high)
-        out.append(
-            {
-                "speed_rad_s": speed,
-                "a": a,
-                "b": b,
-                "n": len(d),
-                "mean_diff": mean,
-                "ci95": [lo, hi],
-                "a_better": sum(v > 1e-9 for v in d),
-                "b_better": sum(v < -1e-9 for v in d),
-            }
-        )
-    return out
+    from analysis.stats import paired_differences
+
+    rows = pd.DataFrame(trials, columns=["method", "speed_rad_s", "scenario", "dressing_ratio"])
+    return paired_differences(rows, a, b, keys=("scenario",))
 
 
 def draw_fig5(trials: list[dict[str, Any]], path: Path) -> Path:

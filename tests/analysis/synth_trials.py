@@ -170,8 +170,10 @@ def capability_trials(seed: int = 0) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def sim_benchmark_trials(seed: int = 0, per_cell: int = 6) -> pd.DataFrame:
-    """A small simulation benchmark: 7 methods x 3 speeds x per_cell randomised trials, no participants."""
+def sim_benchmark_trials(seed: int = 0, per_cell: int = 6, paired: bool = False) -> pd.DataFrame:
+    """A small simulation benchmark: 7 methods x 3 speeds x per_cell randomised trials, no participants;
+    ``paired``: every method of a speed runs the same scenarios (one virtual participant x block each), as
+    the protocol's schedule does."""
     rng = np.random.default_rng(seed)
     rows = []
     for method, (mean_ratio, p_success, _) in EFFECTS.items():
@@ -181,7 +183,8 @@ def sim_benchmark_trials(seed: int = 0, per_cell: int = 6) -> pd.DataFrame:
                 ratio = float(np.clip(rng.normal(mean_ratio - 0.05 * speed, 0.05), 0, 1)) if success else 0.1
                 rows.append(
                     {
-                        "participant": None,
+                        "participant": f"P{1 + i % 4:02d}" if paired else None,
+                        "block": int(speed) * per_cell + i if paired else None,
                         "method": method,
                         "method_label": METHODS[method],
                         "garment": GARMENTS[i % 3],

@@ -228,3 +228,38 @@ def test_mixed_real_and_simulated_trials_are_reported_apart(tmp_path: Path) -> N
     expected = real.pivot_table(index="method", columns="garment", values="dressing_ratio", aggfunc="mean")
     for garment in expected.columns:
         assert got.loc["ours", garment] == pytest.approx(round(expected.loc["ours", garment], 2))
+
+
+def test_simulation_benchmark_table_and_paired_contrasts_per_speed(tmp_path: Path) -> None:
+    trials = synth.sim_benchmark_trials(seed=3, per_cell=8, paired=True)
+    report = build_report(trials, {}, out_dir=tmp_path)
+    table = pd.read_csv(tmp_path / "table_speeds.csv")
+    assert len(table) == 7 * 3 and (table["n"] == 8).all()
+    for (method, speed), grp in trials.groupby(["method", "speed_rad_s"]):
+        row = table.loc[(table["method"] == method) & (table["speed_rad_s"] == speed)].iloc[0]
+        assert row["ratio_mean"] == pytest.approx(grp["dressing_ratio"].mean(), abs=1e-4)
+        assert row["insertion_rate"] == pytest.approx(grp["insertion_success"].mean(), abs=1e-4)
+    results = json.loads((tmp_path / "results.json").read_text())
+    contrasts = results["speed"]["contrasts"]
+    assert {(c["a"], c["b"]) for c in contrasts} == {
+        ("ours", "ours_no_ta"),
+        ("ours", "dp3"),
+        ("dp3_ta", "dp3"),
+    }
+    for c in contrasts:
+        a = trials.loc[(trials["method"] == c["a"]) & (trials["speed_rad_s"] == c["speed_rad_s"])]
+        b = trials.loc[(trials["method"] == c["b"]) & (trials["speed_rad_s"] == c["speed_rad_s"])]
+        pair = a.merge(b, on=["participant", "block"], suffixes=("_a", "_b"))
+        d = pair["dressing_ratio_a"] - pair["dressing_ratio_b"]
+        assert c["n"] == 8 and c["mean_diff"] == pytest.approx(d.mean())
+        if d.std() > 0:
+            ci = sps.ttest_rel(pair["dressing_ratio_a"], pair["dressing_ratio_b"]).confidence_interval()
+            assert c["ci95"] == pytest.approx([ci.low, ci.high])
+        assert c["a_better"] == (d > 1e-9).sum() and c["b_better"] == (d < -1e-9).sum()
+    md = (tmp_path / "report.md").read_text()
+    assert "Fig. 5 table" in md and "Ours − Ours w/o TA" in md
+    assert report.statistics["success"]["design"].startswith("matched")
+    # Without scenario keys the table is made and nothing is paired.
+    build_report(synth.sim_benchmark_trials(), {}, out_dir=tmp_path / "unpaired")
+    assert json.loads((tmp_path / "unpaired" / "results.json").read_text())["speed"]["contrasts"] == []
+    assert (tmp_path / "unpaired" / "table_speeds.csv").exists()
