@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -79,6 +80,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="start the motion at this simulated time, inserted or not (default: at insertion)",
+    )
+    parser.add_argument(
+        "--checkpoints",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="run these checkpoints (DIR/<method>.pt, as bundled) where DIR has one, the bundled ones elsewhere: "
+        "compare a retrained method with the bundle on the same scenarios",
     )
     parser.add_argument("--progress", action="store_true", help="one line per trial on stderr")
     parser.add_argument(
@@ -151,6 +160,7 @@ def _recording_figures(study, attempt_id: int) -> dict[str, Any]:
         rel = s.get(Attempt, attempt_id).recording_path
     path = study.path / rel
     summary = json.loads((path / "summary.json").read_text()) if (path / "summary.json").exists() else {}
+    meta = json.loads((path / "meta.json").read_text()) if (path / "meta.json").exists() else {}
     kinds: Counter[str] = Counter()
     t_motion = None
     events = path / "events.jsonl"
@@ -165,6 +175,7 @@ def _recording_figures(study, attempt_id: int) -> dict[str, Any]:
             if ev.get("kind") == "phase" and ev.get("phase") == "motion" and t_motion is None:
                 t_motion = float(ev["t_s"])
     return {
+        "checkpoint_sha256": meta.get("checkpoint_sha256"),
         "invalid_contacts": int(summary.get("invalid_contacts", 0)),
         "contact_kinds": dict(kinds),
         **_registration_counts(path, t_motion),
@@ -244,6 +255,11 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
                     f"--methods: {method!r} is neither {' nor '.join(EXPERTS)} nor one of the protocol's "
                     f"({', '.join(protocol_methods)})"
                 )
+            own = getattr(args, "checkpoints", None)
+            if own is not None:  # a study's own checkpoints/ take precedence over the bundled ones
+                (study.path / "checkpoints").mkdir(exist_ok=True)
+                for f in own.glob("*.pt"):
+                    shutil.copy2(f, study.path / "checkpoints" / f.name)
             enrol_virtual_participants(study, actor="bench")
             rows = scenario_rows(
                 study,
@@ -467,6 +483,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     bad = [s for s in args.speeds if s not in SPEEDS_RAD_S]
     if bad:
         raise UserError(f"--speeds: the protocol's speeds are {SPEEDS_RAD_S}, got {bad}")
+    own = getattr(args, "checkpoints", None)
+    if own is not None and not (own.is_dir() and any(own.glob("*.pt"))):
+        raise UserError(f"--checkpoints: {own} is not a folder of checkpoints (<method>.pt)")
     figure = getattr(args, "figure", None)
     if figure is not None and figure.suffix.lower() not in (".png", ".pdf", ".svg"):
         raise UserError(f"--figure: expected a .png, .pdf or .svg file, got {figure}")
@@ -484,6 +503,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         wall[method] = time.perf_counter() - tm
     result = {
         "tier": args.tier,
+        "checkpoints": str(own) if own is not None else "bundled",
         "seed": args.seed,
         "trials_per_speed": args.trials,
         "motion_delay_s": args.motion_delay_s,
@@ -515,6 +535,8 @@ def format_text(r: dict[str, Any]) -> str:
     ]
     if r.get("adaptation_overrides"):
         lines.insert(1, f"  TA set by the command line: {r['adaptation_overrides']}")
+    if r.get("checkpoints", "bundled") != "bundled":
+        lines.insert(1, f"  checkpoints from {r['checkpoints']} where it has one, bundled elsewhere")
     for c in sorted(r["cells"], key=lambda c: (c["speed_rad_s"], c["method"])):
         ends = ", ".join(f"{k} {v}" for k, v in sorted(c["ends"].items()))
         lines.append(

@@ -211,3 +211,33 @@ def test_registration_counts_split_the_untrusted_by_the_check_that_rejected_them
         "rmse": 1,
         "other": 1,
     }
+
+
+def test_checkpoints_must_be_a_folder_of_checkpoints(tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="--checkpoints"):
+        bench_motion.run(_args(checkpoints=tmp_path / "nowhere", trials=1, speeds=[0.0]))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UserError, match="--checkpoints"):
+        bench_motion.run(_args(checkpoints=tmp_path / "empty", trials=1, speeds=[0.0]))
+
+
+@pytest.mark.slow
+def test_a_folder_of_checkpoints_runs_in_place_of_the_bundled_ones(tmp_path: Path) -> None:
+    # ~20-40 s: one still-arm BC-LSTM trial on a re-saved copy of the bundled weights (the same network, another
+    # file, so another sha256): the trial must run the folder's file, not the bundled one
+    import hashlib
+
+    import torch
+
+    from studyapp.runner.methods import BUNDLED_DIR
+
+    own = tmp_path / "own"
+    own.mkdir()
+    ckpt = torch.load(BUNDLED_DIR / "bc_lstm.pt", map_location="cpu", weights_only=False)
+    torch.save({**ckpt, "note": "re-saved for a test"}, own / "bc_lstm.pt")
+    sha = hashlib.sha256((own / "bc_lstm.pt").read_bytes()).hexdigest()
+    assert sha != hashlib.sha256((BUNDLED_DIR / "bc_lstm.pt").read_bytes()).hexdigest()
+    out = bench_motion.run(_args(checkpoints=own, trials=1, speeds=[0.0], methods=["bc_lstm"]))
+    (t,) = out["trials"]
+    assert t["checkpoint_sha256"] == sha and out["checkpoints"] == str(own)
+    assert "checkpoints from" in bench_motion.format_text(out)
