@@ -44,6 +44,7 @@ class RobotSample:
     joint_momentum_kgms: float
     tool_force_n: np.ndarray  # (3,)
     protective_stop: bool = False
+    stop_message: str = ""  # the controller's own reason for the stop, where it gives one
 
 
 @dataclass(frozen=True, kw_only=True)

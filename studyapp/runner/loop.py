@@ -492,6 +492,7 @@ class ControlLoop:
                     tool_force_n=force,
                     tcp_position_m=s.state.T_base_tcp[:3, 3],
                     protective_stop=s.state.protective_stop,
+                    stop_message=s.state.stop_message,
                 )
             )
         if verdict is None:

@@ -42,6 +42,7 @@ class SafetySample:
     tool_force_n: float  # magnitude of the tool force
     tcp_position_m: np.ndarray  # (3,) base frame
     protective_stop: bool = False
+    stop_message: str = ""  # the controller's reason ("tool force 142 N over 120 N"), if it gives one
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -81,7 +82,8 @@ class SafetySupervisor:
                 value=None,
                 limit=None,
                 t_s=s.t_s,
-                message="the robot controller reports a protective stop",
+                message="the robot controller reports a protective stop"
+                + (f": {s.stop_message}" if s.stop_message else ""),
             )
         if not np.isfinite(s.joint_momentum_kgms) or s.joint_momentum_kgms > lim.max_joint_momentum_kgms:
             return SafetyVerdict(

@@ -114,6 +114,7 @@ class SimBackend:
             joint_momentum_kgms=st.joint_momentum_kgms,
             tool_force_n=st.tool_force_n,
             protective_stop=st.is_stopped,
+            stop_message=st.safety_message if st.is_stopped else "",
         )
 
     def camera_frame(self) -> CameraSample | None:

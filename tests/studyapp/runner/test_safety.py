@@ -44,6 +44,25 @@ def test_each_limit_stops_in_the_cycle_it_is_crossed(kw: dict, kind: str) -> Non
     assert verdict is not None and verdict.kind == kind
 
 
+def test_a_controllers_stop_is_reported_with_the_controllers_own_reason() -> None:
+    # the simulated arm and the UR both say why they stopped; a recording that only says "a protective stop"
+    # cannot tell a dragging arm (force) from a policy that lunged (momentum)
+    sup = SafetySupervisor(LIMITS)
+    plain = sup.check(sample(0.0, stop=True))
+    assert plain is not None and plain.message == "the robot controller reports a protective stop"
+    s = SafetySample(
+        t_s=0.1,
+        joint_momentum_kgms=1.0,
+        tool_force_n=5.0,
+        tcp_position_m=np.zeros(3),
+        protective_stop=True,
+        stop_message="tool force 142 N over 120 N",
+    )
+    verdict = SafetySupervisor(LIMITS).check(s)
+    assert verdict is not None and verdict.kind == "protective_stop"
+    assert verdict.message.endswith(": tool force 142 N over 120 N")
+
+
 def test_values_at_the_limit_do_not_stop() -> None:
     sup = SafetySupervisor(LIMITS)
     assert sup.check(sample(0.0, momentum=20.0, force=120.0)) is None
