@@ -323,12 +323,10 @@ class TrialExecutor:
         """The trial's adapter, configured as the protocol says: a protocol that sets the bound or the trust gate
         gets an adapter that runs them, or the trial does not start."""
         assert self.adapter_factory is not None
-        overrides = self.control.adaptation.overrides()
-        if not overrides:
-            return self.adapter_factory(plan.scenario, self.backend)
         from policies.adaptation import AdapterConfig
 
-        wanted = AdapterConfig().with_overrides(overrides)
+        overrides = self.control.adaptation.overrides()
+        wanted = AdapterConfig().with_overrides(overrides)  # defaults where the protocol is silent
         adapter = self.adapter_factory(plan.scenario, self.backend, config=wanted)
         runs = getattr(adapter, "config", None)
         differ = {
