@@ -439,11 +439,9 @@ def _statistics_section(
         doc.paragraph("No contrasts: no other method with success data.")
 
 
-# Fig. 5's paired contrasts: the full method against its ablation and its point-cloud baseline, and TA on DP3.
-SPEED_CONTRASTS = (("ours", "ours_no_ta"), ("ours", "dp3"), ("dp3_ta", "dp3"))
-
-
-def _speed_section(doc: Document, outcomes: pd.DataFrame, layout: StudyLayout, out: Path) -> dict[str, Any]:
+def _speed_section(
+    doc: Document, outcomes: pd.DataFrame, layout: StudyLayout, out: Path, files: list[Path]
+) -> dict[str, Any]:
     """Fig. 5's table (ratio mean ± sd and insertion rate per method and speed) and its paired contrasts.
 
     A simulation benchmark runs every method of a speed on the same scenarios (one participant x block), so
@@ -468,6 +466,7 @@ def _speed_section(doc: Document, outcomes: pd.DataFrame, layout: StudyLayout, o
         ]
     )
     rows.to_csv(out / "table_speeds.csv", index=False, float_format="%.4f", lineterminator="\n")
+    files.append(out / "table_speeds.csv")
     by = {(r["method"], r["speed_rad_s"]): r for r in summary}
     table = [
         [layout.label(m)]
@@ -483,7 +482,7 @@ def _speed_section(doc: Document, outcomes: pd.DataFrame, layout: StudyLayout, o
     doc.table(header, table)
     contrasts: list[dict[str, Any]] = []
     if {"participant", "block"} <= set(outcomes.columns):
-        for a, b in SPEED_CONTRASTS:
+        for a, b in st.SPEED_CONTRASTS:
             if a in layout.methods and b in layout.methods:
                 try:
                     contrasts += st.paired_differences(outcomes, a, b)
@@ -512,8 +511,7 @@ def _speed_section(doc: Document, outcomes: pd.DataFrame, layout: StudyLayout, o
                 for c in contrasts
             ],
         )
-    files = [out / "table_speeds.csv"]
-    return {"summary": summary, "contrasts": contrasts, "files": files}
+    return {"summary": summary, "contrasts": contrasts}
 
 
 def _simulated_ratings_section(
@@ -699,7 +697,8 @@ def build_report(
             f"Fig. 11{suffix}: mean dressing ratio by arm-swing amplitude and frequency, per motion plane "
             "(grey: no trials).",
         )
-    if "speed_rad_s" in outcomes.columns and outcomes["speed_rad_s"].notna().any():
+    has_speeds = "speed_rad_s" in outcomes.columns and outcomes["speed_rad_s"].notna().any()
+    if has_speeds:
         save(
             fg.fig5_sim_speed(
                 outcomes, methods=layout.methods, labels=labels, title=f"Arm-motion speed{suffix}"
@@ -735,11 +734,10 @@ def build_report(
     for name, stem, caption, table in written_tables:
         _table_block(doc, table, f"{name}: {caption}", stem)
     speed = None
-    if "speed_rad_s" in outcomes.columns and outcomes["speed_rad_s"].notna().any():
+    if has_speeds:
         if not written_tables:
             doc.heading(1, "Tables")
-        speed = _speed_section(doc, outcomes, layout, out)
-        files.extend(speed.pop("files"))
+        speed = _speed_section(doc, outcomes, layout, out, files)
     doc.heading(1, "Figures")
     for png, caption in figures:
         doc.image(png, caption)

@@ -144,12 +144,17 @@ def headline(outcomes: pd.DataFrame, methods: Sequence[str]) -> dict[str, Any]:
     }
 
 
+# Fig. 5's paired contrasts: the full method against its ablation and its point-cloud baseline, and TA on DP3.
+SPEED_CONTRASTS = (("ours", "ours_no_ta"), ("ours", "dp3"), ("dp3_ta", "dp3"))
+
+
 def speed_summary(outcomes: pd.DataFrame, methods: Sequence[str]) -> list[dict[str, Any]]:
     """Fig. 5's numbers: per method (in order) and arm speed, the dressing ratio and the insertion success."""
     rows = outcomes.loc[outcomes["speed_rad_s"].notna()]
+    speeds = sorted(rows["speed_rad_s"].unique())
     out = []
     for m in methods:
-        for speed in sorted(rows["speed_rad_s"].unique()):
+        for speed in speeds:
             sel = rows.loc[(rows["method"] == m) & (rows["speed_rad_s"] == speed)]
             out.append(
                 {

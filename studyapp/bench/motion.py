@@ -385,10 +385,6 @@ def cells(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-# The comparisons the paper's claim is about: TA's gain, and Ours against the baseline it builds on.
-PAIRS = (("ours", "ours_no_ta"), ("ours", "dp3"), ("dp3_ta", "dp3"))
-
-
 def paired(trials: list[dict[str, Any]], a: str, b: str) -> list[dict[str, Any]]:
     """Per speed: ``a`` - ``b`` in dressing ratio over the scenarios both ran (the same scenario index is the
     same condition for every method), through the report's own paired contrast (analysis.stats)."""
@@ -501,6 +497,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         tm = time.perf_counter()
         trials += run_method(method, args, log)
         wall[method] = time.perf_counter() - tm
+    from analysis.stats import SPEED_CONTRASTS  # the comparisons the paper's claim is about, as the report's
+
     result = {
         "tier": args.tier,
         "checkpoints": str(own) if own is not None else "bundled",
@@ -511,7 +509,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "adaptation_overrides": adaptation_overrides(args),
         "tcp_limit_mps": TCP_LIMIT_MPS,
         "cells": cells(trials),
-        "paired": [row for a, b in PAIRS for row in paired(trials, a, b)],
+        "paired": [row for a, b in SPEED_CONTRASTS for row in paired(trials, a, b)],
         "pattern_speeds": pattern_speed_table(list(args.speeds)),
         "trials": trials,
         "wall_s": time.perf_counter() - t0,
