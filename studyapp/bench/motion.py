@@ -132,7 +132,9 @@ def scenario_rows(
 ) -> list[dict[str, Any]]:
     """``trials`` conditions of each speed after the first ``skip``, as the rows of ``method``'s trials: taken
     in turn from each body model (each body's own in schedule order), so that a few trials already span the
-    bodies (the schedule lists one virtual participant, one body, at a time)."""
+    bodies (the schedule lists one virtual participant, one body, at a time). Each row's ``scenario`` is its
+    place in its speed's sequence, counting the skipped ones: the same condition has the same number in every
+    run of the seed, whatever its speeds, methods or ``skip``, so that runs extending a sweep merge."""
     from studyapp.study import schedule_rows
 
     rows = schedule_rows(study)
@@ -149,7 +151,7 @@ def scenario_rows(
                 by_body.setdefault(str(r["params"].get("body_model")), []).append(r)
         queues = list(by_body.values())
         turns = [q[i] for i in range(max(map(len, queues), default=0)) for q in queues if i < len(q)]
-        out.extend(turns[skip : skip + trials])
+        out.extend({**r, "scenario": skip + j} for j, r in enumerate(turns[skip : skip + trials]))
     return out
 
 
@@ -277,7 +279,7 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
                 study, backend, loader, adapters, settings=LoopSettings(pacing="lockstep"), operator="bench"
             )
             try:
-                for i, row in enumerate(rows):
+                for row in rows:
                     t0 = time.perf_counter()
                     res = runner.run_trial(row["trial_id"])
                     speeds = peak_speeds(backend.world.participant.motion)
@@ -286,7 +288,7 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
                         {
                             "method": method,
                             "speed_rad_s": float(row["params"]["speed_rad_s"]),
-                            "scenario": i,
+                            "scenario": row["scenario"],
                             "motion": row["motion"],
                             "garment": row["garment"],
                             "body_model": row["params"].get("body_model"),

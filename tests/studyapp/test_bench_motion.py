@@ -178,7 +178,18 @@ def test_skip_extends_a_sweep_with_the_next_scenarios(tmp_path: Path) -> None:
         first = bench_motion.scenario_rows(study, 4, [1.0], "ours")
         head = bench_motion.scenario_rows(study, 2, [1.0], "ours")
         rest = bench_motion.scenario_rows(study, 2, [1.0], "ours", skip=2)
+        both_speeds = bench_motion.scenario_rows(study, 2, [0.0, 1.0], "ours", skip=2)
     assert [r["trial_id"] for r in head + rest] == [r["trial_id"] for r in first]
+    # a condition keeps its number in every run, whatever the skip and the speeds asked for: runs merge
+    assert [r["scenario"] for r in first] == [0, 1, 2, 3]
+    assert [r["scenario"] for r in rest] == [2, 3]
+    assert [(r["params"]["speed_rad_s"], r["scenario"]) for r in both_speeds] == [
+        (0.0, 2),
+        (0.0, 3),
+        (1.0, 2),
+        (1.0, 3),
+    ]
+    assert [r["trial_id"] for r in both_speeds[2:]] == [r["trial_id"] for r in rest]
 
 
 def test_registration_counts_split_the_untrusted_by_the_check_that_rejected_them(tmp_path: Path) -> None:
