@@ -1,8 +1,11 @@
 """The main screens pinned with pytest-textual-snapshot at 80x24 and 120x40: a study made with a fixed seed, a
-fixed operator, no clock on screen, and the live view fed a scripted run of runner events (the same every time).
+fixed operator, no clock on screen, a fixed "today" (the enrol form's consent date defaults to it), and the live
+view fed a scripted run of runner events (the same every time).
 Update after an intended change with `pytest tests/studyapp/tui/test_snapshots.py --snapshot-update`."""
 
 from __future__ import annotations
+
+import datetime
 
 import pytest
 
@@ -13,6 +16,22 @@ from studyapp.tui.screens.session import SessionScreen
 from .conftest import scripted_factory, wait_for
 
 SIZES = [(80, 24), (120, 40)]
+
+
+class _SnapshotDay(datetime.date):
+    """The day the snapshots were drawn: the enrol form shows today's date, and a snapshot must not depend on
+    the day the tests run."""
+
+    @classmethod
+    def today(cls) -> _SnapshotDay:
+        return cls(2026, 12, 18)
+
+
+@pytest.fixture(autouse=True)
+def _fixed_today(monkeypatch: pytest.MonkeyPatch) -> None:
+    from studyapp.tui.screens import enrol
+
+    monkeypatch.setattr(enrol, "date", _SnapshotDay)
 
 
 def make_app(study) -> StudyApp:
