@@ -3,6 +3,8 @@ the base's z = 0 and a 0.2 m box, seen from 1.2 m straight above. Used by the ca
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pyrealsense2 as rs
 
@@ -33,9 +35,11 @@ def scene_depth_mm() -> np.ndarray:
     return d
 
 
-def record_synthetic(path, *, with_color: bool, stamps_ms=None) -> None:
+def record_synthetic(path, *, with_color: bool, stamps_ms=None, pace_s: float = 0.0) -> None:
     """A real pyrealsense2 recording of the known scene: depth (and a colour stream at twice the resolution,
-    left half red, right half blue), global-time stamps STAMPS_MS."""
+    left half red, right half blue), global-time stamps STAMPS_MS. The recorder times the file by when frames
+    arrive, not by their stamps: ``pace_s`` between frames makes a real-time playback last that long (written
+    at full speed, 30 frames play in ~30 ms, too short for a busy host's syncer to pair one)."""
     dev = rs.software_device()
     depth_sensor = dev.add_sensor("Stereo Module")
     dp = depth_sensor.add_video_stream(_stream(rs.stream.depth, rs.format.z16, 2, W, H, 0, FX), True)
@@ -70,6 +74,8 @@ def record_synthetic(path, *, with_color: bool, stamps_ms=None) -> None:
             f.profile = p.as_video_stream_profile()
             s.on_video_frame(f)
         sync.wait_for_frames(1000)
+        if pace_s:
+            time.sleep(pace_s)
     for s, _ in sensors:
         s.stop()
         s.close()
