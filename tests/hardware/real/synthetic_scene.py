@@ -35,11 +35,12 @@ def scene_depth_mm() -> np.ndarray:
     return d
 
 
-def record_synthetic(path, *, with_color: bool, stamps_ms=None, pace_s: float = 0.0) -> None:
+def record_synthetic(path, *, with_color: bool, stamps_ms=None, real_time: bool = False) -> None:
     """A real pyrealsense2 recording of the known scene: depth (and a colour stream at twice the resolution,
     left half red, right half blue), global-time stamps STAMPS_MS. The recorder times the file by when frames
-    arrive, not by their stamps: ``pace_s`` between frames makes a real-time playback last that long (written
-    at full speed, 30 frames play in ~30 ms, too short for a busy host's syncer to pair one)."""
+    arrive, not by their stamps: ``real_time`` writes each frame after its stamp's gap to the previous one, so
+    a real-time playback lasts as long as the stamps say (written at full speed, 30 frames at 30 fps play in
+    ~30 ms, too short for a busy host's syncer to pair one)."""
     dev = rs.software_device()
     depth_sensor = dev.add_sensor("Stereo Module")
     dp = depth_sensor.add_video_stream(_stream(rs.stream.depth, rs.format.z16, 2, W, H, 0, FX), True)
@@ -64,7 +65,10 @@ def record_synthetic(path, *, with_color: bool, stamps_ms=None, pace_s: float = 
     color = np.zeros((2 * H, 2 * W, 3), np.uint8)
     color[:, :W] = (255, 0, 0)
     color[:, W:] = (0, 0, 255)
-    for n, t_ms in enumerate(STAMPS_MS if stamps_ms is None else stamps_ms):
+    stamps = STAMPS_MS if stamps_ms is None else stamps_ms
+    for n, t_ms in enumerate(stamps):
+        if real_time and n:
+            time.sleep((t_ms - stamps[n - 1]) / 1000.0)
         for s, p in sensors:
             img = scene_depth_mm() if s is depth_sensor else color
             f = rs.software_video_frame()
@@ -74,8 +78,6 @@ def record_synthetic(path, *, with_color: bool, stamps_ms=None, pace_s: float = 
             f.profile = p.as_video_stream_profile()
             s.on_video_frame(f)
         sync.wait_for_frames(1000)
-        if pace_s:
-            time.sleep(pace_s)
     for s, _ in sensors:
         s.stop()
         s.close()

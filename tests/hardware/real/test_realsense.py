@@ -79,7 +79,7 @@ def test_colour_is_aligned_to_depth(tmp_path) -> None:
     # a pair is matched by the syncer from both sensors' threads; 30 of them played over 1 s, so one surely pairs
     # on a busy host (written unpaced they played in ~30 ms, and with four jobs on two cores none paired)
     record_synthetic(
-        path, with_color=True, stamps_ms=[STAMPS_MS[0] + k * 1000.0 / 30 for k in range(30)], pace_s=1 / 30
+        path, with_color=True, stamps_ms=[STAMPS_MS[0] + k * 1000.0 / 30 for k in range(30)], real_time=True
     )
     cam = _replay(path, with_rgb=True, playback_real_time=True)  # as the replay backend plays it
     cam.connect()
