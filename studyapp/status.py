@@ -53,7 +53,7 @@ def _check_one(
 ) -> RecordingCheck:
     import json
 
-    from studyapp.runner.recording import MANIFEST, verify_recording
+    from studyapp.recording import MANIFEST, verify_recording
 
     def result(ok: bool | None, problem: str | None = None) -> RecordingCheck:
         return RecordingCheck(

@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session, selectinload
 from protocols.design import build_schedule
 from protocols.schema import Protocol, ProtocolError, load_protocol, parse_protocol
 from studyapp import __version__, validation
+from studyapp.attempt import END_REASONS, AttemptEnd
 from studyapp.errors import (
     DamagedStoreError,
     NotAStudyError,
@@ -791,55 +792,6 @@ def finish_attempt(
     )
 
 
-@dataclass(frozen=True, kw_only=True)
-class SafetyRecord:
-    """A safety event of an attempt, as the supervisor reported it: the one copy of a verdict's fields that the
-    recording's event, the runner's SafetyStop and the store's row are all made from."""
-
-    t_s: float
-    kind: str
-    value: float | None
-    limit: float | None
-    message: str
-
-    @classmethod
-    def of(cls, verdict: Any) -> SafetyRecord:
-        """The record of a supervisor's verdict (studyapp.runner.safety.SafetyVerdict, or anything with its
-        fields)."""
-        return cls(
-            t_s=float(verdict.t_s),
-            kind=str(verdict.kind),
-            value=verdict.value,
-            limit=verdict.limit,
-            message=str(verdict.message),
-        )
-
-    def event_data(self) -> dict[str, Any]:
-        """The recording's ``safety`` event besides its time (the event's own ``kind`` is "safety")."""
-        return {"safety_kind": self.kind, "value": self.value, "limit": self.limit, "message": self.message}
-
-
-@dataclass(frozen=True, kw_only=True)
-class SimulatedOutcome:
-    """The simulator's measurement of a trial and the virtual participant's ratings (flagged simulated)."""
-
-    covered_arm_length_cm: float
-    insertion_success: bool
-    ratings: dict[str, int]
-
-
-@dataclass(frozen=True, kw_only=True)
-class AttemptEnd:
-    """Everything the runner knows when an attempt ends."""
-
-    termination_reason: str
-    recording_path: str | None = None
-    recording_sha256: str | None = None
-    checkpoint: tuple[str, str, str] | None = None  # (method whose weights, path, sha256) that ran
-    safety_events: tuple[SafetyRecord, ...] = ()
-    outcome: SimulatedOutcome | None = None  # None: it waits for the experimenter's measurement
-
-
 def conclude_attempt(
     study: StudyHandle, attempt_id: int, end: AttemptEnd, *, actor: str | None = None
 ) -> float | None:
@@ -1250,8 +1202,6 @@ def edit_outcome(
             a.insertion_success = new
             return old, str(new).lower()
         if field == "termination_reason":
-            from studyapp.runner.trial import END_REASONS
-
             if value not in END_REASONS:
                 raise UserError(
                     f"--value for termination_reason must be one of {', '.join(END_REASONS)}, got {value!r}"

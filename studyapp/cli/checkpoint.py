@@ -6,8 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from studyapp.recording import sha256_file
 from studyapp.runner.methods import BUNDLED_DIR
-from studyapp.runner.recording import sha256_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -409,7 +409,7 @@ def _settle(study, trial, attempt, tries, value, queue, out, report, actor) -> N
         interrupt_attempt(study, attempt, f"could not start: {value.error}", actor=actor)
         report(trial, skipped=str(value.error))
         return
-    from studyapp.runner.recording import verify_recording
+    from studyapp.recording import verify_recording
 
     target = study.path / value.execution.end.recording_path
     _unpack(value.recording, target)

@@ -99,7 +99,7 @@ class SafetyStop:
 
     @classmethod
     def of(cls, trial_id: int, record: Any) -> SafetyStop:
-        """The event of a safety record (studyapp.study.SafetyRecord: the verdict's fields, copied once)."""
+        """The event of a safety record (studyapp.attempt.SafetyRecord: the verdict's fields, copied once)."""
         return cls(
             trial_id=trial_id,
             t_s=record.t_s,
@@ -116,7 +116,7 @@ class TrialFinished:
     trial_id: int
     attempt_id: int
     t_s: float
-    reason: str  # one of studyapp.runner.trial.END_REASONS
+    reason: str  # one of studyapp.attempt.END_REASONS
     inserted: bool
     dressing_ratio: float | None  # simulation's ground truth at the end; None on the rig
     loop: dict[str, Any] = field(default_factory=dict)  # the attempt's loop figures (LoopStats.as_dict())

@@ -24,6 +24,8 @@ import numpy as np
 
 from policies.controller import ChunkPolicy, Command, Controller
 from policies.preprocess import farthest_point_sample
+from studyapp.attempt import SafetyRecord
+from studyapp.recording import Recorder
 from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, TrialBackend
 from studyapp.runner.events import (
     CorrectionState,
@@ -34,9 +36,7 @@ from studyapp.runner.events import (
     SafetyStop,
     Telemetry,
 )
-from studyapp.runner.recording import Recorder
 from studyapp.runner.safety import SafetySample, SafetySupervisor
-from studyapp.study import SafetyRecord
 
 TICK_PARTS = ("sense", "safety", "control", "record", "truth", "advance")
 

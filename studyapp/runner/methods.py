@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studyapp.runner.recording import sha256_file
+from studyapp.recording import sha256_file
 from studyapp.runner.trial import LoadedMethod, PreflightError
 
 BUNDLED_DIR = Path(__file__).resolve().parents[2] / "policies" / "checkpoints"

@@ -28,16 +28,15 @@ from sqlalchemy import select
 
 from policies.controller import HANDOVERS, ChunkPolicy, Controller, ControllerConfig, Handover, MotionAdapter
 from protocols.schema import Protocol
+from studyapp.attempt import AttemptEnd, SimulatedOutcome
+from studyapp.recording import Recorder
 from studyapp.runner.backend import Scenario, TrialBackend
 from studyapp.runner.events import Limits, PreflightFailed, RunnerEvent, TrialFinished, TrialStarted
 from studyapp.runner.loop import ChunkSource, ControlLoop, EndRules, LoopState
-from studyapp.runner.recording import Recorder
 from studyapp.runner.safety import SafetyLimits, SafetySupervisor
 from studyapp.runner.virtual_participant import TrialMeasures, rate
 from studyapp.store.models import Condition, Trial
 from studyapp.study import (
-    AttemptEnd,
-    SimulatedOutcome,
     StudyHandle,
     conclude_attempt,
     open_attempt,
@@ -46,20 +45,6 @@ from studyapp.study import (
 # Dressing is complete when the opening reaches the protocol's shoulder line, where the simulator's ratio is 1
 # (hardware.sim.ground_truth). On the rig the ratio is the experimenter's measurement and ends nothing.
 COMPLETE_RATIO = 1.0
-
-END_REASONS = (
-    "dressing_complete",
-    "invalid_contact",
-    "stall",
-    "safety_force",
-    "safety_momentum",
-    "protective_stop",
-    "operator_stop",
-    "step_cap",
-    "device_fault",
-    "simulator_fault",
-    "garment_dislodged",  # simulation: the sleeve came off the arm after insertion (hand back out, slid off)
-)
 
 
 class PreflightError(RuntimeError):

@@ -298,9 +298,8 @@ def _driver(folder: str, name: str, start, results) -> None:
     """A dry-run driver's store traffic, in its own process: every pending trial in schedule order, each opened
     with its lock, held a moment (the trial 'runs'), then concluded with a simulated outcome; a trial another
     driver has (running, or done already) is skipped."""
+    from studyapp.attempt import AttemptEnd, SimulatedOutcome
     from studyapp.study import (
-        AttemptEnd,
-        SimulatedOutcome,
         conclude_attempt,
         open_attempt,
         open_study,

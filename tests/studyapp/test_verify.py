@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from cli_support import cli, file_hashes, sqlite_dump
 
-from studyapp.runner.recording import MANIFEST, Recorder
+from studyapp.recording import MANIFEST, Recorder
 from studyapp.study import (
     attempt_lock_path,
     enrol,

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from studyapp.demos import SEED_STRIDE
+from studyapp.recording import read_recording
 from studyapp.runner.methods import BUNDLED_DIR
-from studyapp.runner.recording import read_recording
 from studyapp.runner.session import dry_run
 from studyapp.runner.trial import COMPLETE_RATIO
 from studyapp.store.models import Attempt

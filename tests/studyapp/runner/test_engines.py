@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
+from studyapp.recording import read_recording, verify_recording
 from studyapp.runner.engines import RayEngine, run_sweep
-from studyapp.runner.recording import read_recording, verify_recording
 from studyapp.runner.session import dry_run, enrol_virtual_participants, pending_trials
 from studyapp.store.models import Attempt, AuditEntry
 from studyapp.study import create_study, open_study

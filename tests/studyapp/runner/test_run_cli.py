@@ -15,7 +15,7 @@ import pytest
 from sqlalchemy import select
 
 from studyapp.cli import main
-from studyapp.runner.recording import read_recording
+from studyapp.recording import read_recording
 from studyapp.store.models import Attempt
 from studyapp.study import create_study, enrol, open_study, withdraw
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from studyapp.runner.recording import read_recording
+from studyapp.recording import read_recording
 from studyapp.runner.sim_backend import SimBackend, adapter_for_scenario
 from studyapp.runner.trial import LoadedMethod, TrialRunner
 from studyapp.store.models import Attempt
@@ -146,8 +146,8 @@ def test_a_misaligned_approach_does_not_dress(canonical_study, sim) -> None:
 
 
 def test_diff_mpc_runs_a_simulated_trial_through_the_runner(canonical_study, sim) -> None:
+    from studyapp.attempt import END_REASONS
     from studyapp.runner.methods import make_loader
-    from studyapp.runner.trial import END_REASONS
 
     enrol(canonical_study, sex="f", height_cm=165, arm_length_cm=70, simulated=True, actor="t")
     loader = make_loader(canonical_study.path)

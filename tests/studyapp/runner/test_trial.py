@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from studyapp.runner.recording import read_recording, verify_recording
+from studyapp.recording import read_recording, verify_recording
 from studyapp.runner.trial import LoopSettings, PreflightError, StopRequest, TrialRunner
 from studyapp.store.models import Attempt, SafetyEvent
 from studyapp.study import StudyHandle, enrol, schedule_rows

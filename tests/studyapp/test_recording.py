@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from studyapp.runner.recording import Recorder, read_recording, verify_recording
+from studyapp.recording import Recorder, read_recording, verify_recording
 
 
 def test_roundtrip_and_checksum(tmp_path: Path) -> None:
@@ -59,7 +59,7 @@ def test_rows_must_keep_their_keys(tmp_path: Path) -> None:
 WRITER = r"""
 import sys, time, numpy as np
 from pathlib import Path
-from studyapp.runner.recording import Recorder
+from studyapp.recording import Recorder
 rec = Recorder(Path(sys.argv[1]), {"x": 1}, chunk_rows=8)
 i = 0
 while True:
