@@ -42,6 +42,14 @@ class Observation:
     image_rgb: np.ndarray | None = None
 
 
+def observations(points_base, T_base_tcp, image, history) -> tuple:
+    """(Observation, earlier Observations or None) from a runner's arrays (history: (points, T, image) tuples)."""
+    obs = Observation(points_base=points_base, T_base_tcp=T_base_tcp, t_s=0.0, image_rgb=image)
+    if history is None:
+        return obs, None
+    return obs, [Observation(points_base=p, T_base_tcp=T, t_s=0.0, image_rgb=i) for p, T, i in history]
+
+
 @dataclass(frozen=True)
 class ActionChunk:
     """``actions`` (T_p, 9): end-effector targets [x, y, z, rot6d] in the base frame (the rotation part

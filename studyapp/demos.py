@@ -31,7 +31,7 @@ from typing import Any
 
 from protocols import vocabulary as V
 from studyapp.errors import StateError, UserError
-from studyapp.runner.trial import COMPLETE_RATIO  # a demonstration ends where a trial counts as dressed
+from studyapp.runner.executor import COMPLETE_RATIO
 from studyapp.validation import whole
 
 MAX_STEPS = 500  # the protocol's simulation cap, in 15 Hz steps

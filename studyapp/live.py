@@ -251,8 +251,8 @@ def open_trial_session(
     realtime: bool = True,
 ) -> Any:
     """The runner's TrialSession on the study, real-time paced (what the app runs its trials through)."""
+    from studyapp.runner.executor import LoopSettings
     from studyapp.runner.session import TrialSession
-    from studyapp.runner.trial import LoopSettings
 
     settings = LoopSettings(pacing="realtime" if realtime else "lockstep")
     return TrialSession(

@@ -51,8 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _loaded(method: str, study_dir: Path, isolate: bool = False):  # -> LoadedMethod, weights description
+    from studyapp.runner.executor import LoadedMethod, PreflightError
     from studyapp.runner.methods import PolicyAdapter, make_loader
-    from studyapp.runner.trial import LoadedMethod, PreflightError
 
     try:
         return make_loader(study_dir, isolate=isolate)(method), "bundled checkpoint"
@@ -135,8 +135,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
     import torch
 
-    from studyapp.runner.session import enrol_virtual_participants, make_adapter_factory, make_backend
-    from studyapp.runner.trial import LoopSettings, TrialRunner
+    from studyapp.runner.executor import LoopSettings
+    from studyapp.runner.registry import make_adapter_factory, make_backend
+    from studyapp.runner.session import enrol_virtual_participants
+    from studyapp.runner.trial import TrialRunner
     from studyapp.study import create_study, schedule_rows
 
     torch.set_num_threads(args.threads)

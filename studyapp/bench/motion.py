@@ -113,7 +113,7 @@ def _expert_loader(method: str, backend):
     """The scripted expert as the runner's policy: one action per chunk, so it re-plans every control tick."""
     from hardware.sim.expert import ExpertConfig, ScriptedExpert
     from studyapp.bench.loop import _TimedExpert
-    from studyapp.runner.trial import LoadedMethod
+    from studyapp.runner.executor import LoadedMethod
 
     policy = _TimedExpert(_NoNetwork(), backend)
     policy.expert = ScriptedExpert(ExpertConfig(static_plan=method == "expert_static_plan"))
@@ -238,10 +238,12 @@ def _untrusted_by(a: dict[str, Any], rows) -> dict[str, int]:
 def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any]]:
     """One method's trials on its own throwaway study; a row per trial."""
     from hardware.sim.motions import peak_speeds
+    from studyapp.runner.executor import LoopSettings
     from studyapp.runner.methods import make_loader
-    from studyapp.runner.session import enrol_virtual_participants, make_adapter_factory
+    from studyapp.runner.registry import make_adapter_factory
+    from studyapp.runner.session import enrol_virtual_participants
     from studyapp.runner.sim_backend import SimBackend
-    from studyapp.runner.trial import LoopSettings, TrialRunner
+    from studyapp.runner.trial import TrialRunner
     from studyapp.study import create_study
 
     out = []

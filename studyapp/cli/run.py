@@ -87,8 +87,8 @@ def _check_positive(name: str, value: int | None) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from studyapp.runner.executor import LoopSettings, StopRequest
     from studyapp.runner.session import run_participant
-    from studyapp.runner.trial import LoopSettings, StopRequest
 
     _check_positive("--limit", args.limit)
     stop = StopRequest()

@@ -551,7 +551,7 @@ def _read_sidecar(recording: Path) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Factories for studyapp.runner.session.BACKENDS: factory(tier=..., **kwargs) -> TrialBackend
+# Factories for studyapp.runner.registry.BACKENDS: factory(tier=..., **kwargs) -> TrialBackend
 
 
 def make_rig_backend(tier: str | None = None, *, lab=None, study=None, record_camera_dir=None, **_: Any):

@@ -3,9 +3,8 @@
 The driver (:func:`run_sweep`) alone writes the study store. For each trial it checks the method's checkpoint
 (a missing one leaves the trial pending, nothing written), opens the attempt and holds its lock while a worker
 runs it, then lays the returned recording into the study folder, checks it against its manifest and commits the
-end. A worker runs :func:`execute_job`, the one trial function of every engine, with its own simulator and
-policies; it writes the recording into a scratch folder and hands it back as bytes, so nothing but the driver
-needs the study folder. A worker lost mid-trial (killed, out of memory, its node gone) costs only what it was
+end. A worker runs :func:`studyapp.runner.worker.execute_job`, the one trial function of every engine, which
+loads no store code. A worker lost mid-trial (killed, out of memory, its node gone) costs only what it was
 running: the driver marks the attempt interrupted, keeps it, and runs the trial again as a new attempt (once).
 
 Results do not depend on which worker ran what: each trial resets the simulator to its scenario and the
@@ -18,7 +17,6 @@ import io
 import os
 import shutil
 import tarfile
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -26,110 +24,13 @@ from pathlib import Path
 from typing import Any
 
 from studyapp.errors import StateError
-from studyapp.runner.trial import (
-    AttemptResult,
-    Execution,
-    LoopSettings,
-    PreflightError,
-    StopRequest,
-    TrialExecutor,
-    TrialPlan,
-    commit_execution,
-    plan_trial,
-)
+from studyapp.runner.executor import PreflightError
+from studyapp.runner.trial import AttemptResult, commit_execution, plan_trial
+from studyapp.runner.worker import JobResult, TrialJob, _executors, execute_job
 from studyapp.study import StudyHandle, interrupt_attempt, open_attempt
 
 ENGINES = ("local", "ray")
 MAX_TRIES = 2  # a trial whose worker was lost is run once more; both attempts are kept
-
-
-@dataclass(frozen=True, kw_only=True)
-class TrialJob:
-    """One attempt for a worker: everything it needs, nothing that needs the study folder."""
-
-    plan: TrialPlan
-    attempt_id: int
-    protocol_text: str
-    protocol_source: str
-    tier: str
-    pacing: str
-    checkpoints: dict[str, str]  # method -> checkpoint path (resolved by the driver; same install or shared)
-    threads: int = 1
-
-
-@dataclass(frozen=True, kw_only=True)
-class JobResult:
-    attempt_id: int
-    execution: Execution | None  # None: the worker could not start it (preflight), see ``error``
-    recording: bytes  # the recording folder as an uncompressed tar (its chunks are compressed already)
-    error: str | None
-    worker_pid: int
-    wall_s: float
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# The worker's side: one TrialExecutor per (tier, pacing, protocol) kept for the worker's life, so a worker loads
-# its simulator and policies once.
-
-_executors: dict[tuple[str, str, str], TrialExecutor] = {}
-
-
-def _executor(job: TrialJob) -> TrialExecutor:
-    key = (job.tier, job.pacing, job.protocol_text)
-    if key not in _executors:
-        import torch
-
-        from protocols.schema import parse_protocol
-        from studyapp.runner.methods import make_loader
-        from studyapp.runner.session import make_adapter_factory, make_backend
-
-        torch.set_num_threads(job.threads)
-        isolate = job.pacing == "realtime"
-        load = make_loader(None, isolate=isolate)
-        paths = dict(job.checkpoints)
-        _executors[key] = TrialExecutor(
-            parse_protocol(job.protocol_text, source=job.protocol_source),
-            make_backend("sim", tier=job.tier),
-            lambda method: load(method, checkpoint=Path(paths[method]) if method in paths else None),
-            make_adapter_factory(isolate=isolate),
-            settings=LoopSettings(pacing=job.pacing),  # type: ignore[arg-type]
-        )
-    return _executors[key]
-
-
-def execute_job(job: TrialJob) -> JobResult:
-    """Run one attempt in this worker and hand back its end and its recording (the one trial function)."""
-    t0 = time.perf_counter()
-    ex = _executor(job)
-    with tempfile.TemporaryDirectory(prefix="studyapp-trial-") as scratch:
-        try:
-            loaded = ex.preflight(job.plan)
-            controller = ex.prepare(job.plan, loaded)
-        except PreflightError as exc:
-            return JobResult(
-                attempt_id=job.attempt_id,
-                execution=None,
-                recording=b"",
-                error=str(exc),
-                worker_pid=os.getpid(),
-                wall_s=time.perf_counter() - t0,
-            )
-        done = ex.execute(job.plan, loaded, controller, job.attempt_id, Path(scratch), StopRequest())
-        return JobResult(
-            attempt_id=job.attempt_id,
-            execution=done,
-            recording=_pack(Path(scratch) / done.end.recording_path),
-            error=None,
-            worker_pid=os.getpid(),
-            wall_s=time.perf_counter() - t0,
-        )
-
-
-def _pack(folder: Path) -> bytes:
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w") as tar:
-        tar.add(folder, arcname=".")
-    return buf.getvalue()
 
 
 def _unpack(data: bytes, target: Path) -> None:

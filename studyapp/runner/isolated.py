@@ -77,8 +77,7 @@ def _serve(conn: Any, checkpoint: str, method: str, threads: int, seed: int, nic
     import torch
 
     torch.set_num_threads(threads)
-    from policies.policy import Observation, Policy
-    from studyapp.runner.methods import observations
+    from policies.policy import Observation, Policy, observations
 
     policy = Policy.load(checkpoint, method=method, seed=seed)
     # Warm up before reporting ready: the first calls of the frozen network are several times slower, and a

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from studyapp.recording import sha256_file
-from studyapp.runner.trial import LoadedMethod, PreflightError
+from studyapp.runner.executor import LoadedMethod, PreflightError
 
 BUNDLED_DIR = Path(__file__).resolve().parents[2] / "policies" / "checkpoints"
 
@@ -36,17 +36,9 @@ class PolicyAdapter:
     ):
         # Only the poses are taken: the runner stamps the chunk with the time of the observation it handed in
         # and the controller applies the same convention as ActionChunk.times_s (action i at t_obs + i / 15 Hz).
+        from policies.policy import observations
+
         return self.policy.predict_chunk(*observations(points_base, T_base_tcp, image, history)).T_base_target
-
-
-def observations(points_base, T_base_tcp, image, history) -> tuple:
-    """(Observation, earlier Observations or None) from the runner's arrays (history: (points, T, image) tuples)."""
-    from policies.policy import Observation
-
-    obs = Observation(points_base=points_base, T_base_tcp=T_base_tcp, t_s=0.0, image_rgb=image)
-    if history is None:
-        return obs, None
-    return obs, [Observation(points_base=p, T_base_tcp=T, t_s=0.0, image_rgb=i) for p, T, i in history]
 
 
 def checkpoint_candidates(method_weights: str, study_dir: Path | None) -> list[Path]:

@@ -11,14 +11,10 @@ from pathlib import Path
 from typing import Any
 
 from protocols import vocabulary as V
-from studyapp.runner.trial import (
-    AttemptResult,
-    LoopSettings,
-    PreflightError,
-    RunnerEvent,
-    StopRequest,
-    TrialRunner,
-)
+from studyapp.runner.events import RunnerEvent
+from studyapp.runner.executor import LoopSettings, PreflightError, StopRequest
+from studyapp.runner.registry import SIMULATED_BACKENDS, make_adapter_factory, make_backend
+from studyapp.runner.trial import AttemptResult, TrialRunner
 from studyapp.study import (
     StudyHandle,
     check_protocol_file,
@@ -27,58 +23,6 @@ from studyapp.study import (
     recover_interrupted,
     schedule_rows,
 )
-
-BACKENDS: dict[str, str] = {
-    # name -> "module:factory"; factory(tier=..., seed=...) -> TrialBackend
-    "sim": "studyapp.runner.sim_backend:make_sim_backend",
-    "real": "studyapp.rig.backend:make_rig_backend",  # the UR10e, D435i and the lab settings
-    "replay": "studyapp.rig.backend:make_replay_backend",  # the camera side of a trial from a recording
-}
-# Their outcomes are not a real person's (the simulator's; a replayed camera's): virtual participants only.
-SIMULATED_BACKENDS = frozenset({"sim", "replay"})
-
-
-def make_backend(name: str, **kwargs: Any):  # -> TrialBackend
-    import importlib
-
-    from studyapp.errors import UserError
-
-    if name not in BACKENDS:
-        raise UserError(f"--backend must be one of {', '.join(BACKENDS)}, got {name!r}")
-    module, _, factory = BACKENDS[name].partition(":")
-    return getattr(importlib.import_module(module), factory)(**kwargs)
-
-
-def make_adapter_factory(*, isolate: bool = False):  # -> AdapterFactory
-    """The trajectory adapter of each trial, its shoulder source from the backend. ``isolate`` (real time):
-    one adaptation process for the session, restarted for every trial (studyapp.runner.isolated); close the
-    factory when done."""
-    from studyapp.runner.sim_backend import adapter_for_scenario
-
-    return IsolatedAdapters() if isolate else adapter_for_scenario
-
-
-class IsolatedAdapters:
-    """An AdapterFactory whose adapters run in one child process (started on first use)."""
-
-    def __init__(self, num_points: int | None = None) -> None:
-        self._adapter = None
-        self.num_points = num_points or LoopSettings().observation_points
-
-    def __call__(self, scenario, backend, config=None):
-        from studyapp.runner.isolated import ProcessAdapter
-
-        if self._adapter is not None and config is not None and self._adapter.config != config:
-            self.close()  # the child runs the configuration it was started with: start one with this one
-        if self._adapter is None:
-            self._adapter = ProcessAdapter(config, num_points=self.num_points)
-        return self._adapter.start_trial(backend.shoulder_estimate_base())
-
-    def close(self) -> None:
-        if self._adapter is not None:
-            self._adapter.close()
-            self._adapter = None
-
 
 # ---------------------------------------------------------------------------------------------------------------
 

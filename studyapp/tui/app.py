@@ -265,7 +265,7 @@ def run_app(study_dir: Path | None = None, operator: str | None = None, backend:
             from studyapp.runner.isolated import CHILD_LOG_ENV
 
             os.environ.setdefault(CHILD_LOG_ENV, str(study.path / "runner-children.log"))
-            from studyapp.runner.session import SIMULATED_BACKENDS
+            from studyapp.runner.registry import SIMULATED_BACKENDS
 
             app = StudyApp(
                 study,

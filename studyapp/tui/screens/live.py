@@ -60,7 +60,7 @@ class LiveTrialScreen(Screen[str]):
 
     def __init__(self, row: dict[str, Any], person: dict[str, Any]) -> None:
         super().__init__()
-        from studyapp.runner.trial import StopRequest
+        from studyapp.runner.executor import StopRequest
 
         self.row = row
         self.person = person
@@ -110,7 +110,7 @@ class LiveTrialScreen(Screen[str]):
 
     @work(thread=True, exclusive=True, group="trial", exit_on_error=False)
     def _run(self, trial_id: int) -> None:
-        from studyapp.runner.trial import PreflightError
+        from studyapp.runner.executor import PreflightError
 
         try:
             session = self.app.trial_session()

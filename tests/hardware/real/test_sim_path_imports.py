@@ -12,12 +12,12 @@ DEVICE_LIBS = ["rtde_control", "rtde_receive", "dashboard_client", "pyrealsense2
 
 PROBE = r"""
 import json, sys
-import studyapp.cli, studyapp.runner.session, studyapp.runner.sim_backend, studyapp.demos, studyapp.cli.demos
+import studyapp.cli, studyapp.runner.session, studyapp.runner.registry, studyapp.runner.sim_backend, studyapp.demos, studyapp.cli.demos
 import studyapp.lab_settings, studyapp.rig.backend, studyapp.rig.check, studyapp.cli.hardware, studyapp.cli.calibrate
 import hardware.real.ur_rtde_arm, hardware.real.ur_servo, hardware.real.realsense, hardware.real.spacemouse
 import hardware.real.keyboard, hardware.calibration
 studyapp.cli.build_parser()
-backend = studyapp.runner.session.make_backend("sim", tier="fast")
+backend = studyapp.runner.registry.make_backend("sim", tier="fast")
 backend.close()
 print(json.dumps(sorted(sys.modules)))
 """

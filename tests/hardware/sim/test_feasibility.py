@@ -38,7 +38,7 @@ def _dressed(world: PyBulletWorld, k: int, speed: float, *, static_plan: bool) -
             start_motion_on_insertion=True,
         ),
     )
-    line = 1.0  # the shoulder line: studyapp.runner.trial.COMPLETE_RATIO (hardware never imports studyapp)
+    line = 1.0  # the shoulder line: studyapp.runner.executor.COMPLETE_RATIO (hardware never imports studyapp)
     out = run_expert_trial(
         world,
         ScriptedExpert(ExpertConfig(static_plan=static_plan)),

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, Scenario
-from studyapp.runner.trial import LoadedMethod
+from studyapp.runner.executor import LoadedMethod
 
 HAND_X, SHOULDER_X = 0.6, 0.0
 

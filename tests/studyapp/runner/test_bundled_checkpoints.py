@@ -13,9 +13,9 @@ import pytest
 
 from studyapp.demos import SEED_STRIDE
 from studyapp.recording import read_recording
+from studyapp.runner.executor import COMPLETE_RATIO
 from studyapp.runner.methods import BUNDLED_DIR
 from studyapp.runner.session import dry_run
-from studyapp.runner.trial import COMPLETE_RATIO
 from studyapp.store.models import Attempt
 from studyapp.study import create_study, schedule_rows
 

@@ -122,8 +122,9 @@ def test_a_trial_that_raises_in_a_pool_worker_comes_back_as_its_error_and_the_po
     # the pool's results() let it out, and the whole sweep ended at trial 23 of 36 (the other engines already
     # handed a trial's own exception to the driver, which records it and goes on).
     from protocols.schema import ProtocolError
-    from studyapp.runner.engines import LocalPool, TrialJob, WorkerLost
+    from studyapp.runner.engines import LocalPool, WorkerLost
     from studyapp.runner.trial import plan_trial
+    from studyapp.runner.worker import TrialJob
 
     with _study(tmp_path / "s") as study:
         plan = plan_trial(study, pending_trials(study, virtual_only=True)[0])

@@ -13,7 +13,8 @@ from pathlib import Path
 from sqlalchemy import select
 
 from studyapp.recording import read_recording, verify_recording
-from studyapp.runner.trial import LoopSettings, TrialRunner
+from studyapp.runner.executor import LoopSettings
+from studyapp.runner.trial import TrialRunner
 from studyapp.store.models import Attempt
 from studyapp.study import enrol, open_study, recover_interrupted, schedule_rows
 

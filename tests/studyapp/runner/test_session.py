@@ -81,7 +81,7 @@ def test_the_isolated_adapters_run_the_configuration_they_are_handed() -> None:
     import numpy as np
 
     from policies.adaptation import AdapterConfig
-    from studyapp.runner.session import IsolatedAdapters
+    from studyapp.runner.registry import IsolatedAdapters
 
     class Backend:
         def shoulder_estimate_base(self):

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from studyapp.recording import read_recording
+from studyapp.runner.executor import LoadedMethod
 from studyapp.runner.sim_backend import SimBackend, adapter_for_scenario
-from studyapp.runner.trial import LoadedMethod, TrialRunner
+from studyapp.runner.trial import TrialRunner
 from studyapp.store.models import Attempt
 from studyapp.study import enrol, schedule_rows
 
@@ -80,7 +81,7 @@ def test_the_adaptation_in_its_own_process_adapts_every_trial(canonical_study, s
     """The real-time loop's asynchronous adapter (studyapp.runner.isolated.ProcessAdapter) through the runner:
     it is handed whole frames, its fresh corrections are recorded once each, and one child serves trials in
     turn. (Run here at lockstep pacing: the world stays on one thread; timing is `bench loop`'s business.)"""
-    from studyapp.runner.session import make_adapter_factory
+    from studyapp.runner.registry import make_adapter_factory
 
     enrol(canonical_study, sex="m", height_cm=178, arm_length_cm=77, simulated=True, actor="t")
     adapters = make_adapter_factory(isolate=True)

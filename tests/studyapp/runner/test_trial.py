@@ -7,7 +7,8 @@ import pytest
 from sqlalchemy import select
 
 from studyapp.recording import read_recording, verify_recording
-from studyapp.runner.trial import LoopSettings, PreflightError, StopRequest, TrialRunner
+from studyapp.runner.executor import LoopSettings, PreflightError, StopRequest
+from studyapp.runner.trial import TrialRunner
 from studyapp.store.models import Attempt, SafetyEvent
 from studyapp.study import StudyHandle, enrol, schedule_rows
 

@@ -26,7 +26,8 @@ class FakeSession:
 
     def __init__(self, study: StudyHandle, *, operator: str, on_event, speed_mps: float = 0.3,
                  simulated: bool = False) -> None:  # fmt: skip
-        from studyapp.runner.trial import LoopSettings, TrialRunner
+        from studyapp.runner.executor import LoopSettings
+        from studyapp.runner.trial import TrialRunner
 
         self.world = fakes.FakeWorld(speed_mps=speed_mps, simulated=simulated, name="fake")
         self.runner = TrialRunner(study, self.world, fakes.loader_for(fakes.TowardShoulder()),
