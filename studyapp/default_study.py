@@ -10,7 +10,9 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from studyapp.study import StudyHandle, create_study, enrol, list_participants, open_study
+from studyapp.study.folders import create_study, open_study
+from studyapp.study.handle import StudyHandle
+from studyapp.study.participants import enrol, list_participants
 
 DATA_DIR_ENV = (
     "STUDYAPP_DATA_DIR"  # overrides the platform's user data directory (tests, a lab's shared disk)

@@ -21,7 +21,8 @@ from protocols import vocabulary as V
 from studyapp import __version__
 from studyapp.errors import UserError
 from studyapp.store.models import Condition, MethodCode, ParticipantSlot, PolicyCheckpoint, Study, Trial
-from studyapp.study import StudyHandle, open_study
+from studyapp.study.folders import open_study
+from studyapp.study.handle import StudyHandle
 
 # name -> (dtype, description): the data dictionary written beside every export.
 COLUMNS: dict[str, tuple[str, str]] = {

@@ -15,7 +15,10 @@ from sqlalchemy import or_, select
 
 from studyapp.errors import UserError
 from studyapp.store.models import Attempt, AuditEntry, Condition, Note, Participant, ParticipantSlot, Trial
-from studyapp.study import StudyHandle, _participant, list_participants, schedule_rows
+from studyapp.study.handle import StudyHandle
+from studyapp.study.participants import list_participants
+from studyapp.study.rows import participant_row
+from studyapp.study.schedule import ScheduleRow, schedule_rows
 
 DONE = ("completed", "skipped")
 
@@ -67,21 +70,21 @@ class Overview:
 def overview(study: StudyHandle) -> Overview:
     rows = schedule_rows(study)
     people = list_participants(study)
-    by_slot: dict[int, list[dict[str, Any]]] = {}
+    by_slot: dict[int, list[ScheduleRow]] = {}
     for r in rows:
-        by_slot.setdefault(r["participant_slot"], []).append(r)
+        by_slot.setdefault(r.participant_slot, []).append(r)
     participants = [
         Progress(
             label=p.pseudonym,
-            done=sum(r["status"] in DONE for r in by_slot.get(p.slot, [])),
+            done=sum(r.status in DONE for r in by_slot.get(p.slot, [])),
             planned=len(by_slot.get(p.slot, [])),
-            awaiting_outcome=sum(r["status"] == "awaiting_outcome" for r in by_slot.get(p.slot, [])),
+            awaiting_outcome=sum(r.status == "awaiting_outcome" for r in by_slot.get(p.slot, [])),
             note="withdrawn" if p.withdrawn else ("simulated" if p.simulated else ""),
         )
         for p in people
     ]
-    done_by_code: Counter[str] = Counter(r["method_code"] for r in rows if r["status"] in DONE)
-    planned_by_code: Counter[str] = Counter(r["method_code"] for r in rows)
+    done_by_code: Counter[str] = Counter(r.method_code for r in rows if r.status in DONE)
+    planned_by_code: Counter[str] = Counter(r.method_code for r in rows)
     methods = [
         Progress(label=code, done=done_by_code[code], planned=planned_by_code[code])
         for code in sorted(planned_by_code)
@@ -96,7 +99,7 @@ def overview(study: StudyHandle) -> Overview:
             .order_by(Attempt.id)
         ).all()
         pseudonym = {p.slot: p.pseudonym for p in people}
-        code_of = {r["trial_id"]: r["method_code"] for r in rows}
+        code_of = {r.trial_id: r.method_code for r in rows}
         interrupted = [
             {
                 "attempt_id": a.id,
@@ -151,7 +154,7 @@ def _seed(study: StudyHandle) -> int:
         return int(s.scalar(select(Study.seed).where(Study.id == study.study_id)))
 
 
-def _next_step(rows: list[dict[str, Any]], people: list, awaiting: list[dict[str, Any]]) -> str:
+def _next_step(rows: list[ScheduleRow], people: list, awaiting: list[dict[str, Any]]) -> str:
     if awaiting:
         a = awaiting[0]
         return f"enter the outcome of {a['participant']}'s trial {a['trial_id']} (attempt {a['attempt_id']})"
@@ -160,21 +163,21 @@ def _next_step(rows: list[dict[str, Any]], people: list, awaiting: list[dict[str
         nxt = current_trial(rows, p.pseudonym)
         if nxt is not None:
             return (
-                f"run {p.pseudonym}'s trial {nxt['trial_id']} (block {nxt['block']}, {nxt['garment']} x "
-                f"{nxt['motion']}, method {nxt['method_code']})"
+                f"run {p.pseudonym}'s trial {nxt.trial_id} (block {nxt.block}, {nxt.garment} x "
+                f"{nxt.motion}, method {nxt.method_code})"
             )
-    free = {r["participant_slot"] for r in rows if r["participant_id"] is None}
+    free = {r.participant_slot for r in rows if r.participant_id is None}
     if free:
         return f"enrol the next participant ({len(free)} planned slot(s) free)"
     return "every planned trial is done: generate the report"
 
 
-def current_trial(rows: list[dict[str, Any]], participant: str) -> dict[str, Any] | None:
+def current_trial(rows: list[ScheduleRow], participant: str) -> ScheduleRow | None:
     """A participant's trial that comes next: one waiting for its outcome first, else the first pending one."""
-    mine = [r for r in rows if r["participant_id"] == participant]
+    mine = [r for r in rows if r.participant_id == participant]
     for status in ("awaiting_outcome", "running", "pending"):
         for r in mine:
-            if r["status"] == status:
+            if r.status == status:
                 return r
     return None
 
@@ -259,7 +262,7 @@ def add_note(
     with study.session(actor=actor, reason="note added") as s:
         pid = None
         if participant is not None:
-            pid = _participant(s, study, participant).id
+            pid = participant_row(s, study, participant).id
         note = Note(
             study_id=study.study_id,
             participant_id=pid,
@@ -276,7 +279,7 @@ def add_note(
 def participant_record(study: StudyHandle, pseudonym: str) -> dict[str, Any]:
     """A participant's registry entry as a face shows it (no identity is stored, only the pseudonym)."""
     with study.read() as s:
-        p: Participant = _participant(s, study, pseudonym)
+        p: Participant = participant_row(s, study, pseudonym)
         return {
             "pseudonym": p.pseudonym,
             "sex": p.sex,

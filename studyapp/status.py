@@ -12,7 +12,10 @@ from typing import Any
 from sqlalchemy import select
 
 from studyapp.store.models import Attempt, Condition, ParticipantSlot, SafetyEvent, Trial
-from studyapp.study import StudyHandle, attempt_alive, list_participants, protocol_file_problem
+from studyapp.study.folders import protocol_file_problem
+from studyapp.study.handle import StudyHandle
+from studyapp.study.locks import attempt_alive
+from studyapp.study.participants import list_participants
 
 
 @dataclass(frozen=True, kw_only=True)

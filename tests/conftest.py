@@ -15,7 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from studyapp.study import StudyHandle, create_study, enrol
+from studyapp.study.folders import create_study
+from studyapp.study.handle import StudyHandle
+from studyapp.study.participants import enrol
 
 
 @pytest.fixture
@@ -236,7 +238,7 @@ def _dump_server_store(study_dir: Path) -> list[str]:
     """A server store's every row as text, table by table, in a fixed order."""
     from sqlalchemy import create_engine, inspect, text
 
-    from studyapp.study import store_url_of
+    from studyapp.study.location import store_url_of
 
     engine = create_engine(store_url_of(study_dir))
     try:

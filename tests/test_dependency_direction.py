@@ -45,7 +45,7 @@ import importlib, json, pkgutil, sys
 name = sys.argv[1]
 pkg = importlib.import_module(name)
 walked, failed = [name], []
-if hasattr(pkg, "__path__") and name.count(".") == 0:
+if hasattr(pkg, "__path__"):  # a package: every module in it, as a user of any of them would load it
     for info in pkgutil.walk_packages(pkg.__path__, prefix=name + "."):
         if ".migrations" in info.name:  # Alembic's scripts run only inside Alembic
             continue

@@ -100,7 +100,7 @@ def test_the_circle_finder_sees_an_import_hidden_in_a_function(tmp_path: Path) -
     ("importer", "imported"),
     [  # the three circles this test replaced, each as the import that closed it
         ("studyapp.runner.isolated", "studyapp.runner.methods"),  # observations() lived in methods
-        ("studyapp.study", "studyapp.runner.trial"),  # END_REASONS lived in the runner
+        ("studyapp.study.outcomes", "studyapp.runner.trial"),  # END_REASONS lived in the runner
         ("studyapp.runner.registry", "studyapp.runner.session"),  # the backend registry lived in the session
     ],
 )

@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def _one(name: str, args: argparse.Namespace) -> dict[str, Any]:
     from studyapp.runner.engines import InProcess, make_engine, run_sweep
     from studyapp.runner.session import enrol_virtual_participants, pending_trials
-    from studyapp.study import create_study
+    from studyapp.study.folders import create_study
 
     engine_name, workers = CONFIGS[name]
     with tempfile.TemporaryDirectory(prefix="bench-dryrun-") as tmp:

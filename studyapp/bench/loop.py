@@ -139,7 +139,8 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
     from studyapp.runner.registry import make_adapter_factory, make_backend
     from studyapp.runner.session import enrol_virtual_participants
     from studyapp.runner.trial import TrialRunner
-    from studyapp.study import create_study, schedule_rows
+    from studyapp.study.folders import create_study
+    from studyapp.study.schedule import schedule_rows
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
@@ -148,7 +149,7 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
         study = create_study(Path(tmp) / "study", STATIC_PROTOCOL, args.seed, actor="bench")
         with study:
             enrol_virtual_participants(study, actor="bench")
-            trial = next(r for r in schedule_rows(study, "P01") if r["method"] == args.method)
+            trial = next(r for r in schedule_rows(study, "P01") if r.method == args.method)
             isolate = isolate and args.pacing == "realtime"
             loaded, weights = _loaded(args.method, study.path, isolate=isolate)
             options = {"real": {"study": study}, "replay": {"recording": args.recording}}.get(
@@ -170,7 +171,7 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
                     settings=LoopSettings(pacing=args.pacing, handover=getattr(args, "handover", "bridge")),
                     operator="bench",
                 )
-                res = runner.run_trial(trial["trial_id"])
+                res = runner.run_trial(trial.trial_id)
             finally:
                 backend.close()
                 for owner in (loaded.policy, adapters):
@@ -211,7 +212,7 @@ def _f(v: Any, fmt: str = ".1f") -> str:
 def format_text(r: dict[str, Any]) -> str:
     m = r["machine"]
     lines = [
-        f"bench loop: one trial of {r['method']} on the {r.get('backend', 'sim')} backend ({r['tier']} tier in "
+        f"bench loop: one trial of {r.method} on the {r.get('backend', 'sim')} backend ({r['tier']} tier in "
         f"simulation), {r['pacing']} pacing, weights: {r['weights']}",
         f"  machine: {m['platform']}, {m['cpus']} CPUs, torch threads {m['torch_threads']}; reference "
         f"(robust_laplacian, 1024 points) {_f(m.get('reference_laplacian_1024_ms'), '.1f')} ms (SPEC: 17 ms)",

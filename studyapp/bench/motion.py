@@ -23,7 +23,10 @@ import tempfile
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from studyapp.study.schedule import ScheduleRow
 
 PROTOCOL = Path(__file__).resolve().parents[2] / "protocols" / "builtin" / "sim_benchmark.toml"
 EXPERTS = ("expert", "expert_static_plan")
@@ -129,29 +132,29 @@ def _expert_loader(method: str, backend):
 
 def scenario_rows(
     study, trials: int, speeds: list[float], method: str, skip: int = 0
-) -> list[dict[str, Any]]:
+) -> list[tuple[int, ScheduleRow]]:
     """``trials`` conditions of each speed after the first ``skip``, as the rows of ``method``'s trials: taken
     in turn from each body model (each body's own in schedule order), so that a few trials already span the
-    bodies (the schedule lists one virtual participant, one body, at a time). Each row's ``scenario`` is its
-    place in its speed's sequence, counting the skipped ones: the same condition has the same number in every
+    bodies (the schedule lists one virtual participant, one body, at a time). Each comes as ``(scenario,
+    row)``, ``scenario`` its place in its speed's sequence, counting the skipped ones: the same condition has the same number in every
     run of the seed, whatever its speeds, methods or ``skip``, so that runs extending a sweep merge."""
-    from studyapp.study import schedule_rows
+    from studyapp.study.schedule import schedule_rows
 
     rows = schedule_rows(study)
-    out: list[dict[str, Any]] = []
+    out: list[tuple[int, ScheduleRow]] = []
     for speed in speeds:
-        by_body: dict[str, list[dict[str, Any]]] = {}
+        by_body: dict[str, list[ScheduleRow]] = {}
         seen: set[tuple[int, int]] = set()
         for r in rows:
-            if float(r["params"].get("speed_rad_s", -1.0)) != float(speed) or r["method"] != method:
+            if float(r.params.get("speed_rad_s", -1.0)) != float(speed) or r.method != method:
                 continue
-            key = (r["participant_slot"], r["block"])
+            key = (r.participant_slot, r.block)
             if key not in seen:
                 seen.add(key)
-                by_body.setdefault(str(r["params"].get("body_model")), []).append(r)
+                by_body.setdefault(str(r.params.get("body_model")), []).append(r)
         queues = list(by_body.values())
         turns = [q[i] for i in range(max(map(len, queues), default=0)) for q in queues if i < len(q)]
-        out.extend({**r, "scenario": skip + j} for j, r in enumerate(turns[skip : skip + trials]))
+        out.extend((skip + j, r) for j, r in enumerate(turns[skip : skip + trials]))
     return out
 
 
@@ -244,7 +247,7 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
     from studyapp.runner.session import enrol_virtual_participants
     from studyapp.runner.sim_backend import SimBackend
     from studyapp.runner.trial import TrialRunner
-    from studyapp.study import create_study
+    from studyapp.study.folders import create_study
 
     out = []
     with tempfile.TemporaryDirectory(prefix="bench-motion-") as tmp:
@@ -281,19 +284,19 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
                 study, backend, loader, adapters, settings=LoopSettings(pacing="lockstep"), operator="bench"
             )
             try:
-                for row in rows:
+                for scenario, row in rows:
                     t0 = time.perf_counter()
-                    res = runner.run_trial(row["trial_id"])
+                    res = runner.run_trial(row.trial_id)
                     speeds = peak_speeds(backend.world.participant.motion)
                     fig = _recording_figures(study, res.attempt_id)
                     out.append(
                         {
                             "method": method,
-                            "speed_rad_s": float(row["params"]["speed_rad_s"]),
-                            "scenario": row["scenario"],
-                            "motion": row["motion"],
-                            "garment": row["garment"],
-                            "body_model": row["params"].get("body_model"),
+                            "speed_rad_s": float(row.params["speed_rad_s"]),
+                            "scenario": scenario,
+                            "motion": row.motion,
+                            "garment": row.garment,
+                            "body_model": row.params.get("body_model"),
                             "termination_reason": res.termination_reason,
                             "dressing_ratio": float(res.dressing_ratio or 0.0),
                             "insertion_success": bool(res.insertion_success),

@@ -94,13 +94,14 @@ def _mean(runs: list[dict[str, Any]]) -> dict[str, float]:
 def _trial(args: argparse.Namespace, *, with_app: bool, size: tuple[int, int]) -> dict[str, Any]:
     from studyapp.overview import participant_record
     from studyapp.runner.session import enrol_virtual_participants
-    from studyapp.study import create_study, schedule_rows
+    from studyapp.study.folders import create_study
+    from studyapp.study.schedule import schedule_rows
 
     with tempfile.TemporaryDirectory(prefix="bench-tui-") as tmp:
         study = create_study(Path(tmp) / "study", STATIC_PROTOCOL, args.seed, actor="bench")
         with study:
             enrol_virtual_participants(study, actor="bench")
-            row = next(r for r in schedule_rows(study, "P01") if r["method"] == "ours")
+            row = next(r for r in schedule_rows(study, "P01") if r.method == "ours")
             drawn = None
             if with_app:
                 person = participant_record(study, "P01")
@@ -109,7 +110,7 @@ def _trial(args: argparse.Namespace, *, with_app: bool, size: tuple[int, int]) -
                 result = _without_app(study, row, args.tier)
     loop = result.loop
     return {
-        "trial_id": row["trial_id"],
+        "trial_id": row.trial_id,
         "termination_reason": result.termination_reason,
         "ticks": loop.get("ticks"),
         "wall_s": loop.get("wall_s"),
@@ -126,7 +127,7 @@ def _without_app(study: Any, row: dict[str, Any], tier: str) -> Any:
         study, operator="bench", on_event=EventThrottle(lambda batch: None), tier=tier
     )
     try:
-        return session.run_trial(row["trial_id"])
+        return session.run_trial(row.trial_id)
     finally:
         session.close()
 
@@ -157,7 +158,7 @@ def _f(v: Any, fmt: str = ".2f") -> str:
 
 def format_text(r: dict[str, Any]) -> str:
     lines = [
-        f"bench tui: a real-time simulated {r['method']} trial without the app and with its live view "
+        f"bench tui: a real-time simulated {r.method} trial without the app and with its live view "
         f"({r['size']}, headless), {r['tier']} tier; machine reference "
         f"{r['machine']['reference_laplacian_1024_ms']:.1f} ms (robust_laplacian, 1024 points; SPEC 17 ms)",
         f"  {'figure':<22}{'without app':>14}{'with app':>14}{'ratio':>9}",

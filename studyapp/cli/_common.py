@@ -11,7 +11,7 @@ def add_study_arg(parser: argparse.ArgumentParser) -> None:
 
 
 def open_from(args: argparse.Namespace):  # -> StudyHandle
-    from studyapp.study import open_study
+    from studyapp.study.folders import open_study
 
     return open_study(args.study)
 

@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from studyapp.app_lock import StudyLock
     from studyapp.default_study import open_default_study
     from studyapp.export import write_export
-    from studyapp.study import schedule_rows
+    from studyapp.study.schedule import schedule_rows
 
     opened = open_default_study(args.study, actor="demo")
     for line in opened.messages():
@@ -38,14 +38,14 @@ def run(args: argparse.Namespace) -> int:
     study = opened.study
     with study, StudyLock(study.path, "demo"):  # refused while the app has this study open (one writer)
         rows = schedule_rows(study)
-        mine = [r for r in rows if r["participant_id"] == "P01"]
+        mine = [r for r in rows if r.participant_id == "P01"]
         print(
-            f"\nschedule: {len(rows)} trials in {len({r['participant_slot'] for r in rows})} slots; P01 has {len(mine)}:"
+            f"\nschedule: {len(rows)} trials in {len({r.participant_slot for r in rows})} slots; P01 has {len(mine)}:"
         )
-        for block in sorted({r["block"] for r in mine}):
-            b = [r for r in mine if r["block"] == block]
-            codes = " ".join(r["method_code"] for r in b)
-            print(f"  block {block}: {b[0]['garment']:<11} x {b[0]['motion']:<16} methods (blinded) {codes}")
+        for block in sorted({r.block for r in mine}):
+            b = [r for r in mine if r.block == block]
+            codes = " ".join(r.method_code for r in b)
+            print(f"  block {block}: {b[0].garment:<11} x {b[0].motion:<16} methods (blinded) {codes}")
         if args.trials > 0:
             from studyapp.cli._common import print_runner_event
             from studyapp.runner.session import run_participant
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
             for trial, why in summary.skipped.items():
                 print(f"  trial {trial} skipped at preflight: {why}")
             rows = schedule_rows(study)
-        done = sum(r["status"] == "completed" for r in rows)
+        done = sum(r.status == "completed" for r in rows)
         print(f"\nprogress: {done}/{len(rows)} trials completed")
         out = study.reports_dir / "trials.csv"
         write_export(study, out)

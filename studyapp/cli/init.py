@@ -39,7 +39,9 @@ def run(args: argparse.Namespace) -> int:
 
     from studyapp.errors import UserError
     from studyapp.store.models import Study
-    from studyapp.study import DB_ENV, STORE_URL_FILE, create_study, join_study, schedule_rows
+    from studyapp.study.folders import create_study, join_study
+    from studyapp.study.location import DB_ENV, STORE_URL_FILE
+    from studyapp.study.schedule import schedule_rows
 
     db = args.db if args.db is not None else os.environ.get(DB_ENV) or None
     if args.join:
@@ -58,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     with study:
         spec = study.protocol.spec
         rows = schedule_rows(study)
-        slots = len({r["participant_slot"] for r in rows})
+        slots = len({r.participant_slot for r in rows})
         verb = "joined" if args.join else "created"
         print(f"{verb} study {study.path} ({spec.title})")
         with study.read() as s:

@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _enter(args: argparse.Namespace) -> int:
-    from studyapp.study import enter_outcome, parse_bool
+    from studyapp.study.outcomes import enter_outcome, parse_bool
 
     ratings = {
         k: v for k, v in (("freedom_of_movement", args.freedom), ("comfort", args.comfort)) if v is not None
@@ -54,7 +54,7 @@ def _enter(args: argparse.Namespace) -> int:
 
 
 def _edit(args: argparse.Namespace) -> int:
-    from studyapp.study import edit_outcome
+    from studyapp.study.outcomes import edit_outcome
 
     with open_from(args) as study:
         old, new = edit_outcome(study, args.attempt, args.field, args.value, reason=args.reason)

@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _add(args: argparse.Namespace) -> int:
-    from studyapp.study import enrol
+    from studyapp.study.participants import enrol
 
     with open_from(args) as study:
         info = enrol(
@@ -65,7 +65,7 @@ def _add(args: argparse.Namespace) -> int:
 
 
 def _list(args: argparse.Namespace) -> int:
-    from studyapp.study import list_participants
+    from studyapp.study.participants import list_participants
 
     with open_from(args) as study:
         infos = list_participants(study)
@@ -94,7 +94,7 @@ def _list(args: argparse.Namespace) -> int:
 
 
 def _withdraw(args: argparse.Namespace) -> int:
-    from studyapp.study import withdraw
+    from studyapp.study.participants import withdraw
 
     with open_from(args) as study:
         info = withdraw(study, args.id, args.reason)

@@ -58,7 +58,7 @@ def _show(args: argparse.Namespace) -> int:
 
 def _check(args: argparse.Namespace) -> int:
     from protocols.design import build_schedule
-    from studyapp.study import check_seed
+    from studyapp.study.folders import check_seed
 
     proto = _load(args.name)
     sched = build_schedule(proto, check_seed(args.seed))
@@ -70,7 +70,7 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _restore(args: argparse.Namespace) -> int:
-    from studyapp.study import restore_protocol_file
+    from studyapp.study.folders import restore_protocol_file
 
     with open_from(args) as study:
         path, kept = restore_protocol_file(study)
@@ -88,7 +88,7 @@ def _restore(args: argparse.Namespace) -> int:
 def _diff(args: argparse.Namespace) -> int:
     import difflib
 
-    from studyapp.study import PROTOCOL_FILE, protocol_file_problem
+    from studyapp.study.folders import PROTOCOL_FILE, protocol_file_problem
 
     with open_from(args) as study:
         problem = protocol_file_problem(study)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 from studyapp.cli._common import add_study_arg, open_from, table
@@ -17,24 +18,24 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from studyapp.study import schedule_rows
+    from studyapp.study.schedule import schedule_rows
 
     with open_from(args) as study:
         rows = schedule_rows(study, args.participant)
     if args.json:
-        print(json.dumps(rows, indent=1))
+        print(json.dumps([dataclasses.asdict(r) for r in rows], indent=1))
         return 0
     body = [
         [
-            str(r["trial_id"]),
-            f"{r['participant_slot']}",
-            r["participant_id"] or "-",
-            str(r["block"]),
-            str(r["order"]),
-            r["garment"],
-            r["motion"],
-            f"{r['method']} ({r['method_code']})",
-            r["status"] + (f" x{r['attempts']}" if r["attempts"] > 1 else ""),
+            str(r.trial_id),
+            f"{r.participant_slot}",
+            r.participant_id or "-",
+            str(r.block),
+            str(r.order),
+            r.garment,
+            r.motion,
+            f"{r.method} ({r.method_code})",
+            r.status + (f" x{r.attempts}" if r.attempts > 1 else ""),
         ]
         for r in rows
     ]
@@ -43,6 +44,6 @@ def run(args: argparse.Namespace) -> int:
             body, ["trial", "slot", "participant", "block", "order", "garment", "motion", "method", "status"]
         )
     )
-    done = sum(r["status"] == "completed" for r in rows)
+    done = sum(r.status == "completed" for r in rows)
     print(f"\n{done}/{len(rows)} trials completed")
     return 0

@@ -27,7 +27,8 @@ from studyapp.errors import StateError
 from studyapp.runner.executor import PreflightError
 from studyapp.runner.trial import AttemptResult, commit_execution, plan_trial
 from studyapp.runner.worker import JobResult, TrialJob, _executors, execute_job
-from studyapp.study import StudyHandle, interrupt_attempt, open_attempt
+from studyapp.study.attempts import interrupt_attempt, open_attempt
+from studyapp.study.handle import StudyHandle
 
 ENGINES = ("local", "ray")
 MAX_TRIES = 2  # a trial whose worker was lost is run once more; both attempts are kept

@@ -15,14 +15,11 @@ from studyapp.runner.events import RunnerEvent
 from studyapp.runner.executor import LoopSettings, PreflightError, StopRequest
 from studyapp.runner.registry import SIMULATED_BACKENDS, make_adapter_factory, make_backend
 from studyapp.runner.trial import AttemptResult, TrialRunner
-from studyapp.study import (
-    StudyHandle,
-    check_protocol_file,
-    enrol,
-    list_participants,
-    recover_interrupted,
-    schedule_rows,
-)
+from studyapp.study.attempts import recover_interrupted
+from studyapp.study.folders import check_protocol_file
+from studyapp.study.handle import StudyHandle
+from studyapp.study.participants import enrol, list_participants
+from studyapp.study.schedule import schedule_rows
 
 # ---------------------------------------------------------------------------------------------------------------
 
@@ -40,8 +37,8 @@ def enrol_virtual_participants(study: StudyHandle, *, actor: str = "dry-run") ->
         return []
     taken = {p.slot for p in people}
     rows = schedule_rows(study)
-    slots = sorted({r["participant_slot"] for r in rows} - taken)
-    body_of_slot = {r["participant_slot"]: r["params"].get("body_model") for r in rows}
+    slots = sorted({r.participant_slot for r in rows} - taken)
+    body_of_slot = {r.participant_slot: r.params.get("body_model") for r in rows}
     out = []
     for slot in slots:
         name = body_of_slot.get(slot) or V.BODY_MODELS[(slot - 1) % len(V.BODY_MODELS)]
@@ -69,13 +66,13 @@ def pending_trials(
     of virtual participants only with ``virtual_only``: what a dry-run may fill)."""
     virtual = {p.pseudonym for p in list_participants(study) if p.simulated} if virtual_only else set()
     return [
-        r["trial_id"]
+        r.trial_id
         for r in schedule_rows(study, participant)
-        if r["status"] == "pending"
-        and r["participant_id"] is not None
-        and not r["withdrawn"]
-        and (methods is None or r["method"] in methods)
-        and (not virtual_only or r["participant_id"] in virtual)
+        if r.status == "pending"
+        and r.participant_id is not None
+        and not r.withdrawn
+        and (methods is None or r.method in methods)
+        and (not virtual_only or r.participant_id in virtual)
     ]
 
 
@@ -87,7 +84,7 @@ def dry_run_refusal(study: StudyHandle, methods: Collection[str] | None = None) 
     """
     people = list_participants(study)
     real = [p.pseudonym for p in people if not p.simulated]
-    free = len({r["participant_slot"] for r in schedule_rows(study)}) - len(people)
+    free = len({r.participant_slot for r in schedule_rows(study)}) - len(people)
     if pending_trials(study, methods=methods, virtual_only=True) or (free and not real):
         return None  # a virtual participant's trial to run, or free slots to enrol virtual participants into
     which = " of these methods" if methods else ""

@@ -27,7 +27,8 @@ from studyapp.runner.executor import (
     TrialPlan,
 )
 from studyapp.store.models import Condition, MethodCode, Trial
-from studyapp.study import StudyHandle, conclude_attempt, open_attempt
+from studyapp.study.attempts import conclude_attempt, open_attempt
+from studyapp.study.handle import StudyHandle
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 from textual.app import App
 from textual.binding import Binding, BindingType
 
-from studyapp.study import StudyHandle
+from studyapp.study.handle import StudyHandle
 from studyapp.tui.commands import StudyCommands
 from studyapp.tui.screens.dashboard import DashboardScreen
 from studyapp.tui.screens.demos import DemosScreen
@@ -239,7 +239,9 @@ def preload_pybullet_quietly() -> None:
 def run_app(study_dir: Path | None = None, operator: str | None = None, backend: str = "sim") -> int:
     """Open the study (the embedded default one when none is given), take its writer lock and run the app."""
     from studyapp.app_lock import StudyLock
-    from studyapp.study import default_actor, open_study, recover_interrupted
+    from studyapp.study.attempts import recover_interrupted
+    from studyapp.study.folders import open_study
+    from studyapp.study.handle import default_actor
 
     messages: list[str] = []
     if study_dir is None:

@@ -26,7 +26,7 @@ class StudyCommands(Provider):
             ("Quit", "close the app (a running trial is stopped first)", partial(app.run_action, "quit")),
         ]  # fmt: skip
         if not getattr(app, "busy", False):
-            from studyapp.study import list_participants
+            from studyapp.study.participants import list_participants
 
             for p in list_participants(app.study):
                 if not p.withdrawn:

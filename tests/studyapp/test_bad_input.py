@@ -12,7 +12,9 @@ import pytest
 from cli_support import cli
 
 from studyapp.export import COLUMNS, IDENTIFYING
-from studyapp.study import finish_attempt, open_study, schedule_rows, start_attempt
+from studyapp.study.attempts import finish_attempt, start_attempt
+from studyapp.study.folders import open_study
+from studyapp.study.schedule import schedule_rows
 
 
 def snapshot(folder: Path) -> tuple[dict[str, str], list[str]]:
@@ -51,7 +53,7 @@ def study(tmp_path: Path, capsys) -> Path:
     add = ["participant", "add", "--study", d, "--sex", "f", "--height-cm", "165", "--arm-length-cm", "70"]
     assert cli(capsys, *add)[0] == 0
     with open_study(d) as s:
-        t1, t2 = (r["trial_id"] for r in schedule_rows(s, "P01")[:2])
+        t1, t2 = (r.trial_id for r in schedule_rows(s, "P01")[:2])
         for t in (t1, t2):
             a = start_attempt(s, t, backend="real", actor="op")
             finish_attempt(s, a, termination_reason="dressing_complete", actor="op")

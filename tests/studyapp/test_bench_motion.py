@@ -31,7 +31,7 @@ def test_registered_with_the_issue_defaults() -> None:
 
 def test_every_method_gets_the_same_scenarios(tmp_path: Path) -> None:
     from studyapp.runner.session import enrol_virtual_participants
-    from studyapp.study import create_study
+    from studyapp.study.folders import create_study
 
     picked = {}
     for method in ("ours", "dp3"):
@@ -39,24 +39,22 @@ def test_every_method_gets_the_same_scenarios(tmp_path: Path) -> None:
         with study:
             enrol_virtual_participants(study, actor="t")
             rows = bench_motion.scenario_rows(study, 3, [0.0, 2.0], method)
-        assert [r["method"] for r in rows] == [method] * 6
-        assert [r["params"]["speed_rad_s"] for r in rows] == [0.0] * 3 + [2.0] * 3
-        picked[method] = [
-            (r["garment"], r["motion"], r["motion_seed"], r["params"]["shoulder_deg"]) for r in rows
-        ]
+        assert [r.method for _, r in rows] == [method] * 6
+        assert [r.params["speed_rad_s"] for _, r in rows] == [0.0] * 3 + [2.0] * 3
+        picked[method] = [(r.garment, r.motion, r.motion_seed, r.params["shoulder_deg"]) for _, r in rows]
     assert picked["ours"] == picked["dp3"]
     assert len(set(picked["ours"])) == 6  # six different scenarios
 
 
 def test_a_few_scenarios_already_span_the_body_models(tmp_path: Path) -> None:
     from studyapp.runner.session import enrol_virtual_participants
-    from studyapp.study import create_study
+    from studyapp.study.folders import create_study
 
     study = create_study(tmp_path / "s", bench_motion.PROTOCOL, 1, actor="t")
     with study:
         enrol_virtual_participants(study, actor="t")
         rows = bench_motion.scenario_rows(study, 8, [1.0], "ours")
-    bodies = [r["params"]["body_model"] for r in rows]
+    bodies = [r.params["body_model"] for _, r in rows]
     # the schedule lists 18 male_slim conditions at 1 rad/s before any other body (seed 1); taken in turn
     assert len(set(bodies[:4])) == 4 and len(set(bodies)) == 4, bodies
     assert all(bodies.count(b) == 2 for b in set(bodies)), bodies
@@ -170,7 +168,7 @@ def test_the_tuning_seed_is_kept_apart_from_the_evaluations() -> None:
 
 def test_skip_extends_a_sweep_with_the_next_scenarios(tmp_path: Path) -> None:
     from studyapp.runner.session import enrol_virtual_participants
-    from studyapp.study import create_study
+    from studyapp.study.folders import create_study
 
     study = create_study(tmp_path / "s", bench_motion.PROTOCOL, 5, actor="t")
     with study:
@@ -179,17 +177,17 @@ def test_skip_extends_a_sweep_with_the_next_scenarios(tmp_path: Path) -> None:
         head = bench_motion.scenario_rows(study, 2, [1.0], "ours")
         rest = bench_motion.scenario_rows(study, 2, [1.0], "ours", skip=2)
         both_speeds = bench_motion.scenario_rows(study, 2, [0.0, 1.0], "ours", skip=2)
-    assert [r["trial_id"] for r in head + rest] == [r["trial_id"] for r in first]
+    assert [r.trial_id for _, r in head + rest] == [r.trial_id for _, r in first]
     # a condition keeps its number in every run, whatever the skip and the speeds asked for: runs merge
-    assert [r["scenario"] for r in first] == [0, 1, 2, 3]
-    assert [r["scenario"] for r in rest] == [2, 3]
-    assert [(r["params"]["speed_rad_s"], r["scenario"]) for r in both_speeds] == [
+    assert [n for n, _ in first] == [0, 1, 2, 3]
+    assert [n for n, _ in rest] == [2, 3]
+    assert [(r.params["speed_rad_s"], n) for n, r in both_speeds] == [
         (0.0, 2),
         (0.0, 3),
         (1.0, 2),
         (1.0, 3),
     ]
-    assert [r["trial_id"] for r in both_speeds[2:]] == [r["trial_id"] for r in rest]
+    assert [r.trial_id for _, r in both_speeds[2:]] == [r.trial_id for _, r in rest]
 
 
 def test_registration_counts_split_the_untrusted_by_the_check_that_rejected_them(tmp_path: Path) -> None:

@@ -90,7 +90,9 @@ def test_export_writes_table_and_dictionary_deidentified(study_dir: Path, tmp_pa
 
 
 def test_full_outcome_entry_and_edit_via_cli(study_dir: Path, capsys) -> None:
-    from studyapp.study import finish_attempt, open_study, schedule_rows, start_attempt
+    from studyapp.study.attempts import finish_attempt, start_attempt
+    from studyapp.study.folders import open_study
+    from studyapp.study.schedule import schedule_rows
 
     run(
         capsys,
@@ -106,7 +108,7 @@ def test_full_outcome_entry_and_edit_via_cli(study_dir: Path, capsys) -> None:
         "70",
     )
     with open_study(study_dir) as study:
-        trial = schedule_rows(study, "P01")[0]["trial_id"]
+        trial = schedule_rows(study, "P01")[0].trial_id
         attempt = start_attempt(study, trial, backend="real", actor="op")
         finish_attempt(study, attempt, termination_reason="dressing_complete", actor="op")
     code, out, err = run(

@@ -144,7 +144,7 @@ def test_dryrun_runs_the_trials_it_is_asked_for_and_summarises_them(dry_run_stud
     done = [r for r in json.loads(sched) if r["status"] == "completed"]
     assert [r["method"] for r in done] == ["dp3"]
     from studyapp.store.models import Attempt
-    from studyapp.study import open_study
+    from studyapp.study.folders import open_study
 
     with open_study(d) as study, study.read() as s:
         attempts = s.query(Attempt).all()

@@ -16,7 +16,9 @@ import pytest
 from cli_support import cli, file_hashes, sqlite_dump
 
 from studyapp.cli import main
-from studyapp.study import finish_attempt, open_study, schedule_rows, start_attempt
+from studyapp.study.attempts import finish_attempt, start_attempt
+from studyapp.study.folders import open_study
+from studyapp.study.schedule import schedule_rows
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def template(tmp_path_factory) -> Path:
     ]
     assert main(add) == 0
     with open_study(d) as s:
-        a = start_attempt(s, schedule_rows(s, "P01")[0]["trial_id"], backend="real", actor="op")
+        a = start_attempt(s, schedule_rows(s, "P01")[0].trial_id, backend="real", actor="op")
         finish_attempt(s, a, termination_reason="stall", actor="op")
     return d
 
@@ -395,7 +397,7 @@ def test_an_edited_or_missing_protocol_stops_trials_and_says_how_to_get_it_back(
     from studyapp.errors import ProtocolChangedError
 
     with open_study(study) as s:
-        trial = schedule_rows(s, "P01")[1]["trial_id"]
+        trial = schedule_rows(s, "P01")[1].trial_id
         with pytest.raises(ProtocolChangedError, match=r"protocol\.toml"):
             start_attempt(s, trial, backend="sim", actor="t")
     assert sqlite_dump(study) == rows
@@ -413,7 +415,7 @@ def test_an_edited_or_missing_protocol_stops_trials_and_says_how_to_get_it_back(
     got, out, _ = cli(capsys, *command("status", study, tmp_path))
     assert got == 0 and "PROTOCOL CHANGED" not in out
     with open_study(study) as s:
-        from studyapp.study import check_protocol_file
+        from studyapp.study.folders import check_protocol_file
 
         check_protocol_file(s)  # passes again
 

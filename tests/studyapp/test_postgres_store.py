@@ -21,17 +21,13 @@ from sqlalchemy import create_engine, make_url
 from studyapp.errors import NewerStoreError, NotAStudyError, ReadOnlyStudyError, StateError, UserError
 from studyapp.store.db import redacted
 from studyapp.store.models import Attempt, AuditEntry, Trial
-from studyapp.study import (
-    STORE_URL_FILE,
-    StudyHandle,
-    attempt_alive,
-    create_study,
-    enrol,
-    open_study,
-    recover_interrupted,
-    schedule_rows,
-    start_attempt,
-)
+from studyapp.study.attempts import recover_interrupted, start_attempt
+from studyapp.study.folders import create_study, open_study
+from studyapp.study.handle import StudyHandle
+from studyapp.study.location import STORE_URL_FILE
+from studyapp.study.locks import attempt_alive
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 
 pytestmark = pytest.mark.parametrize("store_backend", ["postgresql"], indirect=True)
 
@@ -226,13 +222,13 @@ def pg_study(tmp_path: Path, store_backend) -> StudyHandle:
 
 
 def test_a_runner_in_another_process_is_seen_alive_until_it_is_killed(pg_study: StudyHandle) -> None:
-    trial = schedule_rows(pg_study, "P01")[0]["trial_id"]
+    trial = schedule_rows(pg_study, "P01")[0].trial_id
     child = subprocess.Popen(
         [
             sys.executable,
             "-c",
             "import sys, time\n"
-            "from studyapp.study import open_study, open_attempt\n"
+            "from studyapp.study.attempts import open_attempt\nfrom studyapp.study.folders import open_study\n"
             "attempt, lock = open_attempt(open_study(sys.argv[1]), int(sys.argv[2]), backend='sim', actor='rig')\n"
             "print(attempt, flush=True)\n"
             "time.sleep(120)\n",
@@ -299,18 +295,13 @@ def _driver(folder: str, name: str, start, results) -> None:
     with its lock, held a moment (the trial 'runs'), then concluded with a simulated outcome; a trial another
     driver has (running, or done already) is skipped."""
     from studyapp.attempt import AttemptEnd, SimulatedOutcome
-    from studyapp.study import (
-        conclude_attempt,
-        open_attempt,
-        open_study,
-        schedule_rows,
-    )
+    from studyapp.study.attempts import conclude_attempt, open_attempt
+    from studyapp.study.folders import open_study
+    from studyapp.study.schedule import schedule_rows
 
     ran, skipped = [], 0
     with open_study(Path(folder)) as study:
-        trials = [
-            r["trial_id"] for r in schedule_rows(study) if r["participant_id"] and r["status"] == "pending"
-        ]
+        trials = [r.trial_id for r in schedule_rows(study) if r.participant_id and r.status == "pending"]
         start.wait(timeout=60)  # a barrier: all have read the schedule, and go together
         for trial in trials:
             try:
@@ -336,7 +327,7 @@ def _driver(folder: str, name: str, start, results) -> None:
 
 
 def test_two_drivers_on_one_study_lose_nothing_and_never_run_a_trial_twice(pg_study: StudyHandle) -> None:
-    pending = sorted(r["trial_id"] for r in schedule_rows(pg_study) if r["participant_id"])
+    pending = sorted(r.trial_id for r in schedule_rows(pg_study) if r.participant_id)
     assert len(pending) == 56  # two participants' trials
     ctx = multiprocessing.get_context("spawn")
     start, results = ctx.Barrier(2), ctx.Queue()
@@ -381,7 +372,7 @@ def test_two_drivers_on_one_study_lose_nothing_and_never_run_a_trial_twice(pg_st
 def test_two_writers_starting_one_trial_at_once_open_one_attempt(pg_study: StudyHandle) -> None:
     """The trial's row is locked before its status is read: of writers racing for one trial, one gets it and
     the others are told it is running (never an IntegrityError, never two attempts)."""
-    trial = schedule_rows(pg_study, "P02")[0]["trial_id"]
+    trial = schedule_rows(pg_study, "P02")[0].trial_id
     ctx = multiprocessing.get_context("spawn")
     start, results = ctx.Barrier(3), ctx.Queue()
     racers = [
@@ -397,7 +388,8 @@ def test_two_writers_starting_one_trial_at_once_open_one_attempt(pg_study: Study
 
 
 def _racer(folder: str, trial: int, name: str, start, results) -> None:
-    from studyapp.study import open_study, start_attempt
+    from studyapp.study.attempts import start_attempt
+    from studyapp.study.folders import open_study
 
     with open_study(Path(folder)) as study:
         start.wait(timeout=60)  # a barrier: all have read the schedule, and go together
@@ -408,7 +400,7 @@ def _racer(folder: str, trial: int, name: str, start, results) -> None:
 
 
 def test_a_second_attempt_of_a_trial_waits_for_the_first_to_end(pg_study: StudyHandle) -> None:
-    trial = schedule_rows(pg_study, "P01")[1]["trial_id"]
+    trial = schedule_rows(pg_study, "P01")[1].trial_id
     first = start_attempt(pg_study, trial, backend="sim", actor="a")
     with pytest.raises(StateError, match="running right now"):
         start_attempt(pg_study, trial, backend="sim", actor="b")
@@ -427,7 +419,7 @@ def test_a_writer_stuck_behind_another_gives_up_as_locked(pg_study: StudyHandle,
     from studyapp.errors import StoreLockedError
 
     monkeypatch.setattr(db, "PG_LOCK_TIMEOUT_MS", 300)
-    trial = schedule_rows(pg_study, "P01")[2]["trial_id"]
+    trial = schedule_rows(pg_study, "P01")[2].trial_id
     holder = create_engine(pg_study.store.engine.url)
     try:
         with holder.connect() as conn, conn.begin():

@@ -32,24 +32,21 @@ def run(capsys, *argv: str) -> tuple[int, str, str]:
 @pytest.fixture(scope="module")
 def real_study(tmp_path_factory) -> Path:
     """A canonical study in the real store: two participants enrolled, 40 trials with outcomes (partial)."""
-    from studyapp.study import (
-        create_study,
-        enrol,
-        enter_outcome,
-        finish_attempt,
-        schedule_rows,
-        start_attempt,
-    )
+    from studyapp.study.attempts import finish_attempt, start_attempt
+    from studyapp.study.folders import create_study
+    from studyapp.study.outcomes import enter_outcome
+    from studyapp.study.participants import enrol
+    from studyapp.study.schedule import schedule_rows
 
     path = tmp_path_factory.mktemp("study") / "s"
     rng = random.Random(11)
     with create_study(path, "canonical_motion", 5, actor="tester") as study:
         for sex, arm in (("f", 70.0), ("m", 80.0)):
             enrol(study, sex=sex, height_cm=175, arm_length_cm=arm, actor="tester")
-        rows = [r for r in schedule_rows(study) if r["participant_id"]]
+        rows = [r for r in schedule_rows(study) if r.participant_id]
         for r in rows[:20] + rows[28:48]:
-            arm = 70.0 if r["participant_id"] == "P01" else 80.0
-            attempt = start_attempt(study, r["trial_id"], backend="real", actor="tester")
+            arm = 70.0 if r.participant_id == "P01" else 80.0
+            attempt = start_attempt(study, r.trial_id, backend="real", actor="tester")
             finish_attempt(
                 study, attempt, termination_reason=rng.choice(["dressing_complete", "stall"]), actor="tester"
             )

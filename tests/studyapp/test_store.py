@@ -19,7 +19,10 @@ from studyapp.store.db import (
     open_store,
 )
 from studyapp.store.models import Base
-from studyapp.study import StudyHandle, enter_outcome, finish_attempt, start_attempt, withdraw
+from studyapp.study.attempts import finish_attempt, start_attempt
+from studyapp.study.handle import StudyHandle
+from studyapp.study.outcomes import enter_outcome
+from studyapp.study.participants import withdraw
 
 both_backends = pytest.mark.parametrize("store_backend", ["sqlite", "postgresql"], indirect=True)
 
@@ -172,7 +175,7 @@ def test_postgres_connections_read_timestamps_in_utc(postgres_server) -> None:
 @both_backends
 def test_a_big_seed_round_trips(tmp_path: Path, store_backend) -> None:
     """The schedule seed's whole range (up to 2**63 - 1) is stored: BIGINT on PostgreSQL, whose INTEGER is 32-bit."""
-    from studyapp.study import SEED_LIMIT, create_study, open_study
+    from studyapp.study.folders import SEED_LIMIT, create_study, open_study
 
     create_study(
         tmp_path / "s", "canonical_motion", seed=SEED_LIMIT - 1, actor="t", db=store_backend.url

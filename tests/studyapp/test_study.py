@@ -10,28 +10,19 @@ from sqlalchemy import select
 
 from studyapp.errors import StateError, UserError
 from studyapp.store.models import AuditEntry, Participant
-from studyapp.study import (
-    StudyHandle,
-    attempt_alive,
-    create_study,
-    edit_outcome,
-    enrol,
-    enter_outcome,
-    finish_attempt,
-    hold_attempt_lock,
-    list_participants,
-    open_attempt,
-    recover_interrupted,
-    schedule_rows,
-    start_attempt,
-    withdraw,
-)
+from studyapp.study.attempts import finish_attempt, open_attempt, recover_interrupted, start_attempt
+from studyapp.study.folders import create_study
+from studyapp.study.handle import StudyHandle
+from studyapp.study.locks import attempt_alive, hold_attempt_lock
+from studyapp.study.outcomes import edit_outcome, enter_outcome
+from studyapp.study.participants import enrol, list_participants, withdraw
+from studyapp.study.schedule import schedule_rows
 
 pytestmark = pytest.mark.parametrize("store_backend", ["sqlite", "postgresql"], indirect=True)
 
 
 def _first_trial(study: StudyHandle, participant: str) -> int:
-    return schedule_rows(study, participant)[0]["trial_id"]
+    return schedule_rows(study, participant)[0].trial_id
 
 
 def _completed_attempt(study: StudyHandle, covered: float = 35.0) -> int:
@@ -50,7 +41,7 @@ def _completed_attempt(study: StudyHandle, covered: float = 35.0) -> int:
 
 def test_create_study_freezes_protocol_and_schedule(canonical_study: StudyHandle) -> None:
     rows = schedule_rows(canonical_study)
-    assert len(rows) == 252 and all(r["status"] == "pending" and r["participant_id"] is None for r in rows)
+    assert len(rows) == 252 and all(r.status == "pending" and r.participant_id is None for r in rows)
     assert (canonical_study.path / "protocol.toml").read_text() == canonical_study.protocol.text
     assert (canonical_study.path / "recordings").is_dir() and (canonical_study.path / "reports").is_dir()
 
@@ -112,11 +103,11 @@ def test_enrolment_records_consent(canonical_study: StudyHandle) -> None:
 def test_outcome_gives_ratio_from_covered_length_and_scores_from_levels(enrolled_study: StudyHandle) -> None:
     a = _completed_attempt(enrolled_study, covered=52.5)
     rows = schedule_rows(enrolled_study, "P01")
-    assert rows[0]["status"] == "completed"
+    assert rows[0].status == "completed"
     from studyapp.export import trial_table
 
     df, _ = trial_table(enrolled_study)
-    row = df[df["trial_id"] == rows[0]["trial_id"]].iloc[0]
+    row = df[df["trial_id"] == rows[0].trial_id].iloc[0]
     assert row["dressing_ratio"] == pytest.approx(52.5 / 70)
     assert row["freedom_of_movement"] == pytest.approx(0.8) and row["comfort"] == pytest.approx(1.0)
     assert row["freedom_of_movement_level"] == 1 and row["attempt"] == 1
@@ -195,8 +186,8 @@ def test_rerun_keeps_every_attempt_and_accepts_the_newest(enrolled_study: StudyH
         ratings={"freedom_of_movement": 0, "comfort": 0},
         actor="op",
     )
-    row = next(r for r in schedule_rows(enrolled_study) if r["trial_id"] == trial)
-    assert row["attempts"] == 2 and row["status"] == "completed"
+    row = next(r for r in schedule_rows(enrolled_study) if r.trial_id == trial)
+    assert row.attempts == 2 and row.status == "completed"
 
 
 def test_withdrawal_keeps_trials_and_blocks_new_attempts(enrolled_study: StudyHandle) -> None:
@@ -205,7 +196,7 @@ def test_withdrawal_keeps_trials_and_blocks_new_attempts(enrolled_study: StudyHa
     assert info.withdrawn and info.trials_done == 1
     with pytest.raises(StateError, match="withdrawn"):
         start_attempt(
-            enrolled_study, schedule_rows(enrolled_study, "P01")[1]["trial_id"], backend="real", actor="op"
+            enrolled_study, schedule_rows(enrolled_study, "P01")[1].trial_id, backend="real", actor="op"
         )
     with pytest.raises(StateError, match="already withdrawn"):
         withdraw(enrolled_study, "P01", "again", actor="op")
@@ -221,8 +212,8 @@ def test_start_attempt_refuses_a_trial_that_is_running(enrolled_study: StudyHand
         start_attempt(enrolled_study, trial, backend="sim", actor="other")
     with pytest.raises(StateError, match="running right now"):
         open_attempt(enrolled_study, trial, backend="sim", actor="other")
-    rows = [r for r in schedule_rows(enrolled_study) if r["trial_id"] == trial]
-    assert rows[0]["attempts"] == 1 and a > 0
+    rows = [r for r in schedule_rows(enrolled_study) if r.trial_id == trial]
+    assert rows[0].attempts == 1 and a > 0
 
 
 def test_open_attempt_holds_the_lock_before_the_attempt_commits(enrolled_study: StudyHandle) -> None:
@@ -238,7 +229,7 @@ def test_open_attempt_holds_the_lock_before_the_attempt_commits(enrolled_study: 
         seen.extend((a, attempt_alive(enrolled_study, a)) for a in running)
 
     event.listen(enrolled_study.store.sessions, "after_commit", look)
-    trials = [r["trial_id"] for r in schedule_rows(enrolled_study, "P01")]
+    trials = [r.trial_id for r in schedule_rows(enrolled_study, "P01")]
     attempt, lock = open_attempt(enrolled_study, trials[0], backend="sim", actor="op")
     try:
         assert seen == [(attempt, True)]
@@ -255,7 +246,7 @@ def test_open_attempt_holds_the_lock_before_the_attempt_commits(enrolled_study: 
 def test_recovery_spares_a_live_runner_and_marks_a_dead_ones_attempt(enrolled_study: StudyHandle) -> None:
     from studyapp.store.models import Attempt
 
-    trials = [r["trial_id"] for r in schedule_rows(enrolled_study, "P01")]
+    trials = [r.trial_id for r in schedule_rows(enrolled_study, "P01")]
     live, lock = open_attempt(enrolled_study, trials[0], backend="sim", actor="op")
     dead = start_attempt(enrolled_study, trials[1], backend="sim", actor="op")  # nobody ever locked it
     with pytest.raises(BlockingIOError):
@@ -269,5 +260,5 @@ def test_recovery_spares_a_live_runner_and_marks_a_dead_ones_attempt(enrolled_st
         assert {s.get(Attempt, a).trial.status for a in (live, dead)} == {"pending"}
     again, lock = open_attempt(enrolled_study, trials[0], backend="sim", actor="op")  # its trial runs again
     lock.close()
-    rows = {r["trial_id"]: r for r in schedule_rows(enrolled_study, "P01")}
-    assert rows[trials[0]]["attempts"] == 2 and again > live
+    rows = {r.trial_id: r for r in schedule_rows(enrolled_study, "P01")}
+    assert rows[trials[0]].attempts == 2 and again > live

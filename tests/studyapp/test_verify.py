@@ -3,6 +3,7 @@ a real participant's trials."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import signal
@@ -16,16 +17,11 @@ import pytest
 from cli_support import cli, file_hashes, sqlite_dump
 
 from studyapp.recording import MANIFEST, Recorder
-from studyapp.study import (
-    attempt_lock_path,
-    enrol,
-    finish_attempt,
-    hold_attempt_lock,
-    open_study,
-    recover_interrupted,
-    schedule_rows,
-    start_attempt,
-)
+from studyapp.study.attempts import finish_attempt, recover_interrupted, start_attempt
+from studyapp.study.folders import open_study
+from studyapp.study.locks import attempt_lock_path, hold_attempt_lock
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 
 
 def _record(study, attempt_id: int, *, seal: bool = True) -> str | None:
@@ -49,7 +45,7 @@ def study(tmp_path: Path, capsys) -> Path:
     add = ["participant", "add", "--study", d, "--sex", "x", "--height-cm", "170", "--arm-length-cm", "72"]
     assert cli(capsys, *add)[0] == 0
     with open_study(d) as s:
-        trials = [r["trial_id"] for r in schedule_rows(s, "P01")[:3]]
+        trials = [r.trial_id for r in schedule_rows(s, "P01")[:3]]
         for t in trials[:2]:
             a = start_attempt(s, t, backend="real", actor="op")
             sha = _record(s, a)
@@ -150,7 +146,7 @@ def test_status_shows_an_attempt_whose_runner_died_as_interrupted_without_writin
     study: Path, capsys
 ) -> None:
     with open_study(study) as s:
-        trial = schedule_rows(s, "P01")[3]["trial_id"]
+        trial = schedule_rows(s, "P01")[3].trial_id
         attempt = start_attempt(s, trial, backend="real", actor="op")  # its runner never took the lock: dead
     before, rows = file_hashes(study), sqlite_dump(study)
     st = _status(capsys, study)
@@ -165,14 +161,14 @@ def test_status_shows_an_attempt_whose_runner_died_as_interrupted_without_writin
 
 def test_status_tells_a_live_runner_from_a_killed_one(study: Path, capsys, tmp_path: Path) -> None:
     with open_study(study) as s:
-        trial = schedule_rows(s, "P01")[3]["trial_id"]
+        trial = schedule_rows(s, "P01")[3].trial_id
         attempt = start_attempt(s, trial, backend="real", actor="op")
     child = subprocess.Popen(
         [
             sys.executable,
             "-c",
             "import sys, time\n"
-            "from studyapp.study import open_study, hold_attempt_lock\n"
+            "from studyapp.study.folders import open_study\nfrom studyapp.study.locks import hold_attempt_lock\n"
             "lock = hold_attempt_lock(open_study(sys.argv[1]), int(sys.argv[2]))\n"
             "print('held', flush=True)\n"
             "time.sleep(120)\n",
@@ -200,7 +196,7 @@ def test_status_tells_a_live_runner_from_a_killed_one(study: Path, capsys, tmp_p
 
 def test_a_finished_attempt_leaves_no_lock_file(study: Path) -> None:
     with open_study(study) as s:
-        trial = schedule_rows(s, "P01")[3]["trial_id"]
+        trial = schedule_rows(s, "P01")[3].trial_id
         attempt = start_attempt(s, trial, backend="real", actor="op")
         lock = hold_attempt_lock(s, attempt)
         path = attempt_lock_path(s, attempt)
@@ -249,10 +245,10 @@ def test_a_dry_run_beside_a_real_participant_runs_only_virtual_trials(tmp_path: 
     assert "2 trials run" in out
     rows, attempts = _p01_view(d)
     assert (rows, attempts) == p01_before and attempts == []  # P01 untouched: no attempt, all pending
-    assert {r["status"] for r in rows} == {"pending"}
+    assert {r.status for r in rows} == {"pending"}
     with open_study(d) as s:
-        ran = [r for r in schedule_rows(s) if r["status"] != "pending"]
-    assert len(ran) == 2 and all(r["participant_id"] != "P01" for r in ran)
+        ran = [r for r in schedule_rows(s) if r.status != "pending"]
+    assert len(ran) == 2 and all(r.participant_id != "P01" for r in ran)
     assert not list((d / "recordings").glob(".a*.lock"))  # finished attempts leave no lock behind
     code, out, err = cli(capsys, "verify", "--study", d)
     assert code == 0 and "2/2 sealed recordings match" in out, out + err
@@ -296,19 +292,19 @@ def test_a_dry_run_refuses_where_every_slot_is_a_real_participant(tmp_path: Path
     assert cli(capsys, "init", "--study", copy, "--protocol", d / "protocol.toml", "--seed", "1")[0] == 0
     strip = ("participant_id", "status", "attempts", "withdrawn")
     with open_study(d) as a, open_study(copy) as b:
-        ra = [{k: v for k, v in r.items() if k not in strip} for r in schedule_rows(a)]
-        rb = [{k: v for k, v in r.items() if k not in strip} for r in schedule_rows(b)]
+        ra = [{k: v for k, v in dataclasses.asdict(r).items() if k not in strip} for r in schedule_rows(a)]
+        rb = [{k: v for k, v in dataclasses.asdict(r).items() if k not in strip} for r in schedule_rows(b)]
     assert ra == rb
 
 
 def test_pending_trials_for_a_dry_run_are_virtual_participants_only(tmp_path: Path) -> None:
     from studyapp.runner.session import pending_trials
-    from studyapp.study import create_study
+    from studyapp.study.folders import create_study
 
     with create_study(tmp_path / "s", "capability", seed=4, actor="t") as s:
         enrol(s, sex="f", height_cm=160, arm_length_cm=66, actor="t")  # P01, real
         enrol(s, sex="m", height_cm=180, arm_length_cm=76, simulated=True, actor="t")  # P02, virtual
-        rows = {r["trial_id"]: r["participant_id"] for r in schedule_rows(s)}
+        rows = {r.trial_id: r.participant_id for r in schedule_rows(s)}
         virtual = pending_trials(s, virtual_only=True)
         everyone = pending_trials(s)
     assert virtual and {rows[t] for t in virtual} == {"P02"}

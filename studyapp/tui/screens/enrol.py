@@ -12,7 +12,7 @@ from textual.containers import Horizontal, Vertical, VerticalScroll
 from textual.screen import ModalScreen
 from textual.widgets import Button, Checkbox, Input, Label, Select, Static
 
-from studyapp.study import HANDEDNESS, SEXES, ParticipantInfo, enrol, withdraw
+from studyapp.study.participants import HANDEDNESS, SEXES, ParticipantInfo, enrol, withdraw
 from studyapp.tui.guard import describe
 
 SEX_LABELS = {"f": "female", "m": "male", "x": "other / not stated"}

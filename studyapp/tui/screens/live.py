@@ -21,6 +21,7 @@ from textual.screen import Screen
 from textual.widgets import Footer, Header, Log, ProgressBar, Sparkline, Static
 
 from studyapp.live import EventThrottle, InOrder, LiveState, motion_cue
+from studyapp.study.schedule import ScheduleRow
 from studyapp.tui.guard import describe
 from studyapp.tui.messages import RunnerEvents, TrialDone
 
@@ -58,14 +59,14 @@ class LiveTrialScreen(Screen[str]):
         Binding("enter", "close", "Back"),
     ]
 
-    def __init__(self, row: dict[str, Any], person: dict[str, Any]) -> None:
+    def __init__(self, row: ScheduleRow, person: dict[str, Any]) -> None:
         super().__init__()
         from studyapp.runner.executor import StopRequest
 
         self.row = row
         self.person = person
         self.stop = StopRequest()
-        self.state = LiveState(trial_id=row["trial_id"], method_code=row["method_code"])
+        self.state = LiveState(trial_id=row.trial_id, method_code=row.method_code)
         self.result: Any = None
         self.error: str | None = None
         self.done = False
@@ -101,12 +102,12 @@ class LiveTrialScreen(Screen[str]):
             lambda batch: self.post_message(RunnerEvents(batch)), interval_s=DRAW_INTERVAL_S
         )
         self.app.set_event_sink(self.throttle)
-        self.query_one(Log).write_line(f"trial {self.row['trial_id']}: preflight (loading the method)…")
+        self.query_one(Log).write_line(f"trial {self.row.trial_id}: preflight (loading the method)…")
         self._draw()
         self._cue_timer = self.set_interval(0.25, self._draw_cue)
         # the throttle's trailing samples (a runner that went quiet) are fetched at the same rate
         self._flush_timer = self.set_interval(DRAW_INTERVAL_S, self.throttle.flush)
-        self._run(self.row["trial_id"])
+        self._run(self.row.trial_id)
 
     @work(thread=True, exclusive=True, group="trial", exit_on_error=False)
     def _run(self, trial_id: int) -> None:
@@ -187,7 +188,7 @@ class LiveTrialScreen(Screen[str]):
         running = not (self.done or self.stop.is_set())
         self._show(
             "status",
-            f"Trial {self.row['trial_id']} · method [b]{self.row['method_code']}[/b] · {head}",
+            f"Trial {self.row.trial_id} · method [b]{self.row.method_code}[/b] · {head}",
             layout=not running,
         )
         progress = round(max(0.0, min(1.0, s.dressing_ratio or 0.0)), 3)
@@ -212,7 +213,7 @@ class LiveTrialScreen(Screen[str]):
 
     def _draw_cue(self) -> None:
         s = self.state
-        cue = motion_cue(self.row["motion"], s.phase, s.t_s, s.t_motion_s, self._motion_delay_s)
+        cue = motion_cue(self.row.motion, s.phase, s.t_s, s.t_motion_s, self._motion_delay_s)
         self._show("cue-headline", cue.headline)
         self._show("cue-beat", cue.beat)
         self._show("cue-detail", cue.detail)

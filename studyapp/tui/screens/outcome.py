@@ -13,7 +13,8 @@ from textual.widgets import Button, DataTable, Input, Label, RadioButton, RadioS
 
 from studyapp.errors import UserError
 from studyapp.overview import AttemptView, add_note, attempt_audit
-from studyapp.study import EDITABLE_FIELDS, edit_outcome, enter_outcome
+from studyapp.study.outcomes import EDITABLE_FIELDS, edit_outcome, enter_outcome
+from studyapp.study.schedule import ScheduleRow
 from studyapp.tui.guard import describe
 
 
@@ -30,7 +31,7 @@ class OutcomeScreen(ModalScreen[bool]):
         Binding("ctrl+s", "review", "Review"),
     ]
 
-    def __init__(self, attempt: AttemptView, row: dict[str, Any], person: dict[str, Any]) -> None:
+    def __init__(self, attempt: AttemptView, row: ScheduleRow, person: dict[str, Any]) -> None:
         super().__init__()
         self.attempt = attempt
         self.row = row
@@ -40,8 +41,8 @@ class OutcomeScreen(ModalScreen[bool]):
         spec = self.app.study.protocol.spec
         with VerticalScroll(classes="dialog"):
             yield Static(
-                f"Outcome of trial {self.row['trial_id']} (attempt {self.attempt.attempt_id}, method "
-                f"{self.row['method_code']}) · {self.person['pseudonym']}, arm {self.person['arm_length_cm']:g} cm"
+                f"Outcome of trial {self.row.trial_id} (attempt {self.attempt.attempt_id}, method "
+                f"{self.row.method_code}) · {self.person['pseudonym']}, arm {self.person['arm_length_cm']:g} cm"
                 f" · ended {self.attempt.termination_reason or '?'}",
                 classes="title",
             )

@@ -9,7 +9,7 @@ from textual.binding import Binding, BindingType
 from textual.screen import Screen
 from textual.widgets import DataTable, Footer, Header, Static
 
-from studyapp.study import list_participants
+from studyapp.study.participants import list_participants
 from studyapp.tui.guard import guarded
 from studyapp.tui.screens.enrol import EnrolScreen, WithdrawScreen
 

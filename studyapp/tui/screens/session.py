@@ -14,7 +14,7 @@ from textual.screen import Screen
 from textual.widgets import DataTable, Footer, Header, Static
 
 from studyapp.overview import AttemptView, current_trial, participant_record, trial_attempts
-from studyapp.study import schedule_rows
+from studyapp.study.schedule import ScheduleRow, schedule_rows
 from studyapp.tui.guard import describe, guarded
 from studyapp.tui.messages import PreflightChecked
 
@@ -61,8 +61,8 @@ class SessionScreen(Screen):
     def __init__(self, pseudonym: str) -> None:
         super().__init__()
         self.pseudonym = pseudonym
-        self.rows: list[dict[str, Any]] = []
-        self.current: dict[str, Any] | None = None
+        self.rows: list[ScheduleRow] = []
+        self.current: ScheduleRow | None = None
         self.checks: dict[str, bool | None] = {}
         self.check_notes: dict[str, str] = {}
         self._checked_trial: int | None = None
@@ -95,7 +95,7 @@ class SessionScreen(Screen):
         self.current = None if self.person["withdrawn"] else current_trial(self.rows, self.pseudonym)
         p = self.person
         kind = "virtual" if p["simulated"] else f"consent v{p['consent_form_version']}"
-        done = sum(r["status"] in ("completed", "skipped") for r in self.rows)
+        done = sum(r.status in ("completed", "skipped") for r in self.rows)
         self.query_one("#who", Static).update(
             f"[b]{p['pseudonym']}[/b] · sex {p['sex']} · {p['height_cm']:g} cm · arm {p['arm_length_cm']:g} cm"
             f" · {kind} · {done}/{len(self.rows)} done"
@@ -105,10 +105,10 @@ class SessionScreen(Screen):
         keep = table.cursor_row
         table.clear()
         for r in self.rows:
-            mark = "▶" if self.current is not None and r["trial_id"] == self.current["trial_id"] else ""
-            table.add_row(mark, str(r["trial_id"]), str(r["block"]), r["garment"], pretty(r["motion"]),
-                          r["method_code"], pretty(r["status"]), str(r["attempts"]), key=str(r["trial_id"]))  # fmt: skip
-        if self.current is not None and self._checked_trial != self.current["trial_id"]:
+            mark = "▶" if self.current is not None and r.trial_id == self.current.trial_id else ""
+            table.add_row(mark, str(r.trial_id), str(r.block), r.garment, pretty(r.motion),
+                          r.method_code, pretty(r.status), str(r.attempts), key=str(r.trial_id))  # fmt: skip
+        if self.current is not None and self._checked_trial != self.current.trial_id:
             table.move_cursor(row=self.rows.index(self.current))
             self._new_checklist()
         elif self.rows:
@@ -120,7 +120,7 @@ class SessionScreen(Screen):
     def _new_checklist(self) -> None:
         """A fresh checklist for the current trial; backend and checkpoint are checked in the background."""
         assert self.current is not None
-        self._checked_trial = self.current["trial_id"]
+        self._checked_trial = self.current.trial_id
         self.refused = None
         simulated = self.app.simulated_backend
         self.checks = {
@@ -133,9 +133,9 @@ class SessionScreen(Screen):
             "garment": "(sim)" if simulated else "[g]",
             "participant": "(virtual)" if self.person["simulated"] else "[y]",
         }
-        if self.current["status"] == "pending":
+        if self.current.status == "pending":
             self.check_notes["backend"] = self.check_notes["checkpoint"] = "checking…"
-            self._preflight(self.current["trial_id"])
+            self._preflight(self.current.trial_id)
 
     @work(thread=True, exclusive=True, group="preflight", exit_on_error=False)
     def _preflight(self, trial_id: int) -> None:
@@ -182,12 +182,11 @@ class SessionScreen(Screen):
             checklist.update("")
             return
         card.update(
-            f"[b]Current trial {r['trial_id']}[/b] (block {r['block']}, {r['order']} of 7)\n"
-            f"garment  {r['garment']}\nmotion   {pretty(r['motion'])}\nmethod   [b]{r['method_code']}[/b] (blinded)\n"
-            f"status   {pretty(r['status'])}"
-            + (f", {r['attempts']} attempt(s) so far" if r["attempts"] else "")
+            f"[b]Current trial {r.trial_id}[/b] (block {r.block}, {r.order} of 7)\n"
+            f"garment  {r.garment}\nmotion   {pretty(r.motion)}\nmethod   [b]{r.method_code}[/b] (blinded)\n"
+            f"status   {pretty(r.status)}" + (f", {r.attempts} attempt(s) so far" if r.attempts else "")
         )
-        if r["status"] == "awaiting_outcome":
+        if r.status == "awaiting_outcome":
             checklist.update("[b]Waiting for the outcome[/b]\nmeasure the covered arm length and ask for the\n"
                              "ratings, then press [b]o[/b]")  # fmt: skip
             return
@@ -199,7 +198,7 @@ class SessionScreen(Screen):
             lines.append(f"{box} {CHECK_LABELS[name]} {note}".rstrip())
         checklist.update("\n".join(lines))
 
-    def _selected_row(self) -> dict[str, Any] | None:
+    def _selected_row(self) -> ScheduleRow | None:
         table = self.query_one(DataTable)
         if not self.rows or table.cursor_row >= len(self.rows):
             return None
@@ -207,15 +206,15 @@ class SessionScreen(Screen):
 
     def _selected_attempt(self) -> AttemptView | None:
         r = self._selected_row()
-        if r is None or not r["attempts"]:
+        if r is None or not r.attempts:
             return None
-        attempts = trial_attempts(self.app.study, r["trial_id"])
+        attempts = trial_attempts(self.app.study, r.trial_id)
         accepted = [a for a in attempts if a.accepted]
         return accepted[-1] if accepted else attempts[-1]
 
     def _draw_selected(self) -> None:
         r = self._selected_row()
-        text = "" if r is None else f"trial {r['trial_id']}: {outcome_text(self._selected_attempt())}"
+        text = "" if r is None else f"trial {r.trial_id}: {outcome_text(self._selected_attempt())}"
         self.query_one("#selected", Static).update(text)
 
     def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
@@ -227,7 +226,7 @@ class SessionScreen(Screen):
     def ready(self) -> bool:
         return (
             self.current is not None
-            and self.current["status"] == "pending"
+            and self.current.status == "pending"
             and all(self.checks.get(c) for c in CHECKS)
             and not self.refused
             and not self.app.trial_running
@@ -237,7 +236,7 @@ class SessionScreen(Screen):
         if action == "start":
             return True if self.ready else None
         if action == "tick" or action == "check":
-            return True if self.current is not None and self.current["status"] == "pending" else None
+            return True if self.current is not None and self.current.status == "pending" else None
         if action == "outcome":
             return True if self._awaiting() is not None else None
         if action == "correct":
@@ -247,9 +246,9 @@ class SessionScreen(Screen):
 
     def _awaiting(self) -> AttemptView | None:
         for r in [self._selected_row(), self.current]:
-            if r is not None and r["status"] == "awaiting_outcome":
+            if r is not None and r.status == "awaiting_outcome":
                 waiting = [
-                    a for a in trial_attempts(self.app.study, r["trial_id"]) if a.status == "awaiting_outcome"
+                    a for a in trial_attempts(self.app.study, r.trial_id) if a.status == "awaiting_outcome"
                 ]
                 if waiting:
                     return waiting[-1]
@@ -288,7 +287,7 @@ class SessionScreen(Screen):
             return
         from studyapp.tui.screens.outcome import OutcomeScreen
 
-        row = next(r for r in self.rows if r["trial_id"] == a.trial_id)
+        row = next(r for r in self.rows if r.trial_id == a.trial_id)
         self.app.push_screen(OutcomeScreen(a, row, self.person))
 
     @guarded

@@ -17,7 +17,8 @@ from studyapp.runner.executor import COMPLETE_RATIO
 from studyapp.runner.methods import BUNDLED_DIR
 from studyapp.runner.session import dry_run
 from studyapp.store.models import Attempt
-from studyapp.study import create_study, schedule_rows
+from studyapp.study.folders import create_study
+from studyapp.study.schedule import schedule_rows
 
 STATIC_PROTOCOL = Path(__file__).resolve().parents[3] / "protocols" / "examples" / "sim_static_eval.toml"
 # The bundle's demonstrations were recorded with seeds 1-5 (and Diff-MPC's rollouts with 7); episode seeds of
@@ -38,21 +39,21 @@ def test_bundled_ours_dresses_held_out_still_arms(tmp_path: Path) -> None:
         assert not summary.errors and not summary.skipped, (summary.errors, summary.skipped)
         results = summary.completed + summary.awaiting_outcome
         assert len(results) == 3
-        rows = {r["trial_id"]: r for r in schedule_rows(study)}
+        rows = {r.trial_id: r for r in schedule_rows(study)}
         for res in results:
             row = rows[res.trial_id]
-            assert row["method"] == "ours" and row["params"]["speed_rad_s"] == 0.0  # a still arm
+            assert row.method == "ours" and row.params["speed_rad_s"] == 0.0  # a still arm
             # held out: postures are drawn per trial from the study's seed, and the world's seed is not one
             # the demonstrations were recorded with
-            assert row["motion_seed"] // SEED_STRIDE not in DEMO_RECORDING_SEEDS
+            assert row.motion_seed // SEED_STRIDE not in DEMO_RECORDING_SEEDS
             with study.read() as s:
                 rec = read_recording(study.path / s.get(Attempt, res.attempt_id).recording_path)
             meta = rec["meta"]
             assert meta["method"] == "ours" and meta["checkpoint_sha256"] == sha256  # the bundle ran
             assert len(rec["streams"]["adaptation"]["t_s"]) > 10  # with its trajectory adaptation
             # Dressed: the trial ended at the shoulder line, where the ratio is 1.
-            assert res.termination_reason == "dressing_complete", (row["params"], res.termination_reason)
+            assert res.termination_reason == "dressing_complete", (row.params, res.termination_reason)
             assert res.insertion_success
-            assert res.dressing_ratio >= COMPLETE_RATIO, (row["params"], res.dressing_ratio)
+            assert res.dressing_ratio >= COMPLETE_RATIO, (row.params, res.dressing_ratio)
     finally:
         study.close()

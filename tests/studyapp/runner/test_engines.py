@@ -18,7 +18,7 @@ from studyapp.recording import read_recording, verify_recording
 from studyapp.runner.engines import RayEngine, run_sweep
 from studyapp.runner.session import dry_run, enrol_virtual_participants, pending_trials
 from studyapp.store.models import Attempt, AuditEntry
-from studyapp.study import create_study, open_study
+from studyapp.study.folders import create_study, open_study
 
 SEED = 11
 TRIALS = 2
@@ -112,7 +112,7 @@ def test_a_killed_ray_worker_costs_one_interrupted_attempt_and_the_trial_runs_ag
     study.close()
     # a later run finds nothing left running and nothing to recover
     with open_study(study.path) as again:
-        from studyapp.study import recover_interrupted
+        from studyapp.study.attempts import recover_interrupted
 
         assert recover_interrupted(again) == []
 

@@ -16,14 +16,18 @@ from studyapp.recording import read_recording, verify_recording
 from studyapp.runner.executor import LoopSettings
 from studyapp.runner.trial import TrialRunner
 from studyapp.store.models import Attempt
-from studyapp.study import enrol, open_study, recover_interrupted, schedule_rows
+from studyapp.study.attempts import recover_interrupted
+from studyapp.study.folders import open_study
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 
 CHILD = r"""
 import sys
 sys.path.insert(0, sys.argv[2])
 from conftest import FakeWorld, MeanShiftAdapter, TowardShoulder, loader_for
-from studyapp.runner.trial import LoopSettings, TrialRunner
-from studyapp.study import open_study
+from studyapp.runner.executor import LoopSettings
+from studyapp.runner.trial import TrialRunner
+from studyapp.study.folders import open_study
 
 study = open_study(sys.argv[1])
 trial = int(sys.argv[3])
@@ -40,7 +44,7 @@ def test_kill_mid_trial_then_resume(canonical_study, fakes, tmp_path: Path) -> N
     study = canonical_study
     enrol(study, sex="x", height_cm=170, arm_length_cm=70, simulated=True, actor="t")
     rows = schedule_rows(study, "P01")
-    done_trial, killed_trial = rows[0]["trial_id"], rows[1]["trial_id"]
+    done_trial, killed_trial = rows[0].trial_id, rows[1].trial_id
 
     finished = TrialRunner(
         study,
@@ -78,8 +82,8 @@ def test_kill_mid_trial_then_resume(canonical_study, fakes, tmp_path: Path) -> N
     recovered = recover_interrupted(study2, actor="t")
     assert len(recovered) == 1
     assert recover_interrupted(study2, actor="t") == []  # idempotent
-    by_id = {r["trial_id"]: r for r in schedule_rows(study2, "P01")}
-    assert by_id[killed_trial]["status"] == "pending" and by_id[done_trial]["status"] == "completed"
+    by_id = {r.trial_id: r for r in schedule_rows(study2, "P01")}
+    assert by_id[killed_trial].status == "pending" and by_id[done_trial].status == "completed"
     with study2.session() as s:
         a = s.get(Attempt, recovered[0])
         assert a.status == "interrupted" and a.termination_reason == "interrupted"
@@ -109,7 +113,7 @@ def test_kill_mid_trial_then_resume(canonical_study, fakes, tmp_path: Path) -> N
 def test_recovery_leaves_a_live_runner_alone(canonical_study, fakes) -> None:
     study = canonical_study
     enrol(study, sex="x", height_cm=170, arm_length_cm=70, simulated=True, actor="t")
-    trial = schedule_rows(study, "P01")[0]["trial_id"]
+    trial = schedule_rows(study, "P01")[0].trial_id
     seen = []
 
     def on_event(e):

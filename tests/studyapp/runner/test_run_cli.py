@@ -17,7 +17,8 @@ from sqlalchemy import select
 from studyapp.cli import main
 from studyapp.recording import read_recording
 from studyapp.store.models import Attempt
-from studyapp.study import create_study, enrol, open_study, withdraw
+from studyapp.study.folders import create_study, open_study
+from studyapp.study.participants import enrol, withdraw
 
 STUDYAPP = [str(Path(sys.executable).parent / "studyapp")]  # the installed command, as a person runs it
 

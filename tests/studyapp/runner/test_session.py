@@ -6,7 +6,8 @@ import pytest
 
 from studyapp.runner.session import dry_run, pending_trials
 from studyapp.store.models import Attempt
-from studyapp.study import list_participants, schedule_rows
+from studyapp.study.participants import list_participants
+from studyapp.study.schedule import schedule_rows
 
 
 def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_study) -> None:
@@ -18,12 +19,12 @@ def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_s
     assert len(people) == 9 and all(p.simulated for p in people)
     ran = summary.completed + summary.awaiting_outcome
     assert len(ran) + len(summary.skipped) + len(summary.errors) == 8 and not summary.errors
-    rows = {r["trial_id"]: r for r in schedule_rows(study)}
+    rows = {r.trial_id: r for r in schedule_rows(study)}
     for (
         trial,
         why,
     ) in summary.skipped.items():  # a method without a checkpoint: left pending, never a stand-in
-        assert rows[trial]["status"] == "pending" and rows[trial]["method"] in ("diff_mpc", "bc_lstm")
+        assert rows[trial].status == "pending" and rows[trial].method in ("diff_mpc", "bc_lstm")
         assert "no checkpoint" in why or "not available" in why
     with study.read() as s:
         for res in summary.completed:
@@ -31,7 +32,7 @@ def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_s
             assert a.simulated and a.status == "completed" and a.dressing_ratio is not None
             assert {r.scale for r in a.ratings} == {"freedom_of_movement", "comfort"}
             assert all(r.simulated for r in a.ratings)
-            assert rows[a.trial_id]["status"] == "completed"
+            assert rows[a.trial_id].status == "completed"
 
 
 def test_dry_run_on_a_process_pool_commits_like_in_process(canonical_study) -> None:
@@ -72,9 +73,9 @@ def test_dry_run_of_one_method_runs_only_its_trials(canonical_study) -> None:
     summary = dry_run(canonical_study, workers=1, limit=2, tier="fast", methods=["bc_lstm"])
     ran = summary.completed + summary.awaiting_outcome
     assert len(ran) == 2 and not summary.errors
-    rows = {r["trial_id"]: r for r in schedule_rows(canonical_study)}
-    assert {rows[r.trial_id]["method"] for r in ran} == {"bc_lstm"}
-    assert {r["method"] for r in rows.values() if r["status"] != "pending"} == {"bc_lstm"}
+    rows = {r.trial_id: r for r in schedule_rows(canonical_study)}
+    assert {rows[r.trial_id].method for r in ran} == {"bc_lstm"}
+    assert {r.method for r in rows.values() if r.status != "pending"} == {"bc_lstm"}
 
 
 def test_the_isolated_adapters_run_the_configuration_they_are_handed() -> None:

@@ -14,7 +14,8 @@ from studyapp.runner.executor import LoadedMethod
 from studyapp.runner.sim_backend import SimBackend, adapter_for_scenario
 from studyapp.runner.trial import TrialRunner
 from studyapp.store.models import Attempt
-from studyapp.study import enrol, schedule_rows
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 
 
 class ExpertAsPolicy:
@@ -50,9 +51,7 @@ def _run(study, sim, method: str, adapters=adapter_for_scenario, **expert_kw):
         operator="t",
     )
     trial = next(
-        r["trial_id"]
-        for r in schedule_rows(study, "P01")
-        if r["method"] == method and r["status"] == "pending"
+        r.trial_id for r in schedule_rows(study, "P01") if r.method == method and r.status == "pending"
     )
     return runner.run_trial(trial)
 
@@ -105,7 +104,7 @@ def test_the_protocols_motion_delay_and_shoulder_line_reach_the_simulated_partic
     from pathlib import Path
 
     from studyapp.runner.trial import scenario_for_trial
-    from studyapp.study import create_study
+    from studyapp.study.folders import create_study
 
     text = (
         Path(__file__).resolve().parents[3] / "protocols" / "builtin" / "canonical_motion.toml"
@@ -117,7 +116,7 @@ def test_the_protocols_motion_delay_and_shoulder_line_reach_the_simulated_partic
     study = create_study(tmp_path / "s", tmp_path / "p.toml", seed=3, actor="t")
     with study:
         enrol(study, sex="m", height_cm=178, arm_length_cm=77, simulated=True, actor="t")
-        trial = next(r["trial_id"] for r in schedule_rows(study, "P01"))
+        trial = next(r.trial_id for r in schedule_rows(study, "P01"))
         scenario, _ = scenario_for_trial(study, trial)
     assert (scenario.motion_delay_s, scenario.motion_ramp_s) == (2.0, 0.5)
     assert scenario.shoulder_line_m == pytest.approx(0.08)
@@ -155,7 +154,7 @@ def test_diff_mpc_runs_a_simulated_trial_through_the_runner(canonical_study, sim
     loaded = loader("diff_mpc")
     assert loaded.execution_horizon == 1 and not loaded.use_adaptation  # re-plans every control step
     runner = TrialRunner(canonical_study, sim, loader, adapter_for_scenario, operator="t")
-    trial = next(r["trial_id"] for r in schedule_rows(canonical_study, "P01") if r["method"] == "diff_mpc")
+    trial = next(r.trial_id for r in schedule_rows(canonical_study, "P01") if r.method == "diff_mpc")
     res = runner.run_trial(trial)
     assert res.termination_reason in END_REASONS and res.termination_reason != "simulator_fault"
     assert res.loop["sim"]["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # a plan every 15 Hz action

@@ -10,7 +10,9 @@ from studyapp.recording import read_recording, verify_recording
 from studyapp.runner.executor import LoopSettings, PreflightError, StopRequest
 from studyapp.runner.trial import TrialRunner
 from studyapp.store.models import Attempt, SafetyEvent
-from studyapp.study import StudyHandle, enrol, schedule_rows
+from studyapp.study.handle import StudyHandle
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 
 
 @pytest.fixture
@@ -21,7 +23,7 @@ def study(canonical_study: StudyHandle) -> StudyHandle:
 
 def first_trial(study: StudyHandle, method: str | None = None) -> int:
     rows = schedule_rows(study, "P01")
-    return next(r["trial_id"] for r in rows if method is None or r["method"] == method)
+    return next(r.trial_id for r in rows if method is None or r.method == method)
 
 
 def runner(study, world, fakes, policy=None, use_ta=True, **kw) -> TrialRunner:
@@ -145,8 +147,8 @@ def test_operator_stop_at_any_moment(study, world, fakes) -> None:
     assert res.termination_reason == "operator_stop" and world.stopped_at[0] < 0.5
     assert events[0].kind == "trial_started" and events[-1].kind == "trial_finished"
     # faces get the blinded code to show (a participant may see the screen), never the method's key
-    row = next(r for r in schedule_rows(study, "P01") if r["trial_id"] == first_trial(study))
-    assert events[0].method_code == row["method_code"] and len(row["method_code"]) == 1
+    row = next(r for r in schedule_rows(study, "P01") if r.trial_id == first_trial(study))
+    assert events[0].method_code == row.method_code and len(row.method_code) == 1
     assert not hasattr(events[0], "method")
     tel = [e for e in events if e.kind == "telemetry"]
     assert tel and all(e.limits.max_tool_force_n == 120.0 and e.correction in ("fresh", "held") for e in tel)
@@ -315,7 +317,7 @@ def test_realtime_can_ask_early_or_hold_instead(study, world, fakes) -> None:
 def tuned_study(tmp_path):
     """The canonical protocol with its adaptation's bound and trust gate set."""
     from protocols.schema import load_protocol
-    from studyapp.study import create_study
+    from studyapp.study.folders import create_study
 
     path = tmp_path / "tuned.toml"
     text = load_protocol("canonical_motion").text

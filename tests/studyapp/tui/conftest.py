@@ -11,7 +11,9 @@ from typing import Any
 
 import pytest
 
-from studyapp.study import StudyHandle, create_study, enrol
+from studyapp.study.folders import create_study
+from studyapp.study.handle import StudyHandle
+from studyapp.study.participants import enrol
 
 _spec = importlib.util.spec_from_file_location(
     "runner_fakes", Path(__file__).parents[1] / "runner" / "conftest.py"
@@ -87,9 +89,10 @@ class ScriptedSession:
 
         from studyapp.runner import events as ev
         from studyapp.runner.trial import AttemptResult
-        from studyapp.study import finish_attempt, schedule_rows, start_attempt
+        from studyapp.study.attempts import finish_attempt, start_attempt
+        from studyapp.study.schedule import schedule_rows
 
-        code = next(r["method_code"] for r in schedule_rows(self.study) if r["trial_id"] == trial_id)
+        code = next(r.method_code for r in schedule_rows(self.study) if r.trial_id == trial_id)
         attempt = start_attempt(self.study, trial_id, backend="fake", actor=self.operator)
         limits = ev.Limits(max_tool_force_n=120.0, max_joint_momentum_kgms=20.0, stall_timeout_s=5.0)
         self.on_event(ev.TrialStarted(trial_id=trial_id, attempt_id=attempt, method_code=code, pacing="realtime",

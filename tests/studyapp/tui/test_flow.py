@@ -10,7 +10,8 @@ from sqlalchemy import select
 
 from studyapp.overview import attempt_audit, trial_attempts
 from studyapp.store.models import AuditEntry, Participant
-from studyapp.study import list_participants, schedule_rows
+from studyapp.study.participants import list_participants
+from studyapp.study.schedule import schedule_rows
 from studyapp.tui.app import StudyApp
 from studyapp.tui.screens.enrol import EnrolScreen
 from studyapp.tui.screens.live import LiveTrialScreen
@@ -69,14 +70,14 @@ def test_a_session_runs_stops_records_corrects_and_resumes(enrolled) -> None:
 
 
 async def _session(study) -> None:
-    first, second = (r["trial_id"] for r in schedule_rows(study, "P01")[:2])
+    first, second = (r.trial_id for r in schedule_rows(study, "P01")[:2])
     app = make_app(study)
     async with app.run_test(size=(80, 24)) as pilot:
         await pilot.pause()
         app.action_session("P01")
         await pilot.pause()
         session = app.screen
-        assert isinstance(session, SessionScreen) and session.current["trial_id"] == first
+        assert isinstance(session, SessionScreen) and session.current.trial_id == first
         await wait_for(
             pilot, lambda: session.checks["backend"] and session.checks["checkpoint"], what="preflight"
         )
@@ -115,7 +116,7 @@ async def _session(study) -> None:
         await pilot.press("ctrl+s")
         await pilot.pause()
         assert app.screen is session
-        assert session.current["trial_id"] == second  # the schedule advanced
+        assert session.current.trial_id == second  # the schedule advanced
         (a,) = trial_attempts(study, first)
         assert (
             a.status == "completed"
@@ -157,7 +158,7 @@ async def _session(study) -> None:
         assert f"trial {second}" in str(again.screen.query_one("#next").render())
         again.action_session("P01")
         await pilot.pause()
-        assert again.screen.current["trial_id"] == second
+        assert again.screen.current.trial_id == second
         assert "1/28 done" in str(again.screen.query_one("#who").render())
 
 

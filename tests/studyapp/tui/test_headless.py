@@ -16,7 +16,7 @@ from studyapp.errors import StateError
 from studyapp.live import EventThrottle, LiveState, motion_cue
 from studyapp.overview import overview
 from studyapp.runner import events as ev
-from studyapp.study import schedule_rows
+from studyapp.study.schedule import schedule_rows
 
 LIMITS = ev.Limits(max_tool_force_n=120.0, max_joint_momentum_kgms=20.0, stall_timeout_s=5.0)
 RATES = ev.LoopRates(

@@ -1,0 +1,157 @@
+"""Participants: enrolled into the next planned slot under a pseudonym made from the slot (never from identity),
+listed, and withdrawn (their finished trials kept)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import UTC, date, datetime
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from studyapp import validation
+from studyapp.errors import StateError, UserError
+from studyapp.store.models import Condition, Participant, ParticipantSlot, Study, Trial
+from studyapp.study.handle import StudyHandle, default_actor
+from studyapp.study.rows import participant_row
+
+SEXES = ("f", "m", "x")
+HANDEDNESS = ("left", "right", "ambidextrous")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParticipantInfo:
+    pseudonym: str
+    slot: int
+    sex: str
+    height_cm: float
+    arm_length_cm: float
+    handedness: str | None
+    simulated: bool
+    enrolled_at: datetime
+    withdrawn: bool
+    withdrawal_reason: str | None
+    trials_done: int
+    trials_total: int
+
+
+def pseudonym_for(slot: int) -> str:
+    # From the slot number, never from identity; wide enough for any planned study size.
+    return f"P{slot:02d}"
+
+
+def _check_range(name: str, value: float, lo: float, hi: float, unit: str) -> float:
+    return validation.number(name, value, lo=lo, hi=hi, unit=unit)
+
+
+def enrol(
+    study: StudyHandle,
+    *,
+    sex: str,
+    height_cm: float,
+    arm_length_cm: float,
+    handedness: str | None = None,
+    consent_form_version: str | None = None,
+    consent_date: str | None = None,
+    consent_obtained_by: str | None = None,
+    simulated: bool = False,
+    actor: str | None = None,
+) -> ParticipantInfo:
+    """Enrol the next planned slot and return the new participant (pseudonym P01, P02, ...)."""
+    if sex not in SEXES:
+        raise UserError(f"--sex must be one of {', '.join(SEXES)}, got {sex!r}")
+    height_cm = _check_range("--height-cm", height_cm, 50, 250, "cm")
+    arm_length_cm = _check_range("--arm-length-cm", arm_length_cm, 20, 120, "cm")
+    if arm_length_cm >= height_cm:
+        raise UserError(
+            f"--arm-length-cm ({arm_length_cm:g}) must be shorter than --height-cm ({height_cm:g})"
+        )
+    if handedness is not None and handedness not in HANDEDNESS:
+        raise UserError(f"--handedness must be one of {', '.join(HANDEDNESS)}, got {handedness!r}")
+    if not simulated:
+        consent_form_version = consent_form_version or (
+            study.protocol.spec.consent.form_version if study.protocol.spec.consent else None
+        )
+        if not consent_form_version:
+            raise UserError("--consent-form is required: the protocol names no consent form version")
+        consent_date = consent_date or date.today().isoformat()
+        try:
+            date.fromisoformat(consent_date)
+        except ValueError:
+            raise UserError(
+                f"--consent-date must be an ISO date (YYYY-MM-DD), got {consent_date!r}"
+            ) from None
+        consent_obtained_by = consent_obtained_by or actor or default_actor()
+    with study.session(actor=actor, reason="participant enrolled") as s:
+        # Two rigs enrolling at once on one PostgreSQL study take turns here, so they never pick the same slot
+        # (SQLite serialises its writers anyway; FOR UPDATE is a no-op there).
+        s.execute(select(Study.id).where(Study.id == study.study_id).with_for_update())
+        slot = s.scalars(
+            select(ParticipantSlot)
+            .where(ParticipantSlot.study_id == study.study_id, ~ParticipantSlot.participant.has())
+            .order_by(ParticipantSlot.slot)
+            .limit(1)
+        ).first()
+        if slot is None:
+            n = s.scalar(
+                select(func.count())
+                .select_from(ParticipantSlot)
+                .where(ParticipantSlot.study_id == study.study_id)
+            )
+            raise StateError(f"all {n} planned participant slots of this study are enrolled; no slot left")
+        p = Participant(
+            study_id=study.study_id,
+            slot_id=slot.id,
+            pseudonym=pseudonym_for(slot.slot),
+            sex=sex,
+            height_cm=float(height_cm),
+            arm_length_cm=float(arm_length_cm),
+            handedness=handedness,
+            simulated=simulated,
+            consent_form_version=consent_form_version,
+            consent_date=consent_date,
+            consent_obtained_by=consent_obtained_by,
+        )
+        s.add(p)
+        s.flush()
+        return _participant_info(s, p)
+
+
+def _participant_info(s: Session, p: Participant) -> ParticipantInfo:
+    trials = s.scalars(select(Trial.status).join(Condition).where(Condition.slot_id == p.slot_id)).all()
+    return ParticipantInfo(
+        pseudonym=p.pseudonym,
+        slot=p.slot.slot,
+        sex=p.sex,
+        height_cm=p.height_cm,
+        arm_length_cm=p.arm_length_cm,
+        handedness=p.handedness,
+        simulated=p.simulated,
+        enrolled_at=p.enrolled_at,
+        withdrawn=p.withdrawn_at is not None,
+        withdrawal_reason=p.withdrawal_reason,
+        trials_done=sum(t in ("completed", "skipped") for t in trials),
+        trials_total=len(trials),
+    )
+
+
+def list_participants(study: StudyHandle) -> list[ParticipantInfo]:
+    with study.read() as s:
+        ps = s.scalars(
+            select(Participant).where(Participant.study_id == study.study_id).order_by(Participant.pseudonym)
+        ).all()
+        return [_participant_info(s, p) for p in ps]
+
+
+def withdraw(study: StudyHandle, pseudonym: str, reason: str, *, actor: str | None = None) -> ParticipantInfo:
+    """Withdraw a participant: their finished trials are kept, no further attempt can be started."""
+    if not reason.strip():
+        raise UserError("--reason must say why the participant is withdrawn")
+    with study.session(actor=actor, reason=reason) as s:
+        p = participant_row(s, study, pseudonym)
+        if p.withdrawn_at is not None:
+            raise StateError(f"{pseudonym} was already withdrawn on {p.withdrawn_at:%Y-%m-%d}")
+        p.withdrawn_at = datetime.now(UTC)
+        p.withdrawal_reason = reason
+        s.flush()
+        return _participant_info(s, p)
