@@ -30,8 +30,11 @@ NAMING_CONVENTION = {
     "pk": "pk_%(table_name)s",
 }
 
-TRIAL_STATUSES = ("pending", "running", "awaiting_outcome", "completed", "skipped")
-ATTEMPT_STATUSES = ("running", "awaiting_outcome", "completed", "interrupted", "aborted")
+# "stopped": an operator stop waits for the operator's word (why, and whether the trial counts or runs again)
+TRIAL_STATUSES = ("pending", "running", "stopped", "awaiting_outcome", "completed", "skipped")
+ATTEMPT_STATUSES = ("running", "stopped", "awaiting_outcome", "completed", "interrupted", "aborted")
+STOP_DECISIONS = ("counts", "rerun")
+ACCESS_KINDS = ("unblind", "key_view", "engineering_panel")
 RATING_SCALES = ("freedom_of_movement", "comfort")
 
 
@@ -122,6 +125,8 @@ class Participant(Base):
     arm_length_cm: Mapped[float] = mapped_column(Float)
     handedness: Mapped[str | None] = mapped_column(String(10))
     simulated: Mapped[bool] = mapped_column(Boolean, default=False)
+    # a virtual participant whose outcomes the experimenter enters by hand, to rehearse outcome entry
+    rehearsal: Mapped[bool] = mapped_column(Boolean, default=False, server_default="0")
     enrolled_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     consent_form_version: Mapped[str | None] = mapped_column(String(50))
     consent_date: Mapped[str | None] = mapped_column(String(10))  # ISO date
@@ -145,6 +150,7 @@ class Participant(Base):
             "AND consent_obtained_by IS NOT NULL)",
             name="consent_recorded",
         ),
+        CheckConstraint("NOT rehearsal OR simulated", name="rehearsal_is_virtual"),
     )
 
 
@@ -211,6 +217,14 @@ class Attempt(Base):
     insertion_success: Mapped[bool | None] = mapped_column(Boolean)
     recording_path: Mapped[str | None] = mapped_column(String(500))
     recording_sha256: Mapped[str | None] = mapped_column(String(64))
+    # which rig (host and study folder) holds the recording: several rigs may share one PostgreSQL study
+    recording_rig: Mapped[str | None] = mapped_column(String(300))
+    # an operator stop: why (studyapp.attempt.STOP_REASONS) and what the operator (or the protocol) decided
+    stop_reason: Mapped[str | None] = mapped_column(String(30))
+    stop_decision: Mapped[str | None] = mapped_column(String(10))
+    # real time only: whether the loop missed the protocol's rates ([timing]), and the figures it was judged on
+    timing_degraded: Mapped[bool | None] = mapped_column(Boolean)
+    timing_json: Mapped[str | None] = mapped_column(Text)
 
     trial: Mapped[Trial] = relationship(back_populates="attempts")
     ratings: Mapped[list[Rating]] = relationship(back_populates="attempt", order_by="Rating.scale")
@@ -224,6 +238,7 @@ class Attempt(Base):
         CheckConstraint("covered_arm_length_cm IS NULL OR covered_arm_length_cm >= 0", name="covered_nonneg"),
         CheckConstraint("NOT accepted OR status = 'completed'", name="accepted_is_completed"),
         CheckConstraint("ended_at IS NULL OR ended_at >= started_at", name="ends_after_start"),
+        CheckConstraint("stop_decision IS NULL OR " + _in("stop_decision", STOP_DECISIONS), name="decision_known"),
     )
 
 
@@ -308,6 +323,26 @@ class PolicyCheckpoint(Base):
     data_sha256: Mapped[str | None] = mapped_column(String(64))
     config_json: Mapped[str] = mapped_column(Text, default="{}")
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class AccessEntry(Base):
+    """A deliberate look behind the blinding: unblinding the study (with a typed reason), each later view of the
+    method key, and each opening of the live view's engineering panel (adaptation details)."""
+
+    __tablename__ = "access_log"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    actor: Mapped[str] = mapped_column(String(100))
+    kind: Mapped[str] = mapped_column(String(30))
+    reason: Mapped[str | None] = mapped_column(Text)
+    attempt_id: Mapped[int | None] = mapped_column(ForeignKey("attempts.id"))
+
+    __table_args__ = (
+        CheckConstraint(_in("kind", ACCESS_KINDS), name="kind_known"),
+        CheckConstraint("kind != 'unblind' OR length(reason) > 0", name="unblind_has_reason"),
+    )
 
 
 class AuditEntry(Base):

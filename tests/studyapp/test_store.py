@@ -64,6 +64,43 @@ def test_migrated_schema_matches_the_models(tmp_path: Path, store_backend) -> No
     engine.dispose()
 
 
+@both_backends
+def test_a_study_of_the_first_schema_upgrades_with_its_rows_and_rules(tmp_path: Path, store_backend) -> None:
+    # a study made before revision 0002: its rows survive the upgrade, the new statuses are accepted, the old
+    # rules still hold (SQLite rebuilds tables for that, and the trigger on attempts must come back)
+    engine = make_engine(store_backend.empty_url(tmp_path))
+    migrate(engine, "0001")
+    with engine.begin() as c:
+        c.execute(text("INSERT INTO studies (id, name, protocol_name, protocol_kind, protocol_text, protocol_sha256, "
+                       "seed, software_version, created_at, balance_json) VALUES (1, 's', 'p', 'human', 't', "
+                       ":sha, 1, '0', CURRENT_TIMESTAMP, '{}')"), {"sha": "a" * 64})  # fmt: skip
+        c.execute(text("INSERT INTO participant_slots (id, study_id, slot) VALUES (1, 1, 1), (2, 1, 2)"))
+        c.execute(text("INSERT INTO participants (id, study_id, slot_id, pseudonym, sex, height_cm, arm_length_cm, "
+                       "simulated, enrolled_at) VALUES (1, 1, 1, 'P01', 'f', 160, 70, true, CURRENT_TIMESTAMP)"))  # fmt: skip
+        c.execute(text("INSERT INTO conditions (id, slot_id, block, garment, motion, params_json, motion_seed) "
+                       "VALUES (1, 1, 1, 'vest', 'waving', '{}', 1), (2, 2, 1, 'vest', 'waving', '{}', 2)"))  # fmt: skip
+        c.execute(text("INSERT INTO trials (id, condition_id, \"order\", method, status) VALUES "
+                       "(1, 1, 1, 'ours', 'completed'), (2, 2, 1, 'ours', 'pending')"))  # fmt: skip
+    migrate(engine)
+    assert current_revision(engine) == head_revision(engine)
+    with engine.begin() as c:
+        assert c.execute(text("SELECT pseudonym, rehearsal FROM participants")).one() == ("P01", False)
+        c.execute(text("UPDATE trials SET status = 'stopped' WHERE id = 1"))
+        c.execute(text("INSERT INTO attempts (trial_id, number, status, accepted, backend, simulated, started_at) "
+                       "VALUES (1, 1, 'stopped', false, 'sim', true, CURRENT_TIMESTAMP)"))  # fmt: skip
+    for bad in [
+        "UPDATE trials SET status = 'done' WHERE id = 1",
+        "UPDATE attempts SET stop_decision = 'maybe'",
+        "UPDATE participants SET rehearsal = true, simulated = false",
+        # trial 2's slot has nobody enrolled: the trigger on attempts still refuses it
+        "INSERT INTO attempts (trial_id, number, status, accepted, backend, simulated, started_at) "
+        "VALUES (2, 1, 'running', false, 'sim', true, CURRENT_TIMESTAMP)",
+    ]:
+        with pytest.raises(IntegrityError), engine.begin() as c:
+            c.execute(text(bad))
+    engine.dispose()
+
+
 def test_sqlite_is_durable_and_enforces_foreign_keys(tmp_path: Path) -> None:
     store = open_store(tmp_path / "s.db", create=True)
     with store.engine.connect() as conn:
