@@ -227,6 +227,52 @@ class Consent(_Model):
     form_version: str = Field(min_length=1)
 
 
+OPERATOR_STOP_RULES = ("ask", "counts", "rerun")
+
+
+class Trials(_Model):
+    """What an operator stop means for the trial. ``ask``: the operator decides after each stop whether the
+    stopped attempt counts as the trial's result or the trial runs again (a new attempt; the stopped one is kept);
+    ``counts`` / ``rerun``: the protocol decides. Either way the operator is asked why the robot was stopped."""
+
+    operator_stop: Literal["ask", "counts", "rerun"] = "ask"
+
+
+BLINDABLE = ("participant", "experimenter")
+
+
+class Blinding(_Model):
+    """Who must not learn which method runs: the participant always (a trial is named by its code on every
+    screen a participant may see); the experimenter too where listed, until someone unblinds the study with a
+    typed reason (recorded, with every later view of the key)."""
+
+    blinded: list[Literal["participant", "experimenter"]] = Field(default_factory=lambda: ["participant"])
+
+    @field_validator("blinded")
+    @classmethod
+    def _participant_always(cls, v: list[str]) -> list[str]:
+        if "participant" not in v:
+            raise ValueError("the participant is always blinded; list 'participant' (and 'experimenter' if so)")
+        if len(set(v)) != len(v):
+            raise ValueError(f"lists someone twice: {v}")
+        return v
+
+    @property
+    def experimenter(self) -> bool:
+        return "experimenter" in self.blinded
+
+
+class Timing(_Model):
+    """The rates a real-time trial must hold to count as a valid trial of its method (the loop's own wall-clock
+    figures): at most this share of late control ticks and of stale commands (no action to command), and at
+    least this many fresh adaptation corrections a second for a method with trajectory adaptation (default:
+    ``control.adaptation_rate_hz``). An attempt that misses them is flagged; the report can leave it out."""
+
+    max_late_tick_fraction: float = Field(default=0.01, ge=0, le=1)
+    max_stale_command_fraction: float = Field(default=0.01, ge=0, le=1)
+    min_fresh_correction_hz: float | None = Field(default=None, gt=0, le=1000)
+
+
 class ProtocolSpec(_Model):
     schema_version: Literal[1]
     name: Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]*$")]
@@ -241,6 +287,9 @@ class ProtocolSpec(_Model):
     outcomes: Outcomes = Outcomes()
     ratings: list[Rating] = Field(default_factory=list)
     consent: Consent | None = None
+    trials: Trials = Trials()
+    blinding: Blinding = Blinding()
+    timing: Timing = Timing()
 
     @model_validator(mode="before")
     @classmethod

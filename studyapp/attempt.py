@@ -22,6 +22,19 @@ END_REASONS = (
 )
 
 
+# Why the operator stopped the robot (asked after every operator stop), and what the stop means for the trial.
+STOP_REASONS: dict[str, str] = {
+    "participant_asked": "the participant asked to stop",
+    "safety_concern": "a safety concern",
+    "technical_problem": "a technical problem",
+    "mistake": "pressed by mistake",
+}
+STOP_DECISIONS: dict[str, str] = {
+    "counts": "the stopped attempt counts as the trial's result",
+    "rerun": "the trial runs again (a new attempt; the stopped one is kept)",
+}
+
+
 @dataclass(frozen=True, kw_only=True)
 class SafetyRecord:
     """A safety event of an attempt, as the supervisor reported it: the one copy of a verdict's fields that the
@@ -69,3 +82,6 @@ class AttemptEnd:
     checkpoint: tuple[str, str, str] | None = None  # (method whose weights, path, sha256) that ran
     safety_events: tuple[SafetyRecord, ...] = ()
     outcome: SimulatedOutcome | None = None  # None: it waits for the experimenter's measurement
+    # real time only: the protocol's [timing] rates the loop missed ((): held them; None: not judged, lockstep)
+    timing_problems: tuple[str, ...] | None = None
+    timing_figures: dict[str, Any] | None = None  # what they were judged on

@@ -1,7 +1,7 @@
 """The embedded default study: a canonical-protocol study folder in the user's data directory, created on first
 use with a virtual participant, so a newcomer runs a simulated trial within a minute of installing.
 
-Headless: `studyapp tui` (no --study) and `studyapp demo` both open it through :func:`open_default_study`.
+Headless: `studyapp tui` (no --study) and `studyapp walkthrough` both open it through :func:`open_default_study`.
 """
 
 from __future__ import annotations

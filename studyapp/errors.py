@@ -12,6 +12,16 @@ class UserError(Exception):
     exit_code = 2
 
 
+class FieldError(UserError):
+    """Bad input for one named field of an operation (``field``: the parameter, e.g. ``height_cm``). The message is
+    in a person's words ("height must be between 50 and 250 cm, got 300 cm"): a form shows it next to that field,
+    the CLI prefixes the flag it came from."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
 class StateError(Exception):
     """The request is well formed but the study's state forbids it (e.g. no free slot). Exit code 3."""
 

@@ -14,7 +14,7 @@ from typing import Any
 from sqlalchemy import or_, select
 
 from studyapp.errors import UserError
-from studyapp.store.models import Attempt, AuditEntry, Condition, Note, Participant, ParticipantSlot, Trial
+from studyapp.store.models import Attempt, AuditEntry, Condition, Participant, ParticipantSlot, Trial
 from studyapp.study.handle import StudyHandle
 from studyapp.study.participants import list_participants
 from studyapp.study.rows import participant_row
@@ -245,35 +245,6 @@ def attempt_audit(study: StudyHandle, attempt_id: int) -> list[AuditView]:
                       field=e.field, old_value=e.old_value, new_value=e.new_value, reason=e.reason)
             for e in s.scalars(q).all()
         ]  # fmt: skip
-
-
-def add_note(
-    study: StudyHandle,
-    text: str,
-    *,
-    participant: str | None = None,
-    trial_id: int | None = None,
-    attempt_id: int | None = None,
-    actor: str,
-) -> int:
-    """Keep an operator's free-text note on a participant, trial or attempt (audited like every change)."""
-    if not text.strip():
-        raise UserError("a note must say something")
-    with study.session(actor=actor, reason="note added") as s:
-        pid = None
-        if participant is not None:
-            pid = participant_row(s, study, participant).id
-        note = Note(
-            study_id=study.study_id,
-            participant_id=pid,
-            trial_id=trial_id,
-            attempt_id=attempt_id,
-            author=actor,
-            text=text.strip(),
-        )
-        s.add(note)
-        s.flush()
-        return note.id
 
 
 def participant_record(study: StudyHandle, pseudonym: str) -> dict[str, Any]:

@@ -12,7 +12,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from studyapp.errors import StateError, UserError
+from studyapp.errors import FieldError, StateError, UserError
 
 # Order is the order of `studyapp --help`.
 COMMAND_MODULES = [
@@ -22,14 +22,15 @@ COMMAND_MODULES = [
     "studyapp.cli.schedule",
     "studyapp.cli.outcome",
     "studyapp.cli.run",
+    "studyapp.cli.dryrun",
     "studyapp.cli.status",
     "studyapp.cli.export",
     "studyapp.cli.verify",
     "studyapp.cli.report",
     "studyapp.cli.protocol",
-    "studyapp.cli.demo",
+    "studyapp.cli.walkthrough",
     "studyapp.cli.sim",
-    "studyapp.cli.adaptation",
+    "studyapp.cli.tau_sweep",
     "studyapp.cli.demos",
     "studyapp.cli.train",
     "studyapp.cli.checkpoint",
@@ -134,8 +135,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     return int(result or 0)
 
 
+# Where a field of an operation comes from a flag not named after it (otherwise: --FIELD-WITH-DASHES).
+FIELD_FLAGS = {
+    "consent_form_version": "--consent-form",
+    "covered_arm_length_cm": "--covered-arm-cm",
+    "freedom_of_movement": "--freedom",
+}
+
+
+def flag_of(field: str) -> str:
+    return FIELD_FLAGS.get(field, "--" + field.replace("_", "-"))
+
+
 def _report(exc: UserError | StateError) -> int:
     message = " ".join(str(exc).split())  # one line, whatever the message held
+    if isinstance(exc, FieldError):  # the form's words, with the flag the value came from
+        message = f"{flag_of(exc.field)}: {message}"
     print(f"studyapp: error: {message}", file=sys.stderr)
     return exc.exit_code
 

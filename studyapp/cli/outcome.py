@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from studyapp.attempt import STOP_DECISIONS, STOP_REASONS
 from studyapp.cli._common import add_study_arg, open_from, table
 
 
@@ -29,6 +30,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     ed.add_argument("--reason", required=True)
     ed.set_defaults(func=_edit)
 
+    st = osub.add_parser(
+        "stop", help="after an operator stop: why, and whether the attempt counts or the trial runs again"
+    )
+    add_study_arg(st)
+    st.add_argument("--attempt", required=True, type=int)
+    st.add_argument("--why", required=True, choices=list(STOP_REASONS), help="why the robot was stopped")
+    st.add_argument(
+        "--decision",
+        choices=list(STOP_DECISIONS),
+        default=None,
+        help="counts: the stopped attempt is the trial's result; rerun: the trial runs again (a new attempt, the "
+        "stopped one kept). Needed where the protocol's [trials] operator_stop is ask",
+    )
+    st.add_argument("--note", default=None, help="anything else worth keeping (saved with the answer)")
+    st.set_defaults(func=_stop)
+
     hi = osub.add_parser("history", help="the audit trail of the store")
     add_study_arg(hi)
     hi.add_argument("--limit", type=int, default=50)
@@ -46,7 +63,7 @@ def _enter(args: argparse.Namespace) -> int:
             study,
             args.attempt,
             covered_arm_length_cm=args.covered_arm_cm,
-            insertion_success=parse_bool(args.inserted, "--inserted"),
+            insertion_success=parse_bool(args.inserted, "insertion", field="inserted"),
             ratings=ratings,
         )
     print(f"attempt {args.attempt} committed: dressing ratio {ratio:.3f}")
@@ -59,6 +76,15 @@ def _edit(args: argparse.Namespace) -> int:
     with open_from(args) as study:
         old, new = edit_outcome(study, args.attempt, args.field, args.value, reason=args.reason)
     print(f"attempt {args.attempt}: {args.field} {old} -> {new} (audited)")
+    return 0
+
+
+def _stop(args: argparse.Namespace) -> int:
+    from studyapp.study.attempts import record_stop
+
+    with open_from(args) as study:
+        now = record_stop(study, args.attempt, why=args.why, decision=args.decision, note=args.note)
+    print(f"attempt {args.attempt}: {STOP_REASONS[args.why]}; its trial is {now.replace('_', ' ')} (audited)")
     return 0
 
 

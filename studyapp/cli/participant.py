@@ -26,10 +26,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     add.add_argument(
         "--consent-by", default=None, metavar="NAME", help="who obtained consent (default: operator)"
     )
-    add.add_argument(
-        "--simulated",
+    kind = add.add_mutually_exclusive_group()
+    kind.add_argument(
+        "--virtual",
         action="store_true",
         help="a virtual participant, to rehearse in simulation (their outcomes are the simulator's, flagged)",
+    )
+    kind.add_argument(
+        "--rehearsal",
+        action="store_true",
+        help="a virtual participant whose outcomes you enter by hand after each simulated trial (to rehearse "
+        "outcome entry; the simulator's figures are shown beside)",
     )
     add.set_defaults(func=_add)
 
@@ -58,7 +65,8 @@ def _add(args: argparse.Namespace) -> int:
             consent_form_version=args.consent_form,
             consent_date=args.consent_date,
             consent_obtained_by=args.consent_by,
-            simulated=args.simulated,
+            simulated=args.virtual,
+            rehearsal=args.rehearsal,
         )
     print(info.pseudonym)
     return 0
@@ -85,7 +93,7 @@ def _list(args: argparse.Namespace) -> int:
             f"{i.trials_done}/{i.trials_total}",
             ("withdrawn: " + (i.withdrawal_reason or ""))
             if i.withdrawn
-            else ("simulated" if i.simulated else ""),
+            else ("rehearsal" if i.rehearsal else "virtual" if i.simulated else ""),
         ]
         for i in infos
     ]

@@ -1,4 +1,5 @@
-"""`studyapp run` (a participant's pending trials) and `studyapp dryrun` (a whole protocol in simulation)."""
+"""`studyapp run`: a participant's pending trials in schedule order, real time by default; Ctrl-C is the operator
+stop, after which the operator says why and (where the protocol asks) whether the trial counts or runs again."""
 
 from __future__ import annotations
 
@@ -8,7 +9,14 @@ import sys
 from pathlib import Path
 
 from policies.controller import HANDOVERS
-from studyapp.cli._common import add_study_arg, open_from, print_runner_event
+from studyapp.cli._common import (
+    add_pacing,
+    add_study_arg,
+    check_positive,
+    open_from,
+    print_runner_event,
+    print_summary,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--tier", choices=["fast", "cloth"], default="fast", help="simulation fidelity")
     p.add_argument("--limit", type=int, default=None, metavar="K", help="at most K trials")
-    _add_pacing(p, default="realtime")
+    add_pacing(p, default="realtime")
     p.add_argument(
         "--handover",
         choices=list(HANDOVERS),
@@ -40,57 +48,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.set_defaults(func=_run)
 
-    d = sub.add_parser(
-        "dryrun", help="run every pending trial of the study in simulation (virtual participants)"
-    )
-    add_study_arg(d)
-    d.add_argument("--workers", type=int, default=1, metavar="N", help="local worker processes (default 1)")
-    d.add_argument("--limit", type=int, default=None, metavar="K", help="at most K trials this run")
-    d.add_argument("--tier", choices=["fast", "cloth"], default="fast")
-    d.add_argument(
-        "--method",
-        action="append",
-        default=None,
-        metavar="KEY",
-        help="only this method's pending trials (repeatable), e.g. after replacing its checkpoint",
-    )
-    _add_pacing(d, default="lockstep")
-    d.add_argument(
-        "--engine",
-        choices=["local", "ray"],
-        default="local",
-        help="where the trials run: local worker processes (default) or Ray tasks (--address, or a local Ray "
-        "instance of --workers CPUs); the driver alone writes the store",
-    )
-    d.add_argument(
-        "--address", default=None, metavar="ADDR", help="a Ray cluster's address (with --engine ray)"
-    )
-    d.set_defaults(func=_dryrun)
-
-
-def _add_pacing(p: argparse.ArgumentParser, *, default: str) -> None:
-    p.add_argument(
-        "--pacing",
-        choices=["realtime", "lockstep"],
-        default=default,
-        help=f"realtime: 60 Hz by the wall clock, the network and the adaptation in their own processes; "
-        f"lockstep: the world waits for the computation, so results do not depend on the machine "
-        f"(default {default})",
-    )
-
-
-def _check_positive(name: str, value: int | None) -> None:
-    from studyapp.errors import UserError
-
-    if value is not None and value < 1:
-        raise UserError(f"{name} must be at least 1, got {value}")
-
 
 def _run(args: argparse.Namespace) -> int:
     from studyapp.runner.executor import LoopSettings, StopRequest
     from studyapp.runner.session import run_participant
 
-    _check_positive("--limit", args.limit)
+    check_positive("--limit", args.limit)
     stop = StopRequest()
 
     def operator_stop(*_: object) -> None:  # Ctrl-C is the operator stop: the robot halts in that cycle
@@ -112,79 +75,55 @@ def _run(args: argparse.Namespace) -> int:
                 stop=stop,
                 limit=args.limit,
             )
+            for res in s.stopped:
+                _explain_stop(study, res.attempt_id)
     finally:
         signal.signal(signal.SIGINT, previous)
-    _print_summary(s)
-    if not (s.completed or s.awaiting_outcome or s.skipped or s.errors):
+    print_summary(s)
+    if not (s.completed or s.awaiting_outcome or s.stopped or s.skipped or s.errors):
         print(
             f"  {args.participant} has no pending trial (see `studyapp schedule --participant {args.participant}`)"
         )
     return 0 if not s.errors else 1
 
 
-def _dryrun(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+def _explain_stop(study, attempt_id: int) -> None:
+    """After an operator stop: why, and (where the protocol asks) whether it counts or the trial runs again. Asked
+    here at a terminal; otherwise the attempt waits, and `studyapp outcome stop` gives the same answer later."""
+    from studyapp.attempt import STOP_DECISIONS, STOP_REASONS
+    from studyapp.study.attempts import record_stop
 
-    from studyapp.runner.session import dry_run
-
-    _check_positive("--workers", args.workers)
-    _check_positive("--limit", args.limit)
-    bar = None
-
-    def progress(n: int, total: int, trial: int, what: str) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, unit="trial", file=sys.stderr, dynamic_ncols=True)
-        bar.set_postfix_str(f"trial {trial}: {what}")
-        bar.update(1)
-
-    with open_from(args) as study:
-        s = dry_run(
-            study,
-            workers=args.workers,
-            limit=args.limit,
-            tier=args.tier,
-            methods=args.method,
-            progress=progress,
-            pacing=args.pacing,
-            engine=args.engine,
-            address=args.address,
-        )
-    if bar is not None:
-        bar.close()
-    _print_summary(s)
-    return 0 if not s.errors else 1
-
-
-def _print_summary(s) -> None:
-    done = len(s.completed) + len(s.awaiting_outcome)
-    print(
-        f"\n{done} trials run in {s.wall_s:.1f} s" + (f" ({s.wall_s / done:.2f} s per trial)" if done else "")
+    ask = study.protocol.spec.trials.operator_stop == "ask"
+    later = (
+        f"  attempt {attempt_id} waits for the operator's word: studyapp outcome stop --study {study.path} "
+        f"--attempt {attempt_id} --why {'|'.join(STOP_REASONS)}"
+        + (f" --decision {'|'.join(STOP_DECISIONS)}" if ask else "")
     )
-    if s.interrupted:
-        print(
-            f"  {len(s.interrupted)} attempt(s) lost with their worker were marked interrupted, kept, and run again"
-        )
-    if s.recovered:
-        print(
-            f"  {len(s.recovered)} interrupted attempt(s) from an earlier run were marked interrupted and kept"
-        )
-    if s.reasons():
-        print("  ends: " + ", ".join(f"{k} {v}" for k, v in sorted(s.reasons().items())))
-    if s.completed:
-        ratios = [r.dressing_ratio for r in s.completed if r.dressing_ratio is not None]
-        if ratios:
-            print(
-                f"  mean dressing ratio {sum(ratios) / len(ratios):.3f} over {len(ratios)} committed trials"
-            )
-    if s.awaiting_outcome:
-        print(f"  {len(s.awaiting_outcome)} trial(s) await the measured outcome: studyapp outcome enter ...")
-    if s.skipped:
-        reasons: dict[str, int] = {}
-        for why in s.skipped.values():
-            reasons[why] = reasons.get(why, 0) + 1
-        print(f"  {len(s.skipped)} trial(s) skipped at preflight and left pending:")
-        for why, n in sorted(reasons.items(), key=lambda kv: -kv[1]):
-            print(f"    {n} x {why}")
-    for trial, err in s.errors.items():
-        print(f"  trial {trial} FAILED: {err}")
+    if not sys.stdin.isatty():
+        print(later)
+        return
+    why = _choose("why was the robot stopped?", STOP_REASONS)
+    decision = (
+        _choose("does the stopped attempt count, or does the trial run again?", STOP_DECISIONS)
+        if ask
+        else None
+    )
+    if why is None or (ask and decision is None):
+        print(later)
+        return
+    now = record_stop(study, attempt_id, why=why, decision=decision)
+    print(f"  attempt {attempt_id}: {STOP_REASONS[why]}; the trial is {now.replace('_', ' ')}")
+
+
+def _choose(question: str, options: dict[str, str]) -> str | None:
+    keys = list(options)
+    print(f"  {question}")
+    for i, k in enumerate(keys, start=1):
+        print(f"    {i}  {options[k]}")
+    try:
+        answer = input("  number (empty: decide later): ").strip()
+    except EOFError:
+        return None
+    if answer.isdigit() and 1 <= int(answer) <= len(keys):
+        return keys[int(answer) - 1]
+    return None

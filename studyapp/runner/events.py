@@ -22,6 +22,8 @@ Phase = Literal["static_insertion", "motion"]
 #   off       the method runs without trajectory adaptation
 #   stale     no action to command (the chunk ran out): the robot holds its target
 CorrectionState = Literal["fresh", "held", "repeated", "off", "stale"]
+# The recording's telemetry keeps a tick's correction state as its index here (``correction_state``).
+CORRECTION_CODES: tuple[CorrectionState, ...] = ("fresh", "held", "repeated", "off", "stale")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -43,6 +45,8 @@ class LoopRates:
     late_ticks: int  # since the trial started
     stale_commands: int  # since the trial started
     ticks: int  # since the trial started
+    # real time: the protocol's [timing] rates the loop has missed so far (empty: held; None: lockstep, not judged)
+    timing_problems: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +36,7 @@ from studyapp.runner.backend import Scenario, TrialBackend
 from studyapp.runner.events import Limits, RunnerEvent, TrialFinished, TrialStarted
 from studyapp.runner.loop import ChunkSource, ControlLoop, EndRules, LoopState
 from studyapp.runner.safety import SafetyLimits, SafetySupervisor
+from studyapp.runner.timing import TimingRules
 from studyapp.runner.virtual_participant import TrialMeasures, rate
 
 # Dressing is complete when the opening reaches the protocol's shoulder line, where the simulator's ratio is 1
@@ -68,14 +70,19 @@ AdapterFactory = Callable[..., MotionAdapter]
 
 
 class StopRequest:
-    """Operator stop, available at every moment of a trial (set from any thread)."""
+    """Operator stop, available at every moment of a trial (set from any thread). The first request is the one
+    that counts (its wall-clock time is kept, so the loop can say how soon it acted); repeating it is harmless."""
 
     def __init__(self) -> None:
         self._event = threading.Event()
         self.reason = "operator_stop"
+        self.requested_ns: int | None = None  # time.perf_counter_ns() of the first request
 
     def request(self, reason: str = "operator_stop") -> None:
+        if self._event.is_set():
+            return
         self.reason = reason
+        self.requested_ns = time.perf_counter_ns()
         self._event.set()
 
     def is_set(self) -> bool:
@@ -83,6 +90,7 @@ class StopRequest:
 
     def clear(self) -> None:
         self._event.clear()
+        self.requested_ns = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -340,12 +348,16 @@ class TrialExecutor:
             observation_points=st.observation_points,
             telemetry_every=st.telemetry_every,
             use_adaptation=loaded.use_adaptation,
+            timing=TimingRules.of(self.protocol.spec, use_adaptation=loaded.use_adaptation),
         )
 
     @staticmethod
     def _summary(state: LoopState, loop: dict[str, Any]) -> dict[str, Any]:
         gt = state.gt
         return {
+            "operator_stop": None
+            if state.stop_latency_ms is None
+            else {"latency_ms": state.stop_latency_ms, "ticks_after_request": state.stop_ticks},
             "termination_reason": state.reason,
             "duration_s": state.duration_s,
             "ticks": state.tick,
@@ -393,6 +405,7 @@ class TrialExecutor:
                 loaded.checkpoint_path or "",
                 loaded.checkpoint_sha256,
             )
+        problems, figures = self._timing(loop, loaded, summary["loop"])
         end = AttemptEnd(
             termination_reason=reason,
             recording_path=rec_rel,
@@ -400,6 +413,8 @@ class TrialExecutor:
             checkpoint=checkpoint,
             safety_events=tuple(loop.safety_records),
             outcome=outcome,
+            timing_problems=problems,
+            timing_figures=figures,
         )
         return Execution(
             end=end,
@@ -408,6 +423,26 @@ class TrialExecutor:
             simulated=simulated,
             loop=summary["loop"],
         )
+
+    def _timing(
+        self, loop: ControlLoop, loaded: LoadedMethod, figures: dict[str, Any]
+    ) -> tuple[tuple[str, ...] | None, dict[str, Any] | None]:
+        """Whether the whole trial held the protocol's rates (real time only), and the figures it was judged on."""
+        if not self.realtime:
+            return None, None
+        rules = TimingRules.of(self.protocol.spec, use_adaptation=loaded.use_adaptation)
+        judged = {
+            "ticks": int(figures.get("ticks") or 0),
+            "late_ticks": int(figures.get("late_ticks") or 0),
+            "stale_commands": int(figures.get("stale_commands") or 0),
+            "fresh_correction_hz": figures.get("adaptation_rate_hz"),
+        }
+        problems = rules.problems(**judged)
+        return problems, {
+            **judged,
+            "control_rate_hz": figures.get("control_rate_hz"),
+            "rules": rules.__dict__,
+        }
 
 
 def _limits(lim: SafetyLimits) -> Limits:

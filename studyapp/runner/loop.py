@@ -2,7 +2,8 @@
 
 A tick: install a finished chunk -> sense (robot state, camera frame) -> safety check (stops the robot in this
 cycle) -> operator stop -> ask for a chunk when one is due -> command (policy action + adaptation) -> record ->
-end rules (the protocol's) -> live events -> pacing. ``ControlLoop.run`` is that sequence; each part is a method
+operator stop again (a stop that came during the tick wins over what the world shows next) -> end rules (the
+protocol's) -> live events -> pacing. ``ControlLoop.run`` is that sequence; each part is a method
 or an object below, and everything a tick carries to the next is in :class:`LoopState`.
 
 Every rate and latency is measured with the wall clock (``time.perf_counter_ns``) by :class:`LoopTimer`; the
@@ -28,6 +29,7 @@ from studyapp.attempt import SafetyRecord
 from studyapp.recording import Recorder
 from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, TrialBackend
 from studyapp.runner.events import (
+    CORRECTION_CODES,
     CorrectionState,
     Limits,
     LoopRates,
@@ -37,6 +39,7 @@ from studyapp.runner.events import (
     Telemetry,
 )
 from studyapp.runner.safety import SafetySample, SafetySupervisor
+from studyapp.runner.timing import TimingRules
 
 TICK_PARTS = ("sense", "safety", "control", "record", "truth", "advance")
 
@@ -76,6 +79,9 @@ class LoopState:
     correction: CorrectionState = "off"
     chunk_sim_s: list[float] = field(default_factory=list)  # when each chunk was installed, backend clock
     duration_s: float = 0.0  # the backend's clock from the trial's start to the loop's end
+    # an operator stop: how long after the request the loop stopped the robot, and in how many tick starts
+    stop_latency_ms: float | None = None
+    stop_ticks: int | None = None
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -129,6 +135,11 @@ class LoopTimer:
         self.fresh_ns.append(time.perf_counter_ns())
         self.ta_ms.append(compute_ms)
         self.ta_age_ms.append(age_ms)
+
+    @property
+    def window_full(self) -> bool:
+        """A whole window of ticks (about a second) has been measured."""
+        return len(self._window) == self._window.maxlen
 
     def recent_rates(self) -> tuple[float | None, float | None, float | None]:
         """(tick, fresh-correction, chunk) rates in Hz over the last window of ticks, by the wall clock."""
@@ -363,6 +374,7 @@ class ControlLoop:
         observation_points: int,
         telemetry_every: int,
         use_adaptation: bool,
+        timing: TimingRules | None = None,
     ) -> None:
         self.trial_id = trial_id
         self.b = backend
@@ -378,6 +390,7 @@ class ControlLoop:
         self.n_obs = observation_points
         self.telemetry_every = telemetry_every
         self.use_adaptation = use_adaptation
+        self.timing = timing if realtime else None  # lockstep trials are not judged on their rates
         self.async_ta = bool(getattr(controller.adapter, "asynchronous", False))
         if self.async_ta:
             controller.adapter.wait = not realtime  # lockstep waits for the adaptation as for the network
@@ -391,6 +404,7 @@ class ControlLoop:
         self.timer = LoopTimer(window_ticks=round(control_rate_hz))
         self.safety_records: list[SafetyRecord] = []  # the attempt's safety events, as the store keeps them
         self._sent: np.ndarray | None = None  # what the backend really sent this tick
+        self._late_recorded = 0  # late ticks counted when the last telemetry row was recorded
 
     # -- the tick ------------------------------------------------------------------------------------------------
     def run(self) -> LoopState:
@@ -414,6 +428,8 @@ class ControlLoop:
                 t.mark("commanded")
                 self.record()
                 t.mark("recorded")
+                if self.check_operator_stop():  # requested during this tick: it wins over a contact seen next
+                    break
                 self.apply_end_rules()
                 self.post_telemetry()
                 t.end_tick()
@@ -511,8 +527,15 @@ class ControlLoop:
         if not self.stop.is_set():
             return False
         self.b.stop_robot()
-        self.s.reason = self.stop.reason
-        self.rec.event("operator_stop", self.s.now_s)
+        s, requested = self.s, getattr(self.stop, "requested_ns", None)
+        s.reason = self.stop.reason
+        if requested is not None:
+            s.stop_latency_ms = _ms(time.perf_counter_ns() - requested)
+            # tick starts since the request: 0 (seen in the tick it arrived in) or 1 (the next one)
+            s.stop_ticks = sum(1 for t0 in reversed(self.timer.tick_start_ns[-4:]) if t0 >= requested)
+        self.rec.event(
+            "operator_stop", s.now_s, latency_ms=s.stop_latency_ms, ticks_after_request=s.stop_ticks
+        )
         return True
 
     def request_chunk(self) -> None:
@@ -568,7 +591,14 @@ class ControlLoop:
                 joint_momentum_kgms=s.state.joint_momentum_kgms,
                 stale=bool(cmd.T_base_target is None),
                 phase=1 if s.phase == "motion" else 0,
+                # for a replay: progress (NaN where nothing measures it, the rig), the stall timer, whether the
+                # tick started late, the correction's state (an index of events.CORRECTION_CODES)
+                dressing_ratio=s.gt.dressing_ratio if s.gt is not None else np.nan,
+                stall_s=self.supervisor.stalled_for_s(s.now_s),
+                late=self.timer.late_ticks > self._late_recorded,
+                correction_state=CORRECTION_CODES.index(s.correction),
             )
+            self._late_recorded = self.timer.late_ticks
         if s.correction in ("fresh", "held"):
             self.rec.record("adaptation", t_s=s.now_s, **_numeric(cmd.diagnostics))
 
@@ -631,9 +661,24 @@ class ControlLoop:
                     late_ticks=self.timer.late_ticks,
                     stale_commands=self.controller.stats["stale_commands"],
                     ticks=s.tick + 1,
+                    timing_problems=self.timing_problems(fresh_hz),
                 ),
                 tcp_m=tuple(float(x) for x in s.state.T_base_tcp[:3, 3]),  # type: ignore[arg-type]
             )
+        )
+
+    def timing_problems(self, fresh_hz: float | None) -> tuple[str, ...] | None:
+        """The protocol's rates the loop has missed so far (None in lockstep); judged once a window of ticks
+        (about a second) has been measured, not on a trial's first few ticks (the first chunk's wait)."""
+        if self.timing is None:
+            return None
+        if not self.timer.window_full:
+            return ()
+        return self.timing.problems(
+            ticks=self.s.tick + 1,
+            late_ticks=self.timer.late_ticks,
+            stale_commands=self.controller.stats["stale_commands"],
+            fresh_correction_hz=fresh_hz,
         )
 
     def advance(self) -> None:

@@ -118,15 +118,36 @@ def _seed(study: StudyHandle) -> int:
 class RunSummary:
     completed: list[AttemptResult] = field(default_factory=list)
     awaiting_outcome: list[AttemptResult] = field(default_factory=list)
+    stopped: list[AttemptResult] = field(
+        default_factory=list
+    )  # operator stops waiting for the operator's word
+    rerun: list[AttemptResult] = field(
+        default_factory=list
+    )  # stopped, sent back to run again by the protocol
     skipped: dict[int, str] = field(default_factory=dict)  # trial -> preflight reason
     errors: dict[int, str] = field(default_factory=dict)
     recovered: list[int] = field(default_factory=list)
     interrupted: list[int] = field(default_factory=list)  # attempts whose worker was lost (kept, retried)
     wall_s: float = 0.0
 
+    def add(self, r: AttemptResult) -> None:
+        """File a finished attempt by what it waits for now."""
+        if r.committed:
+            self.completed.append(r)
+        elif r.awaiting == "decision":
+            self.stopped.append(r)
+        elif r.awaiting == "outcome":
+            self.awaiting_outcome.append(r)
+        else:
+            self.rerun.append(r)
+
+    @property
+    def ran(self) -> int:
+        return len(self.completed) + len(self.awaiting_outcome) + len(self.stopped) + len(self.rerun)
+
     def reasons(self) -> dict[str, int]:
         out: dict[str, int] = {}
-        for r in self.completed + self.awaiting_outcome:
+        for r in self.completed + self.awaiting_outcome + self.stopped + self.rerun:
             out[r.termination_reason] = out.get(r.termination_reason, 0) + 1
         return out
 
@@ -222,7 +243,7 @@ def check_can_run(study: StudyHandle, participant: str, *, simulated_backend: bo
         raise StateError(
             f"{participant} is a real participant: a simulated backend would commit the simulator's outcome as "
             f"their result. Run their trials on the rig, or rehearse with a virtual participant "
-            f"(`studyapp participant add --simulated ...`) or `studyapp dryrun`"
+            f"(`studyapp participant add --virtual ...`) or `studyapp dryrun`"
         )
     check_protocol_file(study)
 
@@ -257,14 +278,14 @@ def run_participant(
         for trial in pending_trials(study, participant):
             if stop is not None and stop.is_set():
                 break
-            if limit is not None and len(summary.completed) + len(summary.awaiting_outcome) >= limit:
+            if limit is not None and summary.ran >= limit:
                 break  # `limit` counts trials that ran; ones skipped at preflight stay pending and do not count
             try:
                 res = session.run_trial(trial, stop)
             except PreflightError as exc:
                 summary.skipped[trial] = str(exc)
                 continue
-            (summary.completed if res.committed else summary.awaiting_outcome).append(res)
+            summary.add(res)
             if res.termination_reason == "operator_stop":
                 break
     summary.wall_s = time.perf_counter() - t0
@@ -322,7 +343,7 @@ def dry_run(
     finally:
         runner.close()
     for res in sweep.results:
-        (summary.completed if res.committed else summary.awaiting_outcome).append(res)
+        summary.add(res)
     summary.skipped.update(sweep.skipped)
     summary.errors.update(sweep.errors)
     summary.interrupted = sweep.interrupted

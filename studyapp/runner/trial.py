@@ -38,7 +38,10 @@ class AttemptResult:
     termination_reason: str
     dressing_ratio: float | None
     insertion_success: bool | None
-    committed: bool  # outcome entered (simulation) vs awaiting the experimenter's measurement
+    committed: bool  # the outcome committed (simulation) with it
+    # what the attempt waits for now: "decision" (an operator stop: why, and counts or runs again), "outcome"
+    # (the experimenter's measurement), None (nothing: committed, or sent back to run again)
+    awaiting: str | None = None
     loop: dict[str, Any]  # achieved rates, latencies, deadline misses
 
 
@@ -161,14 +164,16 @@ def commit_execution(
     study: StudyHandle, trial_id: int, attempt_id: int, done: Execution, *, actor: str | None
 ) -> AttemptResult:
     """Hand an executed attempt's end to the study layer; in simulation the measured outcome commits with it."""
-    ratio = conclude_attempt(study, attempt_id, done.end, actor=actor)
+    concluded = conclude_attempt(study, attempt_id, done.end, actor=actor)
+    awaiting = {"stopped": "decision", "awaiting_outcome": "outcome"}.get(concluded.status)
     return AttemptResult(
         trial_id=trial_id,
         attempt_id=attempt_id,
         termination_reason=done.end.termination_reason,
-        dressing_ratio=ratio,
+        dressing_ratio=concluded.dressing_ratio,
         insertion_success=done.inserted if done.simulated else None,
-        committed=done.simulated,
+        committed=concluded.status == "completed",
+        awaiting=awaiting,
         loop=done.loop,
     )
 

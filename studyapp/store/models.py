@@ -238,7 +238,9 @@ class Attempt(Base):
         CheckConstraint("covered_arm_length_cm IS NULL OR covered_arm_length_cm >= 0", name="covered_nonneg"),
         CheckConstraint("NOT accepted OR status = 'completed'", name="accepted_is_completed"),
         CheckConstraint("ended_at IS NULL OR ended_at >= started_at", name="ends_after_start"),
-        CheckConstraint("stop_decision IS NULL OR " + _in("stop_decision", STOP_DECISIONS), name="decision_known"),
+        CheckConstraint(
+            "stop_decision IS NULL OR " + _in("stop_decision", STOP_DECISIONS), name="decision_known"
+        ),
     )
 
 

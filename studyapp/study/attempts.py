@@ -4,18 +4,21 @@ transaction, interrupted when its runner is lost, and recovered when a runner di
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
-from studyapp.attempt import AttemptEnd
-from studyapp.errors import StateError
+from studyapp.attempt import STOP_DECISIONS, STOP_REASONS, AttemptEnd
+from studyapp.errors import FieldError, StateError
 from studyapp.store.models import Attempt, Condition, ParticipantSlot, PolicyCheckpoint, SafetyEvent, Trial
 from studyapp.study.folders import check_protocol_file
 from studyapp.study.handle import StudyHandle, default_actor
 from studyapp.study.locks import attempt_alive, forget_attempt_lock, hold_attempt_lock
-from studyapp.study.outcomes import record_outcome
+from studyapp.study.notes import write_note
+from studyapp.study.outcomes import accept_outcome, set_outcome
 from studyapp.study.rows import attempt_row, trial_row
 
 
@@ -93,6 +96,11 @@ def _open_attempt(
                 raise StateError(f"{participant.pseudonym} is withdrawn; no new attempts")
             if t.status == "running":
                 raise StateError(f"trial {trial_id} is running right now")
+            if t.status == "stopped":
+                raise StateError(
+                    f"trial {trial_id} was stopped by the operator and waits for their word: why, and whether it "
+                    "counts or runs again (the app asks; or `studyapp outcome stop`)"
+                )
             if t.status in ("completed", "awaiting_outcome"):
                 if not rerun:
                     # No command reruns a finished trial (its attempts are all kept); say what can be done instead.
@@ -152,50 +160,148 @@ def finish_attempt(
     )
 
 
+@dataclass(frozen=True)
+class Concluded:
+    """What an attempt's end left: its status (completed, stopped, awaiting_outcome, aborted) and, once an
+    outcome is committed, its dressing ratio."""
+
+    status: str
+    dressing_ratio: float | None
+
+
 def conclude_attempt(
     study: StudyHandle, attempt_id: int, end: AttemptEnd, *, actor: str | None = None
-) -> float | None:
+) -> Concluded:
     """End a running attempt in one transaction: its reason and sealed recording, the checkpoint it ran (the
-    store knows every checkpoint any of its trials ran; reports list them), its safety events, and either the
-    simulated outcome (committed with it, ratings flagged simulated) or the wait for the measured one.
-    Returns the dressing ratio when an outcome was committed."""
+    store knows every checkpoint any of its trials ran; reports list them), its safety events, whether the loop
+    held the protocol's rates, and then what comes next.
 
+    What comes next: the simulated outcome committed with it (ratings flagged simulated), or the wait for the
+    measured one (the rig, and rehearsal participants, whose outcomes are entered by hand). An operator stop
+    first waits for the operator's word (``stopped``; :func:`record_stop`) where the protocol's
+    ``[trials] operator_stop`` is ``ask``; ``rerun`` sends the trial back to pending at once (the stopped
+    attempt kept), ``counts`` goes on as any other end."""
     with study.session(actor=actor, reason=f"attempt ended: {end.termination_reason}") as s:
         a = attempt_row(s, study, attempt_id)
         if a.status != "running":
             raise StateError(f"attempt {attempt_id} is {a.status}, not running")
-        a.ended_at = datetime.now(UTC)
-        a.termination_reason = end.termination_reason
-        a.recording_path = end.recording_path
-        a.recording_sha256 = end.recording_sha256
-        if end.checkpoint is not None:
-            method, path, sha = end.checkpoint
-            if s.scalar(select(PolicyCheckpoint.id).where(PolicyCheckpoint.sha256 == sha)) is None:
-                s.add(PolicyCheckpoint(method=method, path=path, sha256=sha))
-        for v in end.safety_events:
-            s.add(
-                SafetyEvent(
-                    attempt_id=a.id,
-                    t_s=v.t_s,
-                    kind=v.kind,
-                    value=v.value,
-                    limit_value=v.limit,
-                    details_json=json.dumps({"message": v.message}),
-                )
+        _record_end(s, a, end)
+        participant = a.trial.condition.slot.participant
+        outcome = None if participant is None or participant.rehearsal else end.outcome
+        if outcome is not None:
+            protocol_scales = {r.key for r in study.protocol.spec.ratings}
+            ratio = set_outcome(
+                study,
+                a,
+                covered_arm_length_cm=outcome.covered_arm_length_cm,
+                insertion_success=outcome.insertion_success,
+                ratings={k: v for k, v in outcome.ratings.items() if k in protocol_scales},
+                simulated_ratings=True,
             )
-        if end.outcome is None:
-            a.status = "awaiting_outcome"
-            a.trial.status = "awaiting_outcome"
-            return None
-        protocol_scales = {r.key for r in study.protocol.spec.ratings}
-        return record_outcome(
-            study,
-            a,
-            covered_arm_length_cm=end.outcome.covered_arm_length_cm,
-            insertion_success=end.outcome.insertion_success,
-            ratings={k: v for k, v in end.outcome.ratings.items() if k in protocol_scales},
-            simulated_ratings=True,
+        if end.termination_reason == "operator_stop":
+            rule = study.protocol.spec.trials.operator_stop
+            if rule == "ask":
+                a.status = a.trial.status = "stopped"
+                return Concluded(a.status, None)
+            a.stop_decision = rule
+            if rule == "rerun":
+                _send_back(a)
+                return Concluded(a.status, None)
+        if outcome is None:
+            a.status = a.trial.status = "awaiting_outcome"
+            return Concluded(a.status, None)
+        accept_outcome(a)
+        return Concluded(a.status, ratio)
+
+
+def _record_end(s: Session, a: Attempt, end: AttemptEnd) -> None:
+    a.ended_at = datetime.now(UTC)
+    a.termination_reason = end.termination_reason
+    a.recording_path = end.recording_path
+    a.recording_sha256 = end.recording_sha256
+    if end.timing_problems is not None:
+        a.timing_degraded = bool(end.timing_problems)
+        a.timing_json = json.dumps({"problems": list(end.timing_problems), **(end.timing_figures or {})})
+    if end.checkpoint is not None:
+        method, path, sha = end.checkpoint
+        if s.scalar(select(PolicyCheckpoint.id).where(PolicyCheckpoint.sha256 == sha)) is None:
+            s.add(PolicyCheckpoint(method=method, path=path, sha256=sha))
+    for v in end.safety_events:
+        s.add(
+            SafetyEvent(
+                attempt_id=a.id,
+                t_s=v.t_s,
+                kind=v.kind,
+                value=v.value,
+                limit_value=v.limit,
+                details_json=json.dumps({"message": v.message}),
+            )
         )
+
+
+def _send_back(a: Attempt) -> None:
+    """The stopped attempt is kept (aborted, unaccepted) and its trial runs again as a new attempt."""
+    a.status = "aborted"
+    a.accepted = False
+    a.trial.status = "pending"
+
+
+def record_stop(
+    study: StudyHandle,
+    attempt_id: int,
+    *,
+    why: str,
+    decision: str | None = None,
+    note: str | None = None,
+    actor: str | None = None,
+) -> str:
+    """The operator's word on an operator stop: why the robot was stopped (``STOP_REASONS``) and, where the
+    protocol asks, whether the stopped attempt counts as the trial's result or the trial runs again
+    (``STOP_DECISIONS``). One transaction with the note; the audit trail keeps who, when and why. Returns what
+    happens now: ``"completed"`` (the simulated outcome counts), ``"awaiting_outcome"`` (measure it) or
+    ``"pending"`` (the trial runs again)."""
+    if why not in STOP_REASONS:
+        raise FieldError(
+            "why", f"why the robot was stopped must be one of {', '.join(STOP_REASONS)}, got {why!r}"
+        )
+    if decision is not None and decision not in STOP_DECISIONS:
+        raise FieldError(
+            "decision", f"the decision must be one of {', '.join(STOP_DECISIONS)}, got {decision!r}"
+        )
+    text = f"operator stop: {STOP_REASONS[why]}" + (f"; {STOP_DECISIONS[decision]}" if decision else "")
+    with study.session(actor=actor, reason=text) as s:
+        a = attempt_row(s, study, attempt_id)
+        if a.termination_reason != "operator_stop":
+            raise StateError(
+                f"attempt {attempt_id} ended by {a.termination_reason or 'nothing yet'}, not an operator stop"
+            )
+        if a.stop_reason is not None:
+            raise StateError(
+                f"attempt {attempt_id}'s stop was already explained ({STOP_REASONS.get(a.stop_reason, a.stop_reason)})"
+            )
+        a.stop_reason = why
+        if a.status == "stopped":
+            if decision is None:
+                raise FieldError(
+                    "decision",
+                    "the protocol asks the operator: say whether the attempt counts or the trial runs again",
+                )
+            a.stop_decision = decision
+            if decision == "rerun":
+                _send_back(a)
+            elif (
+                a.covered_arm_length_cm is not None
+            ):  # the simulator measured it: the outcome counts as it is
+                accept_outcome(a)
+            else:
+                a.status = a.trial.status = "awaiting_outcome"
+        elif decision is not None and decision != a.stop_decision:
+            raise StateError(
+                f"attempt {attempt_id}: the protocol decided already ({STOP_DECISIONS.get(a.stop_decision or '', '?')})"
+            )
+        if note and note.strip():
+            write_note(s, study, note, attempt_id=a.id, trial_id=a.trial_id, author=s.info["actor"])
+        return a.trial.status
 
 
 def recover_interrupted(study: StudyHandle, *, actor: str | None = None) -> list[int]:

@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from studyapp import validation
-from studyapp.errors import StateError, UserError
+from studyapp.errors import FieldError, StateError, UserError
 from studyapp.store.models import Condition, Participant, ParticipantSlot, Study, Trial
 from studyapp.study.handle import StudyHandle, default_actor
 from studyapp.study.rows import participant_row
@@ -27,7 +27,8 @@ class ParticipantInfo:
     height_cm: float
     arm_length_cm: float
     handedness: str | None
-    simulated: bool
+    simulated: bool  # a virtual participant (simulated trials, no consent)
+    rehearsal: bool  # virtual, its outcomes entered by hand
     enrolled_at: datetime
     withdrawn: bool
     withdrawal_reason: str | None
@@ -38,10 +39,6 @@ class ParticipantInfo:
 def pseudonym_for(slot: int) -> str:
     # From the slot number, never from identity; wide enough for any planned study size.
     return f"P{slot:02d}"
-
-
-def _check_range(name: str, value: float, lo: float, hi: float, unit: str) -> float:
-    return validation.number(name, value, lo=lo, hi=hi, unit=unit)
 
 
 def enrol(
@@ -55,32 +52,39 @@ def enrol(
     consent_date: str | None = None,
     consent_obtained_by: str | None = None,
     simulated: bool = False,
+    rehearsal: bool = False,
     actor: str | None = None,
 ) -> ParticipantInfo:
-    """Enrol the next planned slot and return the new participant (pseudonym P01, P02, ...)."""
+    """Enrol the next planned slot and return the new participant (pseudonym P01, P02, ...). A ``rehearsal``
+    participant is virtual (no consent, simulated trials) but its outcomes are entered by hand, as a real one's:
+    a new experimenter rehearses outcome entry on it, the simulator's figures shown beside for comparison.
+
+    A bad value raises a :class:`~studyapp.errors.FieldError` naming its field, in a person's words."""
+    simulated = simulated or rehearsal
     if sex not in SEXES:
-        raise UserError(f"--sex must be one of {', '.join(SEXES)}, got {sex!r}")
-    height_cm = _check_range("--height-cm", height_cm, 50, 250, "cm")
-    arm_length_cm = _check_range("--arm-length-cm", arm_length_cm, 20, 120, "cm")
+        raise FieldError("sex", f"sex must be one of {', '.join(SEXES)}, got {sex!r}")
+    height_cm = validation.number("height", height_cm, lo=50, hi=250, unit="cm", field="height_cm")
+    arm_length_cm = validation.number(
+        "arm length", arm_length_cm, lo=20, hi=120, unit="cm", field="arm_length_cm"
+    )
     if arm_length_cm >= height_cm:
-        raise UserError(
-            f"--arm-length-cm ({arm_length_cm:g}) must be shorter than --height-cm ({height_cm:g})"
+        raise FieldError(
+            "arm_length_cm",
+            f"arm length ({arm_length_cm:g} cm) must be shorter than the height ({height_cm:g} cm)",
         )
     if handedness is not None and handedness not in HANDEDNESS:
-        raise UserError(f"--handedness must be one of {', '.join(HANDEDNESS)}, got {handedness!r}")
+        raise FieldError(
+            "handedness", f"handedness must be one of {', '.join(HANDEDNESS)}, got {handedness!r}"
+        )
     if not simulated:
         consent_form_version = consent_form_version or (
             study.protocol.spec.consent.form_version if study.protocol.spec.consent else None
         )
         if not consent_form_version:
-            raise UserError("--consent-form is required: the protocol names no consent form version")
-        consent_date = consent_date or date.today().isoformat()
-        try:
-            date.fromisoformat(consent_date)
-        except ValueError:
-            raise UserError(
-                f"--consent-date must be an ISO date (YYYY-MM-DD), got {consent_date!r}"
-            ) from None
+            raise FieldError(
+                "consent_form_version", "the consent form version is required (the protocol names none)"
+            )
+        consent_date = _consent_date(consent_date or date.today().isoformat())
         consent_obtained_by = consent_obtained_by or actor or default_actor()
     with study.session(actor=actor, reason="participant enrolled") as s:
         # Two rigs enrolling at once on one PostgreSQL study take turns here, so they never pick the same slot
@@ -108,6 +112,7 @@ def enrol(
             arm_length_cm=float(arm_length_cm),
             handedness=handedness,
             simulated=simulated,
+            rehearsal=rehearsal,
             consent_form_version=consent_form_version,
             consent_date=consent_date,
             consent_obtained_by=consent_obtained_by,
@@ -115,6 +120,17 @@ def enrol(
         s.add(p)
         s.flush()
         return _participant_info(s, p)
+
+
+def _consent_date(text: str) -> str:
+    """An ISO date that is not in the future (consent is recorded when it was given)."""
+    try:
+        given = date.fromisoformat(text)
+    except ValueError:
+        raise FieldError("consent_date", f"consent date must be a date as YYYY-MM-DD, got {text!r}") from None
+    if given > date.today():
+        raise FieldError("consent_date", f"consent date {given.isoformat()} is in the future")
+    return given.isoformat()
 
 
 def _participant_info(s: Session, p: Participant) -> ParticipantInfo:
@@ -127,6 +143,7 @@ def _participant_info(s: Session, p: Participant) -> ParticipantInfo:
         arm_length_cm=p.arm_length_cm,
         handedness=p.handedness,
         simulated=p.simulated,
+        rehearsal=p.rehearsal,
         enrolled_at=p.enrolled_at,
         withdrawn=p.withdrawn_at is not None,
         withdrawal_reason=p.withdrawal_reason,

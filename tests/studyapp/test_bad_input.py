@@ -105,7 +105,11 @@ def test_outcome_edit_refuses_the_same_numbers_as_entry(study: Path, capsys, val
 def test_outcome_edit_accepts_only_known_termination_reasons(study: Path, capsys, value: str) -> None:
     argv = ["outcome", "edit", "--study", study, "--attempt", "2", "--field", "termination_reason"]
     err = assert_refused(
-        capsys, study, [*argv, f"--value={value}", "--reason", "typo"], 2, "termination_reason"
+        capsys,
+        study,
+        [*argv, f"--value={value}", "--reason", "typo"],
+        2,
+        "--value: the termination reason must be one of",
     )
     assert "dressing_complete" in err and "step_cap" in err  # it lists what it would take
 
@@ -129,7 +133,8 @@ def test_outcome_edit_of_a_known_termination_reason_still_works(study: Path, cap
 )
 def test_outcome_edit_refuses_rating_levels_out_of_range(study: Path, capsys, field: str, value: str) -> None:
     argv = ["outcome", "edit", "--study", study, "--attempt", "2", "--field", field, f"--value={value}"]
-    assert_refused(capsys, study, [*argv, "--reason", "typo"], 2, field)
+    label = {"comfort": "comfort", "freedom_of_movement": "freedom of movement"}[field]
+    assert_refused(capsys, study, [*argv, "--reason", "typo"], 2, f"--value: {label} must be")
 
 
 @pytest.mark.parametrize(

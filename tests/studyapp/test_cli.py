@@ -145,7 +145,7 @@ def test_full_outcome_entry_and_edit_via_cli(study_dir: Path, capsys) -> None:
         "--reason",
         "video review",
     )
-    assert code == 0 and "true -> false" in out
+    assert code == 0 and "yes -> no" in out
     code, out, _ = run(capsys, "outcome", "history", "--study", str(study_dir))
     assert "insertion_success" in out and "video review" in out
 
@@ -155,11 +155,11 @@ def test_full_outcome_entry_and_edit_via_cli(study_dir: Path, capsys) -> None:
     [
         (
             ["participant", "add", "--sex", "female", "--height-cm", "160", "--arm-length-cm", "70"],
-            "--sex must be",
+            "--sex: sex must be",
         ),
         (
             ["participant", "add", "--sex", "f", "--height-cm", "16", "--arm-length-cm", "70"],
-            "--height-cm must be",
+            "--height-cm: height must be",
         ),
         (["participant", "withdraw", "P05", "--reason", "x"], "no participant 'P05'"),
         (["schedule", "--participant", "P09"], "no participant 'P09'"),

@@ -164,7 +164,7 @@ def test_status_after_a_dry_run_shows_the_attempt_and_the_virtual_participants(d
     assert [r[0] for r in rows] == ["P01", "P02", "P03", "P04"]
     assert all(r[2] == "yes" for r in rows)  # the "virtual" column
     code, out, _ = run(capsys, "participant", "list", "--study", str(d))
-    assert code == 0 and out.count("simulated") == 4
+    assert code == 0 and out.count("virtual") == 4
 
 
 # ---------------------------------------------------------------------------------------------- demo
@@ -173,7 +173,7 @@ def test_status_after_a_dry_run_shows_the_attempt_and_the_virtual_participants(d
 def test_demo_opens_the_default_study_and_walks_the_session_flow(tmp_path: Path, capsys, monkeypatch) -> None:
     # --trials 0: the flow without running a trial (the runner is tested through dryrun and run)
     monkeypatch.setenv("STUDYAPP_DATA_DIR", str(tmp_path / "data"))
-    code, out, _ = run(capsys, "demo", "--trials", "0")
+    code, out, _ = run(capsys, "walkthrough", "--trials", "0")
     assert code == 0
     where = tmp_path / "data" / "default-study"
     assert f"created the default study {where}" in out
@@ -189,7 +189,7 @@ def test_demo_opens_the_default_study_and_walks_the_session_flow(tmp_path: Path,
     with export.open(newline="") as f:
         assert len(list(csv.DictReader(f))) == 252
     # a second time it opens the same study and enrols nobody new
-    code, out, _ = run(capsys, "demo", "--trials", "0")
+    code, out, _ = run(capsys, "walkthrough", "--trials", "0")
     assert code == 0 and f"opened the study {where}" in out and "enrolled" not in out
     code, out, _ = run(capsys, "participant", "list", "--study", str(where), "--json")
     assert [p["pseudonym"] for p in json.loads(out)] == ["P01"]

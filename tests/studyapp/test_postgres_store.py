@@ -84,7 +84,7 @@ def test_init_with_db_keeps_the_store_on_the_server_and_no_password_in_the_folde
     recorded = [ln for ln in (folder / STORE_URL_FILE).read_text().splitlines() if not ln.startswith("#")]
     assert recorded == [redacted(url)] and make_url(recorded[0]).password is None
     add = ["participant", "add", "--study", folder, "--sex", "f", "--height-cm", 165, "--arm-length-cm", 70]
-    assert cli(capsys, *add, "--simulated")[0] == 0
+    assert cli(capsys, *add, "--virtual")[0] == 0
     with open_study(folder) as study:
         assert study.store.dialect == "postgresql" and len(schedule_rows(study, "P01")) == 28
     code, out, err = cli(capsys, "status", "--study", folder)
@@ -203,7 +203,7 @@ def test_a_user_who_may_only_read_gets_a_read_only_study(
         with pytest.raises(ReadOnlyStudyError, match="as a user that may write there"):
             enrol(study, sex="f", height_cm=160, arm_length_cm=66, simulated=True, actor="t")
     add = ["participant", "add", "--study", folder, "--sex", "f", "--height-cm", 160, "--arm-length-cm", 66]
-    code, _, err = cli(capsys, *add, "--simulated")
+    code, _, err = cli(capsys, *add, "--virtual")
     assert code == 3 and "read-only" in err, err
     assert dump_store(folder) == before
 

@@ -75,12 +75,12 @@ def test_enrolment_fills_slots_in_order_with_slot_pseudonyms(
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"sex": "q"}, "--sex must be one of f, m, x"),
-        ({"height_cm": 20}, "--height-cm must be between 50 and 250"),
-        ({"arm_length_cm": 200}, "--arm-length-cm must be between 20 and 120"),
-        ({"height_cm": 60, "arm_length_cm": 70}, "must be shorter than --height-cm"),
-        ({"handedness": "both"}, "--handedness must be one of"),
-        ({"consent_date": "12/12/2026"}, "--consent-date must be an ISO date"),
+        ({"sex": "q"}, "sex must be one of f, m, x"),
+        ({"height_cm": 20}, "height must be between 50 and 250"),
+        ({"arm_length_cm": 200}, "arm length must be between 20 and 120"),
+        ({"height_cm": 60, "arm_length_cm": 70}, r"must be shorter than the height"),
+        ({"handedness": "both"}, "handedness must be one of"),
+        ({"consent_date": "12/12/2026"}, "consent date must be a date as YYYY-MM-DD"),
     ],
 )
 def test_bad_enrolment_is_refused_without_change(
@@ -119,8 +119,8 @@ def test_outcome_gives_ratio_from_covered_length_and_scores_from_levels(enrolled
     [
         ({"covered_arm_length_cm": 71}, "exceeds the participant's arm length 70"),
         ({"covered_arm_length_cm": -1}, "must be >= 0"),
-        ({"ratings": {"freedom_of_movement": 6, "comfort": 0}}, "freedom_of_movement level must be 0..5"),
-        ({"ratings": {"comfort": 0}}, "missing rating"),
+        ({"ratings": {"freedom_of_movement": 6, "comfort": 0}}, "freedom of movement must be a level from 0"),
+        ({"ratings": {"comfort": 0}}, "choose a level of freedom of movement"),
     ],
 )
 def test_bad_outcomes_are_refused_without_change(
@@ -160,9 +160,9 @@ def test_editing_an_outcome_leaves_an_audit_row_with_old_and_new(enrolled_study:
 
 def test_edit_needs_a_reason_and_a_known_field(enrolled_study: StudyHandle) -> None:
     a = _completed_attempt(enrolled_study)
-    with pytest.raises(UserError, match="--reason is required"):
+    with pytest.raises(UserError, match="say why the recorded value is being changed"):
         edit_outcome(enrolled_study, a, "comfort", "2", reason=" ", actor="op")
-    with pytest.raises(UserError, match="--field must be one of"):
+    with pytest.raises(UserError, match="the value to correct must be one of"):
         edit_outcome(enrolled_study, a, "dressing_ratio", "0.9", reason="x", actor="op")
 
 

@@ -12,8 +12,8 @@ from textual.screen import ModalScreen
 from textual.widgets import Button, DataTable, Input, Label, RadioButton, RadioSet, Select, Static
 
 from studyapp.errors import UserError
-from studyapp.overview import AttemptView, add_note, attempt_audit
-from studyapp.study.outcomes import EDITABLE_FIELDS, edit_outcome, enter_outcome
+from studyapp.overview import AttemptView, attempt_audit
+from studyapp.study.outcomes import edit_outcome, editable_fields, enter_outcome
 from studyapp.study.schedule import ScheduleRow
 from studyapp.tui.guard import describe
 
@@ -118,11 +118,9 @@ class OutcomeScreen(ModalScreen[bool]):
     def commit(self, values: dict[str, Any]) -> float:
         """Called by the read-back: the one write (enter_outcome validates everything; nothing half-written)."""
         study, actor = self.app.study, self.app.operator
-        ratio = enter_outcome(study, self.attempt.attempt_id, covered_arm_length_cm=values["covered_arm_length_cm"],
-                              insertion_success=values["insertion_success"], ratings=values["ratings"], actor=actor)  # fmt: skip
-        if values["notes"]:
-            add_note(study, values["notes"], attempt_id=self.attempt.attempt_id, actor=actor)
-        return ratio
+        return enter_outcome(study, self.attempt.attempt_id, covered_arm_length_cm=values["covered_arm_length_cm"],
+                             insertion_success=values["insertion_success"], ratings=values["ratings"],
+                             note=values["notes"], actor=actor)  # fmt: skip
 
     def action_cancel(self) -> None:
         self.dismiss(False)
@@ -211,7 +209,8 @@ class CorrectionScreen(ModalScreen[bool]):
         flag = " [b][SIMULATED outcome][/b]" if a.simulated or a.ratings_simulated else ""
         with VerticalScroll(classes="dialog"):
             yield Static(f"Correct attempt {a.attempt_id} (trial {a.trial_id}){flag}", classes="title")
-            yield Select([(FIELD_LABELS[f], f) for f in EDITABLE_FIELDS], id="field", prompt="which value")
+            yield Select([(f.label, f.key) for f in editable_fields(self.app.study.protocol.spec)], id="field",
+                         prompt="which value")  # fmt: skip
             yield Input(id="value", placeholder="new value")
             yield Input(id="reason", placeholder="why it is changed (required)")
             yield Label("", id="error", classes="error")

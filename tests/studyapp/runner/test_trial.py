@@ -362,3 +362,104 @@ def test_an_adapter_that_ignores_the_protocols_settings_does_not_start(tuned_stu
         TrialRunner(tuned_study, world, load, factory, operator="t").run_trial(
             first_trial(tuned_study, "ours")
         )
+
+
+class StopsWhileCommanding:
+    """A world whose contact is due at ``contact_at_s``; at that tick the operator's stop arrives while the loop
+    commands (after its first stop check, before it reads the ground truth that shows the contact)."""
+
+    def __init__(self, world, stop: StopRequest, contact_at_s: float) -> None:
+        self.world, self.stop, self.contact_at_s = world, stop, contact_at_s
+        world.faults.invalid_contact_at_s = contact_at_s
+
+    def __getattr__(self, name):
+        return getattr(self.world, name)
+
+    def send_target(self, T):
+        if self.world.t >= self.contact_at_s:
+            self.stop.request()
+        return self.world.send_target(T)
+
+
+def test_a_stop_requested_before_the_loop_sees_a_contact_wins_the_end_reason(study, world, fakes) -> None:
+    stop = StopRequest()
+    backend = StopsWhileCommanding(world, stop, contact_at_s=0.5)
+    res = runner(study, backend, fakes).run_trial(first_trial(study), stop)
+    assert res.termination_reason == "operator_stop"
+    with study.read() as s:
+        path = study.path / s.get(Attempt, res.attempt_id).recording_path
+    rec = read_recording(path)
+    kinds = [e["kind"] for e in rec["events"]]
+    assert "operator_stop" in kinds and "invalid_contact" not in kinds
+    # the robot was stopped in the tick the request arrived in: no tick started after it
+    stop_event = next(e for e in rec["events"] if e["kind"] == "operator_stop")
+    assert stop_event["ticks_after_request"] == 0
+
+
+def test_a_stop_reaches_the_real_time_loop_within_one_control_cycle(study, world, fakes) -> None:
+    import threading
+    import time
+
+    stop = StopRequest()
+    r = runner(study, world, fakes, settings=LoopSettings(pacing="realtime"))
+    timer = threading.Timer(1.3, stop.request)  # from another thread, at no particular moment of a tick
+    timer.start()
+    t0 = time.perf_counter()
+    res = r.run_trial(first_trial(study, "ours"), stop)
+    timer.join()
+    assert (
+        res.termination_reason == "operator_stop" and res.awaiting == "decision"
+    )  # the canonical protocol asks
+    with study.read() as s:
+        rec = read_recording(study.path / s.get(Attempt, res.attempt_id).recording_path)
+    stop_event = next(e for e in rec["events"] if e["kind"] == "operator_stop")
+    # seen at the top of the first tick that started after the request (1) or in the tick it arrived in (0)
+    assert stop_event["ticks_after_request"] in (0, 1), stop_event
+    assert rec["summary"]["operator_stop"]["ticks_after_request"] == stop_event["ticks_after_request"]
+    assert time.perf_counter() - t0 < 30
+
+
+class Starved:
+    """A machine too busy for the loop: every tick's sensing takes longer than a control period."""
+
+    def __init__(self, world, busy_s: float) -> None:
+        self.world, self.busy_s = world, busy_s
+
+    def __getattr__(self, name):
+        return getattr(self.world, name)
+
+    def robot_state(self):
+        import time
+
+        time.sleep(self.busy_s)
+        return self.world.robot_state()
+
+
+def test_a_starved_real_time_loop_says_so_live_and_flags_the_attempt(study, world, fakes) -> None:
+    import json
+
+    telemetry = []
+    r = runner(
+        study, Starved(world, busy_s=0.025), fakes, settings=LoopSettings(pacing="realtime"),
+        on_event=lambda e: telemetry.append(e) if e.kind == "telemetry" else None,
+    )  # fmt: skip
+    res = r.run_trial(first_trial(study, "ours"))
+    live = [e.rates.timing_problems for e in telemetry]
+    assert live[0] == () and any("late ticks" in " ".join(p) for p in live[1:])  # judged after a second
+    with study.read() as s:
+        a = s.get(Attempt, res.attempt_id)
+        assert a.timing_degraded is True
+        judged = json.loads(a.timing_json)
+    assert any("late ticks" in p for p in judged["problems"]) and judged["late_ticks"] > 0.5 * judged["ticks"]
+
+
+def test_a_real_time_trial_that_holds_its_rates_is_not_flagged_and_lockstep_is_not_judged(
+    study, world, fakes
+) -> None:
+    rt = runner(study, world, fakes, settings=LoopSettings(pacing="realtime")).run_trial(
+        first_trial(study, "ours")
+    )
+    ls = runner(study, fakes["FakeWorld"](), fakes).run_trial(first_trial(study, "ours_no_ta"))
+    with study.read() as s:
+        assert s.get(Attempt, rt.attempt_id).timing_degraded is False
+        assert s.get(Attempt, ls.attempt_id).timing_degraded is None

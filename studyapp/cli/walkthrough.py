@@ -1,4 +1,4 @@
-"""`studyapp demo`: the main job on a fresh machine — the embedded default study, in simulation.
+"""`studyapp walkthrough`: the main job on a fresh machine — the embedded default study, in simulation.
 
 It opens the same embedded default study the terminal app opens (studyapp.default_study: a canonical-protocol
 study in the user's data directory, created once with a virtual participant) and walks the headless flow a
@@ -14,7 +14,9 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="open the embedded default study (simulation) and walk the session flow")
+    p = sub.add_parser(
+        "walkthrough", help="open the embedded default study (simulation) and walk the session flow"
+    )
     p.add_argument(
         "--study",
         type=Path,
@@ -32,11 +34,14 @@ def run(args: argparse.Namespace) -> int:
     from studyapp.export import write_export
     from studyapp.study.schedule import schedule_rows
 
-    opened = open_default_study(args.study, actor="demo")
+    opened = open_default_study(args.study, actor="walkthrough")
     for line in opened.messages():
         print(line)
     study = opened.study
-    with study, StudyLock(study.path, "demo"):  # refused while the app has this study open (one writer)
+    with (
+        study,
+        StudyLock(study.path, "walkthrough"),
+    ):  # refused while the app has this study open (one writer)
         rows = schedule_rows(study)
         mine = [r for r in rows if r.participant_id == "P01"]
         print(
