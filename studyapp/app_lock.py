@@ -39,18 +39,24 @@ class StudyLock:
                 f"the study {self.path.parent} is already open in another studyapp window{who}; "
                 "one writer per study: close it there first"
             ) from None
-        f.seek(0)
-        f.truncate()
-        info = {
-            "pid": os.getpid(),
-            "host": socket.gethostname(),
-            "operator": self.holder,
-            "since": datetime.now(UTC).isoformat(timespec="seconds"),
-        }
-        f.write(json.dumps(info))
-        f.flush()
         self._file = f
+        self._since = datetime.now(UTC).isoformat(timespec="seconds")
+        self._write()
         return self
+
+    def name_holder(self, operator: str) -> None:
+        """Who holds the study, once the app knows (it asks at start-up): a second window names them."""
+        self.holder = operator
+        if self._file is not None:
+            self._write()
+
+    def _write(self) -> None:
+        assert self._file is not None
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "operator": self.holder, "since": self._since}
+        self._file.seek(0)
+        self._file.truncate()
+        self._file.write(json.dumps(info))
+        self._file.flush()
 
     def release(self) -> None:
         if self._file is not None:

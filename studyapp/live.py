@@ -51,6 +51,9 @@ class LiveState:
     fresh_correction_hz: float | None = None
     chunk_hz: float | None = None
     late_ticks: int | None = None
+    stale_commands: int | None = None
+    ticks: int | None = None
+    timing_problems: tuple[str, ...] | None = None  # real time: the protocol's rates missed so far (None: lockstep)
     end_reason: str | None = None
     safety: str | None = None
     preflight_error: str | None = None
@@ -74,7 +77,7 @@ class LiveState:
             self.method_code, self.pacing = e.method_code, e.pacing
             self.phase = "static_insertion"
             self._limits(e.limits)
-            self._log(t, f"trial {self.trial_id} started (method {self.method_code or '?'})")
+            self._log(t, f"started (method {self.method_code or '?'}, attempt id {self.attempt_id})")
         elif isinstance(e, PhaseChanged):
             self.phase = e.phase
             if self.phase == "motion":
@@ -99,9 +102,17 @@ class LiveState:
                 r.fresh_correction_hz,
                 r.chunk_hz,
             )
-            self.late_ticks = r.late_ticks
+            self.late_ticks, self.stale_commands, self.ticks = r.late_ticks, r.stale_commands, r.ticks
+            self.timing_problems = r.timing_problems
         elif isinstance(e, SafetyStop):
-            self.safety = f"{e.reason}: {e.message}"
+            self.safety = f"{e.reason.replace('_', ' ')}: {e.message}"
+            # the panel shows the value that tripped the stop, not the last telemetry sample before it
+            if e.value is not None and e.reason == "safety_force":
+                self.force_n = float(e.value)
+            elif e.value is not None and e.reason == "safety_momentum":
+                self.momentum_kgms = float(e.value)
+            elif e.reason == "stall" and self.stall_timeout_s is not None:
+                self.stall_s = self.stall_timeout_s
             self._log(t, f"SAFETY STOP {self.safety}")
         elif isinstance(e, TrialFinished):
             self.t_s, self.phase, self.end_reason = t, "ended", e.reason

@@ -9,14 +9,13 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Any
 
 from sqlalchemy import or_, select
 
 from studyapp.errors import UserError
-from studyapp.store.models import Attempt, AuditEntry, Condition, Participant, ParticipantSlot, Trial
+from studyapp.store.models import Attempt, AuditEntry, Condition, ParticipantSlot, Trial
 from studyapp.study.handle import StudyHandle
-from studyapp.study.participants import list_participants
+from studyapp.study.participants import ParticipantInfo, list_participants, participant_info
 from studyapp.study.rows import participant_row
 from studyapp.study.schedule import ScheduleRow, schedule_rows
 
@@ -48,6 +47,49 @@ class AttemptView:
     insertion_success: bool | None
     ratings: dict[str, int] = field(default_factory=dict)  # scale -> level
     ratings_simulated: bool = False
+    stop_reason: str | None = None
+    stop_decision: str | None = None
+    timing_degraded: bool | None = None
+    recording_path: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class AttemptRef:
+    """An attempt as a face names it: the participant, the trial's number in their schedule, the attempt's number
+    in its trial (the store's ids beside, for commands)."""
+
+    attempt_id: int
+    attempt_number: int
+    trial_id: int
+    trial_number: int
+    participant: str | None
+    method_code: str | None
+    status: str
+    trial_status: str
+    started_at: datetime
+    timing_degraded: bool | None = None  # real time: the loop missed the protocol's rates (None: not judged)
+
+    @property
+    def label(self) -> str:
+        return f"{self.participant} trial {self.trial_number} attempt {self.attempt_number}"
+
+
+@dataclass(frozen=True, kw_only=True)
+class SafetyRef(AttemptRef):
+    kind: str
+    t_s: float
+    value: float | None
+    limit: float | None
+
+
+@dataclass(frozen=True, kw_only=True)
+class NextStep:
+    """What to do next, and the one place it is decided (the dashboard's text and its key both follow it)."""
+
+    kind: str  # decide_stop | enter_outcome | run | enrol | report
+    text: str
+    participant: str | None = None
+    trial_id: int | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,10 +103,12 @@ class Overview:
     planned: int
     participants: list[Progress]
     methods: list[Progress]  # by blinded code, in code order
-    safety_events: list[dict[str, Any]]
-    interrupted: list[dict[str, Any]]
-    awaiting_outcome: list[dict[str, Any]]
-    next_step: str
+    safety_events: list[SafetyRef]
+    interrupted: list[AttemptRef]
+    awaiting_outcome: list[AttemptRef]
+    stopped: list[AttemptRef]  # operator stops waiting for the operator's word
+    timing_degraded: list[AttemptRef]  # real-time attempts whose loop missed the protocol's rates
+    next_step: NextStep
 
 
 def overview(study: StudyHandle) -> Overview:
@@ -78,8 +122,12 @@ def overview(study: StudyHandle) -> Overview:
             label=p.pseudonym,
             done=sum(r.status in DONE for r in by_slot.get(p.slot, [])),
             planned=len(by_slot.get(p.slot, [])),
-            awaiting_outcome=sum(r.status == "awaiting_outcome" for r in by_slot.get(p.slot, [])),
-            note="withdrawn" if p.withdrawn else ("simulated" if p.simulated else ""),
+            awaiting_outcome=sum(
+                r.status in ("awaiting_outcome", "stopped") for r in by_slot.get(p.slot, [])
+            ),
+            note="withdrawn"
+            if p.withdrawn
+            else ("rehearsal" if p.rehearsal else "virtual" if p.simulated else ""),
         )
         for p in people
     ]
@@ -89,46 +137,9 @@ def overview(study: StudyHandle) -> Overview:
         Progress(label=code, done=done_by_code[code], planned=planned_by_code[code])
         for code in sorted(planned_by_code)
     ]
-    with study.read() as s:
-        attempts = s.execute(
-            select(Attempt, Trial.id, ParticipantSlot.slot)
-            .join(Trial, Attempt.trial_id == Trial.id)
-            .join(Condition, Trial.condition_id == Condition.id)
-            .join(ParticipantSlot, Condition.slot_id == ParticipantSlot.id)
-            .where(ParticipantSlot.study_id == study.study_id)
-            .order_by(Attempt.id)
-        ).all()
-        pseudonym = {p.slot: p.pseudonym for p in people}
-        code_of = {r.trial_id: r.method_code for r in rows}
-        interrupted = [
-            {
-                "attempt_id": a.id,
-                "trial_id": trial_id,
-                "participant": pseudonym.get(slot),
-                "method_code": code_of.get(trial_id),
-                "started_at": a.started_at,
-            }
-            for a, trial_id, slot in attempts
-            if a.status == "interrupted"
-        ]
-        safety = [
-            {
-                "attempt_id": a.id,
-                "trial_id": trial_id,
-                "participant": pseudonym.get(slot),
-                "kind": e.kind,
-                "t_s": e.t_s,
-                "value": e.value,
-                "limit": e.limit_value,
-            }
-            for a, trial_id, slot in attempts
-            for e in a.safety_events
-        ]
-        awaiting = [
-            {"attempt_id": a.id, "trial_id": trial_id, "participant": pseudonym.get(slot)}
-            for a, trial_id, slot in attempts
-            if a.status == "awaiting_outcome"
-        ]
+    refs, safety = _attempts(study, rows)
+    awaiting = [a for a in refs if a.status == "awaiting_outcome"]
+    stopped = [a for a in refs if a.status == "stopped"]
     spec = study.protocol.spec
     return Overview(
         study=study.path.name,
@@ -141,10 +152,47 @@ def overview(study: StudyHandle) -> Overview:
         participants=participants,
         methods=methods,
         safety_events=safety,
-        interrupted=interrupted,
+        interrupted=[a for a in refs if a.status == "interrupted"],
         awaiting_outcome=awaiting,
-        next_step=_next_step(rows, people, awaiting),
+        stopped=stopped,
+        timing_degraded=[a for a in refs if a.timing_degraded],
+        next_step=next_step(rows, people, awaiting, stopped),
     )
+
+
+def _attempts(study: StudyHandle, rows: list[ScheduleRow]) -> tuple[list[AttemptRef], list[SafetyRef]]:
+    by_trial = {r.trial_id: r for r in rows}
+    refs: list[AttemptRef] = []
+    safety: list[SafetyRef] = []
+    with study.read() as s:
+        attempts = s.scalars(
+            select(Attempt)
+            .join(Trial, Attempt.trial_id == Trial.id)
+            .join(Condition, Trial.condition_id == Condition.id)
+            .join(ParticipantSlot, Condition.slot_id == ParticipantSlot.id)
+            .where(ParticipantSlot.study_id == study.study_id)
+            .order_by(Attempt.id)
+        ).all()
+        for a in attempts:
+            r = by_trial[a.trial_id]
+            base = {
+                "attempt_id": a.id,
+                "attempt_number": a.number,
+                "trial_id": a.trial_id,
+                "trial_number": r.number,
+                "participant": r.participant_id,
+                "method_code": r.method_code,
+                "status": a.status,
+                "trial_status": r.status,
+                "started_at": a.started_at,
+                "timing_degraded": a.timing_degraded,
+            }
+            refs.append(AttemptRef(**base))
+            safety.extend(
+                SafetyRef(**base, kind=e.kind, t_s=e.t_s, value=e.value, limit=e.limit_value)
+                for e in a.safety_events
+            )
+    return refs, safety
 
 
 def _seed(study: StudyHandle) -> int:
@@ -154,28 +202,49 @@ def _seed(study: StudyHandle) -> int:
         return int(s.scalar(select(Study.seed).where(Study.id == study.study_id)))
 
 
-def _next_step(rows: list[ScheduleRow], people: list, awaiting: list[dict[str, Any]]) -> str:
+def next_step(
+    rows: list[ScheduleRow], people: list, awaiting: list[AttemptRef], stopped: list[AttemptRef]
+) -> NextStep:
+    """What the study needs next: a stop's explanation, an outcome to enter, a participant's next trial, the next
+    participant to enrol, or the report."""
+    if stopped:
+        a = stopped[0]
+        return NextStep(
+            kind="decide_stop",
+            participant=a.participant,
+            trial_id=a.trial_id,
+            text=f"say why {a.label} was stopped (and whether it counts)",
+        )
     if awaiting:
         a = awaiting[0]
-        return f"enter the outcome of {a['participant']}'s trial {a['trial_id']} (attempt {a['attempt_id']})"
-    active = [p for p in people if not p.withdrawn]
-    for p in active:
+        return NextStep(
+            kind="enter_outcome",
+            participant=a.participant,
+            trial_id=a.trial_id,
+            text=f"enter the outcome of {a.label}",
+        )
+    for p in people:
+        if p.withdrawn:
+            continue
         nxt = current_trial(rows, p.pseudonym)
         if nxt is not None:
-            return (
-                f"run {p.pseudonym}'s trial {nxt.trial_id} (block {nxt.block}, {nxt.garment} x "
-                f"{nxt.motion}, method {nxt.method_code})"
+            return NextStep(
+                kind="run",
+                participant=p.pseudonym,
+                trial_id=nxt.trial_id,
+                text=f"run {p.pseudonym}'s trial {nxt.number} (block {nxt.block}, {nxt.garment} x "
+                f"{nxt.motion.replace('_', ' ')}, method {nxt.method_code})",
             )
     free = {r.participant_slot for r in rows if r.participant_id is None}
     if free:
-        return f"enrol the next participant ({len(free)} planned slot(s) free)"
-    return "every planned trial is done: generate the report"
+        return NextStep(kind="enrol", text=f"enrol the next participant ({len(free)} planned slot(s) free)")
+    return NextStep(kind="report", text="every planned trial is done: generate the report")
 
 
 def current_trial(rows: list[ScheduleRow], participant: str) -> ScheduleRow | None:
     """A participant's trial that comes next: one waiting for its outcome first, else the first pending one."""
     mine = [r for r in rows if r.participant_id == participant]
-    for status in ("awaiting_outcome", "running", "pending"):
+    for status in ("stopped", "awaiting_outcome", "running", "pending"):
         for r in mine:
             if r.status == status:
                 return r
@@ -206,6 +275,10 @@ def trial_attempts(study: StudyHandle, trial_id: int) -> list[AttemptView]:
                 insertion_success=a.insertion_success,
                 ratings={r.scale: r.level for r in a.ratings},
                 ratings_simulated=any(r.simulated for r in a.ratings),
+                stop_reason=a.stop_reason,
+                stop_decision=a.stop_decision,
+                timing_degraded=a.timing_degraded,
+                recording_path=a.recording_path,
             )
             for a in t.attempts
         ]
@@ -213,54 +286,77 @@ def trial_attempts(study: StudyHandle, trial_id: int) -> list[AttemptView]:
 
 @dataclass(frozen=True, kw_only=True)
 class AuditView:
+    """One change of an attempt's recorded outcome, as a person reads it: the value by its name (a rating by its
+    label), old and new in words (a rating's level with its label, yes/no)."""
+
     at: datetime
     actor: str
     action: str
-    table_name: str
-    row_id: int | None
-    field: str | None
-    old_value: str | None
-    new_value: str | None
+    what: str
+    old_value: str
+    new_value: str
     reason: str | None
 
 
+# the attempt's recorded values an audit view shows (the rest — paths, checksums, timing figures — are the
+# recording's bookkeeping, and the timing figures would tell methods apart on a blinded screen)
+AUDITED = {
+    "covered_arm_length_cm": "covered arm length (cm)",
+    "insertion_success": "hand through the opening",
+    "termination_reason": "termination reason",
+    "stop_reason": "why it was stopped",
+    "stop_decision": "stop decision",
+}
+
+
 def attempt_audit(study: StudyHandle, attempt_id: int) -> list[AuditView]:
-    """Every audit row of an attempt and of its ratings, oldest first."""
+    """The changes of an attempt's outcome and ratings, oldest first."""
+    import json
+
     from studyapp.store.models import Rating
+    from studyapp.study.outcomes import level_text
+
+    spec = study.protocol.spec
+
+    def words(field: str, raw: str | None, scale: str | None) -> str:
+        if raw is None:
+            return ""
+        value = json.loads(raw)
+        if scale is not None:
+            return level_text(spec, scale, value)
+        if isinstance(value, bool):
+            return "yes" if value else "no"
+        return str(value).replace("_", " ")
 
     with study.read() as s:
-        rating_ids = s.scalars(select(Rating.id).where(Rating.attempt_id == attempt_id)).all()
+        scales = dict(s.execute(select(Rating.id, Rating.scale).where(Rating.attempt_id == attempt_id)).all())
         q = (
             select(AuditEntry)
             .where(
                 or_(
                     (AuditEntry.table_name == "attempts") & (AuditEntry.row_id == attempt_id),
-                    (AuditEntry.table_name == "ratings") & AuditEntry.row_id.in_(rating_ids),
+                    (AuditEntry.table_name == "ratings") & AuditEntry.row_id.in_(list(scales)),
                 )
             )
             .order_by(AuditEntry.id)
         )
-        return [
-            AuditView(at=e.at, actor=e.actor, action=e.action, table_name=e.table_name, row_id=e.row_id,
-                      field=e.field, old_value=e.old_value, new_value=e.new_value, reason=e.reason)
-            for e in s.scalars(q).all()
-        ]  # fmt: skip
+        out = []
+        for e in s.scalars(q).all():
+            scale = scales.get(e.row_id) if e.table_name == "ratings" else None
+            if (
+                e.action != "update"
+                or (scale is None and e.field not in AUDITED)
+                or (scale and e.field != "level")
+            ):
+                continue
+            what = spec.rating(scale).label if scale else AUDITED[e.field or ""]
+            out.append(AuditView(at=e.at, actor=e.actor, action=e.action, what=what,
+                                 old_value=words(e.field or "", e.old_value, scale),
+                                 new_value=words(e.field or "", e.new_value, scale), reason=e.reason))  # fmt: skip
+        return out
 
 
-def participant_record(study: StudyHandle, pseudonym: str) -> dict[str, Any]:
+def participant_record(study: StudyHandle, pseudonym: str) -> ParticipantInfo:
     """A participant's registry entry as a face shows it (no identity is stored, only the pseudonym)."""
     with study.read() as s:
-        p: Participant = participant_row(s, study, pseudonym)
-        return {
-            "pseudonym": p.pseudonym,
-            "sex": p.sex,
-            "height_cm": p.height_cm,
-            "arm_length_cm": p.arm_length_cm,
-            "handedness": p.handedness,
-            "simulated": p.simulated,
-            "consent_form_version": p.consent_form_version,
-            "consent_date": p.consent_date,
-            "consent_obtained_by": p.consent_obtained_by,
-            "withdrawn": p.withdrawn_at is not None,
-            "withdrawal_reason": p.withdrawal_reason,
-        }
+        return participant_info(s, participant_row(s, study, pseudonym))

@@ -27,6 +27,8 @@ def number(
 ) -> float:
     """`value` as a finite float within [lo, hi], or a UserError naming `name`, the range and what was given
     (a FieldError for ``field`` where the value belongs to one field of a form or command)."""
+    if isinstance(value, str) and not value.strip():
+        raise _error(name, field, "is required (a number)")
     try:
         x = float(value)
     except (TypeError, ValueError):

@@ -48,6 +48,14 @@ class PreflightError(RuntimeError):
     """The trial cannot start (no checkpoint, device not connected, ...); nothing was written, it stays pending."""
 
 
+class CheckpointProblem(PreflightError):
+    """The method cannot be loaded: no checkpoint, one that does not load, one for another method."""
+
+
+class BackendProblem(PreflightError):
+    """The backend (the rig's devices, the simulator) did not connect."""
+
+
 @dataclass(frozen=True)
 class LoadedMethod:
     """A method ready to run: its policy, whether TA is on, and what it was loaded from."""
@@ -177,11 +185,16 @@ class TrialExecutor:
         return self.settings.pacing == "realtime"
 
     def preflight(self, plan: TrialPlan) -> LoadedMethod:
-        loaded = self.load_method(plan.method)  # raises PreflightError (e.g. checkpoint missing)
+        try:
+            loaded = self.load_method(plan.method)
+        except CheckpointProblem:
+            raise
+        except PreflightError as exc:  # the loader's refusal: the method cannot be loaded
+            raise CheckpointProblem(str(exc)) from exc
         try:
             self.backend.connect()
         except Exception as exc:  # a device that does not answer: the trial stays pending
-            raise PreflightError(f"backend {self.backend.name} did not connect: {exc}") from exc
+            raise BackendProblem(f"backend {self.backend.name} did not connect: {exc}") from exc
         return loaded
 
     def prepare(self, plan: TrialPlan, loaded: LoadedMethod) -> Controller:

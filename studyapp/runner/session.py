@@ -12,7 +12,7 @@ from typing import Any
 
 from protocols import vocabulary as V
 from studyapp.runner.events import RunnerEvent
-from studyapp.runner.executor import LoopSettings, PreflightError, StopRequest
+from studyapp.runner.executor import LoadedMethod, LoopSettings, PreflightError, StopRequest
 from studyapp.runner.registry import SIMULATED_BACKENDS, make_adapter_factory, make_backend
 from studyapp.runner.trial import AttemptResult, TrialRunner
 from studyapp.study.attempts import recover_interrupted
@@ -201,9 +201,12 @@ class TrialSession:
     def simulated(self) -> bool:
         return bool(self.backend.simulated)
 
-    def preflight(self, trial_id: int) -> None:
+    def preflight(self, trial_id: int) -> LoadedMethod:
         """Load the trial's checkpoint and connect the backend now (PreflightError with the reason)."""
-        self.runner.preflight(trial_id)
+        return self.runner.preflight(trial_id)[1]
+
+    def warm_up(self, trial_id: int, loaded: LoadedMethod):  # -> WarmUp
+        return self.runner.warm_up(trial_id, loaded)
 
     def run_trial(
         self, trial_id: int, stop: StopRequest | None = None, *, rerun: bool = False

@@ -115,6 +115,17 @@ class TrialRunner:
     def settings(self) -> LoopSettings:
         return self.executor.settings
 
+    def warm_up(self, trial_id: int, loaded: LoadedMethod):  # -> studyapp.runner.warmup.WarmUp
+        """Time the trial's method on this machine now (nothing moves); see studyapp/runner/warmup.py."""
+        from studyapp.runner.warmup import warm_up
+
+        return warm_up(
+            self.study.protocol.spec,
+            loaded.policy,
+            use_adaptation=loaded.use_adaptation,
+            prediction_horizon=loaded.prediction_horizon,
+        )
+
     def preflight(self, trial_id: int) -> tuple[TrialPlan, LoadedMethod]:
         """The trial's plan, its method loaded and the backend connected; PreflightError (with the reason, also
         as an event) when it cannot start. Writes nothing."""

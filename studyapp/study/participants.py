@@ -34,6 +34,14 @@ class ParticipantInfo:
     withdrawal_reason: str | None
     trials_done: int
     trials_total: int
+    consent_form_version: str | None = None
+    consent_date: str | None = None
+    consent_obtained_by: str | None = None
+
+    @property
+    def kind(self) -> str:
+        """real, virtual (simulated trials, the simulator's outcomes) or rehearsal (virtual, outcomes by hand)."""
+        return "rehearsal" if self.rehearsal else ("virtual" if self.simulated else "real")
 
 
 def pseudonym_for(slot: int) -> str:
@@ -119,7 +127,7 @@ def enrol(
         )
         s.add(p)
         s.flush()
-        return _participant_info(s, p)
+        return participant_info(s, p)
 
 
 def _consent_date(text: str) -> str:
@@ -133,7 +141,7 @@ def _consent_date(text: str) -> str:
     return given.isoformat()
 
 
-def _participant_info(s: Session, p: Participant) -> ParticipantInfo:
+def participant_info(s: Session, p: Participant) -> ParticipantInfo:
     trials = s.scalars(select(Trial.status).join(Condition).where(Condition.slot_id == p.slot_id)).all()
     return ParticipantInfo(
         pseudonym=p.pseudonym,
@@ -149,6 +157,9 @@ def _participant_info(s: Session, p: Participant) -> ParticipantInfo:
         withdrawal_reason=p.withdrawal_reason,
         trials_done=sum(t in ("completed", "skipped") for t in trials),
         trials_total=len(trials),
+        consent_form_version=p.consent_form_version,
+        consent_date=p.consent_date,
+        consent_obtained_by=p.consent_obtained_by,
     )
 
 
@@ -157,13 +168,13 @@ def list_participants(study: StudyHandle) -> list[ParticipantInfo]:
         ps = s.scalars(
             select(Participant).where(Participant.study_id == study.study_id).order_by(Participant.pseudonym)
         ).all()
-        return [_participant_info(s, p) for p in ps]
+        return [participant_info(s, p) for p in ps]
 
 
 def withdraw(study: StudyHandle, pseudonym: str, reason: str, *, actor: str | None = None) -> ParticipantInfo:
     """Withdraw a participant: their finished trials are kept, no further attempt can be started."""
     if not reason.strip():
-        raise UserError("--reason must say why the participant is withdrawn")
+        raise FieldError("reason", "say why the participant is withdrawn")
     with study.session(actor=actor, reason=reason) as s:
         p = participant_row(s, study, pseudonym)
         if p.withdrawn_at is not None:
@@ -171,4 +182,4 @@ def withdraw(study: StudyHandle, pseudonym: str, reason: str, *, actor: str | No
         p.withdrawn_at = datetime.now(UTC)
         p.withdrawal_reason = reason
         s.flush()
-        return _participant_info(s, p)
+        return participant_info(s, p)

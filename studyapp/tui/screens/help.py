@@ -1,23 +1,37 @@
-"""F1: every key of the screen it was opened from (the app's keys included), and how a session goes."""
+"""F1: the keys of the screen it was opened from and the app's own keys, each with why it cannot act now where it
+cannot, and how a session goes. Textual's own keys (scrolling, copying, focus) are not listed: they are the
+widgets', not the study's."""
 
 from __future__ import annotations
 
 from typing import ClassVar
 
+from rich.table import Table
 from textual.app import ComposeResult
 from textual.binding import Binding, BindingType
 from textual.containers import VerticalScroll
 from textual.screen import ModalScreen, Screen
-from textual.widgets import DataTable, Static
+from textual.widgets import Static
+
+from studyapp.tui.widgets import StopBar
 
 FLOW = (
     "A day's session: Participants (p) -> enrol (a) -> enter opens the session -> the preflight checklist "
-    "(g garment on, y participant ready) -> s starts the trial -> space stops it at any moment -> o enters "
-    "the outcome, read back before commit -> e corrects a value later (with a reason, audited). "
-    "Demonstrations and training (t): n records on the simulated robot (keyboard w/s a/d r/f move, u/o i/k j/l "
-    "turn; space done, x drop, e re-record, esc stop), g trains in a background process, c cancels, b bundles. "
+    "(g garment on, y participant ready) -> s starts the trial -> F2 (or space outside a text field) stops it at "
+    "any moment; then say why, and whether it counts -> o enters the outcome, read back before commit -> e "
+    "corrects a value later (with a reason, audited) -> v replays a trial. The app's stop is a software stop "
+    "beside the rig's hardware emergency stop, never instead of it: keep the hardware stop within reach. "
     "ctrl+p opens the command palette. Every action has a CLI equivalent (studyapp --help)."
 )
+
+
+def own_bindings(node: object) -> list[Binding]:
+    """The bindings a class of this app declares itself (not Textual's, nor the widgets')."""
+    out: list[Binding] = []
+    for cls in type(node).__mro__:
+        if cls.__module__.startswith("studyapp."):
+            out += [b for b in cls.__dict__.get("BINDINGS", []) if isinstance(b, Binding)]
+    return out
 
 
 class HelpScreen(ModalScreen[None]):
@@ -29,26 +43,33 @@ class HelpScreen(ModalScreen[None]):
         self.under = under
 
     def compose(self) -> ComposeResult:
+        name = getattr(self.under, "HELP_NAME", type(self.under).__name__.removesuffix("Screen"))
         with VerticalScroll(classes="dialog"):
-            yield Static(f"Keys of {type(self.under).__name__.removesuffix('Screen')}", classes="title")
-            yield DataTable(id="keys", cursor_type="none", zebra_stripes=True)
+            yield Static(f"Keys of {name}", classes="title")
+            yield Static(id="keys")
             yield Static(FLOW, classes="hint")
+        yield StopBar()
 
     def on_mount(self) -> None:
-        table = self.query_one(DataTable)
-        table.add_columns("key", "does", "now")
-        seen = set()
-        # this screen's keys first, then the app's, then the widgets' own (scrolling, focus)
-        order = {self.under: 0, self.app: 1}
-        bindings = sorted(self.under.active_bindings.values(), key=lambda a: order.get(a.node, 2))
-        for active in bindings:
-            b = active.binding
-            if b.action in seen:
-                continue
-            seen.add(b.action)
-            label = b.description or b.action.replace("_", " ")
-            table.add_row(self.app.get_key_display(b), label, "" if active.enabled else "(not now)")
+        # a Rich table: long reasons wrap inside their column instead of being cut
+        table = Table(box=None, expand=True, show_edge=False, pad_edge=False)
+        table.add_column("key", no_wrap=True, style="bold")
+        table.add_column("does", ratio=2)
+        table.add_column("now", ratio=3, style="yellow")
+        seen: set[str] = set()
+        for node in (self.under, self.app):
+            for b in own_bindings(node):
+                if b.action in seen or b.action == "stop_robot_space":
+                    continue
+                seen.add(b.action)
+                why = self.app.refusal_of(node, b.action)  # type: ignore[attr-defined]
+                keys = ", ".join(self.app.get_key_display(Binding(k.strip(), "")) for k in b.key.split(","))
+                label = b.description or b.action.replace("_", " ")
+                if b.action == "stop_robot":
+                    keys, label = f"{keys}, space", "STOP the robot (space: where no text field has focus)"
+                table.add_row(keys, label, self.app.blind(why) if why else "")
         table.add_row("ctrl+p", "command palette", "")
+        self.query_one("#keys", Static).update(table)
 
     def action_close(self) -> None:
         self.dismiss(None)

@@ -1,13 +1,16 @@
 """The live trial view: phase, dressing progress, force and momentum against their limits (plots), the stall
-timer, the adaptation correction (trusted or held), achieved loop rates, an event log, and the participant's
-motion cue. The runner runs in a thread worker; its events arrive as messages at <= 2 Hz and only update the
-widgets. Space (or x, or escape) stops the robot in the cycle the request arrives, at every moment.
+timer, whether the loop holds the protocol's rates, an event log, and the participant's motion cue. The runner
+runs in a thread worker; its events arrive as messages at <= 2 Hz and only update the widgets. The stop is the
+app's (F2, or space where no text field has focus): it reaches the runner in the cycle it arrives in, whatever is
+open, and the stop bar on every screen says the trial is running.
+
+What tells methods apart (the trajectory adaptation's correction, trusted or held, its rate, the chunk rate) is
+behind the engineering panel (``e``), opened deliberately and recorded in the access log; it is never on the
+participant-facing cue, and in a blinded study it asks first.
 
 Drawing shares the control thread's process (and, on two cores, its CPU), so it is kept cheap: every widget of
-the view has a fixed size, a widget is updated only when its text changed, and updates ask for no layout pass
-(Textual's layout and full-screen render were most of the app's cost while a trial ran), and the view draws
-twice a second: on two cores, drawing at 5 Hz cost the loop ~17 % of its rate and at 2 Hz ~8 % (issue #17's
-note). The stop key does not wait for drawing."""
+the view has a fixed size, a widget is updated only when its text changed, updates ask for no layout pass, and
+the view draws twice a second (issue #17's note: 5 Hz cost the loop ~17 % of its rate on two cores, 2 Hz ~8 %)."""
 
 from __future__ import annotations
 
@@ -18,12 +21,14 @@ from textual.app import ComposeResult
 from textual.binding import Binding, BindingType
 from textual.containers import Horizontal, Vertical
 from textual.screen import Screen
-from textual.widgets import Footer, Header, Log, ProgressBar, Sparkline, Static
+from textual.widgets import Header, Log, ProgressBar, Sparkline, Static
 
 from studyapp.live import EventThrottle, InOrder, LiveState, motion_cue
+from studyapp.study.participants import ParticipantInfo
 from studyapp.study.schedule import ScheduleRow
 from studyapp.tui.guard import describe
 from studyapp.tui.messages import RunnerEvents, TrialDone
+from studyapp.tui.widgets import StopBar
 
 DRAW_INTERVAL_S = 0.5  # runner events reach the view in batches at this interval (any non-telemetry at once)
 
@@ -31,7 +36,7 @@ CORRECTION_WORDS = {
     "fresh": "[green]fresh, trusted[/green]",
     "held": "[yellow]held (not trusted)[/yellow]",
     "repeated": "repeated (computing)",
-    "off": "off (method without TA)",
+    "off": "off (no trajectory adaptation)",
     "stale": "[red]stale: holding target[/red]",
 }
 
@@ -46,20 +51,24 @@ def _vs_limit(value: float | None, limit: float | None, unit: str) -> str:
     return f"[{colour}]{value:6.1f}[/{colour}] / {limit:g} {unit}"
 
 
+def _hz(value: float | None) -> str:
+    return "–" if value is None else f"{value:.1f}"
+
+
 class LiveTrialScreen(Screen[str]):
     CSS_PATH = "live.tcss"
+    HELP_NAME = "the live trial"
     BINDINGS: ClassVar[list[BindingType]] = [
-        Binding("space", "stop", "STOP", priority=True),
-        Binding("x", "stop", "Stop", show=False, priority=True),
-        Binding("escape", "escape", "Stop/Back", show=False, priority=True),
-        Binding("o", "outcome", "Enter outcome"),
+        Binding("e", "engineering", "Engineering"),
         # On the rig the operator tells the runner what the paper's operator saw (the simulator knows itself)
         Binding("i", "confirm('insertion')", "Hand in sleeve"),
         Binding("k", "confirm('dressed')", "Dressed"),
+        Binding("w", "explain_stop", "Why stopped"),
+        Binding("o", "outcome", "Outcome"),
         Binding("enter", "close", "Back"),
     ]
 
-    def __init__(self, row: ScheduleRow, person: dict[str, Any]) -> None:
+    def __init__(self, row: ScheduleRow, person: ParticipantInfo) -> None:
         super().__init__()
         from studyapp.runner.executor import StopRequest
 
@@ -70,6 +79,9 @@ class LiveTrialScreen(Screen[str]):
         self.result: Any = None
         self.error: str | None = None
         self.done = False
+        self.engineering = (
+            False  # the panel with what tells methods apart is closed until the operator opens it
+        )
         self._shown: dict[str, Any] = {}  # what each widget shows now (a widget is updated only on a change)
         self._motion_delay_s = 0.0  # the protocol's count-down before the participant moves (set on mount)
 
@@ -89,20 +101,27 @@ class LiveTrialScreen(Screen[str]):
                 yield Static(id="cue-headline")
                 yield Static(id="cue-beat")
                 yield Static(id="cue-detail")
+        yield Static(id="engineering-panel")
         yield Log(id="log", max_lines=200)
-        yield Footer()
+        yield StopBar()
+        from studyapp.tui.app import StudyFooter
+
+        yield StudyFooter()
+
+    @property
+    def who(self) -> str:
+        return f"{self.person.pseudonym}'s trial {self.row.number}"
 
     def on_mount(self) -> None:
         self._motion_delay_s = self.app.study.protocol.spec.phases.motion_delay_s or 0.0
-        self.app.trial_running = True
-        self.app.active_stop = self.stop
-        self.app.refresh_bindings()
+        self.query_one("#engineering-panel").display = False
+        self.app.trial_started(self.stop, self._stop_line())
         self.in_order = InOrder()
         self.throttle = EventThrottle(
             lambda batch: self.post_message(RunnerEvents(batch)), interval_s=DRAW_INTERVAL_S
         )
         self.app.set_event_sink(self.throttle)
-        self.query_one(Log).write_line(f"trial {self.row.trial_id}: preflight (loading the method)…")
+        self.query_one(Log).write_line(f"{self.who}: preflight (loading the method, warming up)…")
         self._draw()
         self._cue_timer = self.set_interval(0.25, self._draw_cue)
         # the throttle's trailing samples (a runner that went quiet) are fetched at the same rate
@@ -135,7 +154,7 @@ class LiveTrialScreen(Screen[str]):
             for e in batch:
                 self.state.apply(e)
         for line in self.state.log[before:]:
-            log.write_line(line)
+            log.write_line(self.app.blind(line))
         self._draw()
 
     def on_trial_done(self, message: TrialDone) -> None:
@@ -143,22 +162,35 @@ class LiveTrialScreen(Screen[str]):
         self.result = message.result
         self.error = message.error
         self.app.set_event_sink(None)
-        self.app.active_stop = None
         self.state.phase = "ended"
         log = self.query_one(Log)
         if message.error:
-            what = "preflight failed" if message.preflight else "trial failed"
-            log.write_line(f"{what}: {message.error}")
+            what = "not started" if message.preflight else "trial failed"
+            log.write_line(self.app.blind(f"{what}: {message.error}"))
             self.notify(message.error, title=what, severity="error", timeout=10)
         elif message.result is not None:
             r = message.result
             ratio = f", dressing ratio {r.dressing_ratio:.2f}" if r.dressing_ratio is not None else ""
-            committed = "SIMULATED outcome committed" if r.committed else "measure it now: press o"
-            log.write_line(f"result: {r.termination_reason}{ratio}; {committed}")
+            log.write_line(f"result: {r.termination_reason.replace('_', ' ')}{ratio}; {self._next_words()}")
+        self.app.trial_ended()
         self._draw()
         self._draw_cue()
-        self.app.trial_ended()
         self.refresh_bindings()
+        if self._awaiting("decision"):
+            self.action_explain_stop()
+
+    def _awaiting(self, what: str) -> bool:
+        return self.done and self.result is not None and self.result.awaiting == what
+
+    def _next_words(self) -> str:
+        r = self.result
+        if r.committed:
+            return "the SIMULATED outcome is committed"
+        if r.awaiting == "decision":
+            return "say why it was stopped, and whether it counts (w)"
+        if r.awaiting == "outcome":
+            return "measure the outcome now: press o"
+        return "the trial runs again (the protocol's rule for a stop)"
 
     # -- drawing (only what the state says; called per batch, <= ~2 Hz) ----------------------------------------
     def _show(self, widget_id: str, text: str, *, layout: bool = False) -> None:
@@ -168,29 +200,47 @@ class LiveTrialScreen(Screen[str]):
             self._shown[widget_id] = text
             self.query_one(f"#{widget_id}", Static).update(text, layout=layout)
 
-    def _draw(self) -> None:
+    def _stop_line(self) -> str:
+        if self.stop.is_set():
+            return f"■ STOPPING {self.who}: the robot halts in this control cycle"
+        return f"■ {self.who} RUNNING ({self.state.phase.replace('_', ' ')}, {self.state.t_s:.0f} s) · F2 or space: STOP"
+
+    def _head(self) -> str:
         s = self.state
         if self.done:
             if self.error:
-                head = f"[b red]NOT RUN[/b red] · {self.error}"
-            elif self.result is not None:
+                return f"[b red]NOT RUN[/b red] · {self.app.blind(self.error)}"
+            if self.result is not None:
                 head = f"[b]ENDED[/b] · {self.result.termination_reason.replace('_', ' ')}"
                 if self.result.committed:
-                    head += " · outcome [b]SIMULATED[/b], committed"
-                else:
-                    head += " · [b]awaiting outcome[/b]: press o"
-            else:
-                head = "[b]ENDED[/b]"
-        elif self.stop.is_set():
-            head = "[b red]STOPPING[/b red] · the robot halts in this cycle"
-        else:
-            head = f"[b]{s.phase.replace('_', ' ').upper()}[/b] · t {s.t_s:5.1f} s"
+                    return head + " · outcome [b]SIMULATED[/b], committed"
+                return head + f" · [b]{self._next_words()}[/b]"
+            return "[b]ENDED[/b]"
+        if self.stop.is_set():
+            return "[b red]STOPPING[/b red] · the robot halts in this cycle"
+        return f"[b]{s.phase.replace('_', ' ').upper()}[/b] · t {s.t_s:5.1f} s"
+
+    def _timing_words(self) -> str:
+        problems = self.state.timing_problems
+        if problems is None:
+            return "timing: lockstep (not judged)" if self.state.pacing == "lockstep" else "timing: –"
+        if not problems:
+            return "timing: [green]holding the protocol's rates[/green]"
+        detail = (
+            "; ".join(problems) if not self.app.blinded or self.engineering else "details: engineering panel"
+        )
+        return f"timing: [b red]DEGRADED[/b red], may not count as a trial of its method ({detail})"
+
+    def _draw(self) -> None:
+        s = self.state
         running = not (self.done or self.stop.is_set())
         self._show(
             "status",
-            f"Trial {self.row.trial_id} · method [b]{self.row.method_code}[/b] · {head}",
+            f"{self.who} · method [b]{self.row.method_code}[/b] · {self._head()}",
             layout=not running,
         )
+        if not self.done:
+            self.app.stop_line = self._stop_line()
         progress = round(max(0.0, min(1.0, s.dressing_ratio or 0.0)), 3)
         if self._shown.get("progress") != progress:
             self._shown["progress"] = progress
@@ -204,12 +254,19 @@ class LiveTrialScreen(Screen[str]):
             self.query_one("#force", Sparkline).data = list(s.force_history)
             self.query_one("#momentum", Sparkline).data = list(s.momentum_history)
         stall = _vs_limit(s.stall_s, s.stall_timeout_s, "s") if s.stall_s is not None else "–"
-        corr = CORRECTION_WORDS.get(s.correction or "", s.correction or "–")
-        if s.correction_mm is not None:
-            corr += f" {s.correction_mm:.1f} mm {s.correction_deg or 0.0:.1f}°"
         late = s.late_ticks if s.late_ticks is not None else "–"
-        rates = f"loop {_hz(s.tick_hz)} · TA {_hz(s.fresh_correction_hz)} · chunk {_hz(s.chunk_hz)} Hz · late {late}"
-        self._show("figures", f"stall {stall}\ncorrection {corr}\n{rates}")
+        self._show(
+            "figures", f"stall {stall}\nloop {_hz(s.tick_hz)} Hz · late ticks {late}\n{self._timing_words()}"
+        )
+        if self.engineering:
+            corr = CORRECTION_WORDS.get(s.correction or "", s.correction or "–")
+            if s.correction_mm is not None:
+                corr += f" {s.correction_mm:.1f} mm {s.correction_deg or 0.0:.1f}°"
+            self._show(
+                "engineering-panel",
+                f"[b]engineering[/b] · correction {corr} · TA {_hz(s.fresh_correction_hz)} Hz · chunks "
+                f"{_hz(s.chunk_hz)} Hz · stale {s.stale_commands if s.stale_commands is not None else '–'}",
+            )
 
     def _draw_cue(self) -> None:
         s = self.state
@@ -219,19 +276,28 @@ class LiveTrialScreen(Screen[str]):
         self._show("cue-detail", cue.detail)
 
     # -- keys -------------------------------------------------------------------------------------------------
-    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
-        # Hidden rather than greyed: while the robot moves the footer shows the stop key first and alone.
-        if action == "stop":
-            return not self.done
-        if action == "close":
-            return self.done
-        if action == "outcome":
-            return self.done and self.result is not None and not self.result.committed
-        if action == "confirm":  # rig only (hidden in simulation); greyed once the trial ended
+    def refusal(self, action: str, parameters: tuple[object, ...]) -> str | None:
+        if action == "close" and not self.done:
+            return "the live view stays in front until the trial has ended (F2 stops it)"
+        if action == "outcome" and not self._awaiting("outcome"):
+            return "nothing waits for a measured outcome" + (
+                "" if self.done else " yet: the trial is running"
+            )
+        if action == "explain_stop" and not self._awaiting("decision"):
+            return "only an operator stop is explained, once the trial has ended"
+        if action == "confirm":
             if self._operator_confirms() is None:
-                return False
-            return None if self.done else True
-        return True
+                return "the simulator sees insertion and dressing itself (the rig's operator confirms them)"
+            if self.done:
+                return "the trial has ended"
+        if action == "engineering" and self.engineering:
+            return "the engineering panel is open already"
+        return None
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        if action == "confirm" and self._operator_confirms() is None:
+            return False  # hidden in simulation: the footer keeps its room for the keys that act
+        return None if self.refusal(action, parameters) else True
 
     def _operator_confirms(self):  # the backend of this session, where insertion and dressing are confirmed
         backend = getattr(self.app.open_session(), "backend", None)
@@ -248,27 +314,61 @@ class LiveTrialScreen(Screen[str]):
             backend.confirm_dressed()
             self.query_one(Log).write_line("operator: the sleeve is on up to the shoulder")
 
-    def action_stop(self) -> None:
-        if self.done or self.stop.is_set():
+    def action_engineering(self) -> None:
+        if self.engineering:
             return
-        self.stop.request()
-        self.query_one(Log).write_line("STOP requested by the operator")
-        self._draw()
+        if self.app.blinded:
+            from studyapp.tui.screens.stop import ConfirmScreen
 
-    def action_escape(self) -> None:
-        if self.done:
-            self.action_close()
+            self.app.push_screen(
+                ConfirmScreen(
+                    "Open the engineering panel?",
+                    "It shows what tells methods apart (the trajectory adaptation's correction and rates). "
+                    "Opening it is recorded in the study's access log; keep it away from the participant.",
+                    "Open (recorded)",
+                ),
+                self._engineering_answer,
+            )
         else:
-            self.action_stop()
+            self._engineering_answer(True)
+
+    def _engineering_answer(self, yes: bool | None) -> None:
+        if not yes:
+            return
+        attempt = self.state.attempt_id or (self.result.attempt_id if self.result is not None else None)
+        self.app.open_engineering_panel(attempt)
+        self.engineering = True
+        self.query_one("#engineering-panel").display = True
+        self._draw()
+        self.refresh_bindings()
+
+    def action_explain_stop(self) -> None:
+        if not self._awaiting("decision"):
+            return
+        from studyapp.tui.screens.stop import StopDialog
+
+        self.app.push_screen(StopDialog(self.result.attempt_id, self.who), self._explained)
+
+    def _explained(self, now: str | None) -> None:
+        if now is None:
+            return
+        self.result = _with(self.result, awaiting="outcome" if now == "awaiting_outcome" else None)
+        self.query_one(Log).write_line(f"operator stop explained; the trial is {now.replace('_', ' ')}")
+        self._draw()
+        self.refresh_bindings()
+        if now == "awaiting_outcome":
+            self.action_outcome()
 
     def action_close(self) -> None:
         if self.done:
             self.dismiss("closed")
 
     def action_outcome(self) -> None:
-        if self.done:
+        if self._awaiting("outcome"):
             self.dismiss("outcome")
 
 
-def _hz(value: float | None) -> str:
-    return "–" if value is None else f"{value:.1f}"
+def _with(result: Any, **changes: Any) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(result, **changes)

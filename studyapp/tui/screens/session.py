@@ -1,72 +1,101 @@
-"""A participant's session: the 28 trials (block, garment, motion, blinded code, status), the current trial's card,
-the preflight checklist that gates the start key, and the doors to the live view, outcome entry and corrections.
-Only blinded method codes are shown: the participant may see this screen."""
+"""A participant's session: their trials (numbered in their schedule: block, garment, motion, blinded code, status,
+attempts), the current trial's card, the preflight checklist that gates the start key (headless:
+studyapp/preflight.py), and the doors to the live view, the stop's explanation, outcome entry, corrections and
+replays. Only blinded method codes are shown: the participant may see this screen. The store is read in a worker
+thread (a PostgreSQL study may be a network away); keys decide from what was read."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from textual import work
 from textual.app import ComposeResult
 from textual.binding import Binding, BindingType
 from textual.containers import Horizontal
+from textual.message import Message
 from textual.screen import Screen
-from textual.widgets import DataTable, Footer, Header, Static
+from textual.widgets import DataTable, Header, Static
 
+from studyapp.attempt import STOP_DECISIONS, STOP_REASONS
 from studyapp.overview import AttemptView, current_trial, participant_record, trial_attempts
+from studyapp.preflight import AUTOMATIC, CONFIRMED, LABELS, Checklist, run_checks
+from studyapp.study.outcomes import level_text
+from studyapp.study.participants import ParticipantInfo
 from studyapp.study.schedule import ScheduleRow, schedule_rows
 from studyapp.tui.guard import describe, guarded
-from studyapp.tui.messages import PreflightChecked
-
-CHECKS = ("backend", "checkpoint", "garment", "participant")
-CHECK_LABELS = {
-    "backend": "backend connected",
-    "checkpoint": "checkpoint loaded",
-    "garment": "garment on gripper",
-    "participant": "participant ready",
-}
+from studyapp.tui.widgets import StopBar
 
 
 def pretty(name: str) -> str:
     return name.replace("_", " ")
 
 
-def outcome_text(a: AttemptView | None) -> str:
-    if a is None:
-        return "no attempt yet"
+def attempt_text(spec: Any, a: AttemptView) -> str:
+    """One attempt as the card and the selected line say it: its number, how it ended, its outcome in words."""
+    head = f"attempt {a.number}: {pretty(a.status)}"
+    if a.termination_reason:
+        head += f", ended {pretty(a.termination_reason)}"
+    if a.stop_reason:
+        head += f" ({STOP_REASONS.get(a.stop_reason, a.stop_reason)}"
+        head += f"; {STOP_DECISIONS[a.stop_decision].split(' (')[0]})" if a.stop_decision else ")"
+    if a.timing_degraded:
+        head += " · [b]TIMING DEGRADED[/b]"
     if a.status != "completed":
-        return f"attempt {a.attempt_id}: {pretty(a.status)}" + (
-            f" ({pretty(a.termination_reason)})" if a.termination_reason else ""
-        )
+        return head
     flag = " [b][SIMULATED][/b]" if a.simulated or a.ratings_simulated else ""
-    ratings = ", ".join(f"{pretty(k)} {v}" for k, v in sorted(a.ratings.items()))
-    return (
-        f"attempt {a.attempt_id}{flag}: covered {a.covered_arm_length_cm:.1f} cm, ratio {a.dressing_ratio:.2f}, "
-        f"inserted {'yes' if a.insertion_success else 'no'}, {ratings}; ended {pretty(a.termination_reason or '?')}"
+    ratings = ", ".join(
+        f"{r.label.lower()} {level_text(spec, r.key, a.ratings.get(r.key))}" for r in spec.ratings
     )
+    return (
+        f"{head}{flag}: covered {a.covered_arm_length_cm:.1f} cm, ratio {a.dressing_ratio:.2f}, "
+        f"inserted {'yes' if a.insertion_success else 'no'}; {ratings}"
+    )
+
+
+@dataclass
+class SessionData:
+    person: ParticipantInfo
+    rows: list[ScheduleRow]
+    attempts: dict[int, list[AttemptView]]  # trial -> its attempts (only trials that have any)
+
+
+class SessionLoaded(Message):
+    def __init__(self, data: SessionData | None, error: str | None = None) -> None:
+        super().__init__()
+        self.data, self.error = data, error
+
+
+class ChecksDone(Message):
+    def __init__(self, checklist: Checklist) -> None:
+        super().__init__()
+        self.checklist = checklist
 
 
 class SessionScreen(Screen):
     CSS_PATH = "session.tcss"
+    HELP_NAME = "the session"
     BINDINGS: ClassVar[list[BindingType]] = [
-        Binding("s", "start", "Start trial"),
+        Binding("s", "start", "Start"),
         Binding("g", "tick('garment')", "Garment on"),
-        Binding("y", "tick('participant')", "Ready"),
-        Binding("c", "check", "Re-check", show=False),
+        Binding("y", "tick('ready')", "Ready"),
+        Binding("w", "explain_stop", "Why stopped"),
         Binding("o", "outcome", "Outcome"),
         Binding("e", "correct", "Correct"),
-        Binding("escape", "back", "Back"),
+        Binding("v", "replay", "Replay"),
+        Binding("c", "check", "Re-check", show=False),
+        Binding("escape", "back", "Back", show=False),
     ]
 
     def __init__(self, pseudonym: str) -> None:
         super().__init__()
         self.pseudonym = pseudonym
-        self.rows: list[ScheduleRow] = []
+        self.data: SessionData | None = None
         self.current: ScheduleRow | None = None
-        self.checks: dict[str, bool | None] = {}
-        self.check_notes: dict[str, str] = {}
-        self._checked_trial: int | None = None
-        self.refused: str | None = None  # the session may not run this participant here (not a tick to undo)
+        self.checklist: Checklist | None = None
+        self._then: str | None = (
+            None  # what the live view asked for when it closed ("outcome"), once reloaded
+        )
 
     def compose(self) -> ComposeResult:
         yield Header()
@@ -76,7 +105,10 @@ class SessionScreen(Screen):
             yield Static(id="checklist")
         yield DataTable(id="schedule", cursor_type="row", zebra_stripes=True)
         yield Static(id="selected")
-        yield Footer()
+        yield StopBar()
+        from studyapp.tui.app import StudyFooter
+
+        yield StudyFooter()
 
     def on_mount(self) -> None:
         self.query_one(DataTable).add_columns(
@@ -86,218 +118,288 @@ class SessionScreen(Screen):
     def on_screen_resume(self) -> None:
         self.reload()
 
-    # -- reading the store ------------------------------------------------------------------------------------
-    @guarded
+    # -- reading the store (a worker thread) -------------------------------------------------------------------
     def reload(self) -> None:
+        self._load()
+
+    @work(thread=True, exclusive=True, group="session-load", exit_on_error=False)
+    def _load(self) -> None:
         study = self.app.study
-        self.person = participant_record(study, self.pseudonym)
-        self.rows = schedule_rows(study, self.pseudonym)
-        self.current = None if self.person["withdrawn"] else current_trial(self.rows, self.pseudonym)
-        p = self.person
-        kind = "virtual" if p["simulated"] else f"consent v{p['consent_form_version']}"
-        done = sum(r.status in ("completed", "skipped") for r in self.rows)
+        try:
+            rows = schedule_rows(study, self.pseudonym)
+            data = SessionData(
+                person=participant_record(study, self.pseudonym),
+                rows=rows,
+                attempts={r.trial_id: trial_attempts(study, r.trial_id) for r in rows if r.attempts},
+            )
+        except Exception as exc:
+            self.post_message(SessionLoaded(None, describe(exc)))
+            return
+        self.post_message(SessionLoaded(data))
+
+    def on_session_loaded(self, message: SessionLoaded) -> None:
+        if message.data is None:
+            self.notify(message.error or "the session could not be read", severity="error", timeout=8)
+            return
+        self.data = d = message.data
+        p = d.person
+        self.current = None if p.withdrawn else current_trial(d.rows, self.pseudonym)
+        kind = {"real": f"consent v{p.consent_form_version}", "virtual": "virtual", "rehearsal": "rehearsal (virtual; "
+                "outcomes by hand)"}[p.kind]  # fmt: skip
+        done = sum(r.status in ("completed", "skipped") for r in d.rows)
         self.query_one("#who", Static).update(
-            f"[b]{p['pseudonym']}[/b] · sex {p['sex']} · {p['height_cm']:g} cm · arm {p['arm_length_cm']:g} cm"
-            f" · {kind} · {done}/{len(self.rows)} done"
-            + (f" · [b]WITHDRAWN[/b]: {p['withdrawal_reason']}" if p["withdrawn"] else "")
+            f"[b]{p.pseudonym}[/b] · sex {p.sex} · {p.height_cm:g} cm · arm {p.arm_length_cm:g} cm · {kind} · "
+            f"{done}/{len(d.rows)} done"
+            + (f" · [b]WITHDRAWN[/b]: {p.withdrawal_reason}" if p.withdrawn else "")
         )
         table = self.query_one(DataTable)
         keep = table.cursor_row
         table.clear()
-        for r in self.rows:
+        for r in d.rows:
             mark = "▶" if self.current is not None and r.trial_id == self.current.trial_id else ""
-            table.add_row(mark, str(r.trial_id), str(r.block), r.garment, pretty(r.motion),
-                          r.method_code, pretty(r.status), str(r.attempts), key=str(r.trial_id))  # fmt: skip
-        if self.current is not None and self._checked_trial != self.current.trial_id:
-            table.move_cursor(row=self.rows.index(self.current))
+            table.add_row(mark, str(r.number), str(r.block), r.garment, pretty(r.motion), r.method_code,
+                          pretty(r.status), str(r.attempts), key=str(r.trial_id))  # fmt: skip
+        if self.current is not None and (
+            self.checklist is None or self.checklist.trial_id != self.current.trial_id
+        ):
+            table.move_cursor(row=d.rows.index(self.current))
             self._new_checklist()
-        elif self.rows:
-            table.move_cursor(row=min(keep, len(self.rows) - 1))
+        elif d.rows:
+            table.move_cursor(row=min(keep, len(d.rows) - 1))
         self._draw_card()
         self._draw_selected()
         self.refresh_bindings()
+        then, self._then = self._then, None
+        if then == "outcome":
+            self.action_outcome()
 
+    # -- the preflight checklist ------------------------------------------------------------------------------
     def _new_checklist(self) -> None:
-        """A fresh checklist for the current trial; backend and checkpoint are checked in the background."""
-        assert self.current is not None
-        self._checked_trial = self.current.trial_id
-        self.refused = None
-        simulated = self.app.simulated_backend
-        self.checks = {
-            "backend": None,
-            "checkpoint": None,
-            "garment": bool(simulated),
-            "participant": bool(self.person["simulated"]),
-        }
-        self.check_notes = {
-            "garment": "(sim)" if simulated else "[g]",
-            "participant": "(virtual)" if self.person["simulated"] else "[y]",
-        }
+        assert self.current is not None and self.data is not None
+        self.checklist = Checklist(
+            trial_id=self.current.trial_id,
+            real_participant=self.data.person.kind == "real",
+            simulated_backend=self.app.simulated_backend,
+        )
         if self.current.status == "pending":
-            self.check_notes["backend"] = self.check_notes["checkpoint"] = "checking…"
-            self._preflight(self.current.trial_id)
+            self._checks(self.checklist)
 
     @work(thread=True, exclusive=True, group="preflight", exit_on_error=False)
-    def _preflight(self, trial_id: int) -> None:
-        from studyapp.live import session_preflight
-        from studyapp.runner.session import check_can_run
-
+    def _checks(self, checklist: Checklist) -> None:
         try:
-            # a real participant on a simulated backend (or a changed protocol file) is refused before anything
-            check_can_run(self.app.study, self.pseudonym, simulated_backend=self.app.simulated_backend)
-        except Exception as exc:
-            self.post_message(PreflightChecked(trial_id, describe(exc), which="participant"))
-            return
-        try:
-            session_preflight(self.app.trial_session(), trial_id)
-        except Exception as exc:
-            text = describe(exc)
-            which = "checkpoint" if "checkpoint" in text or "not available" in text else "backend"
-            self.post_message(PreflightChecked(trial_id, text, which=which))
-            return
-        self.post_message(PreflightChecked(trial_id, None))
+            run_checks(self.app.study, self.app.trial_session(), checklist, self.pseudonym)
+        except Exception as exc:  # a session that cannot be built (no simulator): the backend's check fails
+            checklist.checks["backend"].ok, checklist.checks["backend"].note = False, describe(exc)
+        self.post_message(ChecksDone(checklist))
 
-    def on_preflight_checked(self, message: PreflightChecked) -> None:
-        if message.trial_id != self._checked_trial:
-            return
-        for name in ("backend", "checkpoint"):
-            self.checks[name] = True if message.error is None else None
-            self.check_notes[name] = ""
-        if message.error is not None and message.which is not None:
-            self.checks[message.which] = False
-            self.check_notes[message.which] = message.error
-            self.refused = message.error if message.which == "participant" else None
-        self._draw_card()
-        self.refresh_bindings()
+    def on_checks_done(self, message: ChecksDone) -> None:
+        if message.checklist is self.checklist:
+            self._draw_card()
+            self.refresh_bindings()
 
     # -- drawing ----------------------------------------------------------------------------------------------
     def _draw_card(self) -> None:
-        card = self.query_one("#card", Static)
-        checklist = self.query_one("#checklist", Static)
-        r = self.current
-        if r is None:
+        card, checklist = self.query_one("#card", Static), self.query_one("#checklist", Static)
+        r, d = self.current, self.data
+        if r is None or d is None:
             card.update(
-                "[b]No trial to run[/b]\n" + ("withdrawn" if self.person["withdrawn"] else "all trials done")
+                "[b]No trial to run[/b]\n" + ("withdrawn" if d and d.person.withdrawn else "all trials done")
             )
             checklist.update("")
             return
+        block_size = len(self.app.study.protocol.spec.methods)
+        attempts = d.attempts.get(r.trial_id, [])
         card.update(
-            f"[b]Current trial {r.trial_id}[/b] (block {r.block}, {r.order} of 7)\n"
+            f"[b]Trial {r.number} of {len(d.rows)}[/b] (block {r.block}, method {r.order} of {block_size})\n"
             f"garment  {r.garment}\nmotion   {pretty(r.motion)}\nmethod   [b]{r.method_code}[/b] (blinded)\n"
-            f"status   {pretty(r.status)}" + (f", {r.attempts} attempt(s) so far" if r.attempts else "")
+            f"status   {pretty(r.status)}" + (f", {len(attempts)} attempt(s) so far" if attempts else "")
         )
+        if r.status == "stopped":
+            checklist.update("[b]Stopped by the operator[/b]\nsay why, and whether it counts: press [b]w[/b]")
+            return
         if r.status == "awaiting_outcome":
-            checklist.update("[b]Waiting for the outcome[/b]\nmeasure the covered arm length and ask for the\n"
+            checklist.update("[b]Waiting for the outcome[/b]\nmeasure the covered arm length and ask for the "
                              "ratings, then press [b]o[/b]")  # fmt: skip
             return
-        lines = ["[b]Preflight[/b]" + ("  ready: press [b]s[/b]" if self.ready else "")]
-        for name in CHECKS:
-            state = self.checks.get(name)
-            box = "[green]✓[/green]" if state else ("[red]✗[/red]" if state is False else "·")
-            note = self.check_notes.get(name, "")
-            lines.append(f"{box} {CHECK_LABELS[name]} {note}".rstrip())
+        c = self.checklist
+        if c is None:
+            checklist.update("")
+            return
+        waiting = c.waiting_for()
+        lines = ["[b]Preflight[/b] " + ("ready: press [b]s[/b]" if c.ready else "")]
+        for name in (*AUTOMATIC, *CONFIRMED):
+            state = c.checks[name]
+            box = "[green]✓[/green]" if state.ok else ("[red]✗[/red]" if state.ok is False else "·")
+            key = {"garment": " [g]", "ready": " [y]"}.get(name, "") if state.ok is None else ""
+            note = self.app.blind(state.note) if state.note else ""
+            if name == "machine" and self.app.blinded and state.note and "adaptation" in state.note:
+                note = "too slow now (figures: engineering panel, e on the live view)" if not state.ok else ""
+            lines.append(
+                f"{box} {LABELS[name]}{key}" + (f": {note}" if note and state.ok is not True else "")
+            )
+        if waiting and not c.ready:
+            lines.append(f"[dim]{self.app.blind(waiting)}[/dim]")
         checklist.update("\n".join(lines))
 
     def _selected_row(self) -> ScheduleRow | None:
         table = self.query_one(DataTable)
-        if not self.rows or table.cursor_row >= len(self.rows):
+        rows = self.data.rows if self.data else []
+        if not rows or table.cursor_row >= len(rows):
             return None
-        return self.rows[table.cursor_row]
+        return rows[table.cursor_row]
 
-    def _selected_attempt(self) -> AttemptView | None:
+    def _selected_attempts(self) -> list[AttemptView]:
         r = self._selected_row()
-        if r is None or not r.attempts:
-            return None
-        attempts = trial_attempts(self.app.study, r.trial_id)
+        return [] if r is None or self.data is None else self.data.attempts.get(r.trial_id, [])
+
+    def _shown_attempt(self) -> AttemptView | None:
+        attempts = self._selected_attempts()
         accepted = [a for a in attempts if a.accepted]
-        return accepted[-1] if accepted else attempts[-1]
+        return accepted[-1] if accepted else (attempts[-1] if attempts else None)
 
     def _draw_selected(self) -> None:
         r = self._selected_row()
-        text = "" if r is None else f"trial {r.trial_id}: {outcome_text(self._selected_attempt())}"
+        if r is None:
+            self.query_one("#selected", Static).update("")
+            return
+        spec = self.app.study.protocol.spec
+        attempts = self._selected_attempts()
+        text = f"trial {r.number}: " + (
+            " · ".join(attempt_text(spec, a) for a in attempts) or "no attempt yet"
+        )
         self.query_one("#selected", Static).update(text)
 
     def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
         self._draw_selected()
         self.refresh_bindings()
 
-    # -- actions ----------------------------------------------------------------------------------------------
-    @property
-    def ready(self) -> bool:
-        return (
-            self.current is not None
-            and self.current.status == "pending"
-            and all(self.checks.get(c) for c in CHECKS)
-            and not self.refused
-            and not self.app.trial_running
-        )
-
-    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+    # -- keys -------------------------------------------------------------------------------------------------
+    def refusal(self, action: str, parameters: tuple[object, ...]) -> str | None:
+        r, c = self.current, self.checklist
+        if self.data is None:
+            return "the session is still being read"
         if action == "start":
-            return True if self.ready else None
-        if action == "tick" or action == "check":
-            return True if self.current is not None and self.current.status == "pending" else None
+            if self.app.busy:
+                return "something is moving the robot already"
+            if r is None:
+                return "no trial to run: " + (
+                    "the participant is withdrawn" if self.data.person.withdrawn else "all done"
+                )
+            if r.status != "pending":
+                return f"trial {r.number} is {pretty(r.status)}: " + {
+                    "stopped": "say why it was stopped first (w)",
+                    "awaiting_outcome": "enter its outcome first (o)",
+                }.get(r.status, "it does not run now")
+            return None if c is not None and c.ready else (c.waiting_for() if c else "preflight has not run")
+        if action == "tick":
+            if r is None or r.status != "pending" or c is None:
+                return "no trial waits for its preflight"
+            return c.confirmable(str(parameters[0]))
+        if action == "check":
+            return None if r is not None and r.status == "pending" else "no trial waits for its preflight"
+        if action == "explain_stop":
+            return (
+                None
+                if self._stopped() is not None
+                else "no trial of this participant waits for a stop's explanation"
+            )
         if action == "outcome":
-            return True if self._awaiting() is not None else None
+            return (
+                None if self._awaiting() is not None else "no trial of this participant waits for its outcome"
+            )
         if action == "correct":
-            a = self._selected_attempt() if self.rows else None
-            return True if a is not None and a.status == "completed" else None
-        return True
-
-    def _awaiting(self) -> AttemptView | None:
-        for r in [self._selected_row(), self.current]:
-            if r is not None and r.status == "awaiting_outcome":
-                waiting = [
-                    a for a in trial_attempts(self.app.study, r.trial_id) if a.status == "awaiting_outcome"
-                ]
-                if waiting:
-                    return waiting[-1]
+            a = self._shown_attempt()
+            return (
+                None
+                if a is not None and a.status == "completed"
+                else "the selected trial has no committed outcome"
+            )
+        if action == "replay":
+            return None if self._selected_attempts() else "the selected trial has no attempt to replay yet"
         return None
 
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        return None if self.refusal(action, parameters) else True
+
+    def _waiting(self, status: str) -> AttemptView | None:
+        if self.data is None:
+            return None
+        for r in [self._selected_row(), self.current]:
+            if r is not None and r.status == status:
+                found = [a for a in self.data.attempts.get(r.trial_id, []) if a.status == status]
+                if found:
+                    return found[-1]
+        return None
+
+    def _awaiting(self) -> AttemptView | None:
+        return self._waiting("awaiting_outcome")
+
+    def _stopped(self) -> AttemptView | None:
+        return self._waiting("stopped")
+
+    def _row_of(self, trial_id: int) -> ScheduleRow:
+        assert self.data is not None
+        return next(r for r in self.data.rows if r.trial_id == trial_id)
+
     def action_tick(self, name: str) -> None:
-        if name == "participant" and self.refused:
-            self.notify(self.refused, title="cannot run this participant here", severity="warning")
+        if self.checklist is None:
             return
-        self.checks[name] = not self.checks.get(name)
+        try:
+            self.checklist.toggle(name)
+        except Exception as exc:
+            self.notify(describe(exc), severity="warning")
         self._draw_card()
         self.refresh_bindings()
 
     def action_check(self) -> None:
-        self._checked_trial = None
+        self.checklist = None
         self.reload()
 
     @guarded
     def action_start(self) -> None:
-        if not self.ready or self.current is None:
+        if self.refusal("start", ()) is not None or self.current is None or self.data is None:
             return
         from studyapp.tui.screens.live import LiveTrialScreen
 
-        self.app.push_screen(LiveTrialScreen(self.current, self.person), self._after_trial)
+        self.app.push_screen(LiveTrialScreen(self.current, self.data.person), self._after_trial)
 
     def _after_trial(self, result: Any) -> None:
-        self._checked_trial = None
+        self.checklist = None
+        self._then = result
         self.reload()
-        if result == "outcome":
-            self.action_outcome()
+
+    @guarded
+    def action_explain_stop(self) -> None:
+        a = self._stopped()
+        if a is None:
+            return
+        from studyapp.tui.screens.stop import StopDialog
+
+        row = self._row_of(a.trial_id)
+        self.app.push_screen(
+            StopDialog(a.attempt_id, f"{self.pseudonym}'s trial {row.number}"), lambda _: self.reload()
+        )
 
     @guarded
     def action_outcome(self) -> None:
         a = self._awaiting()
-        if a is None:
+        if a is None or self.data is None:
             return
         from studyapp.tui.screens.outcome import OutcomeScreen
 
-        row = next(r for r in self.rows if r.trial_id == a.trial_id)
-        self.app.push_screen(OutcomeScreen(a, row, self.person))
+        self.app.push_screen(OutcomeScreen(a, self._row_of(a.trial_id), self.data.person))
 
     @guarded
     def action_correct(self) -> None:
-        a = self._selected_attempt()
-        if a is None or a.status != "completed":
+        a = self._shown_attempt()
+        if a is None or a.status != "completed" or self.data is None:
             return
         from studyapp.tui.screens.outcome import CorrectionScreen
 
-        self.app.push_screen(CorrectionScreen(a, self.person))
+        self.app.push_screen(CorrectionScreen(a, self.data.person, self._row_of(a.trial_id)))
+
+    def action_replay(self) -> None:
+        self.app.action_replay([a.attempt_id for a in self._selected_attempts()])
 
     def action_back(self) -> None:
         self.app.pop_screen()
