@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "studyapp.cli.status",
     "studyapp.cli.export",
     "studyapp.cli.verify",
+    "studyapp.cli.replay",
     "studyapp.cli.report",
     "studyapp.cli.protocol",
     "studyapp.cli.demo",

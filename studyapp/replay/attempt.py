@@ -200,13 +200,15 @@ def open_attempt(study: StudyHandle, attempt_id: int) -> AttemptReplay:
     """An attempt of a study, its recording checked as `studyapp verify` checks it. UserError: no such attempt;
     StateError: the attempt has no recording (it never started recording, or its folder is gone)."""
     info = attempt_info(study, attempt_id)
-    if info.recording_path is None:
+    path = None if info.recording_path is None else study.path / info.recording_path
+    if path is None or not path.is_dir():
+        if info.recording_sha256 is not None:  # the store saw it sealed: it was there
+            raise StateError(f"attempt {info.attempt_id}: its recording {info.recording_path} is missing")
+        if info.status == "running":
+            raise StateError(f"attempt {info.attempt_id} has no recording yet (it is running)")
         raise StateError(
             f"attempt {info.attempt_id} has no recording (it ended before anything was recorded)"
         )
-    path = study.path / info.recording_path
-    if not path.is_dir():
-        raise StateError(f"attempt {info.attempt_id}: its recording {info.recording_path} is missing")
     try:
         rec = LazyRecording(path, expected_sha256=info.recording_sha256, running=info.status == "running")
     except ReplayError as exc:
