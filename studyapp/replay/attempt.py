@@ -46,7 +46,7 @@ class AttemptInfo:
         who = f"{self.participant} · " if self.participant else ""
         return (
             f"trial {self.trial_id} · {who}{self.garment} × {self.motion.replace('_', ' ')} · method "
-            f"{self.method_code} · attempt {self.number} of {self.of} (id {self.attempt_id})"
+            f"{self.method_code} · attempt {self.number}/{self.of} (id {self.attempt_id})"
         )
 
 

@@ -82,6 +82,8 @@ def _draw_attempt(sub: Any, axes: Any, r: AttemptReplay, t_axis: float, *, engin
             ax.text(1.0, s.limit, f" limit {s.limit:g}", transform=ax.get_yaxis_transform(), fontsize=7,
                     color="#d62728", va="center", ha="left", clip_on=False)  # fmt: skip
             ax.set_ylim(0, max(s.limit * 1.1, float(np.nanmax(s.values)) * 1.05 if len(s.values) else 1))
+        elif s.scale:
+            ax.set_ylim(0, s.scale * 1.05)
     k = len(LEVEL_ROWS) + 1
     if engineering:
         _correction_axis(axes[k], tl)

@@ -144,7 +144,7 @@ def check_integrity(path: Path, *, expected_sha256: str | None = None, running: 
         if expected_sha256 is not None:
             return Integrity(status="failed", detail=f"no {MANIFEST}, but the store recorded this recording "
                              "as sealed: its manifest was removed")  # fmt: skip
-        what = "still being recorded" if running else "interrupted before it was sealed"
+        what = "still being recorded" if running else "not sealed"
         return Integrity(status="interrupted", detail=f"{what}; replayed up to its last whole chunk")
     try:
         total = verify_recording(path)

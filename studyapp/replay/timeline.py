@@ -33,7 +33,8 @@ class Series:
     label: str
     unit: str
     values: np.ndarray | None  # (N,) float / int codes / bool; None: not recorded
-    limit: float | None = None
+    limit: float | None = None  # a safety limit: the lane is drawn against it and coloured as it nears it
+    scale: float | None = None  # a lane's full height where there is no limit (the ratio's 1.0)
     note: str = ""  # why it is missing, or how it was derived
     engineering: bool = False  # tells methods with and without the adaptation apart
 
@@ -61,8 +62,9 @@ class End:
     reason: str  # a termination reason, or "interrupted" (no end recorded)
     t_s: float
     tick: int  # -1 when no tick was recorded
-    text: str
+    text: str  # the end in full: reason, instant, tick and what happened
     recorded: bool
+    short: str = ""  # the same in fewer words, the instant first (a terminal line cuts the rest)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -141,16 +143,16 @@ class Timeline:
                                       values=None if phase is None else np.asarray(phase, dtype=np.int64))  # fmt: skip
         ratio = cols.get("dressing_ratio")
         end_ratio = _f(self.summary.get("dressing_ratio_gt"))
-        at_end = f"; at the end {end_ratio:.2f} (simulator)" if end_ratio is not None else ""
+        at_end = f" (end: {end_ratio:.2f}, simulator)" if end_ratio is not None else ""
         if ratio is None:
             self.series["ratio"] = Series(key="ratio", label="ratio", unit="", values=None,
-                                          note=f"not recorded per tick{at_end}")  # fmt: skip
+                                          note=f"not recorded{at_end}")  # fmt: skip
         else:
             ratio = np.asarray(ratio, dtype=np.float64)
             measured = bool(np.isfinite(ratio).any())
             self.series["ratio"] = Series(key="ratio", label="ratio", unit="", values=ratio if measured else None,
-                                          limit=1.0, note="" if measured else "not measured during the trial "
-                                          "(on the rig the experimenter measures it afterwards)")  # fmt: skip
+                                          scale=1.0, note="" if measured else "not measured in the trial "
+                                          "(the rig: measured afterwards)")  # fmt: skip
         force = cols.get("tool_force_n")
         if force is not None:
             force = np.asarray(force, dtype=np.float64)
@@ -164,16 +166,16 @@ class Timeline:
         stall = cols.get("stall_s")
         self.series["stall"] = Series(key="stall", label="stall", unit="s",
                                       values=None if stall is None else np.asarray(stall, dtype=np.float64),
-                                      limit=lim.get("stall_timeout_s"), note="" if stall is not None else "not recorded per tick")  # fmt: skip
+                                      limit=lim.get("stall_timeout_s"), note="" if stall is not None else "not recorded")  # fmt: skip
         stale = cols.get("stale")
         stale = np.zeros(n, dtype=bool) if stale is None else np.asarray(stale, dtype=bool)
         self.series["stale"] = Series(key="stale", label="stale", unit="", values=stale)
         late = cols.get("late")
         total_late = (self.summary.get("loop") or {}).get("late_ticks")
-        in_all = f" ({total_late} late in all)" if isinstance(total_late, int) else ""
+        in_all = f" ({total_late} in all)" if isinstance(total_late, int) else ""
         self.series["late"] = Series(key="late", label="late", unit="",
                                      values=None if late is None else np.asarray(late, dtype=bool),
-                                     note="" if late is not None else f"not recorded per tick{in_all}")  # fmt: skip
+                                     note="" if late is not None else f"not recorded{in_all}")  # fmt: skip
         self.series["correction"] = self._correction_series(cols, stale)
         corr = cols.get("correction")
         mm = None
@@ -228,7 +230,8 @@ class Timeline:
         last_t = float(self.t_s[-1]) if len(self.t_s) else 0.0
         if not reason:
             return End(reason="interrupted", t_s=last_t, tick=len(self.t_s) - 1, recorded=False,
-                       text=f"no end recorded: the recording stops at {last_t:.2f} s (its last whole chunk)")  # fmt: skip
+                       text=f"no end recorded: the recording stops at {last_t:.2f} s (its last whole chunk)",
+                       short=f"no end recorded: stops at {last_t:.2f} s (last whole chunk)")  # fmt: skip
         reason = str(reason)
         cause = None
         if reason in SAFETY_REASONS:
@@ -248,7 +251,8 @@ class Timeline:
         elif reason == "dressing_complete" and _f(self.summary.get("dressing_ratio_gt")) is not None:
             words += f" (ratio {self.summary['dressing_ratio_gt']:.2f})"
         return End(reason=reason, t_s=t, tick=tick, recorded=True,
-                   text=f"ended: {reason} at {t:.2f} s (tick {tick}): {words}")  # fmt: skip
+                   text=f"ended: {reason} at {t:.2f} s (tick {tick}): {words}",
+                   short=f"ended at {t:.2f} s: {words}")  # fmt: skip
 
     # -- queries ------------------------------------------------------------------------------------------------
     @property
@@ -286,16 +290,13 @@ class Timeline:
         for key in ("force", "momentum", "stall"):
             out.append(_vs_limit(s[key], i))
         stale, late = s["stale"].values, s["late"]
-        loop = (
-            "stale command (no action: the robot holds its target)"
-            if stale is not None and stale[i]
-            else "command sent"
-        )
-        level = "over" if stale is not None and stale[i] else "ok"
+        stale_now = stale is not None and bool(stale[i])
+        loop = "STALE: no action, the robot holds" if stale_now else "command sent"
+        level = "over" if stale_now else "ok"
         if late.values is None:
-            loop += f" · late: {late.note}"
+            loop = f"{'STALE' if stale_now else 'sent'} · late {late.note}"
         elif late.values[i]:
-            loop, level = loop + " · LATE tick", "warn" if level == "ok" else level
+            loop, level = loop + " · LATE", "warn" if level == "ok" else level
         else:
             loop += " · on time"
         out.append(Reading(label="loop", text=loop, level=level))
@@ -369,7 +370,7 @@ class Timeline:
             return _note_lane(series.label, series.note or "not recorded", width)
         v = np.nan_to_num(series.values.astype(np.float64), nan=0.0)
         m = _bin_max(v, cols, width)
-        scale = series.limit or (float(np.max(v)) if len(v) and np.max(v) > 0 else 1.0)
+        scale = series.limit or series.scale or (float(np.max(v)) if len(v) and np.max(v) > 0 else 1.0)
         cells, styles = [], []
         for value, p in zip(m, present, strict=True):
             if not p:
@@ -441,7 +442,7 @@ class Timeline:
 _STATE_WORDS = {
     "fresh": "fresh, trusted",
     "held": "held (registration not trusted)",
-    "repeated": "repeated (no new result this tick)",
+    "repeated": "repeated (no new result)",
     "off": "off (no trajectory adaptation)",
     "stale": "stale (no action: the robot holds its target)",
 }

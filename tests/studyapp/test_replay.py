@@ -178,11 +178,8 @@ def test_an_older_recording_says_not_recorded_and_derives_the_correction_state_e
         assert new.series[key].recorded and not old.series[key].recorded
         assert "not recorded" in old.series[key].note
     got = {rd.label: rd.text for rd in old.readings(3.0, engineering=True)}
-    assert (
-        got["ratio"].startswith("not recorded per tick; at the end")
-        and got["stall"] == "not recorded per tick"
-    )
-    assert "late: not recorded per tick" in got["loop"]
+    assert got["ratio"].startswith("not recorded (end: ") and got["stall"] == "not recorded"
+    assert "late not recorded (" in got["loop"]
     # the same trial: the state derived from the adaptation stream is the one the new recording carries
     np.testing.assert_array_equal(old.series["correction"].values, new.series["correction"].values)
     assert "derived" in old.series["correction"].note
@@ -239,7 +236,7 @@ def test_an_attempt_of_a_study_is_named_by_its_code_and_checked_against_the_stor
     r = open_attempt(study, rerun)
     assert r.integrity.status == "sealed"
     assert f"method {row['method_code']}" in r.title and row["method"] not in r.title
-    assert "attempt 2 of 2" in r.title and "P01" in r.title
+    assert "attempt 2/2" in r.title and "P01" in r.title
     both = open_trial(study, stopped)
     assert [a.info.attempt_id for a in both] == [stopped, rerun]
     assert both[0].integrity.status == "interrupted"
