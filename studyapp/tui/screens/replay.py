@@ -24,6 +24,8 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import Any, ClassVar
 
+from rich.segment import Segment
+from rich.style import Style
 from rich.text import Text
 from textual import work
 from textual.app import ComposeResult
@@ -31,6 +33,7 @@ from textual.binding import Binding, BindingType
 from textual.containers import Horizontal, Vertical, VerticalScroll
 from textual.message import Message
 from textual.screen import Screen
+from textual.strip import Strip
 from textual.widget import Widget
 from textual.widgets import Footer, Header, Static
 from textual_image.widget import Image as CloudImage  # imported before the app starts: it asks the terminal
@@ -62,6 +65,9 @@ STYLES = {
     "stop": "bold red",
     "end": "bold white on red",
 }
+RICH_STYLES = {name: Style.parse(spec) if spec else Style() for name, spec in STYLES.items()}
+PLAIN, BOLD, CURSOR = Style(), Style(bold=True), Style(reverse=True)
+LABEL_STYLE, END_STYLE, UNSEALED_STYLE = Style(color="grey70"), Style(color="red"), Style(color="yellow")
 Opener = Callable[[], "bool | Awaitable[bool]"]
 
 
@@ -75,8 +81,8 @@ class ReplayLoaded(Message):
 
 
 class TimelineView(Widget):
-    """One attempt's lanes with the cursor's column picked out. Re-rendered on a cursor move; the lanes
-    themselves are computed (and cached per width) by the replay layer."""
+    """One attempt's lanes with the cursor's column picked out, drawn line by line (Textual's line API) from the
+    lanes the replay layer computed (cached per width). A cursor move within the same column asks for nothing."""
 
     DEFAULT_CSS = "TimelineView { height: 10; }"
 
@@ -89,28 +95,59 @@ class TimelineView(Widget):
         self.engineering = False
         self.selected = False
         self.several = False  # attempts shown one above the other: each head names its attempt
+        self._shown: tuple | None = None
 
-    def render(self) -> Text:
+    def show(
+        self, *, cursor_s: float, t_axis_s: float, engineering: bool, selected: bool, several: bool
+    ) -> None:
+        """What to draw; refreshed only when what is drawn changes."""
+        self.cursor_s, self.t_axis_s, self.engineering = cursor_s, t_axis_s, engineering
+        self.selected, self.several = selected, several
+        key = (self._column(), t_axis_s, engineering, selected, several, self.size.width)
+        if key != self._shown:
+            self._shown = key
+            self.refresh()
+
+    def _width(self) -> int:
+        return max(self.size.width - LABEL_WIDTH, 10)
+
+    def _column(self) -> int:
+        return Timeline.column(self.cursor_s, self._width(), self.t_axis_s)
+
+    def render_line(self, y: int) -> Strip:
+        width = self.size.width
+        if y == 0:
+            return Strip(self._head()).adjust_cell_length(width)
+        lanes = self.replay.timeline.lanes(self._width(), self.t_axis_s, engineering=self.engineering)
+        if y > len(lanes):
+            return Strip.blank(width)
+        lane = lanes[y - 1]
+        col = self._column()
+        segments = [Segment(f"{lane.label:>{LABEL_WIDTH - 1}} ", LABEL_STYLE)]
+        run_text, run_style = "", None
+        for k, (ch, name) in enumerate(zip(lane.cells, lane.styles, strict=True)):
+            style = RICH_STYLES.get(name, PLAIN) + CURSOR if k == col else RICH_STYLES.get(name, PLAIN)
+            if style != run_style and run_text:
+                segments.append(Segment(run_text, run_style))
+                run_text = ""
+            run_text, run_style = run_text + ch, style
+        if run_text:
+            segments.append(Segment(run_text, run_style))
+        return Strip(segments).adjust_cell_length(width)
+
+    def _head(self) -> list[Segment]:
         tl = self.replay.timeline
-        width = max(self.size.width - LABEL_WIDTH, 10)
-        col = Timeline.column(self.cursor_s, width, self.t_axis_s)
         info = self.replay.info
-        head = Text("▶ " if self.selected else "  ", style="bold")
+        out = [Segment("▶ " if self.selected else "  ", BOLD)]
         if self.several:
             name = f"attempt {info.number} (id {info.attempt_id})" if info else self.replay.title
-            head.append(f"{name} · ", style="bold" if self.selected else "")
-        head.append(tl.end.short, style="red" if tl.end.recorded else "yellow")
-        head.truncate(self.size.width)
-        out = [head]
-        for lane in tl.lanes(width, self.t_axis_s, engineering=self.engineering):
-            line = Text(f"{lane.label:>{LABEL_WIDTH - 1}} ", style="grey70")
-            for k, (ch, style) in enumerate(zip(lane.cells, lane.styles, strict=True)):
-                line.append(
-                    ch,
-                    style=f"{STYLES.get(style, '')} reverse".strip() if k == col else STYLES.get(style, ""),
-                )
-            out.append(line)
-        return Text("\n").join(out)
+            out.append(Segment(f"{name} · ", BOLD if self.selected else PLAIN))
+        out.append(Segment(tl.end.short, END_STYLE if tl.end.recorded else UNSEALED_STYLE))
+        return out
+
+    def plain(self) -> str:
+        """The view as text, one line per row (tests read it)."""
+        return "\n".join(self.render_line(y).text for y in range(10))
 
 
 class Readout(Widget):
@@ -174,6 +211,8 @@ class ReplayScreen(Screen):
         self.playing = False
         self._play_wall = 0.0
         self._shown_picture: tuple | None = None
+        self._shown_pixels: bytes | None = None
+        self._shown_caption = ""
 
     # -- layout -------------------------------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
@@ -237,11 +276,10 @@ class ReplayScreen(Screen):
     def _draw(self) -> None:
         if not self.replays:
             return
+        several = len(self.replays) > 1
         for k, view in enumerate(self.query(TimelineView)):
-            view.cursor_s, view.t_axis_s = self.cursor_s, self.t_axis_s
-            view.several = len(self.replays) > 1
-            view.engineering, view.selected = self.engineering, k == self.selected and view.several
-            view.refresh()
+            view.show(cursor_s=self.cursor_s, t_axis_s=self.t_axis_s, engineering=self.engineering,
+                      selected=several and k == self.selected, several=several)  # fmt: skip
         r = self.replays[self.selected]
         readings = r.timeline.readings(self.cursor_s, engineering=self.engineering)
         lines = [(rd.label, rd.text, rd.level) for rd in readings]
@@ -264,13 +302,20 @@ class ReplayScreen(Screen):
         img, caption = r.picture(
             self.cursor_s, cols * per_cell[0], rows * per_cell[1], engineering=self.engineering
         )
-        if img is None:
-            image.image = None
-        else:
-            from PIL import Image
+        # the picture changes only when the cloud, the region or a marker's pixel does: a new image asks
+        # textual-image for a layout pass, so an unchanged one is not set again
+        pixels = None if img is None else img.tobytes()
+        if pixels != self._shown_pixels:
+            self._shown_pixels = pixels
+            if img is None:
+                image.image = None
+            else:
+                from PIL import Image
 
-            image.image = Image.fromarray(img)
-        self.query_one("#caption", Static).update(caption)
+                image.image = Image.fromarray(img)
+        if caption != self._shown_caption:
+            self._shown_caption = caption
+            self.query_one("#caption", Static).update(caption)
 
     # -- the cursor -----------------------------------------------------------------------------------------------
     def _move(self, t_s: float) -> None:
@@ -387,7 +432,7 @@ class ReplayScreen(Screen):
         self._refresh_all()
 
     def _refresh_all(self) -> None:
-        self._shown_picture = None
+        self._shown_picture = self._shown_pixels = None
         if self.replays:
             self._status()
         self._draw()
@@ -396,7 +441,7 @@ class ReplayScreen(Screen):
         self.dismiss()
 
     def on_resize(self) -> None:
-        self._shown_picture = None
+        self._shown_picture = self._shown_pixels = None
         self.call_after_refresh(self._draw)
 
 

@@ -38,6 +38,8 @@ def trials(study) -> list[int]:
 
 
 def _text(widget) -> str:
+    if isinstance(widget, TimelineView):  # drawn line by line
+        return widget.plain()
     rendered = widget.render()
     return getattr(rendered, "plain", str(rendered))
 
