@@ -126,3 +126,22 @@ def test_bad_input_is_one_line_and_writes_nothing(attempts, capsys, tmp_path, mo
     assert _fingerprint(study) == before
     assert (file_hashes(tmp_path / "out") if (tmp_path / "out").exists() else {}) == before_out
     assert not list(tmp_path.glob("*.jpg")) and not list(tmp_path.glob("replay-*"))
+
+
+def test_bench_replay_times_the_first_draw_and_each_step_in_the_app(capsys) -> None:
+    code, out, err = cli(capsys, "bench", "replay", "--steps", "30", "--scrub", "8", "--json")
+    assert code == 0, err
+    import json
+
+    r = json.loads(out)
+    assert (
+        r["recording"]["ticks"] == 120
+        and r["recording"]["clouds"] == 8
+        and r["recording"]["integrity"] == "sealed"
+    )
+    assert 0 < r["replay_layer"]["open_s"] <= r["replay_layer"]["first_draw_work_s"]
+    assert 0 < r["screen"]["first_draw_s"] < 30 and r["screen"]["steps_timed"] == 8
+    step = r["screen"]["step"]
+    assert 0 < step["p50_ms"] <= step["p95_ms"] <= step["max_ms"]
+    assert r["screen"]["step_work"]["p50_ms"] <= step["p50_ms"]  # the screen's work is part of key-to-paint
+    assert len(r["load_average_before"]) == 3 and r["screen"]["cloud_widget"] == "HalfcellImage"
