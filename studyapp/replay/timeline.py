@@ -251,7 +251,7 @@ class Timeline:
         elif reason == "dressing_complete" and _f(self.summary.get("dressing_ratio_gt")) is not None:
             words += f" (ratio {self.summary['dressing_ratio_gt']:.2f})"
         return End(reason=reason, t_s=t, tick=tick, recorded=True,
-                   text=f"ended: {reason} at {t:.2f} s (tick {tick}): {words}",
+                   text=f"ended: {reason} at {t:.2f} s ({f'tick {tick}' if tick >= 0 else 'no tick recorded'}): {words}",
                    short=f"ended at {t:.2f} s: {words}")  # fmt: skip
 
     # -- queries ------------------------------------------------------------------------------------------------
@@ -342,11 +342,22 @@ class Timeline:
             hit = self._lane_cache[key] = self._lanes(width, t_axis, engineering)
         return hit
 
-    def _lanes(self, width: int, t_axis: float, engineering: bool) -> list[Lane]:
-        cols = np.clip((self.t_s / t_axis * width).astype(np.int64), 0, width - 1) if len(self.t_s) else None
+    def _bins(self, width: int, t_axis: float) -> _Bins | None:
+        """Which ticks fall in which time bin; a bin no tick starts in, inside a tick's period (a short trial
+        on a wide lane), shows that tick."""
+        if not len(self.t_s):
+            return None
+        cols = np.clip((self.t_s / t_axis * width).astype(np.int64), 0, width - 1)
         present = np.zeros(width, dtype=bool)
-        if cols is not None:
-            present[cols] = True
+        present[cols] = True
+        starts = np.arange(width) * t_axis / width
+        src = np.searchsorted(self.t_s, starts + 1e-9, side="right") - 1
+        fill = np.where(~present & (src >= 0) & (starts < self.t_s[-1] + self.period_s), src, -1)
+        return _Bins(cols=cols, fill=fill, present=present | (fill >= 0), width=width)
+
+    def _lanes(self, width: int, t_axis: float, engineering: bool) -> list[Lane]:
+        cols = self._bins(width, t_axis)
+        present = cols.present if cols is not None else np.zeros(width, dtype=bool)
         s = self.series
         out = [axis_lane(width, t_axis)]
         phase = s["phase"].values
@@ -355,6 +366,8 @@ class Timeline:
             cells = ["▓" if v >= 1 else "░" if p else " " for v, p in zip(m, present, strict=True)]
             out.append(Lane(key="phase", label="phase", cells="".join(cells),
                             styles=tuple("motion" if c == "▓" else "static" for c in cells)))  # fmt: skip
+        else:
+            out.append(_note_lane("phase", "not recorded", width))
         for key in ("ratio", "force", "momentum", "stall"):
             out.append(self._level_lane(s[key], cols, present, width))
         if engineering:
@@ -365,7 +378,7 @@ class Timeline:
         out.append(self._events_lane(width, t_axis))
         return out
 
-    def _level_lane(self, series: Series, cols: np.ndarray | None, present: np.ndarray, width: int) -> Lane:
+    def _level_lane(self, series: Series, cols: _Bins | None, present: np.ndarray, width: int) -> Lane:
         if series.values is None or cols is None:
             return _note_lane(series.label, series.note or "not recorded", width)
         v = np.nan_to_num(series.values.astype(np.float64), nan=0.0)
@@ -382,7 +395,7 @@ class Timeline:
             styles.append(_level(share) if series.limit else "ok")
         return Lane(key=series.key, label=series.label, cells="".join(cells), styles=tuple(styles))
 
-    def _state_lane(self, cols: np.ndarray | None, present: np.ndarray, width: int) -> Lane:
+    def _state_lane(self, cols: _Bins | None, present: np.ndarray, width: int) -> Lane:
         code = self.series["correction"].values
         if code is None or cols is None:
             return _note_lane("corr.", "not recorded", width)
@@ -398,7 +411,7 @@ class Timeline:
             styles.append(state or "none")
         return Lane(key="correction", label="corr.", cells="".join(cells), styles=tuple(styles))
 
-    def _loop_lane(self, cols: np.ndarray | None, present: np.ndarray, width: int) -> Lane:
+    def _loop_lane(self, cols: _Bins | None, present: np.ndarray, width: int) -> Lane:
         if cols is None:
             return _note_lane("loop", "not recorded", width)
         stale = _bin_max(self.series["stale"].values.astype(np.float64), cols, width)  # type: ignore[union-attr]
@@ -498,9 +511,20 @@ def _vs_limit(series: Series, i: int) -> Reading:
     return Reading(label=series.label, text=f"{v:6.1f} {series.unit}")
 
 
-def _bin_max(values: np.ndarray, cols: np.ndarray, width: int) -> np.ndarray:
+@dataclass(frozen=True)
+class _Bins:
+    cols: np.ndarray  # (N,) each tick's bin
+    fill: np.ndarray  # (width,) the tick an empty bin shows, or -1
+    present: np.ndarray  # (width,) bool: the bin shows something
+    width: int
+
+
+def _bin_max(values: np.ndarray, bins: _Bins, width: int) -> np.ndarray:
+    """The largest value of each bin's ticks (the bin's tick for a filled one; 0 for an empty one)."""
     out = np.full(width, -np.inf)
-    np.maximum.at(out, cols, values)
+    np.maximum.at(out, bins.cols, values)
+    filled = bins.fill >= 0
+    out[filled] = values[bins.fill[filled]]
     out[~np.isfinite(out)] = 0.0
     return out
 

@@ -318,3 +318,14 @@ def test_the_replay_layer_never_loads_textual_and_matplotlib_only_for_a_figure()
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[] False"
+
+
+def test_a_trial_shorter_than_its_lane_draws_without_gaps(tmp_path) -> None:
+    # 16 ticks on 70 columns: each bin inside a tick's period shows that tick (an early end is a short trial)
+    tl = open_recording(_write(tmp_path, steps=4, end="operator_stop", points=64)).timeline
+    assert tl.ticks == 15
+    lanes = {lane.key: lane for lane in tl.lanes(70, engineering=True)}
+    end_col = tl.column(tl.t_s[-1] + tl.period_s, 70, tl.t_end_s)
+    for key in ("phase", "force", "momentum", "loop"):
+        assert " " not in lanes[key].cells[:end_col], (key, lanes[key].cells)
+    assert lanes["events"].cells[tl.column(tl.end.t_s, 70, tl.t_end_s)] == "O"
