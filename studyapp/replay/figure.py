@@ -76,7 +76,7 @@ def _draw_attempt(sub: Any, axes: Any, r: AttemptReplay, t_axis: float, *, engin
                     fontsize=8, color="#777777")  # fmt: skip
             ax.set_yticks([])
             continue
-        ax.plot(t, s.values, lw=0.9, color="#1f77b4")
+        ax.plot(t, s.values, lw=0.9, color="#1f77b4", drawstyle="steps-post")  # a value holds for its tick
         if s.limit:
             ax.axhline(s.limit, color="#d62728", lw=0.8, ls="--")
             ax.text(1.0, s.limit, f" limit {s.limit:g}", transform=ax.get_yaxis_transform(), fontsize=7,

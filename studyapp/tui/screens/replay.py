@@ -177,14 +177,14 @@ class Readout(Widget):
 class ReplayScreen(Screen):
     CSS_PATH = "replay.tcss"
     BINDINGS: ClassVar[list[BindingType]] = [
-        Binding("left", "step(-1)", "◀ Step", show=False),
+        Binding("left", "step(-1)", "Step back", show=False),
         Binding("right", "step(1)", "Step"),
         Binding("shift+left,j", "jump(-1)", "-1 s", show=False),
         Binding("shift+right,l", "jump(1)", "+1 s", show=False),
         Binding("home", "home", "Start", show=False),
         Binding("end", "end", "End", show=False),
         Binding("n", "next_event", "Next event"),
-        Binding("p", "previous_event", "Prev"),
+        Binding("p", "previous_event", "Prev event"),
         Binding("k", "play", "Play"),
         Binding("up", "select(-1)", "Attempt above", show=False),
         Binding("down", "select(1)", "Attempt below", show=False),
