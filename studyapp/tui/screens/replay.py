@@ -74,10 +74,12 @@ Opener = Callable[[], "bool | Awaitable[bool]"]
 class ReplayLoaded(Message):
     """The worker opened the attempts (or could not: the reason)."""
 
-    def __init__(self, replays: list[AttemptReplay] | None = None, error: str | None = None) -> None:
+    def __init__(self, replays: list[AttemptReplay] | None = None, error: str | None = None,
+                 skipped: list[str] | None = None) -> None:  # fmt: skip
         super().__init__()
         self.replays = replays or []
         self.error = error
+        self.skipped = skipped or []  # attempts of several that could not be opened, each with its reason
 
 
 class TimelineView(Widget):
@@ -235,12 +237,16 @@ class ReplayScreen(Screen):
 
     @work(thread=True, exclusive=True, group="replay", exit_on_error=False)
     def _load(self) -> None:
-        try:
-            replays = [open_attempt(self.study, a) for a in self.attempt_ids]
-        except Exception as exc:  # a bad id, a missing recording: said on the screen
-            self.post_message(ReplayLoaded(error=describe(exc)))
+        replays, skipped = [], []
+        for a in self.attempt_ids:
+            try:
+                replays.append(open_attempt(self.study, a))
+            except Exception as exc:  # a bad id, a missing recording: said on the screen
+                skipped.append(describe(exc))
+        if not replays:
+            self.post_message(ReplayLoaded(error="; ".join(skipped)))
             return
-        self.post_message(ReplayLoaded(replays))
+        self.post_message(ReplayLoaded(replays, skipped=skipped))  # the others shown, these said
 
     def on_replay_loaded(self, message: ReplayLoaded) -> None:
         if message.error:
@@ -257,6 +263,7 @@ class ReplayScreen(Screen):
             for k, r in enumerate(self.replays)
             if r.integrity.warning
         ]
+        warnings += [f"[b yellow]⚠ not shown: {why}[/]" for why in message.skipped]
         w = self.query_one("#warnings", Static)
         w.update("\n".join(warnings))
         w.display = bool(warnings)

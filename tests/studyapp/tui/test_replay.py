@@ -268,3 +268,19 @@ def test_an_unblinded_study_shows_the_adaptation_at_once_and_space_is_left_to_th
         )
 
     run(study, body)
+
+
+def test_of_several_attempts_one_without_a_recording_is_said_and_the_others_shown(study, trials) -> None:
+    from studyapp.study import start_attempt
+
+    shown = add_synthetic_attempt(study, trials[0], SyntheticTrial(steps=40, end="step_cap"))
+    running = start_attempt(study, trials[1], backend="synthetic", actor="tester")  # nothing recorded yet
+
+    async def body(app, pilot) -> None:
+        screen = await opened(app, [running, shown])
+        assert [r.info.attempt_id for r in screen.replays] == [shown]
+        assert f"not shown: attempt {running} has no recording yet (it is running)" in _text(
+            screen.query_one("#warnings")
+        )
+
+    run(study, body)
