@@ -25,7 +25,7 @@ BENCHES: dict[str, tuple[str, str]] = {
         "studyapp.bench.motion",
         "per arm speed and method on the same sim-benchmark scenarios: ratio, insertion, completions, ends",
     ),
-    "replay": ("studyapp.bench.replay", "open and scrub a 500-step recording with clouds in the replay screen"),
+    "replay": ("studyapp.bench.replay", "a 500-step recording replayed: time to first draw, scrub latency"),
     "dryrun": (
         "studyapp.bench.dryrun",
         "a sweep's trials per hour on each engine (this process, a pool of 2, Ray x2) and a cluster projection",
