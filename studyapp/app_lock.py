@@ -52,7 +52,12 @@ class StudyLock:
 
     def _write(self) -> None:
         assert self._file is not None
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "operator": self.holder, "since": self._since}
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "operator": self.holder,
+            "since": self._since,
+        }
         self._file.seek(0)
         self._file.truncate()
         self._file.write(json.dumps(info))

@@ -53,7 +53,9 @@ class LiveState:
     late_ticks: int | None = None
     stale_commands: int | None = None
     ticks: int | None = None
-    timing_problems: tuple[str, ...] | None = None  # real time: the protocol's rates missed so far (None: lockstep)
+    timing_problems: tuple[str, ...] | None = (
+        None  # real time: the protocol's rates missed so far (None: lockstep)
+    )
     end_reason: str | None = None
     safety: str | None = None
     preflight_error: str | None = None

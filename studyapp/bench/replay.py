@@ -90,13 +90,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _make(folder: Path, steps: int) -> tuple[Path, int, float]:
     from studyapp.replay.synthetic import SyntheticTrial, add_synthetic_attempt
-    from studyapp.study import create_study, enrol, schedule_rows
+    from studyapp.study.folders import create_study
+    from studyapp.study.participants import enrol
+    from studyapp.study.schedule import schedule_rows
 
     t0 = time.perf_counter()
     study = create_study(folder / "study", "canonical_motion", seed=1, actor="bench")
     try:
         enrol(study, sex="f", height_cm=165, arm_length_cm=70, simulated=True, actor="bench")
-        trial = schedule_rows(study, "P01")[0]["trial_id"]
+        trial = schedule_rows(study, "P01")[0].trial_id
         attempt = add_synthetic_attempt(study, trial, SyntheticTrial(steps=steps, end="step_cap", seed=1))
     finally:
         study.close()
@@ -105,7 +107,7 @@ def _make(folder: Path, steps: int) -> tuple[Path, int, float]:
 
 def _headless(study_dir: Path, attempt_id: int) -> dict[str, Any]:
     from studyapp.replay import open_attempt
-    from studyapp.study import open_study
+    from studyapp.study.folders import open_study
 
     with open_study(study_dir) as study:
         t0 = time.perf_counter()
@@ -162,7 +164,7 @@ async def _screen(
     from textual.app import App
 
     from studyapp.errors import StateError
-    from studyapp.study import open_study
+    from studyapp.study.folders import open_study
     from studyapp.tui.screens.replay import Readout, ReplayScreen
 
     class Host(App):

@@ -18,7 +18,7 @@ from studyapp.replay.reader import Integrity, LazyRecording, ReplayError
 from studyapp.replay.timeline import Timeline
 
 if TYPE_CHECKING:
-    from studyapp.study import StudyHandle
+    from studyapp.study.handle import StudyHandle
 
 MAX_ID = 2**63 - 1  # SQLite's (and PostgreSQL's bigint) largest integer
 

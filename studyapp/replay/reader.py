@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from studyapp.runner.recording import MANIFEST, RAGGED, verify_recording
+from studyapp.recording import MANIFEST, RAGGED, verify_recording
 
 TIME_KEYS = ("t_s", "t_obs_s")  # a stream's time column: ticks and corrections by t_s, clouds by t_obs_s
 CHUNK_CACHE = 8  # whole chunks kept in memory (a cloud chunk of 64 x 1024 points is 0.8 MB)

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from studyapp.recording import MANIFEST, Recorder
 from studyapp.replay.timeline import CORRECTION_CODES
-from studyapp.runner.recording import MANIFEST, Recorder
 
 CONTROL_RATE_HZ = 60.0
 TICKS_PER_STEP = 4  # an execution step is one action at 15 Hz: 4 control ticks at 60 Hz
@@ -290,15 +290,16 @@ def add_synthetic_attempt(
     """A new attempt of `trial_id` in the study's store, its recording the synthetic one, as a trial leaves it:
     ``sealed`` (ended, its checksum in the store), ``interrupted`` (the runner died 60 % of the way through; the
     attempt is marked interrupted) or ``tampered`` (sealed, then a chunk changed). Returns the attempt id."""
-    from studyapp.study import finish_attempt, interrupt_attempt, schedule_rows, start_attempt
+    from studyapp.study.attempts import finish_attempt, interrupt_attempt, start_attempt
+    from studyapp.study.schedule import schedule_rows
 
     if state not in ("sealed", "interrupted", "tampered"):
         raise ValueError(f"state: expected sealed, interrupted or tampered, got {state!r}")
-    row = next(r for r in schedule_rows(study) if r["trial_id"] == trial_id)
+    row = next(r for r in schedule_rows(study) if r.trial_id == trial_id)
     attempt_id = start_attempt(study, trial_id, backend="synthetic", tier="synthetic", simulated=True,
-                               rerun=row["status"] in ("completed", "awaiting_outcome"), actor=actor)  # fmt: skip
+                               rerun=row.status in ("completed", "awaiting_outcome"), actor=actor)  # fmt: skip
     rel = f"recordings/a{attempt_id:06d}"
-    meta = {"trial_id": trial_id, "attempt_id": attempt_id, "method": row["method"]}
+    meta = {"trial_id": trial_id, "attempt_id": attempt_id, "method": row.method}
     sha = write_synthetic_recording(study.path / rel, trial, meta=meta)
     if state == "interrupted":
         interrupt_recording(study.path / rel, 0.6 * trial.steps * TICKS_PER_STEP / CONTROL_RATE_HZ)

@@ -16,9 +16,8 @@ from typing import Any
 import numpy as np
 
 from studyapp.replay.reader import LazyRecording
+from studyapp.runner.events import CORRECTION_CODES  # telemetry's correction_state: an index of this tuple
 
-# telemetry's correction_state codes: the index of each state here (studyapp.runner.events.CorrectionState)
-CORRECTION_CODES = ("fresh", "held", "repeated", "off", "stale")
 _STATE_RANK = {"off": 0, "fresh": 1, "repeated": 2, "held": 3, "stale": 4}  # which one a time bin shows
 SAFETY_REASONS = ("safety_force", "safety_momentum", "protective_stop", "stall", "device_fault")
 BLOCKS = "▁▂▃▄▅▆▇█"

@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from studyapp import validation
-from studyapp.errors import FieldError, StateError, UserError
+from studyapp.errors import FieldError, StateError
 from studyapp.store.models import Condition, Participant, ParticipantSlot, Study, Trial
 from studyapp.study.handle import StudyHandle, default_actor
 from studyapp.study.rows import participant_row

@@ -15,6 +15,7 @@ import pytest
 from cli_support import file_hashes, sqlite_dump
 
 from studyapp.errors import StateError, UserError
+from studyapp.recording import read_recording
 from studyapp.replay import open_attempt, open_recording, open_trial
 from studyapp.replay.synthetic import (
     CONTROL_RATE_HZ,
@@ -25,8 +26,9 @@ from studyapp.replay.synthetic import (
     write_synthetic_recording,
 )
 from studyapp.replay.timeline import CORRECTION_CODES
-from studyapp.runner.recording import read_recording
-from studyapp.study import create_study, enrol, schedule_rows
+from studyapp.study.folders import create_study
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 
 TA_WORDS = ("trusted", "held", "fresh", "adaptation", "repeated", "correction")
 
@@ -231,11 +233,11 @@ def study(tmp_path):
 
 def test_an_attempt_of_a_study_is_named_by_its_code_and_checked_against_the_store(study) -> None:
     row = schedule_rows(study, "P01")[0]
-    stopped = add_synthetic_attempt(study, row["trial_id"], SyntheticTrial(steps=60), state="interrupted")
-    rerun = add_synthetic_attempt(study, row["trial_id"], SyntheticTrial(steps=80, end="step_cap"))
+    stopped = add_synthetic_attempt(study, row.trial_id, SyntheticTrial(steps=60), state="interrupted")
+    rerun = add_synthetic_attempt(study, row.trial_id, SyntheticTrial(steps=80, end="step_cap"))
     r = open_attempt(study, rerun)
     assert r.integrity.status == "sealed"
-    assert f"method {row['method_code']}" in r.title and row["method"] not in r.title
+    assert f"method {row.method_code}" in r.title and row.method not in r.title
     assert "attempt 2/2" in r.title and "P01" in r.title
     both = open_trial(study, stopped)
     assert [a.info.attempt_id for a in both] == [stopped, rerun]
@@ -259,7 +261,7 @@ def fingerprint(folder: Path) -> tuple[dict[str, str], list[str]]:
 
 def test_replay_reads_only(study, tmp_path) -> None:
     row = schedule_rows(study, "P01")[0]
-    a = add_synthetic_attempt(study, row["trial_id"], SyntheticTrial(steps=60, end="safety_force"))
+    a = add_synthetic_attempt(study, row.trial_id, SyntheticTrial(steps=60, end="safety_force"))
     before = fingerprint(study.path)
     r = open_attempt(study, a)
     for t in np.linspace(0, r.timeline.t_end_s, 30):
@@ -290,7 +292,7 @@ def test_a_recording_of_the_real_runner_replays_with_its_safety_stop_at_its_tick
     world = fakes.FakeWorld(faults=fakes.Faults(force_spike_at_s=0.5))
     runner = TrialRunner(study, world, fakes.loader_for(fakes.TowardShoulder()),
                          lambda scenario, backend, **kw: fakes.MeanShiftAdapter(**kw), operator="tester")  # fmt: skip
-    trial = next(r["trial_id"] for r in schedule_rows(study, "P01") if r["method"] == "ours")
+    trial = next(r.trial_id for r in schedule_rows(study, "P01") if r.method == "ours")
     res = runner.run_trial(trial)
     assert res.termination_reason == "safety_force"
     r = open_attempt(study, res.attempt_id)

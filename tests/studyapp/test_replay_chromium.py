@@ -13,7 +13,9 @@ from cli_support import cli
 from PIL import Image
 
 from studyapp.replay.synthetic import SyntheticTrial, add_synthetic_attempt
-from studyapp.study import create_study, enrol, schedule_rows
+from studyapp.study.folders import create_study
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no chromium here (./dev installs Debian's)")
@@ -31,7 +33,7 @@ def page(tmp_path, capsys) -> Path:
     s = create_study(tmp_path / "study", "canonical_motion", seed=7, actor="tester")
     enrol(s, sex="f", height_cm=165, arm_length_cm=70, simulated=True, actor="tester")
     a = add_synthetic_attempt(
-        s, schedule_rows(s, "P01")[0]["trial_id"], SyntheticTrial(steps=60, end="invalid_contact")
+        s, schedule_rows(s, "P01")[0].trial_id, SyntheticTrial(steps=60, end="invalid_contact")
     )
     s.close()
     out = tmp_path / "replay.html"

@@ -12,7 +12,10 @@ from cli_support import cli, file_hashes, sqlite_dump
 from PIL import Image
 
 from studyapp.replay.synthetic import SyntheticTrial, add_synthetic_attempt
-from studyapp.study import create_study, enrol, schedule_rows, start_attempt
+from studyapp.study.attempts import start_attempt
+from studyapp.study.folders import create_study
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 
 
 @pytest.fixture
@@ -22,16 +25,14 @@ def attempts(tmp_path):
     enrol(s, sex="f", height_cm=165, arm_length_cm=70, simulated=True, actor="tester")
     rows = schedule_rows(s, "P01")
     ids = {
-        "stopped": add_synthetic_attempt(
-            s, rows[0]["trial_id"], SyntheticTrial(steps=90, end="safety_force")
-        ),
+        "stopped": add_synthetic_attempt(s, rows[0].trial_id, SyntheticTrial(steps=90, end="safety_force")),
         "interrupted": add_synthetic_attempt(
-            s, rows[1]["trial_id"], SyntheticTrial(steps=90, chunk_rows=16), state="interrupted"
+            s, rows[1].trial_id, SyntheticTrial(steps=90, chunk_rows=16), state="interrupted"
         ),
-        "tampered": add_synthetic_attempt(s, rows[2]["trial_id"], SyntheticTrial(steps=90), state="tampered"),
-        "unrecorded": start_attempt(s, rows[3]["trial_id"], backend="synthetic", actor="tester"),
+        "tampered": add_synthetic_attempt(s, rows[2].trial_id, SyntheticTrial(steps=90), state="tampered"),
+        "unrecorded": start_attempt(s, rows[3].trial_id, backend="synthetic", actor="tester"),
     }
-    methods = {r["method"] for r in rows}
+    methods = {r.method for r in rows}
     path = s.path
     s.close()
     return path, ids, methods

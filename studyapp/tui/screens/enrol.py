@@ -19,7 +19,11 @@ from studyapp.tui.guard import describe
 from studyapp.tui.widgets import StopBar
 
 SEX_LABELS = {"f": "female", "m": "male", "x": "other / not stated"}
-KINDS = {"real": "a person (consent recorded)", "virtual": "virtual (simulation)", "rehearsal": "rehearsal (virtual, outcomes by hand)"}
+KINDS = {
+    "real": "a person (consent recorded)",
+    "virtual": "virtual (simulation)",
+    "rehearsal": "rehearsal (virtual, outcomes by hand)",
+}
 # the field of the operation -> the widget whose error line shows it
 FIELDS = {
     "sex": "sex",
@@ -53,16 +57,27 @@ class EnrolScreen(ModalScreen[str | None]):
         consent = self.app.study.protocol.spec.consent
         with Vertical(classes="dialog compact"):
             yield Static("Enrol the next participant", classes="title")
-            kind = RadioSet(*[RadioButton(text, id=f"kind-{k}", value=k == "real") for k, text in KINDS.items()], id="kind")
+            kind = RadioSet(
+                *[RadioButton(text, id=f"kind-{k}", value=k == "real") for k, text in KINDS.items()],
+                id="kind",
+            )
             yield kind
             yield _field("Sex", Select([(SEX_LABELS[s], s) for s in SEXES], id="sex", classes="field",
                                        prompt="choose", compact=True), "sex")  # fmt: skip
-            yield _field("Height (cm)", Input(id="height", type="number", classes="field", placeholder="50-250"), "height")
+            yield _field(
+                "Height (cm)",
+                Input(id="height", type="number", classes="field", placeholder="50-250"),
+                "height",
+            )
             yield _field("Arm length (cm)", Input(id="arm", type="number", classes="field",
                                                   placeholder="hand to shoulder, 20-120"), "arm")  # fmt: skip
             yield _field("Handedness", Select([(h, h) for h in HANDEDNESS], id="hand", classes="field",
                                               prompt="not recorded", compact=True), "hand")  # fmt: skip
-            yield _field("Consent form", Input(consent.form_version if consent else "", id="form", classes="field"), "form")
+            yield _field(
+                "Consent form",
+                Input(consent.form_version if consent else "", id="form", classes="field"),
+                "form",
+            )
             yield _field("Consent date", Input(date.today().isoformat(), id="date", classes="field"), "date")
             yield _field("Consent by", Input(self.app.operator, id="by", classes="field"), "by")
             yield Label("", id="error", classes="error")

@@ -23,7 +23,9 @@ from studyapp.tui.widgets import StopBar
 
 
 def _levels(id_: str, labels: list[str], title: str, current: int | None = None) -> RadioSet:
-    rs = RadioSet(*[RadioButton(f"{i} {label}", value=i == current) for i, label in enumerate(labels)], id=id_)
+    rs = RadioSet(
+        *[RadioButton(f"{i} {label}", value=i == current) for i, label in enumerate(labels)], id=id_
+    )
     rs.border_title = title
     return rs
 
@@ -83,7 +85,9 @@ class OutcomeScreen(ModalScreen[bool]):
                 yield Input(id="covered", type="number", classes="short", placeholder="measured")
                 yield Label("ratio –", id="ratio", classes="ratio")
             yield Label("", id="covered-error", classes="error")
-            insertion = RadioSet(RadioButton("yes", id="ins-yes"), RadioButton("no", id="ins-no"), id="inserted")
+            insertion = RadioSet(
+                RadioButton("yes", id="ins-yes"), RadioButton("no", id="ins-no"), id="inserted"
+            )
             insertion.border_title = "Hand through the opening?"
             yield insertion
             yield Label("", id="inserted-error", classes="error")
@@ -232,7 +236,9 @@ class CorrectionScreen(ModalScreen[bool]):
         flag = " [b][SIMULATED outcome][/b]" if a.simulated or a.ratings_simulated else ""
         trial = f"trial {self.row.number}" if self.row is not None else f"trial id {a.trial_id}"
         with VerticalScroll(classes="dialog"):
-            yield Static(f"Correct {self.person.pseudonym}'s {trial}, attempt {a.number}{flag}", classes="title")
+            yield Static(
+                f"Correct {self.person.pseudonym}'s {trial}, attempt {a.number}{flag}", classes="title"
+            )
             yield Select([(f.label, f.key) for f in editable_fields(spec)], id="field", prompt="which value")
             yield Static(id="current", classes="hint")
             yield Input(id="value", placeholder="new value")
@@ -266,12 +272,18 @@ class CorrectionScreen(ModalScreen[bool]):
     def on_select_changed(self, event: Select.Changed) -> None:
         key = None if event.select.is_blank() else str(event.value)
         fields = {f.key: f for f in editable_fields(self.app.study.protocol.spec)}
-        rating = key is not None and key not in ("covered_arm_length_cm", "insertion_success", "termination_reason")
+        rating = key is not None and key not in (
+            "covered_arm_length_cm",
+            "insertion_success",
+            "termination_reason",
+        )
         self.query_one("#value", Input).display = not rating
         for r in self.app.study.protocol.spec.ratings:
             self.query_one(f"#level-{r.key}", RadioSet).display = key == r.key
         self.query_one("#current", Static).update(
-            "" if key is None else f"now: {self._current(key)}" + ("" if rating else f" · new value: {fields[key].hint}")
+            ""
+            if key is None
+            else f"now: {self._current(key)}" + ("" if rating else f" · new value: {fields[key].hint}")
         )
 
     def _load_audit(self) -> None:

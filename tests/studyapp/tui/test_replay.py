@@ -12,7 +12,9 @@ from textual_image.widget import HalfcellImage
 
 from studyapp.replay.synthetic import SyntheticTrial, add_synthetic_attempt
 from studyapp.replay.timeline import Timeline
-from studyapp.study import create_study, enrol, schedule_rows
+from studyapp.study.folders import create_study
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 from studyapp.tui.app import StudyApp
 from studyapp.tui.screens.replay import STEP_S, Readout, ReplayScreen, TimelineView
 
@@ -34,7 +36,7 @@ def study(tmp_path):
 
 @pytest.fixture
 def trials(study) -> list[int]:
-    return [r["trial_id"] for r in schedule_rows(study, "P01")]
+    return [r.trial_id for r in schedule_rows(study, "P01")]
 
 
 def _text(widget) -> str:
@@ -225,7 +227,7 @@ def test_a_blinded_replay_keeps_the_adaptation_behind_the_engineering_panel(stud
             await pilot.press(t)
             text = screen_text(screen).lower()
             assert not [w for w in TA_WORDS if w in text], text
-            assert schedule_rows(study, "P01")[0]["method"] not in text
+            assert schedule_rows(study, "P01")[0].method not in text
         assert "engineering panel" in lanes(screen.query_one(TimelineView))["corr."]
         await pilot.press("e")  # refused by the callback: stays closed
         await pilot.pause(0.1)
@@ -271,7 +273,7 @@ def test_an_unblinded_study_shows_the_adaptation_at_once_and_space_is_left_to_th
 
 
 def test_of_several_attempts_one_without_a_recording_is_said_and_the_others_shown(study, trials) -> None:
-    from studyapp.study import start_attempt
+    from studyapp.study.attempts import start_attempt
 
     shown = add_synthetic_attempt(study, trials[0], SyntheticTrial(steps=40, end="step_cap"))
     running = start_attempt(study, trials[1], backend="synthetic", actor="tester")  # nothing recorded yet

@@ -12,7 +12,9 @@ import pytest
 from textual_image.widget import HalfcellImage
 
 from studyapp.replay.synthetic import SyntheticTrial, add_synthetic_attempt
-from studyapp.study import create_study, enrol, schedule_rows
+from studyapp.study.folders import create_study
+from studyapp.study.participants import enrol
+from studyapp.study.schedule import schedule_rows
 from studyapp.tui.app import StudyApp
 from studyapp.tui.screens.replay import ReplayScreen
 
@@ -30,12 +32,12 @@ def recorded(tmp_path):
     enrol(s, sex="f", height_cm=165, arm_length_cm=70, simulated=True, actor="tester")
     rows = schedule_rows(s, "P01")
     ids = {
-        "stop": [add_synthetic_attempt(s, rows[0]["trial_id"], SyntheticTrial(steps=120, end="safety_force",
+        "stop": [add_synthetic_attempt(s, rows[0].trial_id, SyntheticTrial(steps=120, end="safety_force",
                                                                               contact_at_s=2.5, seed=1))],
         "rerun": [
-            add_synthetic_attempt(s, rows[1]["trial_id"], SyntheticTrial(steps=120, chunk_rows=16, seed=2),
+            add_synthetic_attempt(s, rows[1].trial_id, SyntheticTrial(steps=120, chunk_rows=16, seed=2),
                                   state="interrupted"),
-            add_synthetic_attempt(s, rows[1]["trial_id"], SyntheticTrial(steps=150, end="dressing_complete", seed=3)),
+            add_synthetic_attempt(s, rows[1].trial_id, SyntheticTrial(steps=150, end="dressing_complete", seed=3)),
         ],
     }  # fmt: skip
     yield s, ids
