@@ -73,7 +73,7 @@ def method_key(study: StudyHandle, *, actor: str, why: str = "viewed") -> dict[s
     _log(study, "key_view", why, actor=actor)
     with study.read() as s:
         return dict(
-            s.execute(select(MethodCode.code, MethodCode.method).where(MethodCode.study_id == study.study_id))
+            s.execute(select(MethodCode.code, MethodCode.method).where(MethodCode.study_id == study.study_id)).all()
         )
 
 
@@ -117,6 +117,6 @@ class Redactor:
             codes = dict(
                 s.execute(
                     select(MethodCode.method, MethodCode.code).where(MethodCode.study_id == study.study_id)
-                )
+                ).all()
             )
         return cls(codes)

@@ -1,5 +1,10 @@
 """Making a study's report from its folder, as `studyapp report --study DIR` does: the trial table from the store,
-the diffusion-time sweep when the study has one, everything written to reports/<UTC timestamp>/."""
+the diffusion-time sweep when the study has one, everything written to reports/<UTC timestamp>/.
+
+A blinded report (what the app makes while the experimenter is blinded) is the same analysis of a table whose
+methods are their codes, labelled "method C", ordered by code, with whatever would name a method (labels,
+checkpoints, the code key) left out; its folder carries a ``BLINDED`` marker, and the app lists only such reports
+until the study is unblinded."""
 
 from __future__ import annotations
 
@@ -8,13 +13,33 @@ from pathlib import Path
 from typing import Any
 
 TAU_SWEEP_NAME = "tau_sweep.csv"
+BLINDED_MARKER = "BLINDED"
 
 
-def report_dir_name() -> str:
-    return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+def report_dir_name(blinded: bool = False) -> str:
+    return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + ("-blinded" if blinded else "")
 
 
-def make_study_report(study_dir: Path, out: Path | None = None) -> Any:  # -> analysis.report.Report
+def blind_table(trials: Any, provenance: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """The trial table and provenance with methods replaced by their codes (a copy; the input is unchanged)."""
+    codes: dict[str, str] = dict(provenance.get("method_codes") or {})
+    if not codes:
+        codes = dict(zip(trials["method"], trials["method_code"], strict=False))
+    out = trials.copy()
+    out["method"] = out["method"].map(codes)
+    out["method_label"] = "method " + out["method"]
+    out = out.drop(columns=[c for c in ("method_code",) if c in out.columns])
+    ordered = sorted(set(codes.values()))
+    blinded = {
+        k: v for k, v in provenance.items() if k not in ("method_codes", "method_labels", "checkpoints")
+    }
+    blinded["methods"] = ordered
+    blinded["method_labels"] = {c: f"method {c}" for c in ordered}
+    blinded["blinded"] = True
+    return out, blinded
+
+
+def make_study_report(study_dir: Path, out: Path | None = None, *, blinded: bool = False) -> Any:  # -> Report
     from analysis.report import build_report
     from analysis.schema import SchemaError, read_tau_sweep_csv
     from studyapp.errors import UserError
@@ -22,13 +47,25 @@ def make_study_report(study_dir: Path, out: Path | None = None) -> Any:  # -> an
 
     study_dir = Path(study_dir)
     trials, provenance = load_trial_table(study_dir)
-    out = out if out is not None else study_dir / "reports" / report_dir_name()
+    if blinded:
+        trials, provenance = blind_table(trials, provenance)
+    out = out if out is not None else study_dir / "reports" / report_dir_name(blinded)
     tau_path = study_dir / "reports" / TAU_SWEEP_NAME
     try:
         tau = read_tau_sweep_csv(tau_path) if tau_path.is_file() else None
-        return build_report(trials, provenance, out_dir=out, tau_sweep=tau)
+        report = build_report(trials, provenance, out_dir=out, tau_sweep=tau)
     except SchemaError as exc:
         raise UserError(str(exc)) from None
+    if blinded:
+        (Path(report.out_dir) / BLINDED_MARKER).write_text(
+            "Methods are shown by their blinded codes; the study was blinded when this report was made.\n",
+            encoding="utf-8",
+        )
+    return report
+
+
+def report_is_blinded(folder: Path) -> bool:
+    return (Path(folder) / BLINDED_MARKER).is_file()
 
 
 def list_reports(study_dir: Path) -> list[Path]:

@@ -186,6 +186,8 @@ class StudyApp(App):
     def refusal(self, action: str, parameters: tuple[object, ...]) -> str | None:
         if action == "stop_robot_space" and not self.busy:
             return "space stops the robot while something moves (F2 works at every moment)"
+        if action == "go" and self.demos_recording:
+            return "a recording is running: its keys drive the robot (escape ends it)"
         if action == "go" and parameters and parameters[0] == self.current_mode:
             return "this is the screen you are on"
         if action == "change_operator" and self.busy:
@@ -198,17 +200,21 @@ class StudyApp(App):
         return None if self.refusal(action, parameters) else True
 
     def on_key(self, event: events.Key) -> None:
-        """A key that reached the app unhandled: if it is a greyed binding of this screen or of the app, say why
-        it cannot act now, instead of doing nothing."""
-        active = self.screen.active_bindings.get(event.key)
-        if active is None or active.enabled or not active.binding.show:
-            return
-        node = active.node
-        refusal = getattr(node, "refusal", None)
-        action, params = _parse(active.binding.action)
-        why = refusal(action, params) if refusal is not None else None
-        self.notify(why or f"{active.binding.description} cannot be used now", severity="warning", timeout=4)
-        event.stop()
+        """A key that reached the app unhandled: if it is a binding of this screen or of the app that cannot act
+        now (greyed, or hidden in this state), say why instead of doing nothing."""
+        from studyapp.tui.screens.help import own_bindings
+
+        for node in (self.screen, self):
+            for b in own_bindings(node):
+                if event.key not in [k.strip() for k in b.key.split(",")]:
+                    continue
+                why = self.refusal_of(node, b.action)
+                if why is None and node.check_action(*_parse(b.action)) is not True:
+                    why = f"{b.description or b.action} cannot be used now"
+                if why is not None:
+                    self.notify(why, severity="warning", timeout=4)
+                    event.stop()
+                    return
 
     def refusal_of(self, node: Any, action: str) -> str | None:
         """Why ``action`` (as bound) cannot act now on ``node`` (a screen or the app), for F1."""

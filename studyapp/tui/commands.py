@@ -9,6 +9,18 @@ from textual.command import DiscoveryHit, Hit, Hits, Provider
 
 
 class StudyCommands(Provider):
+    async def startup(self) -> None:
+        # the participants are read once per opening, off the UI thread (a PostgreSQL study may be far away)
+        import asyncio
+
+        from studyapp.study.participants import list_participants
+
+        self._people = (
+            []
+            if getattr(self.app, "busy", False)
+            else await asyncio.to_thread(list_participants, self.app.study)
+        )
+
     def _commands(self) -> list[tuple[str, str, Callable[[], object]]]:
         app = self.app
         out: list[tuple[str, str, Callable[[], object]]] = [
@@ -23,12 +35,12 @@ class StudyCommands(Provider):
             ("Change operator", "who is at the keyboard (recorded as the actor of every change)",
              partial(app.run_action, "change_operator")),
             ("Help", "every key of this screen", partial(app.run_action, "help")),
-            ("Quit", "close the app (a running trial is stopped first)", partial(app.run_action, "quit")),
+            ("STOP the robot", "the same as F2: stops a running trial in this control cycle",
+             partial(app.run_action, "stop_robot")),
+            ("Quit", "close the app (not while a trial runs: stop it first)", partial(app.run_action, "quit")),
         ]  # fmt: skip
         if not getattr(app, "busy", False):
-            from studyapp.study.participants import list_participants
-
-            for p in list_participants(app.study):
+            for p in getattr(self, "_people", []):
                 if not p.withdrawn:
                     out.append(
                         (f"Session {p.pseudonym}", f"{p.trials_done}/{p.trials_total} trials done",

@@ -16,13 +16,14 @@ from textual.binding import Binding, BindingType
 from textual.containers import Horizontal, Vertical
 from textual.message import Message
 from textual.screen import Screen
-from textual.widgets import Footer, Header, Input, Label, ProgressBar, Select, Static
+from textual.widgets import Header, Input, Label, ProgressBar, Select, Static
 
 from hardware.real.key_feed import MOTION_KEYS, KeyFeed, key_fed_keyboard
 from studyapp import training_jobs as tj
 from studyapp.demos import DemoSummary, LiveView, TeleopControl, TeleopStep, check_teleop_request
 from studyapp.errors import UserError
 from studyapp.tui.guard import describe
+from studyapp.tui.widgets import StopBar
 
 DEVICES = [("keyboard (w/s a/d r/f move, u/o i/k j/l turn)", "keyboard"), ("SpaceMouse", "spacemouse")]
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -50,15 +51,32 @@ def _row(*widgets) -> Horizontal:
     return Horizontal(*widgets, classes="row")
 
 
+class RecordingStop:
+    """The app's stop for a teleoperated recording: ends the session at once (the recorder halts the robot)."""
+
+    def __init__(self, control: TeleopControl) -> None:
+        self.control = control
+        self._set = False
+
+    def request(self, reason: str = "operator_stop") -> None:
+        self._set = True
+        self.control.request("stop")
+
+    def is_set(self) -> bool:
+        return self._set
+
+
 class DemosScreen(Screen):
     CSS_PATH = "demos.tcss"
+    HELP_NAME = "demonstrations and training"
     AUTO_FOCUS = ""  # no field: the keys act at once; click or tab into a field to change it
     BINDINGS: ClassVar[list[BindingType]] = [
         Binding("n", "record", "Record"),
-        Binding("space", "episode('done')", "Done"),
+        # space is the app's stop while the robot moves (it ends the recording, the robot halted): done is enter
+        Binding("enter", "episode('done')", "Done"),
         Binding("x", "episode('drop')", "Drop"),
         Binding("e", "episode('redo')", "Re-record"),
-        Binding("escape", "episode('stop')", "Stop"),
+        Binding("escape", "episode('stop')", "End session"),
         Binding("g", "train", "Train"),
         Binding("c", "cancel_job", "Cancel"),
         Binding("b", "bundle", "Bundle"),
@@ -106,9 +124,14 @@ class DemosScreen(Screen):
             yield ProgressBar(id="job-bar", show_eta=False)
             yield Label("", id="job-log")
             yield Label("", id="train-error", classes="error")
-        yield Footer()
+        yield StopBar()
+        from studyapp.tui.app import StudyFooter
+
+        yield StudyFooter()
 
     def on_mount(self) -> None:
+        if self.app.blinded:  # training names the methods it trains
+            self.query_one("#train").display = False
         self.query_one("#record").border_title = "Demonstrations (simulated robot)"
         self.query_one("#train").border_title = "Training (background process)"
         self._draw_recording()
@@ -137,19 +160,36 @@ class DemosScreen(Screen):
     def recording(self) -> bool:
         return self.control is not None
 
+    BLINDED = (
+        "training names the methods it trains: not here while the study is blinded (use `studyapp train`)"
+    )
+
+    def refusal(self, action: str, parameters: tuple[object, ...]) -> str | None:
+        if action == "record" and self.recording:
+            return "a recording is running: end it first (escape)"
+        if action == "record" and self.app.trial_running:
+            return "a trial is running"
+        if action == "episode" and not self.recording:
+            return "no recording is running: n starts one"
+        if action in ("train", "bundle", "cancel_job") and self.app.blinded:
+            return self.BLINDED
+        if action in ("train", "bundle") and self.job is not None:
+            return f"a {self.job_kind} job is running"
+        if action == "bundle" and self.trained is None:
+            return "nothing trained in this visit to bundle yet (g trains)"
+        if action == "cancel_job" and (self.job is None or self.job_kind != "train"):
+            return "no training is running"
+        return None
+
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
         # False hides a key that belongs to another state (the footer has room for 80 columns); None greys it
-        if action == "record":
-            return not self.recording
+        if action == "record" and self.recording:
+            return False
         if action == "episode":
             return self.recording
-        if action == "train":
-            return None if self.job is not None else True
-        if action == "cancel_job":
-            return self.job is not None and self.job_kind == "train"
-        if action == "bundle":
-            return None if self.job is not None else self.trained is not None
-        return True
+        if action in ("train", "bundle", "cancel_job") and self.app.blinded:
+            return False
+        return None if self.refusal(action, parameters) else True
 
     def action_record(self) -> None:
         if self.recording:
@@ -173,6 +213,10 @@ class DemosScreen(Screen):
             widget.disabled = True
         self.set_focus(None)
         self.app.demos_recording = True
+        self.app.active_stop = RecordingStop(self.control)
+        self.app.stop_line = (
+            "■ RECORDING a demonstration: the robot moves · F2 or space: STOP (ends the session)"
+        )
         self.refresh_bindings()
         self._draw_recording("starting the simulator...")
         self._record(out, episodes, max_steps, self.control, self.feed)
@@ -219,6 +263,7 @@ class DemosScreen(Screen):
     def on_recording_done(self, message: RecordingDone) -> None:
         self.control = self.feed = None
         self.app.demos_recording = False
+        self.app.active_stop, self.app.stop_line = None, ""
         for widget in self.query("#record Input, #record Select"):
             widget.disabled = False
         self.refresh_bindings()
@@ -239,7 +284,7 @@ class DemosScreen(Screen):
         if state is None:
             state = (
                 f"recording (last episode: {s.last_reason or '-'}): "
-                "[b]space[/b] done · [b]x[/b] drop · [b]e[/b] re-record · [b]esc[/b] stop"
+                "[b]enter[/b] done · [b]x[/b] drop · [b]e[/b] re-record · [b]esc[/b] end · [b]F2/space[/b] STOP"
                 if self.recording else
                 "[b]n[/b] records (relative paths: in the study folder); kept when the sleeve is on"
             )  # fmt: skip

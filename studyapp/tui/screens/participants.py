@@ -7,15 +7,17 @@ from typing import ClassVar
 from textual.app import ComposeResult
 from textual.binding import Binding, BindingType
 from textual.screen import Screen
-from textual.widgets import DataTable, Footer, Header, Static
+from textual.widgets import DataTable, Header, Static
 
 from studyapp.study.participants import list_participants
 from studyapp.tui.guard import guarded
 from studyapp.tui.screens.enrol import EnrolScreen, WithdrawScreen
+from studyapp.tui.widgets import StopBar
 
 
 class ParticipantsScreen(Screen):
     CSS_PATH = "participants.tcss"
+    HELP_NAME = "participants"
     BINDINGS: ClassVar[list[BindingType]] = [
         Binding("a", "enrol", "Enrol"),
         Binding("w", "withdraw", "Withdraw"),
@@ -27,7 +29,10 @@ class ParticipantsScreen(Screen):
         yield Static("Participants (pseudonymous; consent is recorded with each)", classes="screen-title")
         yield DataTable(id="people", cursor_type="row", zebra_stripes=True)
         yield Static(id="detail")
-        yield Footer()
+        yield StopBar()
+        from studyapp.tui.app import StudyFooter
+
+        yield StudyFooter()
 
     def on_mount(self) -> None:
         t = self.query_one(DataTable)
@@ -43,11 +48,7 @@ class ParticipantsScreen(Screen):
         t.clear()
         self.people = {p.pseudonym: p for p in list_participants(self.app.study)}
         for p in self.people.values():
-            status = (
-                f"withdrawn: {p.withdrawal_reason}"
-                if p.withdrawn
-                else ("virtual" if p.simulated else "active")
-            )
+            status = f"withdrawn: {p.withdrawal_reason}" if p.withdrawn else p.kind
             t.add_row(p.pseudonym, str(p.slot), p.sex, f"{p.height_cm:g}", f"{p.arm_length_cm:g}",
                       p.handedness or "-", "-" if p.simulated else "yes", f"{p.trials_done}/{p.trials_total}",
                       status, key=p.pseudonym)  # fmt: skip
@@ -66,12 +67,17 @@ class ParticipantsScreen(Screen):
             return None
         return t.coordinate_to_cell_key(t.cursor_coordinate).row_key.value
 
-    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+    def refusal(self, action: str, parameters: tuple[object, ...]) -> str | None:
         if action in ("withdraw", "open"):
             p = getattr(self, "people", {}).get(self._selected())
-            if p is None or (action == "withdraw" and p.withdrawn):
-                return None
-        return True
+            if p is None:
+                return "nobody is enrolled yet: enrol the first participant (a)"
+            if action == "withdraw" and p.withdrawn:
+                return f"{p.pseudonym} is withdrawn already"
+        return None
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        return None if self.refusal(action, parameters) else True
 
     def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
         self.refresh_bindings()

@@ -38,8 +38,11 @@ class FakeSession:
                                   operator=operator)  # fmt: skip
         self.closed = False
 
-    def preflight(self, trial_id: int) -> None:
-        self.runner.preflight(trial_id)
+    def preflight(self, trial_id: int) -> Any:
+        return self.runner.preflight(trial_id)[1]
+
+    def warm_up(self, trial_id: int, loaded: Any) -> Any:
+        return self.runner.warm_up(trial_id, loaded)
 
     def run_trial(self, trial_id: int, stop: Any = None) -> Any:
         return self.runner.run_trial(trial_id, stop)
@@ -81,8 +84,13 @@ class ScriptedSession:
         self.study, self.operator, self.on_event, self.samples = study, operator, on_event, samples
         self.played = __import__("threading").Event()
 
-    def preflight(self, trial_id: int) -> None:
+    def preflight(self, trial_id: int) -> Any:
         return None
+
+    def warm_up(self, trial_id: int, loaded: Any) -> Any:
+        from studyapp.runner.warmup import WarmUp
+
+        return WarmUp(inference_ms_p95=30.0, inference_budget_ms=267.0, ta_ms_p95=None, ta_budget_ms=None)
 
     def run_trial(self, trial_id: int, stop) -> Any:
         import math
@@ -114,7 +122,7 @@ class ScriptedSession:
         self.on_event(ev.TrialFinished(trial_id=trial_id, attempt_id=attempt, t_s=4.0, reason="operator_stop",
                                        inserted=True, dressing_ratio=None))  # fmt: skip
         finish_attempt(self.study, attempt, termination_reason="operator_stop", actor=self.operator)
-        return AttemptResult(trial_id=trial_id, attempt_id=attempt, termination_reason="operator_stop",
+        return AttemptResult(trial_id=trial_id, attempt_id=attempt, termination_reason="operator_stop", awaiting="decision",
                              dressing_ratio=None, insertion_success=None, committed=False, loop={})  # fmt: skip
 
     def close(self) -> None:
