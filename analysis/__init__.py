@@ -1,6 +1,7 @@
 """Tidy trial tables in; the paper's tables, figures, statistics and a study report out.
 
-Imports none of the project's other packages, so it runs in a notebook on an exported CSV::
+Of the project's other packages it reads only the study's vocabulary (``protocols.vocabulary``: pure data, the
+standard library only), so it runs in a notebook on an exported CSV::
 
     from analysis import read_trials_csv, build_report
     trials, provenance = read_trials_csv("study.csv")

@@ -14,8 +14,9 @@ import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from analysis.schema import N_RATING_LEVELS, RATING_SCORES, RATINGS
+from analysis.schema import N_RATING_LEVELS
 from analysis.stats import wilson_interval
+from protocols.vocabulary import RATING_SCORES, RATINGS
 
 PNG_DPI = 150
 # Fixed metadata so the same data gives the same files (no creation date in the PDF).

@@ -20,7 +20,6 @@ import pandas as pd
 from analysis import stats as st
 from analysis.document import Document
 from analysis.schema import (
-    RATINGS,
     StudyLayout,
     read_tau_sweep_csv,
     read_trials_csv,
@@ -30,6 +29,7 @@ from analysis.schema import (
 )
 from analysis.subsets import TrialSubsets, split_trials
 from analysis.tables import CellTable, cell_table, to_latex, to_markdown, write_csv
+from protocols.vocabulary import RATINGS
 
 # Provenance keys shown first, in this order; any others follow alphabetically.
 _PROVENANCE_ORDER = (

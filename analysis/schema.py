@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from protocols import vocabulary as V
+
 
 class SchemaError(ValueError):
     """The trial (or tau-sweep) table does not have the documented columns or values."""
@@ -67,38 +69,13 @@ TRIAL_COLUMNS: dict[str, str] = {
 # Without these no table, figure or test can be made.
 REQUIRED_TRIAL_COLUMNS: tuple[str, ...] = ("method", "dressing_ratio", "insertion_success")
 
-# The two subjective ratings: score column -> display label. Six levels, level 0 (score 1.0) is best.
-RATINGS: dict[str, str] = {"freedom_of_movement": "Freedom of movement", "comfort": "Comfort"}
-RATING_SCORES: tuple[float, ...] = (1.0, 0.8, 0.6, 0.4, 0.2, 0.0)
-N_RATING_LEVELS = len(RATING_SCORES)
+# The two subjective ratings (V.RATINGS: score column -> display label) have six levels each, level 0 the best.
+N_RATING_LEVELS = len(V.RATING_SCORES)
 
 TAU_COLUMNS: tuple[str, ...] = ("tau", "trial", "scalar_rmse", "registration_rmse")
 
-# Fallback orders for a table read without its provenance (a CSV in a notebook). They restate
-# protocols/vocabulary.py, which analysis/ may not import; a test keeps the two equal.
-KNOWN_METHODS: dict[str, str] = {
-    "ours": "Ours",
-    "ours_no_ta": "Ours w/o TA",
-    "dp3": "DP3",
-    "dp3_ta": "DP3 + TA",
-    "dp_image": "DP-image",
-    "diff_mpc": "Diff-MPC",
-    "bc_lstm": "BC-LSTM",
-}
-KNOWN_GARMENTS: tuple[str, ...] = ("vest", "shirt", "windbreaker")
-KNOWN_MOTIONS: tuple[str, ...] = (
-    "up_and_down",
-    "side_to_side",
-    "back_and_forth",
-    "waving",
-    "phone_use",
-    "object_receiving",
-    *(f"displace_{deg:03d}" for deg in range(0, 360, 45)),
-    "rotate_cw",
-    "rotate_ccw",
-    "swing_horizontal",
-    "swing_vertical",
-)
+# A table read without its provenance (a CSV in a notebook) is ordered and labelled by the vocabulary's own
+# orders: protocols.vocabulary is pure data (stdlib only), the one module of protocols/ that analysis/ reads.
 REFERENCE_METHOD = "ours"
 
 _TRUE = {"true", "1", "yes", "t", "y"}
@@ -182,8 +159,8 @@ def _check_range(df: pd.DataFrame, name: str, low: float, high: float) -> None:
 
 
 def _check_ratings(df: pd.DataFrame) -> None:
-    scores = np.asarray(RATING_SCORES)
-    for score_col in RATINGS:
+    scores = np.asarray(V.RATING_SCORES)
+    for score_col in V.RATINGS:
         level_col = f"{score_col}_level"
         if level_col in df.columns:
             _check_range(df, level_col, 0, N_RATING_LEVELS - 1)
@@ -196,7 +173,7 @@ def _check_ratings(df: pd.DataFrame) -> None:
                 rows = df.index[bad]
                 raise SchemaError(
                     f"column {score_col!r}: a rating score must be one of "
-                    f"{', '.join(f'{s:.1f}' for s in RATING_SCORES)}, got {df[score_col].loc[rows[0]]!r} "
+                    f"{', '.join(f'{s:.1f}' for s in V.RATING_SCORES)}, got {df[score_col].loc[rows[0]]!r} "
                     f"in row(s) {_rows_text(rows)}"
                 )
             # Snap float noise from a round trip (0.6000000001) onto the exact level score.
@@ -378,7 +355,7 @@ def study_layout(trials: pd.DataFrame, provenance: Mapping[str, Any] | None = No
             notes.append(f"methods not in the protocol's list, shown last: {', '.join(sorted(extra))}")
         methods = (*declared, *sorted(extra))
     else:
-        methods = _ordered(seen_methods, KNOWN_METHODS)
+        methods = _ordered(seen_methods, V.METHODS)
         notes.append(
             "no provenance: methods ordered by the canonical protocol's order, others alphabetically"
         )
@@ -389,7 +366,7 @@ def study_layout(trials: pd.DataFrame, provenance: Mapping[str, Any] | None = No
         pairs = trials[["method", "method_label"]].dropna().drop_duplicates("method")
         column_labels = dict(zip(pairs["method"], pairs["method_label"], strict=True))
     for m in methods:
-        labels[m] = str(declared_labels.get(m) or column_labels.get(m) or KNOWN_METHODS.get(m) or m)
+        labels[m] = str(declared_labels.get(m) or column_labels.get(m) or V.METHODS.get(m) or m)
 
     def levels(column: str, key: str, known: Iterable[str]) -> tuple[str, ...]:
         seen = list(trials[column].dropna().unique()) if column in trials.columns else []
@@ -404,8 +381,8 @@ def study_layout(trials: pd.DataFrame, provenance: Mapping[str, Any] | None = No
     return StudyLayout(
         methods=tuple(methods),
         method_labels=labels,
-        garments=levels("garment", "garments", KNOWN_GARMENTS),
-        motions=levels("motion", "motions", KNOWN_MOTIONS),
+        garments=levels("garment", "garments", V.GARMENTS),
+        motions=levels("motion", "motions", V.MOTIONS),
         reference_method=reference,
         notes=tuple(notes),
     )

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-from analysis.schema import RATINGS
+from protocols.vocabulary import RATINGS
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -39,6 +39,9 @@ FORBIDDEN = {
     "studyapp.study": ["textual", "torch", "pybullet"],
     "studyapp.cli": ["textual", "torch", "pybullet", "open3d", "pandas"],
 }
+# package -> the modules of a forbidden package it may load all the same: analysis reads the study's vocabulary
+# (pure data, the standard library only) from protocols, and nothing else of it
+ALLOWED = {"analysis": {"protocols", "protocols.vocabulary"}}
 
 PROBE = r"""
 import importlib, json, pkgutil, sys
@@ -83,8 +86,8 @@ def test_package_does_not_load_what_it_must_not(package: str) -> None:
     assert probe["failed"] == [], probe["failed"]
     if "." not in package:  # and the walk reached every module file of the package
         assert set(probe["walked"]) == _module_files(package)
-    loaded = set(probe["modules"])
-    bad = sorted(m for m in FORBIDDEN[package] if m in loaded)
+    loaded = set(probe["modules"]) - ALLOWED.get(package, set())
+    bad = sorted(m for m in loaded if any(m == f or m.startswith(f + ".") for f in FORBIDDEN[package]))
     assert not bad, f"importing {package} (and its submodules) loaded {bad}"
 
 

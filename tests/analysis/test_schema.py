@@ -11,9 +11,6 @@ import pytest
 import synth_trials as synth
 
 from analysis.schema import (
-    KNOWN_GARMENTS,
-    KNOWN_METHODS,
-    KNOWN_MOTIONS,
     SchemaError,
     read_tau_sweep_csv,
     read_trials_csv,
@@ -136,14 +133,6 @@ def test_layout_without_provenance_uses_the_canonical_order() -> None:
     assert layout.methods == ("ours", "dp3", "bc_lstm", "zzz_custom")
     assert layout.label("zzz_custom") == "zzz_custom"
     assert layout.garments == ("vest", "shirt", "windbreaker")
-
-
-def test_fallback_vocabulary_matches_the_protocols_package() -> None:
-    from protocols import vocabulary  # the tests may import it; analysis itself does not
-
-    assert dict(vocabulary.METHODS) == KNOWN_METHODS
-    assert tuple(vocabulary.GARMENTS) == KNOWN_GARMENTS
-    assert tuple(vocabulary.MOTIONS) == KNOWN_MOTIONS
 
 
 def test_tau_sweep_checks(tmp_path: Path) -> None:
