@@ -35,6 +35,7 @@ class _PySpaceMouse:
                                            buttons=[0, 0])  # fmt: skip
         self.opened_with: dict = {}
         self.closed = False
+        self.read_by: set[str] = set()  # the threads that called read()
 
     # the module's functions
     def open(self, **kw):
@@ -48,6 +49,7 @@ class _PySpaceMouse:
 
     # the device's methods
     def read(self):
+        self.read_by.add(threading.current_thread().name)
         with self.lock:
             reports, self.pending = self.pending, []
         for kind, value in reports:
@@ -78,24 +80,37 @@ def mouse(monkeypatch):
     return lib
 
 
-def _settle() -> None:
-    time.sleep(0.03)  # a few polls of the reader thread
+def _report(mouse: _PySpaceMouse, dev: SpaceMouseTeleop, kind: str, value) -> None:
+    """The hand moves the puck: one HID report, returned once the adapter's reader thread has taken it in (it
+    counts every report it receives), however long a busy machine takes to schedule that thread."""
+    before = dev.reports
+    mouse.report(kind, value)
+    deadline = time.monotonic() + 10.0
+    while dev.reports == before:
+        assert time.monotonic() < deadline, f"the reader thread never took in the {kind} report"
+        time.sleep(0.001)
 
 
 def test_conforms_and_reads_off_the_control_thread(mouse) -> None:
     dev = SpaceMouseTeleop(SpaceMouseConfig(deadzone=0.1))
-    mouse.report("axes", (0.55, -2.0, 0.05, 0.0, 0.2, -0.3))
-    state = check_teleop(dev)  # connects, reads, disconnects
+    check_teleop(dev)  # connects, reads, disconnects
     assert mouse.closed and mouse.opened_with["axis_convention"] == "hid_z_up"
-    assert state.twist.shape == (6,)
+    dev.connect()
+    try:
+        _report(mouse, dev, "axes", (0.55, -2.0, 0.05, 0.0, 0.2, -0.3))
+        # the report read by the adapter's own thread, never by the caller's (a control loop never waits on
+        # USB), and returned shaped: deadzone 0.1 removed ((|v| - 0.1) / 0.9), -2.0 clipped to full deflection
+        assert mouse.read_by == {"spacemouse"}
+        np.testing.assert_allclose(dev.get_state().twist, [0.5, -1.0, 0.0, 0.0, 1 / 9, -2 / 9], atol=1e-9)
+    finally:
+        dev.disconnect()
 
 
 def test_deadzone_scaling_and_base_frame(mouse) -> None:
     dev = SpaceMouseTeleop(SpaceMouseConfig(deadzone=0.1, yaw_deg=90.0))
     dev.connect()
     try:
-        mouse.report("axes", (0.55, 0.0, 0.05, 0.0, 0.0, 1.0))
-        _settle()
+        _report(mouse, dev, "axes", (0.55, 0.0, 0.05, 0.0, 0.0, 1.0))
         s = dev.get_state()
         # x: (0.55 - 0.1) / 0.9 = 0.5 in the device frame -> +y in a base turned 90 degrees; z inside the
         # deadzone reads 0; yaw (about z) is unchanged by a turn about z
@@ -107,23 +122,23 @@ def test_deadzone_scaling_and_base_frame(mouse) -> None:
 
 
 def test_a_latched_report_is_zeroed_once_stale(mouse) -> None:
-    dev = SpaceMouseTeleop(SpaceMouseConfig(deadzone=0.0, stale_timeout_s=0.1))
+    now = [100.0]  # the adapter's clock, moved by the test: how stale a report is does not depend on the load
+    dev = SpaceMouseTeleop(SpaceMouseConfig(deadzone=0.0, stale_timeout_s=0.1), clock=lambda: now[0])
     dev.connect()
     try:
-        mouse.report("axes", (0.8, 0.0, 0.0, 0.0, 0.0, 0.0))
-        _settle()
+        _report(mouse, dev, "axes", (0.8, 0.0, 0.0, 0.0, 0.0, 0.0))
         assert dev.get_state().twist[0] == pytest.approx(0.8)
+        now[0] += 0.09
+        assert dev.get_state().twist[0] == pytest.approx(0.8)  # within stale_timeout_s of the report
         # the "released" report was lost: pyspacemouse keeps returning 0.8, the adapter must not
-        time.sleep(0.15)
+        now[0] += 0.02
         assert mouse.read().x == 0.8
         np.testing.assert_array_equal(dev.get_state().twist, np.zeros(6))
         # a button report is not an axis report: it does not revive the latched deflection
-        mouse.report("buttons", (1, 0))
-        _settle()
+        _report(mouse, dev, "buttons", (1, 0))
         s = dev.get_state()
         assert s.buttons == (True, False) and not s.twist.any()
-        mouse.report("axes", (0.0, 0.4, 0.0, 0.0, 0.0, 0.0))
-        _settle()
+        _report(mouse, dev, "axes", (0.0, 0.4, 0.0, 0.0, 0.0, 0.0))
         assert dev.get_state().twist[1] == pytest.approx(0.4)
     finally:
         dev.disconnect()
