@@ -25,6 +25,21 @@ def assert_figure(out: Path, stem: str) -> None:
     assert pdf.read_bytes()[:5] == b"%PDF-" and pdf.stat().st_size > 2000, stem
 
 
+@pytest.fixture
+def drawn(monkeypatch) -> dict:
+    """The figures a report saves, by file stem: what was plotted, where a file's size says nothing of it."""
+    from analysis import figures as fg
+
+    saved, save = {}, fg.save_figure
+
+    def keep(fig, stem):
+        saved[Path(stem).name] = fig
+        return save(fig, stem)
+
+    monkeypatch.setattr(fg, "save_figure", keep)
+    return saved
+
+
 @pytest.fixture(scope="module")
 def full(tmp_path_factory):
     out = tmp_path_factory.mktemp("full")
@@ -187,16 +202,59 @@ def test_degenerate_single_participant_all_successes(tmp_path: Path) -> None:
     assert_figure(tmp_path, "fig10_ratings")
 
 
-def test_capability_and_simulation_benchmark_figures(tmp_path: Path) -> None:
-    build_report(synth.capability_trials(), {}, out_dir=tmp_path / "cap")
+def test_capability_and_simulation_benchmark_figures(tmp_path: Path, drawn: dict) -> None:
+    capability = synth.capability_trials()
+    build_report(capability, {}, out_dir=tmp_path / "cap")
     assert_figure(tmp_path / "cap", "fig11_capability")
     md = (tmp_path / "cap" / "report.md").read_text()
     assert "No provenance was given" in md
     assert "needs at least 2 methods with data, found 1" in md
-    report = build_report(synth.sim_benchmark_trials(), {}, out_dir=tmp_path / "sim")
+    _assert_fig11_shows_the_cell_means(drawn["fig11_capability"], capability)
+    sim = synth.sim_benchmark_trials()
+    report = build_report(sim, {}, out_dir=tmp_path / "sim")
     assert_figure(tmp_path / "sim", "fig5_sim_speed")
     assert report.statistics["success"]["design"].startswith("independent")
     assert "ALL TRIALS RAN IN SIMULATION" in (tmp_path / "sim" / "report.md").read_text()
+    _assert_fig5_shows_each_method_against_speed(drawn["fig5_sim_speed"], sim)
+
+
+def _assert_fig11_shows_the_cell_means(fig, capability: pd.DataFrame) -> None:
+    """One heatmap per swing plane, amplitude up the rows and frequency along the columns, each cell the mean
+    dressing ratio of its trials (the synthetic table degrades at 80-100 cm and 0.8-1.0 Hz)."""
+    heatmaps = [ax for ax in fig.axes if ax.images]
+    assert [ax.get_title() for ax in heatmaps] == ["Swing horizontal", "Swing vertical"]
+    for ax, plane in zip(heatmaps, ("swing_horizontal", "swing_vertical"), strict=True):
+        means = capability[capability["motion"] == plane].pivot_table(
+            index="amplitude_cm", columns="frequency_hz", values="dressing_ratio", aggfunc="mean"
+        )
+        shown = np.ma.filled(ax.images[0].get_array().astype(float), np.nan)  # a masked cell is drawn grey
+        np.testing.assert_allclose(shown, means.to_numpy(), atol=1e-12)
+        assert [t.get_text() for t in ax.get_yticklabels()] == ["20", "40", "60", "80", "100"]
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["0.2", "0.4", "0.6", "0.8", "1"]
+
+
+def _assert_fig5_shows_each_method_against_speed(fig, sim: pd.DataFrame) -> None:
+    """Top: each method's mean dressing ratio per speed with its sd as the error bar; bottom: its insertion
+    success rate per speed with the Wilson 95% interval; the points dodged a little apart per method."""
+    from analysis.stats import wilson_interval
+
+    ax_ratio, ax_success = fig.axes[:2]
+    for ax in (ax_ratio, ax_success):
+        assert sorted(c.get_label() for c in ax.containers) == sorted(synth.METHODS.values())
+    for method, label in synth.METHODS.items():
+        rows = sim[sim["method"] == method].groupby("speed_rad_s")
+        ratio = rows["dressing_ratio"].agg(["mean", "std"])
+        (drawn_ratio,) = [c for c in ax_ratio.containers if c.get_label() == label]
+        x, y = (np.asarray(v, dtype=float) for v in drawn_ratio.lines[0].get_data())
+        np.testing.assert_allclose(x, ratio.index, atol=0.1)
+        np.testing.assert_allclose(y, ratio["mean"], atol=1e-12)
+        bars = np.array([seg[:, 1] for seg in drawn_ratio.lines[2][0].get_segments()])  # (speeds, [lo, hi])
+        np.testing.assert_allclose(bars, np.c_[ratio["mean"] - ratio["std"], ratio["mean"] + ratio["std"]])
+        (drawn_success,) = [c for c in ax_success.containers if c.get_label() == label]
+        k, n = rows["insertion_success"].sum(), rows["insertion_success"].size()
+        np.testing.assert_allclose(np.asarray(drawn_success.lines[0].get_ydata(), float), k / n, atol=1e-12)
+        bars = np.array([seg[:, 1] for seg in drawn_success.lines[2][0].get_segments()])
+        np.testing.assert_allclose(bars, [wilson_interval(int(a), int(b)) for a, b in zip(k, n, strict=True)])
 
 
 def test_schema_errors_surface_before_any_file(tmp_path: Path) -> None:
