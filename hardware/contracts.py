@@ -2,14 +2,16 @@
 
 Every pose is a 4x4 homogeneous transform named ``T_<to>_<from>`` (``T_base_tcp`` maps TCP coordinates to
 robot base coordinates); every position is in metres in the robot base frame unless its name says otherwise.
-A device that is not connected raises :class:`DeviceNotConnectedError` from every call except ``connect`` and
-``is_connected``. Numpy only: importing this module loads no device library and no physics engine.
+Every device connects and disconnects as :class:`Device` specifies; a device that is not connected raises
+:class:`DeviceNotConnectedError` from every call except ``connect``, ``disconnect`` and ``is_connected``. Numpy
+only: importing this module loads no device library and no physics engine.
 """
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -39,6 +41,53 @@ class DeviceNotConnectedError(DeviceError):
 class SimulatorFaultError(DeviceError):
     """The simulation became invalid (explosion, deep penetration, NaN). A trial that meets it ends as a
     *simulator fault*, never as the method's failure."""
+
+
+class Device(ABC):
+    """The connection every device has (the arm, the camera, the teleoperation device, real or simulated); this
+    docstring is its specification.
+
+    - ``connect()`` opens the device and leaves it ready (an arm holding its present pose). On a connected
+      device it does nothing. When it fails it raises :class:`DeviceError` and leaves nothing open: the device
+      is still disconnected, and ``connect()`` may be tried again.
+    - ``disconnect()`` stops what the device is doing (an arm stops) and releases it. On a disconnected device
+      it does nothing, so it belongs in every ``finally``. Afterwards the device is disconnected, even when
+      releasing it raised.
+    - ``is_connected`` never raises.
+    - Every other call of a disconnected device raises :class:`DeviceNotConnectedError`
+      (``"<kind>: not connected"``; ``_require_connected()`` does it).
+
+    A device gives ``kind`` (``"robot"``, ``"camera"``, ``"teleop"``: the word its errors start with),
+    ``is_connected``, and the two steps ``_open()`` and ``_close()``, which ``connect()`` and ``disconnect()``
+    call only when there is something to do.
+    """
+
+    kind: ClassVar[str]
+
+    @property
+    @abstractmethod
+    def is_connected(self) -> bool:
+        """Whether ``connect()`` succeeded and nothing has disconnected the device since."""
+
+    @abstractmethod
+    def _open(self) -> None:
+        """Open the disconnected device; on failure raise :class:`DeviceError` with nothing left open."""
+
+    @abstractmethod
+    def _close(self) -> None:
+        """Stop and release the connected device; ``is_connected`` is False afterwards, even if this raised."""
+
+    def connect(self) -> None:
+        if not self.is_connected:
+            self._open()
+
+    def disconnect(self) -> None:
+        if self.is_connected:
+            self._close()
+
+    def _require_connected(self) -> None:
+        if not self.is_connected:
+            raise DeviceNotConnectedError(f"{self.kind}: not connected")
 
 
 def check_pose(T: np.ndarray, name: str = "T") -> np.ndarray:
@@ -114,10 +163,9 @@ class RobotState:
 
 @runtime_checkable
 class RobotArm(Protocol):
-    """A position-controlled 6-DoF arm commanded by TCP pose targets (the UR10e on the rig).
+    """A position-controlled 6-DoF arm commanded by TCP pose targets (the UR10e on the rig); it connects as
+    :class:`Device` specifies (``connect()`` leaves it holding its present pose, ``disconnect()`` stops it).
 
-    - ``connect()`` opens the connection and leaves the arm holding its present pose; calling it twice is an
-      error-free no-op. ``disconnect()`` stops the arm and closes the connection; idempotent.
     - ``send_pose_target(T_base_tcp)`` asks the TCP to move toward ``T_base_tcp`` (4x4, base frame). The arm
       clamps the target to its workspace and to what its speed limits allow within one control period
       (``max_tcp_speed_mps``, ``max_tcp_angular_speed_rad_s``, joint speed limits) and **returns the target it
@@ -214,7 +262,8 @@ class DepthFrame:
 
 @runtime_checkable
 class DepthCamera(Protocol):
-    """A depth camera calibrated to the robot base (the D435i above and in front of the participant).
+    """A depth camera calibrated to the robot base (the D435i above and in front of the participant); it
+    connects as :class:`Device` specifies.
 
     ``get_frame()`` returns the newest :class:`DepthFrame` (in simulation: renders the world as it is now).
     A real camera raises :class:`DeviceError` when no frame arrived within its timeout.
@@ -248,7 +297,8 @@ class TeleopState:
 
 @runtime_checkable
 class Teleop(Protocol):
-    """A teleoperation device (3Dconnexion SpaceMouse on the rig). ``get_state()`` never blocks."""
+    """A teleoperation device (3Dconnexion SpaceMouse on the rig), connected as :class:`Device` specifies.
+    ``get_state()`` never blocks."""
 
     @property
     def is_connected(self) -> bool: ...

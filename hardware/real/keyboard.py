@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from hardware.contracts import DeviceError, DeviceNotConnectedError, TeleopState
+from hardware.contracts import Device, DeviceError, TeleopState
 
 AXIS_KEYS: dict[str, tuple[int, float]] = {
     "w": (0, 1.0), "s": (0, -1.0), "a": (1, 1.0), "d": (1, -1.0), "r": (2, 1.0), "f": (2, -1.0),
@@ -29,9 +29,11 @@ BUTTON_KEYS: dict[str, int] = {" ": 0, "\x7f": 1, "\b": 1, "x": 1, "q": 2}
 N_BUTTONS = 3
 
 
-class KeyboardTeleop:
+class KeyboardTeleop(Device):
     """``keys`` is the key source: a callable returning the characters typed since its last call (default: the
     terminal, in cbreak mode while connected)."""
+
+    kind = "teleop"
 
     def __init__(
         self,
@@ -55,26 +57,29 @@ class KeyboardTeleop:
     def is_connected(self) -> bool:
         return self._keys is not None
 
-    def connect(self) -> None:
-        if self._keys is not None:
-            return
+    def _open(self) -> None:
         if self._keys_given is None:
-            self._terminal = TerminalKeys()
-            self._terminal.open()
-            self._keys = self._terminal.read
+            terminal = TerminalKeys()
+            try:
+                terminal.open()
+            except BaseException:
+                terminal.close()  # a terminal half set up is restored, not left for a disconnect
+                raise
+            self._terminal, self._keys = terminal, terminal.read
         else:
             self._keys = self._keys_given
         self._last_seen.clear()
 
-    def disconnect(self) -> None:
-        if self._terminal is not None:
-            self._terminal.close()
+    def _close(self) -> None:
+        try:
+            if self._terminal is not None:
+                self._terminal.close()
+        finally:
             self._terminal = None
-        self._keys = None
+            self._keys = None
 
     def get_state(self) -> TeleopState:
-        if self._keys is None:
-            raise DeviceNotConnectedError("teleop: not connected")
+        self._require_connected()
         now = self.clock()
         for ch in self._keys():
             self._last_seen[ch.lower() if ch.isalpha() else ch] = now

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from hardware.contracts import CameraIntrinsics, DepthFrame, DeviceError, DeviceNotConnectedError, check_pose
+from hardware.contracts import CameraIntrinsics, DepthFrame, Device, DeviceError, check_pose
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -79,7 +79,9 @@ def cloud_from_vertices(vertices: np.ndarray, T_base_camera: np.ndarray, crop=No
     return pts.astype(np.float32)
 
 
-class RealSenseCamera:
+class RealSenseCamera(Device):
+    kind = "camera"
+
     def __init__(self, config: RealSenseConfig) -> None:
         self.config = config
         self._rs: Any = None
@@ -107,9 +109,7 @@ class RealSenseCamera:
                 raise DeviceError("camera: pyrealsense2 is not installed") from exc
         return self._rs
 
-    def connect(self) -> None:
-        if self._pipeline is not None:
-            return
+    def _open(self) -> None:
         rs, c = self._lib(), self.config
         if c.playback_file is not None and not Path(c.playback_file).is_file():
             raise DeviceError(f"camera: no recording at {c.playback_file}")
@@ -213,12 +213,11 @@ class RealSenseCamera:
             f"camera: {serial} did not come back within {self.config.reset_timeout_s:g} s of a reset"
         )
 
-    def disconnect(self) -> None:
-        if self._pipeline is not None:
-            try:
-                self._pipeline.stop()  # also closes a recording's file
-            finally:
-                self._pipeline = None
+    def _close(self) -> None:
+        try:
+            self._pipeline.stop()  # also closes a recording's file
+        finally:
+            self._pipeline = None
 
     def _wait(self):
         if self.is_playback:
@@ -243,8 +242,7 @@ class RealSenseCamera:
                 raise DeviceError(f"camera: the recording {self.config.playback_file} stalled")
 
     def get_frame(self) -> DepthFrame:
-        if self._pipeline is None:
-            raise DeviceNotConnectedError("camera: not connected")
+        self._require_connected()
         rs = self._rs
         t0 = time.perf_counter()
         frames = self._wait()

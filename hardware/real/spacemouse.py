@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hardware.contracts import DeviceError, DeviceNotConnectedError, TeleopState
+from hardware.contracts import Device, DeviceError, TeleopState
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -63,7 +63,9 @@ def yaw_matrix(yaw_deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-class SpaceMouseTeleop:
+class SpaceMouseTeleop(Device):
+    kind = "teleop"
+
     def __init__(self, config: SpaceMouseConfig | None = None, clock=time.monotonic) -> None:
         self.config = config or SpaceMouseConfig()
         self.clock = clock
@@ -84,9 +86,7 @@ class SpaceMouseTeleop:
     def is_connected(self) -> bool:
         return self._device is not None
 
-    def connect(self) -> None:
-        if self._device is not None:
-            return
+    def _open(self) -> None:
         try:
             lib = importlib.import_module("pyspacemouse")
         except ImportError as exc:  # pragma: no cover - depends on the rig
@@ -115,9 +115,7 @@ class SpaceMouseTeleop:
         self._thread = threading.Thread(target=self._read_loop, name="spacemouse", daemon=True)
         self._thread.start()
 
-    def disconnect(self) -> None:
-        if self._device is None:
-            return
+    def _close(self) -> None:
         self._running = False
         if self._thread is not None:
             self._thread.join(1.0)
@@ -154,8 +152,7 @@ class SpaceMouseTeleop:
 
     # -- the contract
     def get_state(self) -> TeleopState:
-        if self._device is None:
-            raise DeviceNotConnectedError("teleop: not connected")
+        self._require_connected()
         now = self.clock()
         with self._lock:
             raw, buttons, t_axes, error = self._axes.copy(), self._buttons, self._t_axes, self._error

@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hardware.contracts import DeviceError, DeviceNotConnectedError, RobotState, check_pose
+from hardware.contracts import Device, DeviceError, RobotState, check_pose
 from hardware.real.motion_limits import SpeedCaps, TargetLimiter
 from hardware.real.ur_servo import (
     FAULTS,
@@ -118,9 +118,11 @@ def matrix_to_pose_vector(T: np.ndarray) -> list[float]:
     return _T_to_pose_vec(check_pose(T))
 
 
-class URRtdeArm:
+class URRtdeArm(Device):
     """``connect()`` starts the servo process and waits for its first published state; a constructor of
     ur_rtde that raises there is reported as a DeviceError, with nothing left open."""
+
+    kind = "robot"
 
     def __init__(self, config: URRtdeConfig) -> None:
         self.config = config
@@ -144,9 +146,7 @@ class URRtdeArm:
     def is_connected(self) -> bool:
         return self._worker is not None
 
-    def connect(self) -> None:
-        if self._worker is not None:
-            return
+    def _open(self) -> None:
         settings = self.config.servo_settings()
         if self.config.isolation == "process":
             ctx = mp.get_context("spawn")  # a fresh interpreter: no forked torch/pybullet state
@@ -181,10 +181,8 @@ class URRtdeArm:
         self._finalizer = weakref.finalize(self, _end_worker, worker, commands, replies)
         self._limiter.reset(self._sample_pose())
 
-    def disconnect(self) -> None:
+    def _close(self) -> None:
         """Stops the arm and ends the servo process (which calls servoStop and stopScript on its way out)."""
-        if self._worker is None:
-            return
         worker, commands, replies = self._worker, self._commands, self._replies
         self._worker = self._commands = self._replies = self._shared = None
         if self._finalizer is not None:
@@ -193,8 +191,7 @@ class URRtdeArm:
 
     # -- state
     def _values(self) -> np.ndarray:
-        if self._shared is None:
-            raise DeviceNotConnectedError("robot: not connected")
+        self._require_connected()
         return self._shared.read()
 
     def _sample_pose(self) -> np.ndarray:
@@ -265,8 +262,7 @@ class URRtdeArm:
 
     # -- commands
     def send_pose_target(self, T_base_tcp: np.ndarray) -> np.ndarray:
-        if self._worker is None:
-            raise DeviceNotConnectedError("robot: not connected")
+        self._require_connected()
         T = check_pose(T_base_tcp, "T_base_tcp")
         state = self.get_state()
         if state.is_stopped:  # nothing is sent; the next motion starts from wherever the arm is then
@@ -289,8 +285,7 @@ class URRtdeArm:
         """Recover from a protective stop as ur_rtde documents it (wait 5 s after the stop, unlock through the
         dashboard server, re-upload the control script). ``confirm(question)`` asks the operator first; without
         an operator's yes nothing is unlocked (DeviceError). Returns what was done."""
-        if self._worker is None:
-            raise DeviceNotConnectedError("robot: not connected")
+        self._require_connected()
         question = (
             "The robot is protectively stopped. Is its cause gone, and is the participant clear of the robot?"
         )
@@ -305,8 +300,7 @@ class URRtdeArm:
         return str(message)
 
     def _request(self, command: tuple, expect: str | tuple[str, ...], *, timeout_s: float) -> tuple[str, Any]:
-        if self._worker is None:
-            raise DeviceNotConnectedError("robot: not connected")
+        self._require_connected()
         expect = (expect,) if isinstance(expect, str) else expect
         self._commands.put(command)
         deadline = time.monotonic() + timeout_s

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from hardware.contracts import DeviceNotConnectedError, TeleopState
+from hardware.contracts import Device, TeleopState
 from hardware.sim.expert import ScriptedExpert
 from hardware.sim.geometry import pose, rotation_exp, rotation_log
 
 
-class ScriptedTeleop:
+class ScriptedTeleop(Device):
+    kind = "teleop"
+
     def __init__(
         self,
         world,
@@ -36,16 +38,15 @@ class ScriptedTeleop:
     def is_connected(self) -> bool:
         return self._connected
 
-    def connect(self) -> None:
+    def _open(self) -> None:
         self._connected = True
         self.expert.reset()
 
-    def disconnect(self) -> None:
+    def _close(self) -> None:
         self._connected = False
 
     def get_state(self) -> TeleopState:
-        if not self._connected:
-            raise DeviceNotConnectedError("teleop: not connected")
+        self._require_connected()
         state = self.world.robot.get_state()
         target = self.expert.act(state, self.world.participant.landmarks())
         dt = self.world.config.control_dt_s

@@ -26,7 +26,7 @@ from hardware.contracts import (
     LABEL_NONE,
     LABEL_ROBOT,
     ArmLandmarks,
-    DeviceNotConnectedError,
+    Device,
     GroundTruthState,
     RobotState,
     check_pose,
@@ -188,8 +188,10 @@ def T_flange_tcp(spec: GarmentSpec, robot: RobotConfig) -> np.ndarray:
 # ----------------------------------------------------------------------------------- contract adapters
 
 
-class SimRobotArm:
+class SimRobotArm(Device):
     """:class:`hardware.contracts.RobotArm` of the simulated UR10e (see the world for the motion model)."""
+
+    kind = "robot"
 
     def __init__(self, world: PyBulletWorld) -> None:
         self._w = world
@@ -199,32 +201,27 @@ class SimRobotArm:
     def is_connected(self) -> bool:
         return self._connected
 
-    def connect(self) -> None:
+    def _open(self) -> None:
         self._connected = True
 
-    def disconnect(self) -> None:
-        if self._connected:
-            self.stop()
+    def _close(self) -> None:
+        self.stop()
         self._connected = False
 
-    def _check(self) -> None:
-        if not self._connected:
-            raise DeviceNotConnectedError("robot: not connected")
-
     def send_pose_target(self, T_base_tcp: np.ndarray) -> np.ndarray:
-        self._check()
+        self._require_connected()
         return self._w._set_target(check_pose(T_base_tcp, "T_base_tcp"))
 
     def get_state(self) -> RobotState:
-        self._check()
+        self._require_connected()
         return self._w._robot_state()
 
     def stop(self) -> None:
-        self._check()
+        self._require_connected()
         self._w._target = self._w._T_tcp.copy()
 
     def clear_protective_stop(self) -> None:
-        self._check()
+        self._require_connected()
         self._w._protective_stop = ""
         self._w._target = self._w._T_tcp.copy()
 

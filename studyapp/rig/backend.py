@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from hardware.contracts import Device
 from studyapp.errors import StateError
 from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, Scenario
 
@@ -355,9 +356,11 @@ class RigBackend:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-class KinematicArm:
+class KinematicArm(Device):
     """A RobotArm that is exactly where it was last sent, under the real adapter's speed caps (the replay's arm:
     the camera side is recorded, the robot side is the command stream itself). No force, no momentum."""
+
+    kind = "robot"
 
     def __init__(self, T_start: np.ndarray, *, max_tcp_speed_mps: float, max_tcp_angular_speed_rad_s: float):
         from hardware.real.motion_limits import SpeedCaps, TargetLimiter
@@ -375,29 +378,22 @@ class KinematicArm:
     def is_connected(self) -> bool:
         return self._connected
 
-    def connect(self) -> None:
-        if not self._connected:
-            self._connected = True
-            self._limiter.reset(self._T)
+    def _open(self) -> None:
+        self._connected = True
+        self._limiter.reset(self._T)
 
-    def disconnect(self) -> None:
+    def _close(self) -> None:
         self._connected = False
 
-    def _check(self) -> None:
-        from hardware.contracts import DeviceNotConnectedError
-
-        if not self._connected:
-            raise DeviceNotConnectedError("robot: not connected")
-
     def send_pose_target(self, T_base_tcp: np.ndarray) -> np.ndarray:
-        self._check()
+        self._require_connected()
         self._T, _ = self._limiter.limit(T_base_tcp)
         return self._T.copy()
 
     def get_state(self):
         from hardware.contracts import RobotState
 
-        self._check()
+        self._require_connected()
         return RobotState(
             timestamp_s=time.monotonic(),
             T_base_tcp=self._T.copy(),
@@ -409,7 +405,7 @@ class KinematicArm:
         )
 
     def stop(self) -> None:
-        self._check()
+        self._require_connected()
         self._limiter.reset(self._T)
 
     def clear_protective_stop(self, confirm=None) -> str:

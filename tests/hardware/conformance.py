@@ -23,6 +23,7 @@ def check_robot_arm(arm, *, settle=lambda: None) -> None:
     """``settle()`` lets time pass (the simulator's step; nothing on real hardware)."""
     assert isinstance(arm, RobotArm)
     arm.disconnect()
+    arm.disconnect()  # idempotent
     assert not arm.is_connected
     with pytest.raises(DeviceNotConnectedError):
         arm.get_state()
@@ -54,6 +55,7 @@ def check_robot_arm(arm, *, settle=lambda: None) -> None:
 def check_depth_camera(cam) -> DepthFrame:
     assert isinstance(cam, DepthCamera)
     cam.disconnect()
+    cam.disconnect()  # idempotent
     with pytest.raises(DeviceNotConnectedError):
         cam.get_frame()
     cam.connect()
@@ -66,10 +68,16 @@ def check_depth_camera(cam) -> DepthFrame:
 
 def check_teleop(dev) -> TeleopState:
     assert isinstance(dev, Teleop)
+    with pytest.raises(DeviceNotConnectedError):
+        dev.get_state()
     dev.connect()
+    dev.connect()  # idempotent
     state = dev.get_state()
     assert isinstance(state, TeleopState)
     assert state.twist.shape == (6,) and np.all(np.abs(state.twist) <= 1.0 + 1e-9)
     dev.disconnect()
+    dev.disconnect()  # idempotent
     assert not dev.is_connected
+    with pytest.raises(DeviceNotConnectedError):
+        dev.get_state()
     return state

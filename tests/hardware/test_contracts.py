@@ -9,6 +9,9 @@ from hardware.contracts import (
     LABEL_ARM,
     CameraIntrinsics,
     DepthFrame,
+    Device,
+    DeviceError,
+    DeviceNotConnectedError,
     RobotState,
     TeleopState,
     check_pose,
@@ -75,3 +78,62 @@ def test_teleop_state_checks_twist() -> None:
     assert TeleopState(timestamp_s=0.0, twist=np.zeros(6), buttons=(True,)).buttons == (True,)
     with pytest.raises(ValueError, match="twist"):
         TeleopState(timestamp_s=0.0, twist=np.zeros(3))
+
+
+class _Lamp(Device):
+    """The smallest device: it counts what the base asks of it, and its first ``_open`` fails when told to."""
+
+    kind = "lamp"
+
+    def __init__(self, fail_first: bool = False) -> None:
+        self.on, self.opened, self.closed, self.fail_first = False, 0, 0, fail_first
+
+    @property
+    def is_connected(self) -> bool:
+        return self.on
+
+    def _open(self) -> None:
+        self.opened += 1
+        if self.fail_first and self.opened == 1:
+            raise DeviceError("lamp: no bulb")
+        self.on = True
+
+    def _close(self) -> None:
+        self.closed += 1
+        self.on = False
+
+    def shine(self) -> str:
+        self._require_connected()
+        return "light"
+
+
+def test_the_device_base_opens_once_closes_once_and_refuses_use_while_disconnected() -> None:
+    lamp = _Lamp(fail_first=True)
+    lamp.disconnect()  # nothing to release: _close is not called
+    assert lamp.closed == 0
+    with pytest.raises(DeviceNotConnectedError, match=r"^lamp: not connected$"):
+        lamp.shine()
+    with pytest.raises(DeviceError, match="no bulb"):
+        lamp.connect()
+    assert not lamp.is_connected  # a failed connect leaves it disconnected, and it may be tried again
+    lamp.connect()
+    lamp.connect()
+    assert lamp.opened == 2 and lamp.shine() == "light"
+    lamp.disconnect()
+    lamp.disconnect()
+    assert lamp.closed == 1 and not lamp.is_connected
+    with pytest.raises(TypeError):  # a device must say how it opens and closes
+        type("Half", (Device,), {"kind": "half", "is_connected": property(lambda self: False)})()
+
+
+def test_every_device_class_is_a_device() -> None:
+    from hardware.real.keyboard import KeyboardTeleop
+    from hardware.real.realsense import RealSenseCamera
+    from hardware.real.spacemouse import SpaceMouseTeleop
+    from hardware.real.ur_rtde_arm import URRtdeArm
+    from hardware.sim.teleop import ScriptedTeleop
+    from hardware.sim.world import SimRobotArm
+
+    devices = (URRtdeArm, RealSenseCamera, SpaceMouseTeleop, KeyboardTeleop, SimRobotArm, ScriptedTeleop)
+    for cls in devices:
+        assert issubclass(cls, Device) and cls.kind in ("robot", "camera", "teleop"), cls
