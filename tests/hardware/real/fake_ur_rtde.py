@@ -42,7 +42,11 @@ class FakeRobot:
         self.emergency = False
         self.script_running = True
         self.unlock_after_s = 5.0
-        self.servo_log: list[tuple[float, list[float]]] = []  # (time.monotonic(), pose) per accepted servoL
+        # (t, pose) per accepted servoL, t the time.monotonic() at the start of its control period (initPeriod):
+        # the servo loop caps each tick by its own clock reading there, and on a loaded machine the servoL call
+        # itself may run many milliseconds later
+        self.servo_log: list[tuple[float, list[float]]] = []
+        self.t_period = time.monotonic()
         self.calls: list[str] = []
         self.t0 = time.monotonic()
 
@@ -147,7 +151,7 @@ class RTDEControlInterface:
             if r.protective or r.emergency or not r.script_running or not self._connected:
                 return False
             r.pose = [float(x) for x in pose]
-            r.servo_log.append((time.monotonic(), list(r.pose)))
+            r.servo_log.append((r.t_period, list(r.pose)))
         return True
 
     def servoStop(self, a: float = 10.0) -> bool:
@@ -181,6 +185,7 @@ class RTDEControlInterface:
         return float(np.linalg.norm(pose[:3])) < 1.3  # the UR10e's reach
 
     def initPeriod(self) -> datetime.timedelta:
+        self._r.t_period = time.monotonic()
         return datetime.timedelta(seconds=time.perf_counter())
 
     def waitPeriod(self, t_start: datetime.timedelta) -> None:

@@ -118,8 +118,8 @@ def test_speed_cap_holds_at_irregular_periods(arm) -> None:
     time.sleep(0.1)
     log = [(t, np.asarray(p[:3])) for t, p in robot.servo_log]
     assert len(log) > 100
-    # what was streamed at 500 Hz, window by window; the double stamps each servoL when it runs, a few ms of
-    # thread scheduling after the tick's own clock reading, hence the 4 ms of slack
+    # what was streamed at 500 Hz, window by window; the double stamps each servoL with its period's start,
+    # which precedes the tick's own clock reading by two statements (the 4 ms: a preemption between them)
     for k in range(25, len(log)):
         d = float(np.linalg.norm(log[k][1] - log[k - 25][1]))
         assert d <= CAP * (log[k][0] - log[k - 25][0] + 0.004)
