@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from hardware.contracts import Device
+from hardware.contracts import Device, RobotState
 from studyapp.errors import StateError
-from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, Scenario
+from studyapp.runner.backend import CameraSample, GroundTruth, Scenario
 
 
 class RigNotReady(StateError):
@@ -295,7 +295,7 @@ class RigBackend:
         c = self.lab.camera
         return crop_points(points, c.crop_min_m, c.crop_max_m).astype(np.float32)
 
-    def robot_state(self) -> RobotSample | None:
+    def robot_state(self) -> RobotState | None:
         from hardware.contracts import DeviceError
 
         try:
@@ -303,14 +303,7 @@ class RigBackend:
         except DeviceError:
             return None  # the runner's device check ends the trial as a device fault
         self._held = st.T_base_tcp
-        return RobotSample(
-            t_s=st.timestamp_s,
-            T_base_tcp=st.T_base_tcp,
-            joint_momentum_kgms=st.joint_momentum_kgms,
-            tool_force_n=st.tool_force_n,
-            protective_stop=st.is_stopped,
-            stop_message=st.safety_message if st.is_stopped else "",
-        )
+        return st
 
     def camera_frame(self) -> CameraSample | None:
         frame = self.reader.latest(self.frame_timeout_s) if self.reader is not None else None

@@ -1,5 +1,6 @@
 """What the trial runner needs from a backend (the pybullet world, the real rig, a test fake), and the scenario
-it hands over. Backends adapt the device contracts of ``hardware/`` to this one object.
+it hands over. Backends adapt the device contracts of ``hardware/`` to this one object; the robot's state is the
+arm contract's own :class:`hardware.contracts.RobotState`, passed through as the arm reports it.
 """
 
 from __future__ import annotations
@@ -8,6 +9,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+
+from hardware.contracts import RobotState
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -33,18 +36,6 @@ class Scenario:
     motion_ramp_s: float | None = None
     # the protocol's [outcomes] shoulder_line_cm, in metres (None: the simulator's own)
     shoulder_line_m: float | None = None
-
-
-@dataclass(frozen=True, kw_only=True)
-class RobotSample:
-    """The robot state the runner reads each control cycle."""
-
-    t_s: float
-    T_base_tcp: np.ndarray  # (4, 4)
-    joint_momentum_kgms: float
-    tool_force_n: np.ndarray  # (3,)
-    protective_stop: bool = False
-    stop_message: str = ""  # the controller's own reason for the stop, where it gives one
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,7 +76,9 @@ class TrialBackend(Protocol):
         """Let `dt_s` of the world pass (simulation: step the physics; rig: nothing, time passes by itself)."""
         ...
 
-    def robot_state(self) -> RobotSample | None: ...
+    def robot_state(self) -> RobotState | None:
+        """The arm's latest state; None when the arm gave none (the runner ends the trial as a device fault)."""
+        ...
 
     def camera_frame(self) -> CameraSample | None: ...
 

@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from hardware.contracts import RobotState
 from policies.controller import ChunkPolicy, Command, Controller
 from policies.preprocess import farthest_point_sample
-from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, TrialBackend
+from studyapp.runner.backend import CameraSample, GroundTruth, TrialBackend
 from studyapp.runner.events import (
     CorrectionState,
     Limits,
@@ -60,7 +61,7 @@ class LoopState:
     t_motion_s: float | None = None
     inserted: bool = False
     reason: str | None = None
-    state: RobotSample | None = None
+    state: RobotState | None = None
     frame: CameraSample | None = None
     frame_wall_ns: int = 0  # when the current frame was sensed
     sampled: np.ndarray | None = None  # the current frame's observation cloud (FPS), when computed
@@ -240,7 +241,7 @@ class ChunkSource:
     def busy(self) -> bool:
         return self._pending is not None
 
-    def remember(self, now_s: float, frame: CameraSample, state: RobotSample) -> None:
+    def remember(self, now_s: float, frame: CameraSample, state: RobotState) -> None:
         if self.obs_steps > 1:
             self._recent.append((now_s, frame.points_base, state.T_base_tcp, frame.image))
 
@@ -256,7 +257,7 @@ class ChunkSource:
         return out
 
     def request(
-        self, now_s: float, frame: CameraSample, state: RobotSample, cloud: np.ndarray
+        self, now_s: float, frame: CameraSample, state: RobotState, cloud: np.ndarray
     ) -> tuple[np.ndarray, float] | None:
         """Ask for a chunk from this observation: the poses and latency at once (lockstep), or None (later)."""
         args = (self.policy, frame.points_base, state.T_base_tcp, frame.image, self.history_at(now_s))
@@ -491,8 +492,8 @@ class ControlLoop:
                     joint_momentum_kgms=s.state.joint_momentum_kgms,
                     tool_force_n=force,
                     tcp_position_m=s.state.T_base_tcp[:3, 3],
-                    protective_stop=s.state.protective_stop,
-                    stop_message=s.state.stop_message,
+                    protective_stop=s.state.is_stopped,
+                    stop_message=s.state.safety_message,
                 )
             )
         if verdict is None:

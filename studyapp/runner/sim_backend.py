@@ -11,7 +11,8 @@ import math
 
 import numpy as np
 
-from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, Scenario
+from hardware.contracts import RobotState
+from studyapp.runner.backend import CameraSample, GroundTruth, Scenario
 
 
 class SimBackend:
@@ -106,16 +107,8 @@ class SimBackend:
         self._tick += 1
 
     # -- devices
-    def robot_state(self) -> RobotSample | None:
-        st = self.world.robot.get_state()
-        return RobotSample(
-            t_s=st.timestamp_s,
-            T_base_tcp=st.T_base_tcp,
-            joint_momentum_kgms=st.joint_momentum_kgms,
-            tool_force_n=st.tool_force_n,
-            protective_stop=st.is_stopped,
-            stop_message=st.safety_message if st.is_stopped else "",
-        )
+    def robot_state(self) -> RobotState:
+        return self.world.robot.get_state()
 
     def camera_frame(self) -> CameraSample | None:
         if self._frame is None or self._tick % self.camera_every == 0:

@@ -10,7 +10,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, Scenario
+from hardware.contracts import RobotState
+from studyapp.runner.backend import CameraSample, GroundTruth, Scenario
 from studyapp.runner.trial import LoadedMethod
 
 HAND_X, SHOULDER_X = 0.6, 0.0
@@ -81,16 +82,17 @@ class FakeWorld:
     def _due(self, at: float | None) -> bool:
         return at is not None and self.t >= at
 
-    def robot_state(self) -> RobotSample | None:
+    def robot_state(self) -> RobotState | None:
         if self._due(self.faults.robot_disconnect_at_s):
             return None
         force = np.array([0.0, 0.0, 5.0])
         if self._due(self.faults.force_spike_at_s):
             force = np.array([0.0, 0.0, 150.0])
         momentum = 25.0 if self._due(self.faults.momentum_spike_at_s) else 1.0
-        return RobotSample(
-            t_s=self.t, T_base_tcp=self.tcp.copy(), joint_momentum_kgms=momentum, tool_force_n=force
-        )
+        return RobotState(
+            timestamp_s=self.t, T_base_tcp=self.tcp.copy(), joint_positions_rad=np.zeros(6),
+            joint_speeds_rad_s=np.zeros(6), tcp_speed_mps=0.0, joint_momentum_kgms=momentum, tool_force_n=force,
+        )  # fmt: skip
 
     def camera_frame(self) -> CameraSample | None:
         if self._due(self.faults.camera_freeze_at_s):
