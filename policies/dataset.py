@@ -213,9 +213,14 @@ class DemoStore:
             except BlockingIOError:
                 os.close(lock_fd)
                 raise StoreLockedError(f"{path} is open for writing by another process") from None
-        store = cls(path, settings, writable=mode == "a", lock_fd=lock_fd)
-        if store.writable:
-            store._sweep()
+        try:
+            store = cls(path, settings, writable=mode == "a", lock_fd=lock_fd)
+            if store.writable:
+                store._sweep()
+        except BaseException:  # an index that does not parse: the lock is not kept by a store never returned
+            if lock_fd is not None:
+                os.close(lock_fd)
+            raise
         return store
 
     def close(self) -> None:

@@ -131,6 +131,18 @@ def test_one_writer_at_a_time(tmp_path: Path) -> None:
         DemoStore.open(path).begin_episode(_info())
 
 
+def test_a_store_that_fails_to_open_keeps_no_lock(tmp_path: Path) -> None:
+    # the lock was taken before the index was read: an index that did not parse left it held by an fd nobody
+    # could close, and this process's next open for appending was told another process was writing
+    path = make_store(tmp_path / "d", n_episodes=1, n_steps=2, images=False)
+    good = (path / "index.json").read_text()
+    (path / "index.json").write_text(good[: len(good) // 2])
+    with pytest.raises(ValueError):
+        DemoStore.open(path, mode="a")
+    (path / "index.json").write_text(good)
+    DemoStore.open(path, mode="a").close()  # not StoreLockedError
+
+
 _CHILD = textwrap.dedent(
     """
     import os, sys, time
