@@ -12,7 +12,7 @@ _EXPORTS = {
     "PyBulletWorld": "hardware.sim.world",
     "WorldConfig": "hardware.sim.world",
     "RobotConfig": "hardware.sim.world",
-    "Scenario": "hardware.sim.world",
+    "WorldSetup": "hardware.sim.world",
     "TIERS": "hardware.sim.world",
     "MotionSpec": "hardware.sim.motions",
     "CameraConfig": "hardware.sim.camera",

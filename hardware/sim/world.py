@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from hardware import scenario as trial
 from hardware.contracts import (
     LABEL_ARM,
     LABEL_BODY,
@@ -32,7 +33,7 @@ from hardware.contracts import (
     check_pose,
 )
 from hardware.sim import ur10e
-from hardware.sim.anthropometry import BodyModel, body_model
+from hardware.sim.anthropometry import BodyModel, body_model, body_model_for_participant
 from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD, ArmKinematics, ArmMount, ArmPose
 from hardware.sim.camera import CameraConfig, SimDepthCamera
 from hardware.sim.garment_models import ClothGarment, ClothParams, FastGarment, GuardConfig, hoop_points
@@ -50,7 +51,7 @@ from hardware.sim.geometry import (
     rotation_log,
 )
 from hardware.sim.ground_truth import SHOULDER_LINE_M, DressingTracker, penalty_contact
-from hardware.sim.motions import PREFERRED_PLANE_ROLL_RAD, MotionSpec, MotionTrajectory
+from hardware.sim.motions import DEFAULT_RAMP_S, PREFERRED_PLANE_ROLL_RAD, MotionSpec, MotionTrajectory
 
 START_DRAWS = 8  # postures drawn before a scenario counts as out of the robot's reach
 TIERS = ("cloth", "fast")
@@ -132,9 +133,11 @@ class WorldConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class Scenario:
-    """One trial's set-up. ``None`` fields are drawn from the reset seed (posture within the 45 degree ranges,
-    the motion's preferred plane with +/- 15 degrees of roll, the robot's start pose near the hand)."""
+class WorldSetup:
+    """How the world is built for one trial: the garment, the body, the arm's motion and posture, where the robot
+    starts. ``None`` fields are drawn from the reset seed (posture within the 45 degree ranges, the motion's
+    preferred plane with +/- 15 degrees of roll, the robot's start pose near the hand). A protocol's trial (a
+    :class:`hardware.scenario.Scenario`) becomes one through :meth:`from_scenario`."""
 
     garment: str | GarmentSpec = "shirt"
     body_model: str | BodyModel = "male_slim"
@@ -176,6 +179,57 @@ class Scenario:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)}")
         if not (0.05 <= self.start_distance_m <= 0.6):
             raise ValueError(f"start_distance_m: expected 0.05..0.6, got {self.start_distance_m}")
+
+    @classmethod
+    def from_scenario(
+        cls,
+        scenario: trial.Scenario,
+        *,
+        motion_delay_s: float = 0.0,
+        motion_ramp_s: float = DEFAULT_RAMP_S,
+        motion_onset_s: float | None = None,
+    ) -> WorldSetup:
+        """The world for one trial of a protocol: the scenario's body model, or for a participant of the canonical
+        protocol the slim model scaled to their sex and height; its posture offsets placed within the joints' 45
+        degree ranges; its motion with its seed and parameters, and the count-down (``motion_delay_s``) and ramp
+        (``motion_ramp_s``) it names, else these. The motion starts when the runner starts the motion phase, or
+        (``motion_onset_s``) at that simulated time, inserted or not; never by itself on insertion."""
+        if scenario.body_model is not None:
+            body = scenario.body_model
+        else:  # a canonical-protocol participant: the slim body model scaled to their sex and height
+            body = body_model_for_participant("f" if scenario.sex == "f" else "m", scenario.height_cm)
+        motion = MotionSpec(
+            pattern=scenario.motion,
+            speed_rad_s=scenario.speed_rad_s if scenario.speed_rad_s is not None else 1.0,
+            amplitude_cm=scenario.amplitude_cm,
+            frequency_hz=scenario.frequency_hz,
+            seed=scenario.motion_seed,
+            delay_s=motion_delay_s if scenario.motion_delay_s is None else scenario.motion_delay_s,
+            ramp_s=motion_ramp_s if scenario.motion_ramp_s is None else scenario.motion_ramp_s,
+        )
+        return cls(
+            garment=scenario.garment,
+            body_model=body,
+            motion=motion,
+            shoulder_rad=None
+            if scenario.shoulder_deg is None
+            else _in_range(scenario.shoulder_deg, SHOULDER_RANGE_RAD),
+            elbow_rad=None if scenario.elbow_deg is None else _in_range(scenario.elbow_deg, ELBOW_RANGE_RAD),
+            start_motion_on_insertion=False,
+            motion_onset_s=motion_onset_s,
+            shoulder_line_m=SHOULDER_LINE_M if scenario.shoulder_line_m is None else scenario.shoulder_line_m,
+        )
+
+
+def _in_range(offset_deg: float, range_rad: tuple[float, float]) -> float:
+    """A protocol's posture: ``offset_deg`` degrees into the joint's range from its low end, held inside it."""
+    lo, hi = range_rad
+    return min(max(lo + math.radians(offset_deg), lo), hi)
+
+
+# Until studyapp/cli/sim.py and studyapp/bench/sim.py import WorldSetup: the name the world's set-up had, which
+# is not the trial's Scenario (hardware.scenario). Remove with those two imports.
+Scenario = WorldSetup
 
 
 def T_flange_tcp(spec: GarmentSpec, robot: RobotConfig) -> np.ndarray:
@@ -304,7 +358,7 @@ class PyBulletWorld:
         self._built = False
         self.timings_s = {"physics": 0.0, "render": 0.0}
         self.seed: int | None = None
-        self.scenario: Scenario | None = None
+        self.scenario: WorldSetup | None = None
 
     # ---- lifecycle
     def __enter__(self) -> PyBulletWorld:
@@ -340,7 +394,7 @@ class PyBulletWorld:
         }
 
     # ---- reset
-    def reset(self, seed: int, scenario: Scenario | None = None) -> None:
+    def reset(self, seed: int, scenario: WorldSetup | None = None) -> None:
         if self._cid is None:
             raise RuntimeError("world: closed")
         if self._built:
@@ -349,7 +403,7 @@ class PyBulletWorld:
             self._p.disconnect(physicsClientId=self._cid)
             self._cid = self._p.connect(self._p.DIRECT)
         p, cid, cfg = self._p, self._cid, self.config
-        sc = scenario or Scenario()
+        sc = scenario or WorldSetup()
         rng = np.random.default_rng(seed)
         self.seed, self.scenario = int(seed), sc
         self.spec = garment(sc.garment) if isinstance(sc.garment, str) else sc.garment
@@ -413,7 +467,7 @@ class PyBulletWorld:
         self.timings_s = {"physics": 0.0, "render": 0.0}
         self._update_after_motion(0.0)
 
-    def _draw_posture_and_start(self, sc: Scenario, rng: np.random.Generator) -> np.ndarray:
+    def _draw_posture_and_start(self, sc: WorldSetup, rng: np.random.Generator) -> np.ndarray:
         """The participant's posture (where the scenario leaves it open) and the robot's start pose (returned),
         drawn from ``rng`` in a fixed order."""
         u = rng.uniform(size=8)
@@ -1039,9 +1093,9 @@ __all__ = [
     "TIERS",
     "PyBulletWorld",
     "RobotConfig",
-    "Scenario",
     "SimGroundTruth",
     "SimParticipantArm",
     "SimRobotArm",
     "WorldConfig",
+    "WorldSetup",
 ]

@@ -25,8 +25,9 @@ from typing import Any
 import numpy as np
 
 from hardware.contracts import Device, RobotState
+from hardware.scenario import Scenario
 from studyapp.errors import StateError
-from studyapp.runner.backend import CameraSample, GroundTruth, Scenario
+from studyapp.runner.backend import CameraSample, GroundTruth
 
 
 class RigNotReady(StateError):

@@ -1,6 +1,6 @@
-"""What the trial runner needs from a backend (the pybullet world, the real rig, a test fake), and the scenario
-it hands over. Backends adapt the device contracts of ``hardware/`` to this one object; the robot's state is the
-arm contract's own :class:`hardware.contracts.RobotState`, passed through as the arm reports it.
+"""What the trial runner needs from a backend (the pybullet world, the real rig, a test fake). Backends adapt the
+device contracts of ``hardware/`` to this one object; the scenario it hands over is :class:`hardware.scenario.Scenario`
+and the robot's state the arm contract's own :class:`hardware.contracts.RobotState`, as the arm reports it.
 """
 
 from __future__ import annotations
@@ -11,31 +11,14 @@ from typing import Protocol
 import numpy as np
 
 from hardware.contracts import RobotState
+from hardware.scenario import Scenario
 
-
-@dataclass(frozen=True, kw_only=True)
-class Scenario:
-    """Everything a backend needs to set up one trial (the condition, the participant, the caps)."""
-
-    garment: str
-    motion: str
-    motion_seed: int
-    height_cm: float
-    arm_length_cm: float
-    sex: str
-    body_model: str | None = None
-    speed_rad_s: float | None = None
-    amplitude_cm: float | None = None
-    frequency_hz: float | None = None
-    shoulder_deg: float | None = None
-    elbow_deg: float | None = None
-    max_duration_s: float | None = None  # simulation cap (500 execution steps)
-    # the protocol's [phases]: the participant starts the motion this long after the hand is through, ramping in
-    # over motion_ramp_s (None: the backend's own setting)
-    motion_delay_s: float | None = None
-    motion_ramp_s: float | None = None
-    # the protocol's [outcomes] shoulder_line_cm, in metres (None: the simulator's own)
-    shoulder_line_m: float | None = None
+__all__ = [
+    "CameraSample",
+    "GroundTruth",
+    "Scenario",
+    "TrialBackend",
+]  # Scenario: the one in hardware.scenario
 
 
 @dataclass(frozen=True, kw_only=True)

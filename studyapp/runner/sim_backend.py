@@ -7,12 +7,11 @@ runner (and so the policy) gets is ``DepthFrame.without_ground_truth()``.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from hardware.contracts import RobotState
-from studyapp.runner.backend import CameraSample, GroundTruth, Scenario
+from hardware.scenario import Scenario
+from studyapp.runner.backend import CameraSample, GroundTruth
 
 
 class SimBackend:
@@ -57,39 +56,15 @@ class SimBackend:
         pass
 
     def prepare(self, scenario: Scenario) -> None:
-        from hardware.sim.anthropometry import body_model_for_participant
-        from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
-        from hardware.sim.ground_truth import SHOULDER_LINE_M
-        from hardware.sim.motions import MotionSpec
-        from hardware.sim.world import Scenario as WorldScenario
+        from hardware.sim.world import WorldSetup
 
-        if scenario.body_model is not None:
-            body = scenario.body_model
-        else:  # a canonical-protocol participant: the slim body model scaled to their sex and height
-            body = body_model_for_participant("f" if scenario.sex == "f" else "m", scenario.height_cm)
-        motion = MotionSpec(
-            pattern=scenario.motion,
-            speed_rad_s=scenario.speed_rad_s if scenario.speed_rad_s is not None else 1.0,
-            amplitude_cm=scenario.amplitude_cm,
-            frequency_hz=scenario.frequency_hz,
-            seed=scenario.motion_seed,
-            delay_s=self.motion_delay_s if scenario.motion_delay_s is None else scenario.motion_delay_s,
-            ramp_s=self.motion_ramp_s if scenario.motion_ramp_s is None else scenario.motion_ramp_s,
-        )
-        ws = WorldScenario(
-            garment=scenario.garment,
-            body_model=body,
-            motion=motion,
-            # The protocol draws each posture as a position within the joint's 45 degree range.
-            shoulder_rad=None
-            if scenario.shoulder_deg is None
-            else _in_range(scenario.shoulder_deg, SHOULDER_RANGE_RAD),
-            elbow_rad=None if scenario.elbow_deg is None else _in_range(scenario.elbow_deg, ELBOW_RANGE_RAD),
-            start_motion_on_insertion=False,  # the runner starts the motion phase itself
+        setup = WorldSetup.from_scenario(
+            scenario,
+            motion_delay_s=self.motion_delay_s,
+            motion_ramp_s=self.motion_ramp_s,
             motion_onset_s=self.motion_onset_s,
-            shoulder_line_m=SHOULDER_LINE_M if scenario.shoulder_line_m is None else scenario.shoulder_line_m,
         )
-        self.world.reset(scenario.motion_seed, ws)
+        self.world.reset(scenario.motion_seed, setup)
         self.world.robot.connect()
         self._tick, self._fault, self._frame = 0, None, None
 
@@ -150,11 +125,6 @@ class SimBackend:
             fault=self._fault or gt.simulator_fault,
             dislodged=self.world.garment_off_arm,
         )
-
-
-def _in_range(offset_deg: float, range_rad: tuple[float, float]) -> float:
-    lo, hi = range_rad
-    return min(max(lo + math.radians(offset_deg), lo), hi)
 
 
 def make_sim_backend(tier: str = "fast", **kwargs) -> SimBackend:

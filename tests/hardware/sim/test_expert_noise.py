@@ -8,7 +8,7 @@ import pytest
 
 from hardware.sim.expert import DARTConfig, DARTExpert, OUPoseNoise, ScriptedExpert
 from hardware.sim.geometry import rotation_log
-from hardware.sim.world import Scenario
+from hardware.sim.world import WorldSetup
 
 
 def test_ou_noise_has_its_stationary_std_and_is_correlated() -> None:
@@ -26,7 +26,7 @@ def test_ou_noise_has_its_stationary_std_and_is_correlated() -> None:
 
 
 def test_dart_labels_are_the_clean_expert_from_the_reached_state(fast_world) -> None:
-    fast_world.reset(3, Scenario(garment="vest"))
+    fast_world.reset(3, WorldSetup(garment="vest"))
     dart = DARTExpert(np.random.default_rng(1))
     # a twin expert with the same (loosened) settings, fed the same states, must produce the labels exactly
     twin = ScriptedExpert(dart.expert.config)

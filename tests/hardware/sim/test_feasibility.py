@@ -12,7 +12,7 @@ import pytest
 
 from hardware.sim.expert import ExpertConfig, ScriptedExpert, run_expert_trial
 from hardware.sim.motions import MotionSpec
-from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
+from hardware.sim.world import PyBulletWorld, WorldConfig, WorldSetup
 
 # the benchmark's patterns that move the opening fastest come first: a static plan loses them
 PATTERNS = ("displace_000", "rotate_cw", "displace_180", "rotate_ccw", "displace_045", "displace_270")
@@ -31,7 +31,7 @@ def _dressed(world: PyBulletWorld, k: int, speed: float, *, static_plan: bool) -
     pattern = PATTERNS[k % len(PATTERNS)]
     world.reset(
         9100 + k,
-        Scenario(
+        WorldSetup(
             garment=GARMENTS[k % 3],
             body_model=BODIES[k % 4],
             motion=MotionSpec(pattern=pattern, speed_rad_s=speed, seed=k),

@@ -5,11 +5,11 @@ from __future__ import annotations
 from conformance import check_teleop
 
 from hardware.sim.teleop import ScriptedTeleop
-from hardware.sim.world import Scenario
+from hardware.sim.world import WorldSetup
 
 
 def test_scripted_teleop_conforms_and_dresses(fast_world) -> None:
-    fast_world.reset(12, Scenario(garment="shirt"))
+    fast_world.reset(12, WorldSetup(garment="shirt"))
     teleop = ScriptedTeleop(fast_world)
     check_teleop(teleop)
     teleop.connect()

@@ -24,7 +24,7 @@ from hardware.sim.anthropometry import BODY_MODELS
 from hardware.sim.expert import ExpertConfig, ScriptedExpert, run_expert_trial
 from hardware.sim.garments import GARMENTS, garment
 from hardware.sim.motions import MotionSpec
-from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
+from hardware.sim.world import PyBulletWorld, WorldConfig, WorldSetup
 
 
 def _expert(offset_m: float = 0.0) -> ScriptedExpert:
@@ -32,7 +32,7 @@ def _expert(offset_m: float = 0.0) -> ScriptedExpert:
 
 
 def test_world_and_its_devices_satisfy_the_contracts(fast_world: PyBulletWorld) -> None:
-    fast_world.reset(0, Scenario())
+    fast_world.reset(0, WorldSetup())
     assert isinstance(fast_world, SimWorld)
     assert isinstance(fast_world.robot, RobotArm)
     assert isinstance(fast_world.camera, DepthCamera)
@@ -47,7 +47,7 @@ def test_world_and_its_devices_satisfy_the_contracts(fast_world: PyBulletWorld) 
 @pytest.mark.parametrize("garment_name", sorted(GARMENTS))
 @pytest.mark.parametrize("body", sorted(BODY_MODELS))
 def test_good_approach_dresses_every_garment_on_every_body(fast_world, garment_name: str, body: str) -> None:
-    fast_world.reset(11, Scenario(garment=garment_name, body_model=body))
+    fast_world.reset(11, WorldSetup(garment=garment_name, body_model=body))
     out = run_expert_trial(fast_world, _expert())
     assert out.dressed, out
     assert out.insertion_success and out.invalid_contact is None and not out.protective_stop
@@ -57,7 +57,7 @@ def test_good_approach_dresses_every_garment_on_every_body(fast_world, garment_n
 
 @pytest.mark.parametrize("garment_name", sorted(GARMENTS))
 def test_misaligned_approach_snags_on_the_hand_and_does_not_dress(fast_world, garment_name: str) -> None:
-    fast_world.reset(5, Scenario(garment=garment_name, body_model="male_heavy"))
+    fast_world.reset(5, WorldSetup(garment=garment_name, body_model="male_heavy"))
     # the opening's rim meets the hand: it snags, the force rises, the trial stops and nothing is dressed (the
     # opening yields only once the arm is through it, as the cloth tier's anchored hem does before)
     out = run_expert_trial(fast_world, _expert(garment(garment_name).opening_radius_m + 0.02))
@@ -67,7 +67,7 @@ def test_misaligned_approach_snags_on_the_hand_and_does_not_dress(fast_world, ga
 
 
 def test_pulling_the_sleeve_back_off_the_arm_dislodges_it(fast_world) -> None:
-    fast_world.reset(4, Scenario(garment="shirt", shoulder_rad=0.0, elbow_rad=0.3))
+    fast_world.reset(4, WorldSetup(garment="shirt", shoulder_rad=0.0, elbow_rad=0.3))
     expert = _expert()
     for _ in range(400):
         fast_world.robot.send_pose_target(
@@ -91,7 +91,7 @@ def test_pulling_the_sleeve_back_off_the_arm_dislodges_it(fast_world) -> None:
 
 def test_opening_sits_at_the_tcp_while_nothing_touches_it(fast_world) -> None:
     # the bundled policies were trained on the rigid hoop: with a still arm and no contact nothing has moved
-    fast_world.reset(3, Scenario(garment="shirt"))
+    fast_world.reset(3, WorldSetup(garment="shirt"))
     for _ in range(5):
         fast_world.robot.send_pose_target(fast_world.robot.get_state().T_base_tcp)
         fast_world.step()
@@ -127,13 +127,13 @@ def test_arm_pulls_the_opening_and_the_pull_is_the_tool_force(fast_world) -> Non
 
 
 def test_opening_that_misses_the_arm_entirely_dresses_nothing(fast_world) -> None:
-    fast_world.reset(6, Scenario(garment="shirt"))
+    fast_world.reset(6, WorldSetup(garment="shirt"))
     out = run_expert_trial(fast_world, _expert(0.35))
     assert out.dressing_ratio == 0.0 and not out.insertion_success
 
 
 def test_pressing_into_the_arm_raises_force_until_the_robot_stops_itself(fast_world) -> None:
-    fast_world.reset(2, Scenario(garment="shirt", shoulder_rad=0.0, elbow_rad=0.0))
+    fast_world.reset(2, WorldSetup(garment="shirt", shoulder_rad=0.0, elbow_rad=0.0))
     robot, lm = fast_world.robot, fast_world.participant.landmarks()
     state = robot.get_state()
     # drive the gripper straight down onto the middle of the forearm
@@ -158,7 +158,7 @@ def test_pressing_into_the_arm_raises_force_until_the_robot_stops_itself(fast_wo
 
 
 def test_robot_respects_tcp_and_joint_speed_limits(fast_world) -> None:
-    fast_world.reset(3, Scenario())
+    fast_world.reset(3, WorldSetup())
     robot = fast_world.robot
     cfg = fast_world.config
     s0 = robot.get_state()
@@ -187,7 +187,7 @@ def test_robot_respects_tcp_and_joint_speed_limits(fast_world) -> None:
 
 def test_same_seed_same_trial_different_seed_different_trial(fast_world) -> None:
     def run(seed: int):
-        fast_world.reset(seed, Scenario(motion=MotionSpec(pattern="rotate_cw", speed_rad_s=1.0),
+        fast_world.reset(seed, WorldSetup(motion=MotionSpec(pattern="rotate_cw", speed_rad_s=1.0),
                                         start_motion_on_insertion=True))  # fmt: skip
         expert, frames = _expert(), []
         for k in range(60):
@@ -211,7 +211,7 @@ def test_same_seed_same_trial_different_seed_different_trial(fast_world) -> None
 def test_arm_is_static_until_insertion_then_moves_within_range_and_speed(fast_world, pattern: str) -> None:
     speed = 2.0
     fast_world.reset(
-        8, Scenario(motion=MotionSpec(pattern=pattern, speed_rad_s=speed), start_motion_on_insertion=True)
+        8, WorldSetup(motion=MotionSpec(pattern=pattern, speed_rad_s=speed), start_motion_on_insertion=True)
     )
     participant = fast_world.participant
     expert = _expert()
@@ -235,7 +235,7 @@ def test_arm_is_static_until_insertion_then_moves_within_range_and_speed(fast_wo
 def test_camera_cloud_lies_on_the_rendered_surfaces(fast_world) -> None:
     import open3d as o3d
 
-    fast_world.reset(4, Scenario(garment="windbreaker"))
+    fast_world.reset(4, WorldSetup(garment="windbreaker"))
     expert = _expert()
     for _ in range(70):  # mid insertion: arm, sleeve and gripper all in view
         fast_world.robot.send_pose_target(
@@ -276,12 +276,12 @@ def test_noise_makes_holes_and_jitter_but_is_seeded() -> None:
 
     cfg = WorldConfig(tier="fast", camera=replace(CameraConfig(), noise=True))
     with PyBulletWorld(cfg) as noisy, PyBulletWorld(WorldConfig(tier="fast")) as clean:
-        noisy.reset(1, Scenario())
-        clean.reset(1, Scenario())
+        noisy.reset(1, WorldSetup())
+        clean.reset(1, WorldSetup())
         fn, fc = noisy.camera.get_frame(), clean.camera.get_frame()
         assert fn.points_base.shape[0] < fc.points_base.shape[0]  # holes
         assert (fn.depth_m == 0).sum() > (fc.depth_m == 0).sum()
-        noisy.reset(1, Scenario())
+        noisy.reset(1, WorldSetup())
         np.testing.assert_array_equal(noisy.camera.get_frame().points_base, fn.points_base)
 
 
@@ -291,11 +291,11 @@ def test_resets_do_not_leak_memory(fast_world) -> None:
             return int(f.read().split()[1]) * resource.getpagesize() // 1024
 
     for seed in range(5):  # warm up caches and allocator pools
-        fast_world.reset(seed, Scenario(garment="windbreaker"))
+        fast_world.reset(seed, WorldSetup(garment="windbreaker"))
         fast_world.camera.get_frame()
     before = rss_kb()
     for seed in range(40):
-        fast_world.reset(seed, Scenario(garment=("vest", "shirt", "windbreaker")[seed % 3]))
+        fast_world.reset(seed, WorldSetup(garment=("vest", "shirt", "windbreaker")[seed % 3]))
         fast_world.step()
         fast_world.camera.get_frame()
     grown_mb = (rss_kb() - before) / 1024
@@ -304,9 +304,9 @@ def test_resets_do_not_leak_memory(fast_world) -> None:
 
 def test_scenario_validation_names_the_field() -> None:
     with pytest.raises(ValueError, match="garment"):
-        Scenario(garment="toga")
+        WorldSetup(garment="toga")
     with pytest.raises(ValueError, match="shoulder_rad"):
-        Scenario(shoulder_rad=math.radians(40))
+        WorldSetup(shoulder_rad=math.radians(40))
     with pytest.raises(ValueError, match="tier"):
         WorldConfig(tier="medium")
 
@@ -317,7 +317,7 @@ def test_a_posture_the_robot_cannot_get_in_front_of_is_drawn_again_from_the_same
     # reset raised. The posture is now drawn again; a seed still means one trial.
     from hardware.sim.anthropometry import body_model_for_participant
 
-    scenario = Scenario(garment="vest", body_model=body_model_for_participant("f", 162.9),
+    scenario = WorldSetup(garment="vest", body_model=body_model_for_participant("f", 162.9),
                         motion=MotionSpec(pattern="side_to_side", speed_rad_s=1.0, seed=1136605519))  # fmt: skip
     tips = []
     for _ in range(2):
@@ -329,9 +329,43 @@ def test_a_posture_the_robot_cannot_get_in_front_of_is_drawn_again_from_the_same
     assert np.linalg.norm(tips[0] - np.array([0.132, 0.142, 0.114])) > 0.05  # not the first, unreachable draw
     # a fixed posture that no draw can move out of the robot's base raises, naming it
     # (the horizontal plane, shoulder and elbow at the top of their ranges: the hand swung into the robot)
-    bad = Scenario(garment="vest", body_model=body_model_for_participant("f", 162.9), plane_roll_rad=math.pi / 2,
+    bad = WorldSetup(garment="vest", body_model=body_model_for_participant("f", 162.9), plane_roll_rad=math.pi / 2,
                    shoulder_rad=math.radians(22.5), elbow_rad=math.radians(45.0),
                    motion=MotionSpec(pattern="side_to_side"), mount_jitter_m=0.0, start_jitter_m=0.0,
                    start_jitter_rad=0.0)  # fmt: skip
     with pytest.raises(RuntimeError, match="out of the robot's reach"):
         fast_world.reset(5, bad)
+
+
+def test_a_protocol_trial_becomes_the_world_it_is_run_in() -> None:
+    from dataclasses import replace
+
+    from hardware.scenario import Scenario
+    from hardware.sim.anthropometry import body_model_for_participant
+    from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
+    from hardware.sim.ground_truth import SHOULDER_LINE_M
+
+    trial = Scenario(garment="vest", motion="waving", motion_seed=7, height_cm=162.9, arm_length_cm=60, sex="f",
+                     speed_rad_s=2.0, shoulder_deg=10.0, elbow_deg=90.0, motion_ramp_s=0.2,
+                     shoulder_line_m=0.04)  # fmt: skip
+    setup = WorldSetup.from_scenario(trial, motion_delay_s=1.5, motion_onset_s=3.0)
+    assert setup.garment == "vest" and setup.body_model == body_model_for_participant("f", 162.9)
+    # the protocol's postures are offsets into the joints' ranges, held inside them
+    assert setup.shoulder_rad == pytest.approx(SHOULDER_RANGE_RAD[0] + math.radians(10.0))
+    assert setup.elbow_rad == ELBOW_RANGE_RAD[1]
+    assert setup.motion == MotionSpec(pattern="waving", speed_rad_s=2.0, seed=7, delay_s=1.5, ramp_s=0.2)
+    assert (
+        setup.motion_onset_s == 3.0 and not setup.start_motion_on_insertion and setup.shoulder_line_m == 0.04
+    )
+    # the scenario's own body model and count-down win over the backend's; what neither says, the simulator's
+    own = replace(trial, body_model="male_heavy", motion_delay_s=0.5, speed_rad_s=None, shoulder_deg=None,
+                  shoulder_line_m=None)  # fmt: skip
+    setup = WorldSetup.from_scenario(own, motion_delay_s=1.5)
+    assert (
+        setup.body_model == "male_heavy" and setup.motion.delay_s == 0.5 and setup.motion.speed_rad_s == 1.0
+    )
+    assert (
+        setup.shoulder_rad is None
+        and setup.shoulder_line_m == SHOULDER_LINE_M
+        and setup.motion_onset_s is None
+    )

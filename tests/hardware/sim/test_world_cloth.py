@@ -13,7 +13,7 @@ from hardware.sim.expert import ExpertConfig, ScriptedExpert, run_expert_trial
 from hardware.sim.garment_models import ClothParams
 from hardware.sim.garments import GARMENTS, garment
 from hardware.sim.motions import MotionSpec
-from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
+from hardware.sim.world import PyBulletWorld, WorldConfig, WorldSetup
 
 pytestmark = pytest.mark.slow
 
@@ -34,7 +34,7 @@ def _expert(**kw) -> ScriptedExpert:
 def test_cloth_good_approach_dresses_every_garment_on_every_body(
     cloth_world, garment_name: str, body: str
 ) -> None:
-    cloth_world.reset(11, Scenario(garment=garment_name, body_model=body))
+    cloth_world.reset(11, WorldSetup(garment=garment_name, body_model=body))
     out = run_expert_trial(cloth_world, _expert())
     assert out.simulator_fault is None, out.simulator_fault
     assert out.dressed and out.dressing_ratio > 0.9, out
@@ -44,7 +44,7 @@ def test_cloth_good_approach_dresses_every_garment_on_every_body(
 
 
 def test_cloth_sleeve_hangs_then_lies_along_the_arm(cloth_world) -> None:
-    cloth_world.reset(3, Scenario(garment="windbreaker", shoulder_rad=0.0, elbow_rad=0.0))
+    cloth_world.reset(3, WorldSetup(garment="windbreaker", shoulder_rad=0.0, elbow_rad=0.0))
     gm = cloth_world.garment_model
     start_nodes = gm.nodes.copy()
     expert = _expert()
@@ -67,7 +67,7 @@ def test_cloth_sleeve_hangs_then_lies_along_the_arm(cloth_world) -> None:
 
 
 def test_cloth_misaligned_approach_does_not_dress(cloth_world) -> None:
-    cloth_world.reset(5, Scenario(garment="shirt", body_model="male_heavy"))
+    cloth_world.reset(5, WorldSetup(garment="shirt", body_model="male_heavy"))
     out = run_expert_trial(cloth_world, _expert(lateral_offset_m=garment("shirt").opening_radius_m + 0.02))
     assert out.simulator_fault is None
     assert not out.dressed and out.dressing_ratio == 0.0 and not out.insertion_success
@@ -90,7 +90,7 @@ def test_both_tiers_agree_on_which_scripted_approaches_succeed(garment_name: str
     for tier in ("fast", "cloth"):
         with PyBulletWorld(WorldConfig(tier=tier)) as world:
             for name, kw in APPROACHES.items():
-                world.reset(17, Scenario(garment=garment_name, body_model="female_slim"))
+                world.reset(17, WorldSetup(garment=garment_name, body_model="female_slim"))
                 out = run_expert_trial(world, _expert(**kw))
                 assert out.simulator_fault is None, (tier, name, out.simulator_fault)
                 outcomes[tier, name] = (out.dressed, out.insertion_success)
@@ -106,7 +106,7 @@ def test_both_tiers_agree_on_which_scripted_approaches_succeed(garment_name: str
 
 
 def test_moving_arm_agrees_across_tiers_and_does_not_fault() -> None:
-    scenario = Scenario(garment="shirt", motion=MotionSpec(pattern="up_and_down", speed_rad_s=1.0),
+    scenario = WorldSetup(garment="shirt", motion=MotionSpec(pattern="up_and_down", speed_rad_s=1.0),
                         start_motion_on_insertion=True)  # fmt: skip
     results = {}
     for tier in ("fast", "cloth"):
@@ -154,7 +154,7 @@ def test_cloth_hem_hangs_from_the_compliant_opening_and_its_pull_is_the_tool_for
 def test_same_seed_reproduces_the_cloth_exactly() -> None:
     def run() -> np.ndarray:
         with PyBulletWorld(WorldConfig(tier="cloth")) as world:
-            world.reset(9, Scenario(garment="shirt"))
+            world.reset(9, WorldSetup(garment="shirt"))
             expert = _expert()
             for _ in range(50):
                 world.robot.send_pose_target(
@@ -168,7 +168,7 @@ def test_same_seed_reproduces_the_cloth_exactly() -> None:
 
 def test_reset_rebuilds_the_cloth_in_the_same_world(cloth_world) -> None:
     def run() -> np.ndarray:
-        cloth_world.reset(4, Scenario(garment="vest"))
+        cloth_world.reset(4, WorldSetup(garment="vest"))
         expert = _expert()
         for _ in range(30):
             cloth_world.robot.send_pose_target(
@@ -178,7 +178,7 @@ def test_reset_rebuilds_the_cloth_in_the_same_world(cloth_world) -> None:
         return cloth_world.garment_model.nodes.copy()
 
     first = run()
-    cloth_world.reset(5, Scenario(garment="windbreaker"))  # something else in between
+    cloth_world.reset(5, WorldSetup(garment="windbreaker"))  # something else in between
     cloth_world.step()
     np.testing.assert_array_equal(run(), first)
 
@@ -195,7 +195,7 @@ def test_explosion_guard_fires_on_an_unstable_configuration() -> None:
         return None
 
     with PyBulletWorld(WorldConfig(tier="cloth", cloth=ClothParams(physics_dt_s=1.0 / 60.0))) as world:
-        world.reset(0, Scenario(garment="shirt"))
+        world.reset(0, WorldSetup(garment="shirt"))
         fault = drive(world, 60)
         assert fault is not None and ("explosion" in fault or "penetration" in fault)
         gt = world.ground_truth.get()
@@ -205,14 +205,14 @@ def test_explosion_guard_fires_on_an_unstable_configuration() -> None:
         assert world.step() == fault  # and stays frozen
     # the default configuration is stable over the same motion
     with PyBulletWorld(WorldConfig(tier="cloth")) as world:
-        world.reset(0, Scenario(garment="shirt"))
+        world.reset(0, WorldSetup(garment="shirt"))
         assert drive(world, 60) is None
 
 
 def test_cloth_camera_cloud_lies_on_the_simulated_cloth(cloth_world) -> None:
     import open3d as o3d
 
-    cloth_world.reset(4, Scenario(garment="windbreaker"))
+    cloth_world.reset(4, WorldSetup(garment="windbreaker"))
     expert = _expert()
     for _ in range(75):
         cloth_world.robot.send_pose_target(

@@ -14,10 +14,10 @@ from rig_fixtures import _calibrate, _lab
 from synthetic_scene import STAMPS_MS, T_BASE_CAMERA, record_synthetic
 
 from hardware.real.realsense import RealSenseCamera, RealSenseConfig
+from hardware.scenario import Scenario
 from studyapp.rig import calibration as cal
 from studyapp.rig.backend import KinematicArm, ReplayBackend, RigBackend, RigNotReady, shoulder_from_cloud
 from studyapp.rig.safety import ProtocolLimits
-from studyapp.runner.backend import Scenario
 
 SCENARIO = Scenario(garment="shirt", motion="static", motion_seed=1, height_cm=175, arm_length_cm=60, sex="m")
 
