@@ -19,12 +19,12 @@ episodes with the arm moving, at most ``max_steps`` steps each, and *every* epis
 
 from __future__ import annotations
 
-import functools
 import getpass
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -138,6 +138,222 @@ def check_demo_store_path(out: Path) -> None:
         raise UserError(f"--out {out}: {parent} cannot be written (permissions or a read-only file system)")
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# The recorder core both recorders run on: the world and the store, the episode's scene, its steps and its end
+
+
+@contextmanager
+def _recording(out: Path, *, tier: str, seed: int, store_images: bool, num_points: int) -> Iterator[tuple]:
+    """The simulated world and the open episode store a recording writes into, as ``(world, store)``: the world
+    reset once (its camera gives a new store its settings), the store at ``out`` appended to or created. A
+    store another process holds is a StateError; one whose index or attributes do not parse a UserError."""
+    from hardware.sim.world import PyBulletWorld, WorldConfig, WorldSetup
+    from policies.dataset import DemoStore, StoreLockedError
+
+    with PyBulletWorld(WorldConfig(tier=tier)) as world:
+        world.reset(seed, WorldSetup())
+        if (out / "index.json").exists():
+            try:
+                store = DemoStore.open(out, mode="a")
+            except StoreLockedError as exc:
+                raise StateError(str(exc)) from None
+            except ValueError as exc:  # an index or attributes that do not parse: not ours to append to
+                raise UserError(f"{out} cannot be appended to: {exc}") from None
+        else:
+            store = DemoStore.create(
+                out, store_settings(world, store_images=store_images, num_points=num_points)
+            )
+        with store:
+            yield world, store
+
+
+def _scene(k: int) -> tuple[str, str]:
+    """The garment and body model of a recording's k-th attempt: cycled so every combination is covered."""
+    return V.GARMENTS[k % len(V.GARMENTS)], V.BODY_MODELS[(k // len(V.GARMENTS)) % len(V.BODY_MODELS)]
+
+
+def _end_episode(summary: DemoSummary, writer: Any, reason: str, keep: bool, outcome: dict[str, Any]) -> None:
+    """Tally how the episode ended, then keep it (``outcome`` written with it) or discard it."""
+    summary.reasons[reason] = summary.reasons.get(reason, 0) + 1
+    summary.last_reason = reason
+    if keep:
+        summary.steps += writer.n_steps
+        writer.end(outcome)
+        summary.kept += 1
+    else:
+        writer.discard()
+        summary.discarded += 1
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The simulator's experts (scripted, DART, exploratory)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _SimRequest:
+    """A scripted recording's arguments, checked: what it records and how much."""
+
+    out: Path
+    episodes: int
+    teleop: str
+    max_steps: int
+    num_points: int
+    shoulder_box: (
+        tuple[float, float] | None
+    )  # (lo, hi) radians to draw the posture from; None: the whole range
+    elbow_box: tuple[float, float] | None
+
+    @property
+    def exploratory(self) -> bool:
+        return self.teleop == "exploratory"
+
+
+def _check_sim_request(
+    out: Path,
+    episodes: Any,
+    *,
+    seed: Any,
+    teleop: str,
+    max_steps: Any,
+    num_points: Any,
+    shoulder_deg,
+    elbow_deg,
+) -> _SimRequest:
+    """Refuse bad arguments by name, before the simulator starts (in this order: the CLI's messages name the
+    first one wrong)."""
+    from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
+
+    episodes = whole("--episodes", episodes, lo=1)
+    if teleop not in TELEOPS:
+        raise UserError(f"--teleop: expected one of {TELEOPS}, got {teleop!r}")
+    whole("--seed", seed, lo=0, hi=(2**63 - 1) // SEED_STRIDE - 1)  # episode seeds stay 64-bit
+    exploratory = teleop == "exploratory"
+    # None is "the default"; 0 is a value, and refused (never read as "no value given")
+    max_steps = whole(
+        "--max-steps",
+        (EXPLORATORY_MAX_STEPS if exploratory else MAX_STEPS) if max_steps is None else max_steps,
+        lo=1,
+        hi=MAX_STEPS,
+    )
+    num_points = whole("--num-points", num_points, lo=16)
+    out = Path(out)
+    check_demo_store_path(out)
+    return _SimRequest(
+        out=out,
+        episodes=episodes,
+        teleop=teleop,
+        max_steps=max_steps,
+        num_points=num_points,
+        shoulder_box=_posture_range("shoulder-deg", shoulder_deg, SHOULDER_RANGE_RAD),
+        elbow_box=_posture_range("elbow-deg", elbow_deg, ELBOW_RANGE_RAD),
+    )
+
+
+def _posture_range(name: str, value, joint_range: tuple[float, float]) -> tuple[float, float] | None:
+    """``value`` (lo, hi) degrees as radians, refused unless lo < hi within the joint's range; None: not asked."""
+    import math
+
+    import numpy as np
+
+    if value is None:
+        return None
+    lo, hi = (float(v) for v in value)
+    r_lo, r_hi = (math.degrees(v) for v in joint_range)
+    if not (np.isfinite(lo) and np.isfinite(hi) and r_lo - 1e-6 <= lo < hi <= r_hi + 1e-6):
+        raise UserError(
+            f"--{name}: expected LO,HI with {r_lo:g} <= LO < HI <= {r_hi:g} degrees, got {lo:g},{hi:g}"
+        )
+    return math.radians(lo), math.radians(hi)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _SimEpisode:
+    """One attempt of a scripted recording: its scene and the world it is recorded in, drawn from its seed."""
+
+    seed: int
+    garment: str
+    body: str
+    setup: Any  # hardware.sim.world.WorldSetup
+    rng: Any  # the episode's generator, left where the motion's draws left it: the expert's noise comes next
+
+
+def _draw_episode(k: int, ep_seed: int, req: _SimRequest) -> _SimEpisode:
+    """Attempt k's garment and body (cycled), its motion (an exploratory episode's, at a drawn share) and its
+    posture (left to the world's draw from the seed, or drawn within the sub-ranges asked for)."""
+    import numpy as np
+
+    from hardware.sim.motions import MotionSpec
+    from hardware.sim.world import WorldSetup
+
+    garment, body = _scene(k)
+    rng = np.random.default_rng(ep_seed)
+    motion, onset = MotionSpec(pattern="static"), None
+    if req.exploratory and rng.random() < EXPLORATORY_MOTION_SHARE:
+        pattern = V.CANONICAL_MOTIONS[int(rng.integers(len(V.CANONICAL_MOTIONS)))]
+        motion = MotionSpec(pattern=pattern, speed_rad_s=1.0, seed=int(rng.integers(1 << 30)))
+        # started at a drawn time, inserted or not: an exploratory episode may never insert, and a motion started
+        # only on insertion then never moved (Diff-MPC's model never saw one)
+        onset = float(rng.uniform(*EXPLORATORY_MOTION_ONSET_S))
+    # posture left to the seed: uniformly within the 45 degree shoulder and elbow ranges, or within the sub-ranges
+    # asked for (drawn from a stream of their own: the expert's stays as it was)
+    posture = {}
+    if req.shoulder_box or req.elbow_box:
+        box_rng = np.random.default_rng([ep_seed, 1])
+        if req.shoulder_box:
+            posture["shoulder_rad"] = float(box_rng.uniform(*req.shoulder_box))
+        if req.elbow_box:
+            posture["elbow_rad"] = float(box_rng.uniform(*req.elbow_box))
+    setup = WorldSetup(garment=garment, body_model=body, motion=motion, motion_onset_s=onset, **posture)
+    return _SimEpisode(seed=ep_seed, garment=garment, body=body, setup=setup, rng=rng)
+
+
+def _make_expert(teleop: str, rng: Any) -> Any:
+    from hardware.sim.expert import DARTExpert, ExploratoryExpert, ScriptedExpert
+
+    if teleop == "exploratory":
+        return ExploratoryExpert(rng)
+    return DARTExpert(rng) if teleop == "dart" else ScriptedExpert()
+
+
+def _reset_or_count(world: Any, ep: _SimEpisode, summary: DemoSummary, episodes: int) -> bool:
+    """Reset the world for the episode; False (counted as a discarded fault) when its scenario cannot be built,
+    and an error once too many could not."""
+    try:
+        world.reset(ep.seed, ep.setup)
+    except RuntimeError as exc:  # e.g. no IK solution for this posture's start pose
+        summary.reasons["scenario_unreachable"] = summary.reasons.get("scenario_unreachable", 0) + 1
+        summary.discarded += 1
+        summary.faults += 1
+        if summary.faults > episodes // 10 + 5:
+            raise RuntimeError(f"{summary.faults} scenarios failed to build; last: {exc}") from exc
+        return False
+    return True
+
+
+def _expert_episode(world: Any, expert: Any, writer: Any, max_steps: int, *, store_images: bool):
+    """Drive one episode with the expert, each step recorded: returns why it ended, the final ground truth and
+    the highest dressing ratio it reached."""
+    reason = "step_cap"
+    gt = world.ground_truth.get()
+    peak_ratio = 0.0
+    for _ in range(max_steps):
+        frame = world.camera.get_frame()
+        state = world.robot.get_state()
+        action = expert.act(state, world.participant.landmarks())
+        # DART executes a noisy target and labels the step with the clean one
+        target, label = action if isinstance(action, tuple) else (action, action)
+        _add_step(writer, frame, state, label, gt, store_images=store_images)
+        world.robot.send_pose_target(target)
+        fault = world.step()
+        gt = world.ground_truth.get()
+        peak_ratio = max(peak_ratio, gt.dressing_ratio)
+        ended = _world_end(fault, gt)
+        if ended is not None:
+            reason = ended
+            break
+    return reason, gt, peak_ratio
+
+
 def record_sim_demos(
     out: Path,
     episodes: int,
@@ -158,166 +374,55 @@ def record_sim_demos(
     ``num_points``: the cloud size the store keeps (after crop + FPS). ``shoulder_deg`` / ``elbow_deg``:
     (lo, hi) joint angles in degrees to draw the postures from, inside the joints' ranges (targeted
     collection where a policy is weak); default: the whole range."""
-    import math
-
-    import numpy as np
-
-    from hardware.sim.expert import DARTExpert, ExploratoryExpert, ScriptedExpert
-    from hardware.sim.motions import MotionSpec
-    from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
-    from policies.dataset import DemoStore, StoreLockedError
-
-    episodes = whole("--episodes", episodes, lo=1)
-    if teleop not in TELEOPS:
-        raise UserError(f"--teleop: expected one of {TELEOPS}, got {teleop!r}")
-    whole("--seed", seed, lo=0, hi=(2**63 - 1) // SEED_STRIDE - 1)  # episode seeds stay 64-bit
-    exploratory = teleop == "exploratory"
-    # None is "the default"; 0 is a value, and refused (never read as "no value given")
-    max_steps = whole(
-        "--max-steps",
-        (EXPLORATORY_MAX_STEPS if exploratory else MAX_STEPS) if max_steps is None else max_steps,
-        lo=1,
-        hi=MAX_STEPS,
-    )
-    num_points = whole("--num-points", num_points, lo=16)
-    out = Path(out)
-    check_demo_store_path(out)
-    from hardware.sim.arm_model import ELBOW_RANGE_RAD, SHOULDER_RANGE_RAD
-
-    def posture_range(name: str, value, joint_range) -> tuple[float, float] | None:
-        if value is None:
-            return None
-        lo, hi = (float(v) for v in value)
-        r_lo, r_hi = (math.degrees(v) for v in joint_range)
-        if not (np.isfinite(lo) and np.isfinite(hi) and r_lo - 1e-6 <= lo < hi <= r_hi + 1e-6):
-            raise UserError(
-                f"--{name}: expected LO,HI with {r_lo:g} <= LO < HI <= {r_hi:g} degrees, got {lo:g},{hi:g}"
-            )
-        return math.radians(lo), math.radians(hi)
-
-    shoulder_box = posture_range("shoulder-deg", shoulder_deg, SHOULDER_RANGE_RAD)
-    elbow_box = posture_range("elbow-deg", elbow_deg, ELBOW_RANGE_RAD)
+    req = _check_sim_request(out, episodes, seed=seed, teleop=teleop, max_steps=max_steps, num_points=num_points,
+                             shoulder_deg=shoulder_deg, elbow_deg=elbow_deg)  # fmt: skip
     operator = operator or f"{teleop}-expert ({getpass.getuser()})"
     summary = DemoSummary()
     t0 = time.perf_counter()
-    with PyBulletWorld(WorldConfig(tier=tier)) as world:
-        world.reset(seed, Scenario())
-        if (out / "index.json").exists():
-            try:
-                store = DemoStore.open(out, mode="a")
-            except StoreLockedError as exc:
-                raise StateError(str(exc)) from None
-            except ValueError as exc:  # an index or attributes that do not parse: not ours to append to
-                raise UserError(f"{out} cannot be appended to: {exc}") from None
-        else:
-            store = DemoStore.create(
-                out, store_settings(world, store_images=store_images, num_points=num_points)
+    opened = _recording(req.out, tier=tier, seed=seed, store_images=store_images, num_points=req.num_points)
+    with opened as (world, store):
+        # Appending with the same seed continues its sequence of episode seeds instead of repeating it.
+        base = seed * SEED_STRIDE
+        offsets = (int(e["outcome"].get("seed", -1)) - base for e in store.episodes)
+        attempt = 1 + max((o for o in offsets if 0 <= o < SEED_STRIDE), default=-1)
+        if progress is not None:
+            progress(summary)  # the store is open and the arguments were good: show the bar at 0
+        while summary.kept < req.episodes:
+            ep = _draw_episode(attempt, base + attempt, req)
+            attempt += 1
+            if not _reset_or_count(world, ep, summary, req.episodes):
+                continue
+            expert = _make_expert(teleop, ep.rng)
+            writer = store.begin_episode(
+                _episode_info(ep.garment, ep.body, world.participant.landmarks(), ep.seed, operator)
             )
-        with store:
-            # Appending with the same seed continues its sequence of episode seeds instead of repeating it.
-            base = seed * SEED_STRIDE
-            offsets = (int(e["outcome"].get("seed", -1)) - base for e in store.episodes)
+            reason, gt, peak_ratio = _expert_episode(
+                world, expert, writer, req.max_steps, store_images=store_images
+            )
+            keep = reason != "simulator_fault" if req.exploratory else reason == "dressing_complete"
+            outcome = {
+                "dressing_ratio": float(gt.dressing_ratio),
+                "max_dressing_ratio": float(peak_ratio),
+                "insertion_success": bool(gt.insertion_success),
+                "termination_reason": reason,
+                "seed": ep.seed,
+                "tier": tier,
+                "teleop": teleop,
+                "motion": ep.setup.motion.pattern,
+                "misaligned": bool(getattr(expert, "misaligned", False)),
+            }
+            kept = keep and (req.exploratory or gt.insertion_success)
+            _end_episode(summary, writer, reason, kept, outcome)
+            if not kept:
+                summary.faults += reason == "simulator_fault"
+                if summary.discarded > 3 * req.episodes + 10:
+                    raise RuntimeError(
+                        f"the scripted expert failed {summary.discarded} times for {summary.kept} kept "
+                        f"episodes ({summary.reasons}); the simulator or the expert is broken"
+                    )
             if progress is not None:
-                progress(summary)  # the store is open and the arguments were good: show the bar at 0
-            attempt = 1 + max((o for o in offsets if 0 <= o < SEED_STRIDE), default=-1)
-            while summary.kept < episodes:
-                ep_seed = base + attempt
-                k = attempt
-                attempt += 1
-                garment = V.GARMENTS[k % len(V.GARMENTS)]
-                body = V.BODY_MODELS[(k // len(V.GARMENTS)) % len(V.BODY_MODELS)]
-                rng = np.random.default_rng(ep_seed)
-                motion, onset = MotionSpec(pattern="static"), None
-                if exploratory and rng.random() < EXPLORATORY_MOTION_SHARE:
-                    pattern = V.CANONICAL_MOTIONS[int(rng.integers(len(V.CANONICAL_MOTIONS)))]
-                    motion = MotionSpec(pattern=pattern, speed_rad_s=1.0, seed=int(rng.integers(1 << 30)))
-                    # started at a drawn time, inserted or not: an exploratory episode may never insert, and
-                    # a motion started only on insertion then never moved (Diff-MPC's model never saw one)
-                    onset = float(rng.uniform(*EXPLORATORY_MOTION_ONSET_S))
-                # posture left to the seed: uniformly within the 45 degree shoulder and elbow ranges, or within
-                # the sub-ranges asked for (drawn from a stream of their own: the expert's stays as it was)
-                posture = {}
-                if shoulder_box or elbow_box:
-                    box_rng = np.random.default_rng([ep_seed, 1])
-                    if shoulder_box:
-                        posture["shoulder_rad"] = float(box_rng.uniform(*shoulder_box))
-                    if elbow_box:
-                        posture["elbow_rad"] = float(box_rng.uniform(*elbow_box))
-                try:
-                    world.reset(
-                        ep_seed,
-                        Scenario(
-                            garment=garment, body_model=body, motion=motion, motion_onset_s=onset, **posture
-                        ),
-                    )
-                except RuntimeError as exc:  # e.g. no IK solution for this posture's start pose
-                    summary.reasons["scenario_unreachable"] = (
-                        summary.reasons.get("scenario_unreachable", 0) + 1
-                    )
-                    summary.discarded += 1
-                    summary.faults += 1
-                    if summary.faults > episodes // 10 + 5:
-                        raise RuntimeError(
-                            f"{summary.faults} scenarios failed to build; last: {exc}"
-                        ) from exc
-                    continue
-                expert = (
-                    ExploratoryExpert(rng)
-                    if exploratory
-                    else DARTExpert(rng)
-                    if teleop == "dart"
-                    else ScriptedExpert()
-                )
-                lm = world.participant.landmarks()
-                writer = store.begin_episode(_episode_info(garment, body, lm, ep_seed, operator))
-                reason = "step_cap"
-                gt = world.ground_truth.get()
-                peak_ratio = 0.0
-                for _ in range(max_steps):
-                    frame = world.camera.get_frame()
-                    state = world.robot.get_state()
-                    action = expert.act(state, world.participant.landmarks())
-                    # DART executes a noisy target and labels the step with the clean one
-                    target, label = action if isinstance(action, tuple) else (action, action)
-                    _add_step(writer, frame, state, label, gt, store_images=store_images)
-                    world.robot.send_pose_target(target)
-                    fault = world.step()
-                    gt = world.ground_truth.get()
-                    peak_ratio = max(peak_ratio, gt.dressing_ratio)
-                    ended = _world_end(fault, gt)
-                    if ended is not None:
-                        reason = ended
-                        break
-                summary.reasons[reason] = summary.reasons.get(reason, 0) + 1
-                keep = reason != "simulator_fault" if exploratory else reason == "dressing_complete"
-                if keep and (exploratory or gt.insertion_success):
-                    summary.steps += writer.n_steps
-                    writer.end(
-                        {
-                            "dressing_ratio": float(gt.dressing_ratio),
-                            "max_dressing_ratio": float(peak_ratio),
-                            "insertion_success": bool(gt.insertion_success),
-                            "termination_reason": reason,
-                            "seed": ep_seed,
-                            "tier": tier,
-                            "teleop": teleop,
-                            "motion": motion.pattern,
-                            "misaligned": bool(getattr(expert, "misaligned", False)),
-                        }
-                    )
-                    summary.kept += 1
-                else:
-                    writer.discard()
-                    summary.discarded += 1
-                    summary.faults += reason == "simulator_fault"
-                    if summary.discarded > 3 * episodes + 10:
-                        raise RuntimeError(
-                            f"the scripted expert failed {summary.discarded} times for {summary.kept} kept "
-                            f"episodes ({summary.reasons}); the simulator or the expert is broken"
-                        )
-                if progress is not None:
-                    progress(summary)
-            summary.data_hash = store.data_hash()
+                progress(summary)
+        summary.data_hash = store.data_hash()
     summary.wall_s = time.perf_counter() - t0
     return summary
 
@@ -471,6 +576,115 @@ def check_teleop_request(out: Path, episodes: Any, max_steps: Any) -> tuple[int,
     return episodes, max_steps
 
 
+@contextmanager
+def _connected(device: Any, teleop: str) -> Iterator[None]:
+    """The operator's device, connected for the session and disconnected on every way out; one that will not
+    connect is a StateError (with the keyboard suggested in the SpaceMouse's place)."""
+    from hardware.contracts import DeviceError
+
+    try:
+        device.connect()
+    except DeviceError as exc:
+        hint = "; try --teleop keyboard" if teleop == "spacemouse" else ""
+        raise StateError(f"{exc}{hint}") from None
+    try:
+        yield
+    finally:
+        device.disconnect()
+
+
+class _Buttons:
+    """The operator's requests at one control step, from the device's buttons (acted on as presses, so a held
+    button or a lost release repeats nothing) and from ``control`` (another thread's)."""
+
+    def __init__(self, control: TeleopControl | None) -> None:
+        self.control = control
+        self.pressed: tuple[bool, ...] = ()
+
+    def ending(self, buttons: tuple[bool, ...], dressed: bool) -> str | None:
+        """Why the operator ends the episode at this step (``operator_quit`` ends the session), or None."""
+        edges = [b and not (i < len(self.pressed) and self.pressed[i]) for i, b in enumerate(buttons)]
+        self.pressed = buttons
+        both = len(buttons) > 1 and all(buttons[:2])
+        asked = self.control.take() if self.control is not None else None
+        if asked == "stop" or both or (len(edges) > BUTTON_QUIT and edges[BUTTON_QUIT]):
+            return "operator_quit"
+        if asked == "redo":
+            return "operator_redo"
+        if asked == "drop" or (len(edges) > BUTTON_DISCARD and edges[BUTTON_DISCARD]):
+            return "operator_discard"
+        if asked == "done" or (edges and edges[BUTTON_DONE]):
+            return "dressing_complete" if dressed else "operator_done"
+        return None
+
+
+def _teleop_episode(
+    world: Any,
+    device: Any,
+    writer: Any,
+    scales: TeleopScales,
+    *,
+    max_steps: int,
+    store_images: bool,
+    realtime: bool,
+    control: TeleopControl | None,
+    view: LiveView | None,
+    title: str,
+    shown: Callable[..., None] | None,
+):
+    """One live episode: each step the camera frame and the robot state are recorded with the target the
+    operator's twist asks for, the target is sent, the world steps and (``realtime``) the loop waits out the
+    control period. Returns why it ended and the final ground truth. ``shown(step=..., ...)`` tells the operator
+    each step (``on_step``, the episode's fields already given)."""
+    import numpy as np
+
+    dt = world.config.control_dt_s
+    reason, buttons = "step_cap", _Buttons(control)
+    gt = world.ground_truth.get()
+    if shown is not None:
+        shown(step=0, duration_s=0.0, twist=np.zeros(6), buttons=(), dressing_ratio=float(gt.dressing_ratio))
+    for _ in range(max_steps):
+        t_step = time.monotonic()
+        if world.participant.is_moving:  # the static-arm rule: demonstrations hold the arm still
+            raise RuntimeError("the participant's arm moved during a demonstration")
+        frame = world.camera.get_frame()
+        state = world.robot.get_state()
+        cmd = device.get_state()
+        asked = buttons.ending(cmd.buttons, gt.dressing_ratio >= COMPLETE_RATIO)
+        if asked is not None:
+            reason = asked
+            break
+        target = twist_target(state.T_base_tcp, cmd.twist, dt, scales)
+        _add_step(writer, frame, state, target, gt, store_images=store_images)
+        world.robot.send_pose_target(target)
+        fault = world.step()
+        gt = world.ground_truth.get()
+        if view is not None:
+            view.show(frame.rgb, f"{title}: {gt.dressing_ratio:.0%}")
+        if shown is not None:
+            shown(step=writer.n_steps, duration_s=writer.n_steps * dt, twist=cmd.twist, buttons=tuple(cmd.buttons),
+                  dressing_ratio=float(gt.dressing_ratio))  # fmt: skip
+        ended = _world_end(fault, gt)
+        if ended is not None:
+            reason = ended
+            break
+        if realtime:
+            time.sleep(max(0.0, dt - (time.monotonic() - t_step)))
+    return reason, gt
+
+
+def _reporter(on_step: Callable[[TeleopStep], None] | None, summary: DemoSummary, **episode: Any):
+    """What ``_teleop_episode`` calls to show each step (``shown(step=..., ...)``): ``on_step`` given the
+    episode's fields and the session's counts as they are then; None without an ``on_step``."""
+    if on_step is None:
+        return None
+
+    def shown(**step: Any) -> None:
+        on_step(TeleopStep(**episode, **step, kept=summary.kept, discarded=summary.discarded))
+
+    return shown
+
+
 def record_teleop_demos(
     out: Path,
     episodes: int,
@@ -501,10 +715,7 @@ def record_teleop_demos(
     ``control`` takes the same requests from another thread (and *redo*: the same scenario again); ``on_step``
     is called on this thread after each step (and as each episode begins) with what the operator should see:
     keep it short, the control period is waiting."""
-    import numpy as np
-
-    from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
-    from policies.dataset import DemoStore, StoreLockedError
+    from hardware.sim.world import WorldSetup
 
     episodes, max_steps = check_teleop_request(out, episodes, max_steps)
     num_points = whole("--num-points", num_points, lo=16)
@@ -516,125 +727,34 @@ def record_teleop_demos(
     operator = operator or f"{teleop} ({getpass.getuser()})"
     summary = DemoSummary()
     t0 = time.perf_counter()
-    from hardware.contracts import DeviceError
-
-    try:
-        device.connect()
-    except DeviceError as exc:
-        hint = "; try --teleop keyboard" if teleop == "spacemouse" else ""
-        raise StateError(f"{exc}{hint}") from None
-    try:
-        with PyBulletWorld(WorldConfig(tier=tier)) as world:
-            world.reset(seed, Scenario())
-            if (out / "index.json").exists():
-                try:
-                    store = DemoStore.open(out, mode="a")
-                except StoreLockedError as exc:
-                    raise StateError(str(exc)) from None
-            else:
-                store = DemoStore.create(
-                    out, store_settings(world, store_images=store_images, num_points=num_points)
-                )
-            view = view if view is not None else (LiveView(out / "live_view.png") if realtime else None)
-            dt = world.config.control_dt_s
-            with store:
-                attempt = len(store.episodes)
-                quit_ = False
-                n_episode = 0
-                while summary.kept < episodes and not quit_ and not (control is not None and control.stopped):
-                    k = attempt
-                    attempt += 1
-                    n_episode += 1
-                    garment = V.GARMENTS[k % len(V.GARMENTS)]
-                    body = V.BODY_MODELS[(k // len(V.GARMENTS)) % len(V.BODY_MODELS)]
-                    ep_seed = seed * SEED_STRIDE + k
-                    world.reset(ep_seed, Scenario(garment=garment, body_model=body))
-                    lm = world.participant.landmarks()
-                    writer = store.begin_episode(_episode_info(garment, body, lm, ep_seed, operator))
-                    reason, pressed = "step_cap", ()
-                    gt = world.ground_truth.get()
-
-                    this_episode = functools.partial(
-                        TeleopStep, episode=n_episode, garment=garment, body_model=body, seed=ep_seed
-                    )
-                    if on_step is not None:
-                        on_step(this_episode(step=0, duration_s=0.0, twist=np.zeros(6), buttons=(),
-                                             dressing_ratio=float(gt.dressing_ratio), kept=summary.kept,
-                                             discarded=summary.discarded))  # fmt: skip
-                    for _ in range(max_steps):
-                        t_step = time.monotonic()
-                        if (
-                            world.participant.is_moving
-                        ):  # the static-arm rule: demonstrations hold the arm still
-                            raise RuntimeError("the participant's arm moved during a demonstration")
-                        frame = world.camera.get_frame()
-                        state = world.robot.get_state()
-                        cmd = device.get_state()
-                        edges = [
-                            b and not (i < len(pressed) and pressed[i]) for i, b in enumerate(cmd.buttons)
-                        ]
-                        pressed = cmd.buttons
-                        both = len(cmd.buttons) > 1 and all(cmd.buttons[:2])
-                        asked = control.take() if control is not None else None
-                        if asked == "stop" or both or (len(edges) > BUTTON_QUIT and edges[BUTTON_QUIT]):
-                            reason, quit_ = "operator_quit", True
-                            break
-                        if asked == "redo":
-                            reason = "operator_redo"
-                            break
-                        if asked == "drop" or (len(edges) > BUTTON_DISCARD and edges[BUTTON_DISCARD]):
-                            reason = "operator_discard"
-                            break
-                        if asked == "done" or (edges and edges[BUTTON_DONE]):
-                            reason = (
-                                "dressing_complete"
-                                if gt.dressing_ratio >= COMPLETE_RATIO
-                                else "operator_done"
-                            )
-                            break
-                        target = twist_target(state.T_base_tcp, cmd.twist, dt, scales)
-                        _add_step(writer, frame, state, target, gt, store_images=store_images)
-                        world.robot.send_pose_target(target)
-                        fault = world.step()
-                        gt = world.ground_truth.get()
-                        if view is not None:
-                            view.show(frame.rgb, f"{garment} on {body}: {gt.dressing_ratio:.0%}")
-                        if on_step is not None:
-                            on_step(this_episode(step=writer.n_steps, duration_s=writer.n_steps * dt,
-                                                 twist=cmd.twist, buttons=tuple(cmd.buttons),
-                                                 dressing_ratio=float(gt.dressing_ratio), kept=summary.kept,
-                                                 discarded=summary.discarded))  # fmt: skip
-                        ended = _world_end(fault, gt)
-                        if ended is not None:
-                            reason = ended
-                            break
-                        if realtime:
-                            time.sleep(max(0.0, dt - (time.monotonic() - t_step)))
-                    summary.reasons[reason] = summary.reasons.get(reason, 0) + 1
-                    summary.last_reason = reason
-                    if reason == "operator_redo":
-                        attempt = k  # the same garment, body and posture once more
-                    if reason == "dressing_complete" and gt.insertion_success and writer.n_steps > 0:
-                        summary.steps += writer.n_steps
-                        writer.end(
-                            {
-                                "dressing_ratio": float(gt.dressing_ratio),
-                                "insertion_success": True,
-                                "termination_reason": reason,
-                                "seed": ep_seed,
-                                "tier": tier,
-                                "teleop": teleop,
-                                "motion": "static",
-                            }
-                        )
-                        summary.kept += 1
-                    else:
-                        writer.discard()
-                        summary.discarded += 1
-                    if progress is not None:
-                        progress(summary)
-                summary.data_hash = store.data_hash()
-    finally:
-        device.disconnect()
+    opened = _recording(out, tier=tier, seed=seed, store_images=store_images, num_points=num_points)
+    with _connected(device, teleop), opened as (world, store):
+        view = view if view is not None else (LiveView(out / "live_view.png") if realtime else None)
+        attempt, n_episode, quit_ = len(store.episodes), 0, False
+        while summary.kept < episodes and not quit_ and not (control is not None and control.stopped):
+            k, attempt, n_episode = attempt, attempt + 1, n_episode + 1
+            garment, body = _scene(k)
+            ep_seed = seed * SEED_STRIDE + k
+            world.reset(ep_seed, WorldSetup(garment=garment, body_model=body))
+            writer = store.begin_episode(
+                _episode_info(garment, body, world.participant.landmarks(), ep_seed, operator)
+            )
+            shown = _reporter(
+                on_step, summary, episode=n_episode, garment=garment, body_model=body, seed=ep_seed
+            )
+            reason, gt = _teleop_episode(world, device, writer, scales, max_steps=max_steps,
+                                         store_images=store_images, realtime=realtime, control=control, view=view,
+                                         title=f"{garment} on {body}", shown=shown)  # fmt: skip
+            quit_ = reason == "operator_quit"
+            if reason == "operator_redo":
+                attempt = k  # the same garment, body and posture once more
+            keep = reason == "dressing_complete" and gt.insertion_success and writer.n_steps > 0
+            outcome = {"dressing_ratio": float(gt.dressing_ratio), "insertion_success": True,
+                       "termination_reason": reason, "seed": ep_seed, "tier": tier, "teleop": teleop,
+                       "motion": "static"}  # fmt: skip
+            _end_episode(summary, writer, reason, keep, outcome)
+            if progress is not None:
+                progress(summary)
+        summary.data_hash = store.data_hash()
     summary.wall_s = time.perf_counter() - t0
     return summary

@@ -89,24 +89,35 @@ def _record(args: argparse.Namespace) -> int:
     s = record_sim_demos(
         args.out,
         args.episodes,
-        seed=args.seed,
-        tier=args.tier,
-        store_images=not args.no_images,
         teleop=args.teleop,
-        max_steps=args.max_steps,
-        num_points=args.num_points,
         shoulder_deg=args.shoulder_deg,
         elbow_deg=args.elbow_deg,
         progress=progress,
+        **_recording_args(args),
     )
     if bar is not None:
         bar.close()
-    print(
-        f"kept {s.kept} episodes ({s.steps} steps), discarded {s.discarded} ({s.reasons}) in {s.wall_s:.0f} s "
-        f"({s.wall_s / max(s.kept, 1):.1f} s per kept episode)"
-    )
-    print(f"data hash {s.data_hash}")
+    _print_summary(s, per_episode=True)
     return 0
+
+
+def _recording_args(args: argparse.Namespace) -> dict:
+    """What both recorders take from the command line alike."""
+    return dict(
+        seed=args.seed,
+        tier=args.tier,
+        store_images=not args.no_images,
+        max_steps=args.max_steps,
+        num_points=args.num_points,
+    )
+
+
+def _print_summary(s, *, per_episode: bool) -> None:
+    line = (
+        f"kept {s.kept} episodes ({s.steps} steps), discarded {s.discarded} ({s.reasons}) in {s.wall_s:.0f} s"
+    )
+    print(line + (f" ({s.wall_s / max(s.kept, 1):.1f} s per kept episode)" if per_episode else ""))
+    print(f"data hash {s.data_hash}")
 
 
 def _record_live(args: argparse.Namespace) -> int:
@@ -127,21 +138,9 @@ def _record_live(args: argparse.Namespace) -> int:
         print(f"  kept {s.kept}/{args.episodes}, discarded {s.discarded} ({s.reasons})", file=sys.stderr)
 
     s = record_teleop_demos(
-        args.out,
-        args.episodes,
-        teleop=args.teleop,
-        lab=lab,
-        seed=args.seed,
-        tier=args.tier,
-        store_images=not args.no_images,
-        max_steps=args.max_steps,
-        num_points=args.num_points,
-        progress=progress,
+        args.out, args.episodes, teleop=args.teleop, lab=lab, progress=progress, **_recording_args(args)
     )
-    print(
-        f"kept {s.kept} episodes ({s.steps} steps), discarded {s.discarded} ({s.reasons}) in {s.wall_s:.0f} s"
-    )
-    print(f"data hash {s.data_hash}")
+    _print_summary(s, per_episode=False)
     return 0
 
 

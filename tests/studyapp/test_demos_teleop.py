@@ -4,10 +4,14 @@ same recorder. Here the "person" is a Teleop double that pushes the puck the way
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from hardware.contracts import TeleopState
 from hardware.sim.world import PyBulletWorld
+from studyapp import demos
+from studyapp.cli import main
 from studyapp.demos import TeleopScales, record_teleop_demos, twist_target
+from studyapp.errors import UserError
 
 
 class _ExpertHand:
@@ -59,6 +63,28 @@ def test_live_teleop_records_a_kept_episode_and_honours_the_buttons(tmp_path, mo
     s = record_teleop_demos(tmp_path / "demos", 3, device=hand, scales=scales, realtime=False, store_images=False,
                             num_points=64)  # fmt: skip
     assert s.kept == 0 and s.reasons == {"operator_discard": 1, "operator_quit": 1} and not hand.is_connected
+
+
+def test_a_store_that_cannot_be_appended_to_is_a_clean_refusal(tmp_path, monkeypatch, capsys) -> None:
+    # the scripted recorder turned a store whose index does not parse into a UserError; the live one had lost
+    # that and raised the ValueError (a traceback on the command line, a raw error in the app)
+    captured = _capture_world(monkeypatch)
+    store = tmp_path / "demos"
+    record_teleop_demos(store, 1, device=_ExpertHand(captured), scales=TeleopScales(linear_scale_mps=0.25,
+                        angular_scale_rad_s=1.0), realtime=False, store_images=False, num_points=64)  # fmt: skip
+    index = (store / "index.json").read_text()
+    (store / "index.json").write_text(index[: len(index) // 2])
+    hand = _ExpertHand(captured)
+    with pytest.raises(UserError, match=r"cannot be appended to"):
+        record_teleop_demos(store, 1, device=hand, realtime=False, store_images=False, num_points=64)
+    assert not hand.is_connected and (store / "index.json").read_text() == index[: len(index) // 2]
+    # on the command line: the message and exit status 2, as the scripted recorder gives
+    monkeypatch.setattr(demos, "make_live_teleop", lambda teleop, lab=None: (hand, TeleopScales()))
+    args = ["demos", "record", "--teleop", "keyboard", "--episodes", "1", "--no-images", "--out", str(store)]
+    assert main(args) == 2
+    assert "cannot be appended to" in capsys.readouterr().err
+    assert main([*args[:2], "--teleop", "scripted", *args[4:]]) == 2
+    assert "cannot be appended to" in capsys.readouterr().err
 
 
 def test_twist_target_is_one_control_period_of_motion() -> None:
