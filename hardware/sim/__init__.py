@@ -10,10 +10,10 @@ from typing import Any
 
 _EXPORTS = {
     "PyBulletWorld": "hardware.sim.world",
-    "WorldConfig": "hardware.sim.world",
-    "RobotConfig": "hardware.sim.world",
-    "WorldSetup": "hardware.sim.world",
-    "TIERS": "hardware.sim.world",
+    "WorldConfig": "hardware.sim.setup",
+    "RobotConfig": "hardware.sim.setup",
+    "WorldSetup": "hardware.sim.setup",
+    "TIERS": "hardware.sim.setup",
     "MotionSpec": "hardware.sim.motions",
     "CameraConfig": "hardware.sim.camera",
     "CropBox": "hardware.sim.camera",
