@@ -166,10 +166,7 @@ def _trials_section(
 ) -> list[str]:
     """Trial counts and the partial-study statement; returns the partial-study lines (for results.json)."""
     doc.heading(1, "Trials")
-    planned, outcomes = subsets.planned, subsets.outcomes
-    n_planned = len(planned)
-    n_counted = len(outcomes) + len(subsets.simulated_outcomes)
-    declared = provenance.get("n_planned_trials")
+    planned = subsets.planned
     source_text = {
         "real": "Trials ran on the real rig (simulated = False).",
         "simulated": "ALL TRIALS RAN IN SIMULATION (simulated = True): these are dry-run or benchmark numbers, "
@@ -178,48 +175,72 @@ def _trials_section(
         "and test uses the real trials only; the simulated ones are summarised apart at the end.",
     }[subsets.source]
     doc.paragraph(source_text)
-    partial: list[str] = []
-    if n_counted < n_planned or (declared is not None and int(declared) != n_planned):
-        partial.append(f"{n_counted} of {n_planned} planned trials have outcomes.")
-        if declared is not None and int(declared) != n_planned:
-            partial.append(f"The provenance plans {declared} trials but the table has {n_planned} rows.")
-        if "participant" in planned.columns:
-            not_enrolled = int(planned["participant"].isna().sum())
-            if not_enrolled:
-                partial.append(f"{not_enrolled} planned trials belong to participant slots not yet enrolled.")
-        for name, table in tables.items():
-            missing = [
-                f"{table.row_labels[r]} x {table.col_labels[c]}"
-                for r in table.rows
-                for c in table.cols
-                if table.n.loc[r, c] == 0 and table.planned.loc[r, c] > 0
-            ]
-            n_short = sum(
-                1 for r in table.rows for c in table.cols if 0 < table.n.loc[r, c] < table.planned.loc[r, c]
-            )
-            if missing:
-                partial.append(f"{name}: cells with no outcome yet (shown as —): {'; '.join(missing)}.")
-            if n_short:
-                partial.append(
-                    f"{name}: {n_short} cells have only some of their planned trials (counts under the table)."
-                )
-        if "participant" in planned.columns:
-            counted_index = set(outcomes.index) | set(subsets.simulated_outcomes.index)
-            waiting = planned.loc[~planned.index.isin(counted_index) & planned["participant"].notna()]
-            if len(waiting):
-                per = waiting.groupby("participant").size().sort_index()
-                partial.append(
-                    "Enrolled participants with trials still without outcome: "
-                    + ", ".join(f"{p} ({n})" for p, n in per.items())
-                    + "."
-                )
+    partial = _partial_lines(subsets, tables, provenance)
+    if partial:
         doc.paragraph("THIS STUDY IS PARTIAL. Every number below rests only on the trials with outcomes.")
         doc.bullets(partial)
     else:
-        doc.paragraph(f"The study is complete: all {n_planned} planned trials have outcomes.")
+        doc.paragraph(f"The study is complete: all {len(planned)} planned trials have outcomes.")
     if "status" in planned.columns:
         status = planned["status"].fillna("(empty)").value_counts().sort_index()
         doc.table(["Status", "Trials"], [[s, str(int(n))] for s, n in status.items()])
+    _trial_counts(doc, subsets, layout)
+    notes = [*layout.notes, *subsets.notes]
+    if notes:
+        doc.paragraph("Notes on the data:")
+        doc.bullets(notes)
+    return partial
+
+
+def _partial_lines(subsets: TrialSubsets, tables, provenance) -> list[str]:
+    """What is missing from a partial study, one line each (none for a complete one): the trials without
+    outcome, a plan that disagrees with the provenance, slots not enrolled, empty or short table cells, and
+    the enrolled participants still waiting."""
+    planned, outcomes = subsets.planned, subsets.outcomes
+    n_planned = len(planned)
+    n_counted = len(outcomes) + len(subsets.simulated_outcomes)
+    declared = provenance.get("n_planned_trials")
+    if not (n_counted < n_planned or (declared is not None and int(declared) != n_planned)):
+        return []
+    partial = [f"{n_counted} of {n_planned} planned trials have outcomes."]
+    if declared is not None and int(declared) != n_planned:
+        partial.append(f"The provenance plans {declared} trials but the table has {n_planned} rows.")
+    if "participant" in planned.columns:
+        not_enrolled = int(planned["participant"].isna().sum())
+        if not_enrolled:
+            partial.append(f"{not_enrolled} planned trials belong to participant slots not yet enrolled.")
+    for name, table in tables.items():
+        missing = [
+            f"{table.row_labels[r]} x {table.col_labels[c]}"
+            for r in table.rows
+            for c in table.cols
+            if table.n.loc[r, c] == 0 and table.planned.loc[r, c] > 0
+        ]
+        n_short = sum(
+            1 for r in table.rows for c in table.cols if 0 < table.n.loc[r, c] < table.planned.loc[r, c]
+        )
+        if missing:
+            partial.append(f"{name}: cells with no outcome yet (shown as —): {'; '.join(missing)}.")
+        if n_short:
+            partial.append(
+                f"{name}: {n_short} cells have only some of their planned trials (counts under the table)."
+            )
+    if "participant" in planned.columns:
+        counted_index = set(outcomes.index) | set(subsets.simulated_outcomes.index)
+        waiting = planned.loc[~planned.index.isin(counted_index) & planned["participant"].notna()]
+        if len(waiting):
+            per = waiting.groupby("participant").size().sort_index()
+            partial.append(
+                "Enrolled participants with trials still without outcome: "
+                + ", ".join(f"{p} ({n})" for p, n in per.items())
+                + "."
+            )
+    return partial
+
+
+def _trial_counts(doc: Document, subsets: TrialSubsets, layout: StudyLayout) -> None:
+    """Per method: trials planned, with outcome, with a success flag and rated; then how they ended."""
+    planned, outcomes = subsets.planned, subsets.outcomes
     rated = _count_by(subsets.human_ratings, layout.methods)
     sim_rated = _count_by(subsets.simulated_ratings, layout.methods)
     success_n = {
@@ -254,11 +275,6 @@ def _trials_section(
                 for m in layout.methods
             ],
         )
-    notes = [*layout.notes, *subsets.notes]
-    if notes:
-        doc.paragraph("Notes on the data:")
-        doc.bullets(notes)
-    return partial
 
 
 def _headline_section(doc: Document, headline: Mapping[str, Any], layout: StudyLayout, label: str) -> None:
@@ -581,8 +597,6 @@ def build_report(
     tau_sweep: pd.DataFrame | None = None,
 ) -> Report:
     """Write the whole report for one trial table into ``out_dir`` (created); return what was made."""
-    from analysis import figures as fg
-
     provenance = dict(provenance or {})
     trials = validate_trials(trials)
     if tau_sweep is not None:
@@ -591,34 +605,77 @@ def build_report(
     out.mkdir(parents=True, exist_ok=True)
     layout = study_layout(trials, provenance)
     subsets = split_trials(trials)
-    outcomes = subsets.outcomes
-    files: list[Path] = []
-    notes: list[str] = []
+    made = _Made(out=out)
+    tables = _write_tables(trials, subsets.outcomes, layout, made)
+    headline = st.headline(subsets.outcomes, layout.methods)
+    statistics = compute_statistics(subsets, layout)
+    figures = _draw_figures(subsets, layout, tau_sweep, made)
+    doc, sections = _document(provenance, subsets, layout, tables, headline, statistics, figures, made)
+    results = {
+        "provenance": provenance,
+        "source": subsets.source,
+        "partial": sections["partial"],
+        "n_planned": len(trials),
+        "n_outcomes": len(subsets.outcomes),
+        "headline": headline,
+        "tables": {name: _table_json(t) for name, t in tables.by_name.items()},
+        "statistics": _stat_json(statistics),
+        "speed": sections["speed"],
+        "simulated_ratings": sections["simulated_ratings"],
+        "simulated_trials_headline": sections["simulated_trials_headline"],
+        "notes": made.notes,
+    }
+    (out / "results.json").write_text(
+        json.dumps(_stat_json(results), indent=2, sort_keys=True) + "\n", encoding="utf-8"
+    )
+    (out / "report.md").write_text(doc.to_markdown(), encoding="utf-8")
+    (out / "report.html").write_text(doc.to_html(out), encoding="utf-8")
+    made.files += [out / "results.json", out / "report.md", out / "report.html"]
+    return Report(
+        out_dir=out,
+        files=tuple(made.files),
+        layout=layout,
+        subsets=subsets,
+        tables=tables.by_name,
+        headline=headline,
+        statistics=statistics,
+        partial=tuple(sections["partial"]),
+        notes=tuple(made.notes),
+    )
 
-    # Tables I and II.
-    tables: dict[str, CellTable] = {}
+
+@dataclass
+class _Made:
+    """What a report has written so far (in order: the Report lists its files so) and the notes on what it
+    could not make."""
+
+    out: Path
+    files: list[Path] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Tables:
+    written: list[tuple[str, str, str, CellTable]]  # (name, file stem, caption, table) in the report's order
+
+    @property
+    def by_name(self) -> dict[str, CellTable]:
+        return {name: table for name, _, _, table in self.written}
+
+
+def _write_tables(trials: pd.DataFrame, outcomes: pd.DataFrame, layout: StudyLayout, made: _Made) -> _Tables:
+    """Tables I (garments) and II (motions): each as CSV, Markdown and LaTeX, where the table has the factor."""
     specs = [
-        (
-            "Table I",
-            "table_garments",
-            "garment",
-            layout.garments,
-            layout.garment_label,
-            "Dressing ratio across garments",
-        ),
-        (
-            "Table II",
-            "table_motions",
-            "motion",
-            layout.motions,
-            layout.motion_label,
-            "Dressing ratio across motion patterns",
-        ),
-    ]
-    written_tables = []
+        ("Table I", "table_garments", "garment", layout.garments, layout.garment_label,
+         "Dressing ratio across garments"),
+        ("Table II", "table_motions", "motion", layout.motions, layout.motion_label,
+         "Dressing ratio across motion patterns"),
+    ]  # fmt: skip
+    written = []
+    out = made.out
     for name, stem, factor, levels, label_fn, caption in specs:
         if factor not in trials.columns or not levels:
-            notes.append(f"{name} not made: the table has no {factor} levels")
+            made.notes.append(f"{name} not made: the table has no {factor} levels")
             continue
         table = cell_table(
             outcomes,
@@ -630,28 +687,56 @@ def build_report(
             col_labels=label_fn,
             planned=trials,
         )
-        tables[name] = table
         write_csv(table, out / f"{stem}.csv")
         (out / f"{stem}.md").write_text(to_markdown(table), encoding="utf-8")
         (out / f"{stem}.tex").write_text(
             to_latex(table, caption=caption, label=f"tab:{factor}s"), encoding="utf-8"
         )
-        files += [out / f"{stem}.{ext}" for ext in ("csv", "md", "tex")]
-        written_tables.append((name, stem, caption, table))
+        made.files += [out / f"{stem}.{ext}" for ext in ("csv", "md", "tex")]
+        written.append((name, stem, caption, table))
+    return _Tables(written=written)
 
-    # Headline numbers and statistics.
-    headline = st.headline(outcomes, layout.methods)
-    statistics = compute_statistics(subsets, layout)
 
-    # Figures.
-    figures: list[tuple[str, str]] = []  # (png name, caption)
-    suffix = " (SIMULATION)" if subsets.source == "simulated" else ""
+def _table_json(t: CellTable) -> dict[str, Any]:
+    return {
+        "means": {
+            r: {c: (None if np.isnan(t.shown.loc[r, c]) else float(t.shown.loc[r, c])) for c in t.cols}
+            for r in t.rows
+        },
+        "n": {r: {c: int(t.n.loc[r, c]) for c in t.cols} for r in t.rows},
+        "best": {c: [r for r in t.rows if t.best.loc[r, c]] for c in t.cols},
+    }
 
-    def save(fig, stem: str, caption: str) -> None:
-        files.extend(fg.save_figure(fig, out / stem))
-        figures.append((f"{stem}.png", caption))
 
-    labels = layout.method_labels
+def _suffix(subsets: TrialSubsets) -> str:
+    """What every title and caption of an all-simulated study carries."""
+    return " (SIMULATION)" if subsets.source == "simulated" else ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Figures:
+    shown: list[tuple[str, str]]  # (png name, caption) of the figures the document shows, in order
+    simulated_ratings: str | None  # the simulated ratings' figure, shown in their own section
+    has_speeds: bool  # Fig. 5 was drawn: the document gets its table too
+    tau_summary: pd.DataFrame | None  # the tau sweep's mean, sd and count per tau, where one was given
+
+
+def _draw_figures(
+    subsets: TrialSubsets, layout: StudyLayout, tau_sweep: pd.DataFrame | None, made: _Made
+) -> _Figures:
+    """Figs. 9, 10 (human and simulated ratings apart), 11, 5 and 6, each where its data is; a note where
+    Fig. 9 or the human Fig. 10 could not be made."""
+    from analysis import figures as fg
+
+    outcomes, labels, suffix = subsets.outcomes, layout.method_labels, _suffix(subsets)
+    shown: list[tuple[str, str]] = []
+
+    def save(fig, stem: str, caption: str | None) -> str:
+        made.files.extend(fg.save_figure(fig, made.out / stem))
+        if caption is not None:
+            shown.append((f"{stem}.png", caption))
+        return f"{stem}.png"
+
     if len(outcomes):
         save(
             fg.fig9_outcomes(
@@ -661,31 +746,8 @@ def build_report(
             f"Fig. 9{suffix}: dressing ratio (left) and sleeve insertion success rate (right) per method.",
         )
     else:
-        notes.append("Fig. 9 not made: no trial has an outcome yet")
-    if len(subsets.human_ratings):
-        save(
-            fg.fig10_ratings(
-                subsets.human_ratings,
-                methods=layout.methods,
-                labels=labels,
-                title=f"Subjective ratings (human){suffix}",
-            ),
-            "fig10_ratings",
-            "Fig. 10: freedom of movement (top) and comfort (bottom): box plots (left) and full "
-            "distributions of the six levels (right), human ratings only.",
-        )
-    else:
-        notes.append("Fig. 10 (human ratings) not made: no human ratings in the table")
-    sim_ratings_figure = None
-    if len(subsets.simulated_ratings):
-        fig = fg.fig10_ratings(
-            subsets.simulated_ratings,
-            methods=layout.methods,
-            labels=labels,
-            title="SIMULATED ratings (virtual-participant model), not human data",
-        )
-        files.extend(fg.save_figure(fig, out / "fig10_ratings_simulated"))
-        sim_ratings_figure = "fig10_ratings_simulated.png"
+        made.notes.append("Fig. 9 not made: no trial has an outcome yet")
+    simulated_ratings = _draw_rating_figures(subsets, layout, save, made)
     capability = outcomes.dropna(
         subset=[c for c in ("amplitude_cm", "frequency_hz") if c in outcomes.columns]
     )
@@ -719,98 +781,113 @@ def build_report(
             .agg(["mean", "std", "count"])
             .round(6)
         )
+    return _Figures(
+        shown=shown, simulated_ratings=simulated_ratings, has_speeds=bool(has_speeds), tau_summary=tau_summary
+    )
 
-    # The document.
+
+def _draw_rating_figures(subsets: TrialSubsets, layout: StudyLayout, save, made: _Made) -> str | None:
+    """Fig. 10 of the human ratings (a note where there are none), and of the simulated ratings apart (their
+    own section shows it: its png name is returned)."""
+    from analysis import figures as fg
+
+    labels, suffix = layout.method_labels, _suffix(subsets)
+    if len(subsets.human_ratings):
+        save(
+            fg.fig10_ratings(
+                subsets.human_ratings,
+                methods=layout.methods,
+                labels=labels,
+                title=f"Subjective ratings (human){suffix}",
+            ),
+            "fig10_ratings",
+            "Fig. 10: freedom of movement (top) and comfort (bottom): box plots (left) and full "
+            "distributions of the six levels (right), human ratings only.",
+        )
+    else:
+        made.notes.append("Fig. 10 (human ratings) not made: no human ratings in the table")
+    simulated_ratings = None
+    if len(subsets.simulated_ratings):
+        simulated_ratings = save(
+            fg.fig10_ratings(
+                subsets.simulated_ratings,
+                methods=layout.methods,
+                labels=labels,
+                title="SIMULATED ratings (virtual-participant model), not human data",
+            ),
+            "fig10_ratings_simulated",
+            None,
+        )
+    return simulated_ratings
+
+
+def _document(
+    provenance: Mapping[str, Any],
+    subsets: TrialSubsets,
+    layout: StudyLayout,
+    tables: _Tables,
+    headline: Mapping[str, Any],
+    statistics: Mapping[str, Any],
+    figures: _Figures,
+    made: _Made,
+) -> tuple[Document, dict[str, Any]]:
+    """The report's document, section by section, and what its sections computed for results.json."""
     title = f"Study report: {provenance.get('study') or 'trial table'}"
     if provenance.get("protocol"):
         title += f" ({provenance['protocol']})"
     doc = Document(title=title)
     _provenance_section(doc, provenance, layout)
-    partial = _trials_section(doc, subsets, layout, {n: t for n, _, _, t in written_tables}, provenance)
+    partial = _trials_section(doc, subsets, layout, tables.by_name, provenance)
     doc.heading(1, "Headline numbers")
-    _headline_section(doc, headline, layout, "All methods" + suffix)
-    if written_tables:
+    _headline_section(doc, headline, layout, "All methods" + _suffix(subsets))
+    if tables.written:
         doc.heading(1, "Tables")
-    for name, stem, caption, table in written_tables:
+    for name, stem, caption, table in tables.written:
         _table_block(doc, table, f"{name}: {caption}", stem)
     speed = None
-    if has_speeds:
-        if not written_tables:
+    if figures.has_speeds:
+        if not tables.written:
             doc.heading(1, "Tables")
-        speed = _speed_section(doc, outcomes, layout, out, files)
+        speed = _speed_section(doc, subsets.outcomes, layout, made.out, made.files)
     doc.heading(1, "Figures")
-    for png, caption in figures:
+    for png, caption in figures.shown:
         doc.image(png, caption)
-    if tau_summary is not None:
-        doc.paragraph("Tau sweep (mean, sd, trials per tau):")
-        doc.table(
-            ["tau", "Scalar RMSE", "Registration RMSE", "Trials"],
-            [
-                [
-                    f"{tau:g}",
-                    f"{r[('scalar_rmse', 'mean')]:.4f} ± {_num(r[('scalar_rmse', 'std')], 4)}",
-                    f"{r[('registration_rmse', 'mean')]:.4f} ± {_num(r[('registration_rmse', 'std')], 4)}",
-                    str(int(r[("scalar_rmse", "count")])),
-                ]
-                for tau, r in tau_summary.iterrows()
-            ],
-        )
-    if notes:
-        doc.bullets(notes)
+    if figures.tau_summary is not None:
+        _tau_table(doc, figures.tau_summary)
+    if made.notes:
+        doc.bullets(made.notes)
     _statistics_section(doc, statistics, layout, subsets.source)
     simulated_summary = None
     if len(subsets.simulated_ratings):
         simulated_summary = _simulated_ratings_section(
-            doc, subsets.simulated_ratings, layout, sim_ratings_figure
+            doc, subsets.simulated_ratings, layout, figures.simulated_ratings
         )
     simulated_headline = None
     if len(subsets.simulated_outcomes):
         doc.heading(1, "Simulated trials (set apart from the real ones)")
         simulated_headline = st.headline(subsets.simulated_outcomes, layout.methods)
         _headline_section(doc, simulated_headline, layout, "Simulated trials")
-
-    results = {
-        "provenance": provenance,
-        "source": subsets.source,
+    return doc, {
         "partial": partial,
-        "n_planned": len(trials),
-        "n_outcomes": len(outcomes),
-        "headline": headline,
-        "tables": {
-            name: {
-                "means": {
-                    r: {
-                        c: (None if np.isnan(t.shown.loc[r, c]) else float(t.shown.loc[r, c])) for c in t.cols
-                    }
-                    for r in t.rows
-                },
-                "n": {r: {c: int(t.n.loc[r, c]) for c in t.cols} for r in t.rows},
-                "best": {c: [r for r in t.rows if t.best.loc[r, c]] for c in t.cols},
-            }
-            for name, t in tables.items()
-        },
-        "statistics": _stat_json(statistics),
         "speed": speed,
         "simulated_ratings": simulated_summary,
         "simulated_trials_headline": simulated_headline,
-        "notes": notes,
     }
-    (out / "results.json").write_text(
-        json.dumps(_stat_json(results), indent=2, sort_keys=True) + "\n", encoding="utf-8"
-    )
-    (out / "report.md").write_text(doc.to_markdown(), encoding="utf-8")
-    (out / "report.html").write_text(doc.to_html(out), encoding="utf-8")
-    files += [out / "results.json", out / "report.md", out / "report.html"]
-    return Report(
-        out_dir=out,
-        files=tuple(files),
-        layout=layout,
-        subsets=subsets,
-        tables=tables,
-        headline=headline,
-        statistics=statistics,
-        partial=tuple(partial),
-        notes=tuple(notes),
+
+
+def _tau_table(doc: Document, tau_summary: pd.DataFrame) -> None:
+    doc.paragraph("Tau sweep (mean, sd, trials per tau):")
+    doc.table(
+        ["tau", "Scalar RMSE", "Registration RMSE", "Trials"],
+        [
+            [
+                f"{tau:g}",
+                f"{r[('scalar_rmse', 'mean')]:.4f} ± {_num(r[('scalar_rmse', 'std')], 4)}",
+                f"{r[('registration_rmse', 'mean')]:.4f} ± {_num(r[('registration_rmse', 'std')], 4)}",
+                str(int(r[("scalar_rmse", "count")])),
+            ]
+            for tau, r in tau_summary.iterrows()
+        ],
     )
 
 

@@ -435,9 +435,6 @@ def mixed_model(
 
     Returns {"coefficients": [StatResult per other method], "variance": {...}, "reason": str|None, ...}.
     """
-    import statsmodels.api as sm
-    from statsmodels.tools.sm_exceptions import ConvergenceWarning
-
     out: dict[str, Any] = {
         "model": f"{value} ~ method + (1 | participant), REML",
         "coefficients": [],
@@ -456,52 +453,86 @@ def mixed_model(
     present = [m for m in methods if (data["method"] == m).any()]
     n_groups = int(data["participant"].nunique())
     out.update(n=len(data), n_participants=n_groups, methods=present)
-    if reference not in present:
-        out["reason"] = f"no trials of the reference method {labels.get(reference, reference)!r}"
-        return out
-    if len(present) < 2:
-        out["reason"] = f"needs at least 2 methods with data, found {len(present)}"
-        return out
-    if n_groups < 2:
-        out["reason"] = f"needs at least 2 participants for a random intercept, found {n_groups}"
-        return out
-    y = data[value].to_numpy(dtype=float)
-    if np.ptp(y) == 0:
-        out["reason"] = f"every {value} is {y[0]:g}: no variance to model"
+    out["reason"] = _unmodellable(data[value], present, n_groups, reference=reference, labels=labels)
+    if out["reason"] is not None:
         return out
     others = [m for m in present if m != reference]
-    names = ["Intercept", *others]
-    exog = pd.DataFrame(
-        np.column_stack([np.ones(len(data))] + [(data["method"] == m).to_numpy(float) for m in others]),
-        columns=names,
-    )
-    groups = data["participant"].astype(str).to_numpy()
-    caught: list[str] = []
     try:
-        with warnings.catch_warnings(record=True) as records:
-            warnings.simplefilter("always")
-            model = sm.MixedLM(y, exog, groups=groups)
-            # statsmodels' default optimiser order (BFGS first): L-BFGS alone was seen to stop at a
-            # degenerate point (random-intercept variance 0, intercept SE ~1e6) on ordinary study data.
-            fit = model.fit(reml=True)
-            if not fit.converged:
-                fit = model.fit(reml=True, method="powell")
-        caught = sorted(
-            {
-                str(r.message).splitlines()[0]
-                for r in records
-                if issubclass(r.category, ConvergenceWarning | RuntimeWarning | UserWarning)
-            }
-        )
+        fit, caught = _fit_mixed_model(data, value, others)
     except (np.linalg.LinAlgError, ValueError) as exc:
         out["reason"] = f"the mixed model could not be fitted: {exc}"
         return out
     out["warnings"] = caught
     out["converged"] = bool(getattr(fit, "converged", False))
+    _mixed_model_estimates(out, fit, data, value=value, others=others, reference=reference, labels=labels)
+    return out
+
+
+def _unmodellable(
+    y: pd.Series, present: Sequence[str], n_groups: int, *, reference: str, labels: Mapping[str, str]
+) -> str | None:
+    """Why there is no model to fit on these values (None: there is): the reference method missing, fewer than
+    two methods or participants, or no variance at all."""
+    if reference not in present:
+        return f"no trials of the reference method {labels.get(reference, reference)!r}"
+    if len(present) < 2:
+        return f"needs at least 2 methods with data, found {len(present)}"
+    if n_groups < 2:
+        return f"needs at least 2 participants for a random intercept, found {n_groups}"
+    values = y.to_numpy(dtype=float)
+    if np.ptp(values) == 0:
+        return f"every {y.name} is {values[0]:g}: no variance to model"
+    return None
+
+
+def _fit_mixed_model(data: pd.DataFrame, value: str, others: Sequence[str]) -> tuple[Any, list[str]]:
+    """The REML fit (the intercept is the reference method; one indicator per other method) and the first
+    line of each convergence, runtime or user warning it gave."""
+    import statsmodels.api as sm
+    from statsmodels.tools.sm_exceptions import ConvergenceWarning
+
+    y = data[value].to_numpy(dtype=float)
+    exog = pd.DataFrame(
+        np.column_stack([np.ones(len(data))] + [(data["method"] == m).to_numpy(float) for m in others]),
+        columns=["Intercept", *others],
+    )
+    groups = data["participant"].astype(str).to_numpy()
+    with warnings.catch_warnings(record=True) as records:
+        warnings.simplefilter("always")
+        model = sm.MixedLM(y, exog, groups=groups)
+        # statsmodels' default optimiser order (BFGS first): L-BFGS alone was seen to stop at a
+        # degenerate point (random-intercept variance 0, intercept SE ~1e6) on ordinary study data.
+        fit = model.fit(reml=True)
+        if not fit.converged:
+            fit = model.fit(reml=True, method="powell")
+    caught = sorted(
+        {
+            str(r.message).splitlines()[0]
+            for r in records
+            if issubclass(r.category, ConvergenceWarning | RuntimeWarning | UserWarning)
+        }
+    )
+    return fit, caught
+
+
+def _mixed_model_estimates(
+    out: dict[str, Any],
+    fit: Any,
+    data: pd.DataFrame,
+    *,
+    value: str,
+    others: Sequence[str],
+    reference: str,
+    labels: Mapping[str, str],
+) -> None:
+    """Into ``out``: the intercept, the variance components and one Holm-corrected Wald test per other method,
+    or the reason a numerically degenerate fit gives none."""
+    n_params = 1 + len(others)
+    y = data[value].to_numpy(dtype=float)
     fe = np.asarray(fit.fe_params, dtype=float)
     bse = np.asarray(fit.bse_fe, dtype=float)
-    ci = np.asarray(fit.conf_int(alpha=ALPHA), dtype=float)[: len(names)]
-    pvals = np.asarray(fit.pvalues, dtype=float)[: len(names)]
+    ci = np.asarray(fit.conf_int(alpha=ALPHA), dtype=float)[:n_params]
+    pvals = np.asarray(fit.pvalues, dtype=float)[:n_params]
     var_participant = float(np.asarray(fit.cov_re)[0, 0])
     var_residual = float(fit.scale)
     # No standard error of a mean of values in [min, max] can honestly exceed a few times the range;
@@ -509,12 +540,11 @@ def mixed_model(
     degenerate = ~np.isfinite(bse) | (bse > 10 * np.ptp(y))
     if degenerate[0]:
         out["reason"] = f"the mixed model fit is degenerate (intercept standard error {bse[0]:.3g})"
-        return out
+        return
     if var_participant <= 1e-8 * max(var_residual, 1e-12):
-        caught.append(
+        out["warnings"].append(
             "participant variance estimated at 0 (boundary): the fixed effects equal ordinary least squares"
         )
-        out["warnings"] = caught
     out["intercept"] = {
         "estimate": float(fe[0]),
         "se": float(bse[0]),
@@ -530,6 +560,7 @@ def mixed_model(
     }
     coefficients = []
     for i, m in enumerate(others, start=1):
+        estimable = math.isfinite(pvals[i]) and not degenerate[i]
         coefficients.append(
             StatResult(
                 test="LMM Wald z",
@@ -537,7 +568,7 @@ def mixed_model(
                 comparison=f"{labels.get(m, m)} - {labels.get(reference, reference)}",
                 n=int((data["method"] == m).sum()),
                 statistic=float(fe[i] / bse[i]) if bse[i] > 0 and not degenerate[i] else None,
-                p_value=float(pvals[i]) if math.isfinite(pvals[i]) and not degenerate[i] else None,
+                p_value=float(pvals[i]) if estimable else None,
                 effect_name="difference in mean",
                 effect_size=float(fe[i]),
                 detail={
@@ -546,13 +577,10 @@ def mixed_model(
                     "ci_low": float(ci[i, 0]),
                     "ci_high": float(ci[i, 1]),
                 },
-                reason=None
-                if math.isfinite(pvals[i]) and not degenerate[i]
-                else "standard error not estimable (singular fit)",
+                reason=None if estimable else "standard error not estimable (singular fit)",
             )
         )
     out["coefficients"] = holm_adjust(coefficients)
-    return out
 
 
 # ----------------------------------------------------------------------------------------------- success
@@ -603,71 +631,66 @@ def success_tests(
                     reason="no trials of the reference method",
                 )
             )
-            continue
-        if keys:
-            paired = ref_rows[[*keys, "insertion_success"]].merge(
-                other_rows[[*keys, "insertion_success"]], on=keys, suffixes=("_ref", "_other")
-            )
-            a = paired["insertion_success_ref"].astype(bool).to_numpy()
-            o = paired["insertion_success_other"].astype(bool).to_numpy()
-            b, c = int((a & ~o).sum()), int((~a & o).sum())
-            n_pairs = len(paired)
-            detail = {
-                "n_pairs": n_pairs,
-                "ref_only": b,
-                "other_only": c,
-                "both": int((a & o).sum()),
-                "neither": int((~a & ~o).sum()),
-                "odds_ratio": (b / c) if c else (math.inf if b else None),
-            }
-            base = StatResult(
-                test="McNemar exact",
-                outcome="insertion_success",
-                comparison=comparison,
-                n=n_pairs,
-                detail=detail,
-            )
-            if n_pairs == 0:
-                results.append(replace(base, reason="no condition completed with both methods"))
-                continue
-            effect = (b - c) / n_pairs
-            if b + c == 0:
-                results.append(
-                    replace(
-                        base,
-                        effect_name="paired rate difference",
-                        effect_size=effect,
-                        reason="no discordant pairs: both methods had the same outcome in "
-                        "every matched condition",
-                    )
-                )
-                continue
-            p = float(sps.binomtest(b, b + c, 0.5).pvalue)
-            results.append(
-                replace(
-                    base,
-                    statistic=float(min(b, c)),
-                    p_value=p,
-                    effect_name="paired rate difference",
-                    effect_size=effect,
-                )
-            )
+        elif keys:
+            results.append(_mcnemar_exact(ref_rows, other_rows, keys, comparison))
         else:
-            k1, n1 = int(ref_rows["insertion_success"].astype(bool).sum()), len(ref_rows)
-            k2, n2 = int(other_rows["insertion_success"].astype(bool).sum()), len(other_rows)
-            table = [[k1, n1 - k1], [k2, n2 - k2]]
-            odds_ratio, p = sps.fisher_exact(table)
-            results.append(
-                StatResult(
-                    test="Fisher exact",
-                    outcome="insertion_success",
-                    comparison=comparison,
-                    n=n1 + n2,
-                    statistic=None,
-                    p_value=float(p),
-                    effect_name="rate difference",
-                    effect_size=k1 / n1 - k2 / n2,
-                    detail={"table": table, "odds_ratio": float(odds_ratio)},
-                )
-            )
+            results.append(_fisher_exact(ref_rows, other_rows, comparison))
     return {"design": design, "per_method": per_method, "contrasts": holm_adjust(results)}
+
+
+def _mcnemar_exact(
+    ref_rows: pd.DataFrame, other_rows: pd.DataFrame, keys: list[str], comparison: str
+) -> StatResult:
+    """McNemar's exact test of the conditions both methods ran (matched on ``keys``): a binomial test on the
+    discordant pairs, the paired rate difference as its effect size."""
+    paired = ref_rows[[*keys, "insertion_success"]].merge(
+        other_rows[[*keys, "insertion_success"]], on=keys, suffixes=("_ref", "_other")
+    )
+    a = paired["insertion_success_ref"].astype(bool).to_numpy()
+    o = paired["insertion_success_other"].astype(bool).to_numpy()
+    b, c = int((a & ~o).sum()), int((~a & o).sum())
+    n_pairs = len(paired)
+    detail = {
+        "n_pairs": n_pairs,
+        "ref_only": b,
+        "other_only": c,
+        "both": int((a & o).sum()),
+        "neither": int((~a & ~o).sum()),
+        "odds_ratio": (b / c) if c else (math.inf if b else None),
+    }
+    base = StatResult(
+        test="McNemar exact", outcome="insertion_success", comparison=comparison, n=n_pairs, detail=detail
+    )
+    if n_pairs == 0:
+        return replace(base, reason="no condition completed with both methods")
+    effect = (b - c) / n_pairs
+    if b + c == 0:
+        return replace(
+            base,
+            effect_name="paired rate difference",
+            effect_size=effect,
+            reason="no discordant pairs: both methods had the same outcome in every matched condition",
+        )
+    p = float(sps.binomtest(b, b + c, 0.5).pvalue)
+    return replace(
+        base, statistic=float(min(b, c)), p_value=p, effect_name="paired rate difference", effect_size=effect
+    )
+
+
+def _fisher_exact(ref_rows: pd.DataFrame, other_rows: pd.DataFrame, comparison: str) -> StatResult:
+    """Fisher's exact test on the 2 x 2 table of independent trials, the rate difference as its effect size."""
+    k1, n1 = int(ref_rows["insertion_success"].astype(bool).sum()), len(ref_rows)
+    k2, n2 = int(other_rows["insertion_success"].astype(bool).sum()), len(other_rows)
+    table = [[k1, n1 - k1], [k2, n2 - k2]]
+    odds_ratio, p = sps.fisher_exact(table)
+    return StatResult(
+        test="Fisher exact",
+        outcome="insertion_success",
+        comparison=comparison,
+        n=n1 + n2,
+        statistic=None,
+        p_value=float(p),
+        effect_name="rate difference",
+        effect_size=k1 / n1 - k2 / n2,
+        detail={"table": table, "odds_ratio": float(odds_ratio)},
+    )
