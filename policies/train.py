@@ -4,6 +4,7 @@ likelihood) training with EMA, atomic resumable checkpoints, and a loss curve as
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import dataclasses
@@ -297,17 +298,74 @@ def train(
     after each epoch's checkpoint; an exception there (or Ctrl-C) stops with that checkpoint on disk.
     ``on_step(StepProgress)`` runs after every optimiser step (keep it cheap).
     """
-    import torch
-
     t_start = time.perf_counter()
     log = log or (lambda _msg: None)
+    config = _training_config(method, profile, config, num_points=num_points, batch_size=batch_size)
+    out = Path(out)
+    dev = resolve_device(device)
+    store = DemoStore.open(demos, mode="r")
+    data_hash = store.data_hash()
+    start = _starting_point(
+        method,
+        out,
+        data_hash,
+        config,
+        resume=resume,
+        init_from=init_from,
+        batch_size=batch_size,
+        epochs=epochs,
+    )
+    samples = _prepare_samples(store, start, method, show_progress=show_progress)
+    run = _Run(
+        start, samples, method=method, store=store, demos=demos, data_hash=data_hash, seed=seed, device=dev,
+        t_start=t_start,
+    )  # fmt: skip
+    run.restore(start, log)
+    title = f"{run.config.label} on {Path(demos).name}"
+    with _progress_bar(run, show_progress) as bar:
+
+        def stepped(progress: StepProgress) -> None:
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{progress.loss:.4f}", epoch=progress.epoch)
+            if on_step is not None:
+                on_step(progress)
+
+        run.model.train()
+        while run.epoch < run.epochs_target:
+            run.train_epoch(stepped)
+            if run.epoch % run.config.train.checkpoint_every_epochs == 0 or run.epoch == run.epochs_target:
+                save_checkpoint(out, run.payload())
+                write_loss_curve(out, run.epoch_rows, title=title)
+            if on_epoch is not None:
+                on_epoch(run.epoch, run.epoch_rows[-1]["loss"])
+    curve_csv, curve_png = write_loss_curve(out, run.epoch_rows, title=title)
+    return TrainResult(
+        out=out,
+        method=method,
+        epochs_done=run.epoch,
+        global_step=run.global_step,
+        epoch_losses=[r["loss"] for r in run.epoch_rows],
+        data_hash=data_hash,
+        wall_s=run.wall_s(),
+        curve_csv=curve_csv,
+        curve_png=curve_png,
+        model=run.ema.averaged,
+        normalizers=samples.normalizers,
+        config=run.config,
+    )
+
+
+def _training_config(
+    method: str, profile: str, config: MethodConfig | None, *, num_points: int | None, batch_size: int | None
+) -> MethodConfig:
+    """The registry's configuration of ``method`` (or the one given) with the cloud size and batch asked for,
+    refused when it is another method's, not trainable yet, or runs another method's weights."""
     config = config or method_config(method, profile)
     if num_points is not None:
         config = dataclasses.replace(config, num_points=int(num_points))
     if batch_size is not None:
-        config = dataclasses.replace(
-            config, train=dataclasses.replace(config.train, batch_size=int(batch_size))
-        )
+        config = _with_batch_size(config, batch_size)
     if config.key != method:
         raise TrainingError(f"config is for {config.key!r}, not {method!r}")
     if not config.available:
@@ -316,209 +374,287 @@ def train(
         raise TrainingError(
             f"{method} has no weights of its own; train {config.weights_of!r} (it runs those)"
         )
-    out = Path(out)
-    dev = resolve_device(device)
-    store = DemoStore.open(demos, mode="r")
-    data_hash = store.data_hash()
-    resume_payload = None
-    init_payload = None
-    init_record: dict[str, Any] | None = None
-    saved_normalizers = None
+    return config
+
+
+def _with_batch_size(config: MethodConfig, batch_size: int) -> MethodConfig:
+    return dataclasses.replace(config, train=dataclasses.replace(config.train, batch_size=int(batch_size)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Start:
+    """Where a run starts: afresh, from a checkpoint of the same run (``resume``), or from another's weights
+    (``init``, a fine-tune); its configuration and normalisers are the checkpoint's then."""
+
+    config: MethodConfig
+    epochs_target: int
+    normalizers: dict[str, LinearNormalizer] | None = None  # None: fitted on the data
+    resume: dict[str, Any] | None = None  # the checkpoint resumed
+    init: dict[str, Any] | None = None  # the checkpoint fine-tuned from
+    init_record: dict[str, Any] | None = None  # what the checkpoint records of its origin
+
+
+def _starting_point(
+    method: str,
+    out: Path,
+    data_hash: str,
+    config: MethodConfig,
+    *,
+    resume: bool,
+    init_from: str | os.PathLike[str] | None,
+    batch_size: int | None,
+    epochs: int | None,
+) -> _Start:
+    """The run's start, its checkpoint checked (the method's, and for a resume the same data), and the epochs
+    it goes to (a resume: the target it was started with, unless given)."""
+    from policies.normalizer import normalizers_from_state
+
     if resume and init_from is not None:
         raise TrainingError(
             "--resume and --init-from exclude each other (a resumed fine-tune keeps its origin)"
         )
+    start = _Start(config=config, epochs_target=0)
     if init_from is not None:
         init_path = Path(init_from)
         if not init_path.is_file():
             raise TrainingError(f"--init-from: no checkpoint at {init_path}")
         if init_path.resolve() == out.resolve():
             raise TrainingError("--init-from: give a checkpoint other than --out")
-        init_payload = load_checkpoint(init_path)
-        if init_payload.get("method") != method:
+        payload = load_checkpoint(init_path)
+        if payload.get("method") != method:
             raise TrainingError(
-                f"--init-from: {init_path} holds {init_payload.get('method')!r} weights, not {method!r}"
+                f"--init-from: {init_path} holds {payload.get('method')!r} weights, not {method!r}"
             )
-        config = MethodConfig.from_dict(init_payload["method_config"])
-        from policies.normalizer import normalizers_from_state
-
-        saved_normalizers = normalizers_from_state(init_payload["normalizers"])
+        config = MethodConfig.from_dict(payload["method_config"])
+        normalizers = normalizers_from_state(payload["normalizers"])
         if batch_size is not None:
-            config = dataclasses.replace(
-                config, train=dataclasses.replace(config.train, batch_size=int(batch_size))
-            )
-        init_record = {
+            config = _with_batch_size(config, batch_size)
+        record = {
             "path": str(init_path.resolve()),
             "sha256": _sha256_of(init_path),
-            "data_hash": init_payload["data"]["hash"],
-            "global_step": int(init_payload["train"]["global_step"]),
+            "data_hash": payload["data"]["hash"],
+            "global_step": int(payload["train"]["global_step"]),
         }
+        start = _Start(
+            config=config, epochs_target=0, normalizers=normalizers, init=payload, init_record=record
+        )
     if resume:
         if not out.is_file():
             raise TrainingError(f"--resume: no checkpoint at {out}")
-        resume_payload = load_checkpoint(out)
-        if resume_payload["method"] != method or resume_payload["data"]["hash"] != data_hash:
+        payload = load_checkpoint(out)
+        if payload["method"] != method or payload["data"]["hash"] != data_hash:
             raise TrainingError(f"--resume: {out} was trained on other data or another method")
-        config = MethodConfig.from_dict(resume_payload["method_config"])
-        init_record = resume_payload.get("init_from")
-        from policies.normalizer import normalizers_from_state
-
-        saved_normalizers = normalizers_from_state(resume_payload["normalizers"])
+        start = _Start(
+            config=MethodConfig.from_dict(payload["method_config"]),
+            epochs_target=0,
+            normalizers=normalizers_from_state(payload["normalizers"]),
+            resume=payload,
+            init_record=payload.get("init_from"),
+        )
         if epochs is None:
-            epochs = int(resume_payload["train"]["epochs_target"])
-    epochs_target = int(epochs if epochs is not None else config.train.epochs)
+            epochs = int(payload["train"]["epochs_target"])
+    epochs_target = int(epochs if epochs is not None else start.config.train.epochs)
     if epochs_target < 1:
         raise TrainingError(f"epochs: expected >= 1, got {epochs_target}")
+    return dataclasses.replace(start, epochs_target=epochs_target)
 
+
+def _prepare_samples(store: DemoStore, start: _Start, method: str, *, show_progress: bool) -> TrainingSamples:
+    """The run's samples (its checkpoint's normalisers, where it starts from one), with a bar while they are made."""
     bar = None
     if show_progress:
         from tqdm import tqdm
 
         bar = tqdm(total=sum(e["n_steps"] for e in store.episodes), desc=f"{method}: preparing", unit="step")
     samples = build_samples(
-        store, config, normalizers=saved_normalizers, progress=bar.update if bar is not None else None
+        store, start.config, normalizers=start.normalizers, progress=bar.update if bar is not None else None
     )
     if bar is not None:
         bar.close()
+    return samples
 
-    torch.manual_seed(seed)
-    model = build_model(config).to(dev)
-    ema = EMA(model, config.train.ema_power, config.train.ema_max_decay)
-    optimizer = torch.optim.AdamW(
-        model.parameters(), lr=config.train.lr, betas=(0.95, 0.999), weight_decay=config.train.weight_decay
-    )
-    batch_size = min(config.train.batch_size, len(samples))
-    steps_per_epoch = math.ceil(len(samples) / batch_size)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lr_lambda(config.train.warmup_steps, steps_per_epoch * epochs_target)
-    )
-    gen = torch.Generator().manual_seed(seed)  # batches and diffusion noise: one stream, saved for resume
-    epoch_rows: list[dict[str, float]] = []
-    epoch, global_step, wall_before = 0, 0, 0.0
-    if resume_payload is not None:
-        model.load_state_dict(resume_payload["model_state_dict"])
-        ema.averaged.load_state_dict(resume_payload["ema_state_dict"])
-        ema.step = int(resume_payload["train"]["ema_step"])
-        optimizer.load_state_dict(resume_payload["optimizer"])
-        scheduler.load_state_dict(resume_payload["lr_scheduler"])
-        gen.set_state(resume_payload["rng"]["generator"])
-        epoch = int(resume_payload["train"]["epoch"])
-        global_step = int(resume_payload["train"]["global_step"])
-        epoch_rows = [dict(r) for r in resume_payload["train"]["epoch_rows"]]
-        wall_before = float(resume_payload["train"]["wall_s"])
-        log(f"resuming {method} at epoch {epoch}/{epochs_target}")
-    elif init_payload is not None:
-        # a bundled (stripped) checkpoint keeps only the EMA weights: the model starts from those then
-        model.load_state_dict(init_payload.get("model_state_dict", init_payload["ema_state_dict"]))
-        ema.averaged.load_state_dict(init_payload["ema_state_dict"])
-        ema.step = int(init_payload["train"]["ema_step"])  # the average goes on at its reached decay
-        log(f"fine-tuning {method} from {init_record['path']} (step {init_record['global_step']})")
 
-    def payload() -> dict[str, Any]:
+@contextlib.contextmanager
+def _progress_bar(run: _Run, show: bool):
+    """The run's batches as a bar from where it starts (None without ``show``), closed on every way out."""
+    if not show:
+        yield None
+        return
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=run.steps_per_epoch * run.epochs_target,
+        initial=run.global_step,
+        desc=f"{run.method}: training",
+        unit="batch",
+    )
+    try:
+        yield bar
+    finally:
+        bar.close()
+
+
+class _Run:
+    """One training run: the network, its EMA, the optimiser and its schedule, the one random stream of
+    batches and diffusion noise, and how far it got (``epoch``, ``global_step``, ``epoch_rows``); all of it is
+    what a checkpoint saves (``payload``) and a resume restores."""
+
+    def __init__(
+        self,
+        start: _Start,
+        samples: TrainingSamples,
+        *,
+        method: str,
+        store: DemoStore,
+        demos: str | os.PathLike[str],
+        data_hash: str,
+        seed: int,
+        device: str,
+        t_start: float,
+    ) -> None:
+        import torch
+
+        config = self.config = start.config
+        self.samples, self.method, self.store, self.demos, self.data_hash = (
+            samples,
+            method,
+            store,
+            demos,
+            data_hash,
+        )
+        self.seed, self.device, self.t_start = seed, device, t_start
+        self.init_record = start.init_record
+        self.epochs_target = start.epochs_target
+        torch.manual_seed(seed)
+        self.model = build_model(config).to(device)
+        self.ema = EMA(self.model, config.train.ema_power, config.train.ema_max_decay)
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(),
+            lr=config.train.lr,
+            betas=(0.95, 0.999),
+            weight_decay=config.train.weight_decay,
+        )
+        self.batch_size = min(config.train.batch_size, len(samples))
+        self.steps_per_epoch = math.ceil(len(samples) / self.batch_size)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lr_lambda(config.train.warmup_steps, self.steps_per_epoch * self.epochs_target)
+        )
+        self.gen = torch.Generator().manual_seed(
+            seed
+        )  # batches and diffusion noise: one stream, saved for resume
+        self.epoch_rows: list[dict[str, float]] = []
+        self.epoch, self.global_step, self.wall_before = 0, 0, 0.0
+
+    def restore(self, start: _Start, log: Callable[[str], None]) -> None:
+        """Continue a resumed run where it stopped, or start a fine-tune from its checkpoint's weights."""
+        if start.resume is not None:
+            payload = start.resume
+            self.model.load_state_dict(payload["model_state_dict"])
+            self.ema.averaged.load_state_dict(payload["ema_state_dict"])
+            self.ema.step = int(payload["train"]["ema_step"])
+            self.optimizer.load_state_dict(payload["optimizer"])
+            self.scheduler.load_state_dict(payload["lr_scheduler"])
+            self.gen.set_state(payload["rng"]["generator"])
+            self.epoch = int(payload["train"]["epoch"])
+            self.global_step = int(payload["train"]["global_step"])
+            self.epoch_rows = [dict(r) for r in payload["train"]["epoch_rows"]]
+            self.wall_before = float(payload["train"]["wall_s"])
+            log(f"resuming {self.method} at epoch {self.epoch}/{self.epochs_target}")
+        elif start.init is not None:
+            payload = start.init
+            # a bundled (stripped) checkpoint keeps only the EMA weights: the model starts from those then
+            self.model.load_state_dict(payload.get("model_state_dict", payload["ema_state_dict"]))
+            self.ema.averaged.load_state_dict(payload["ema_state_dict"])
+            self.ema.step = int(payload["train"]["ema_step"])  # the average goes on at its reached decay
+            log(
+                f"fine-tuning {self.method} from {self.init_record['path']} "
+                f"(step {self.init_record['global_step']})"
+            )
+
+    def wall_s(self) -> float:
+        """Training time so far, across resumes."""
+        return self.wall_before + time.perf_counter() - self.t_start
+
+    def train_epoch(self, stepped: Callable[[StepProgress], None]) -> None:
+        """One pass over the samples in a fresh random order, ``stepped`` told after every optimiser step."""
+        import torch
+
+        perm = torch.randperm(len(self.samples), generator=self.gen)
+        losses = []
+        for b in range(self.steps_per_epoch):
+            ids = perm[b * self.batch_size : (b + 1) * self.batch_size]
+            losses.append(self._step(ids))
+            stepped(StepProgress(epoch=self.epoch + 1, epochs=self.epochs_target, step=self.global_step,
+                                 steps_total=self.steps_per_epoch * self.epochs_target, loss=losses[-1]))  # fmt: skip
+        self.epoch += 1
+        self.epoch_rows.append(
+            {
+                "epoch": float(self.epoch),
+                "global_step": float(self.global_step),
+                "loss": float(np.mean(losses)),
+                "lr": float(self.scheduler.get_last_lr()[0]),
+                "elapsed_s": self.wall_s(),
+            }
+        )
+
+    def _step(self, ids: Any) -> float:
+        """One optimiser step on the samples ``ids``: the loss, its gradient (clipped), the schedule and EMA."""
+        import torch
+
+        obs, action = self.samples.batch(ids, self.device)
+        loss = self.model.compute_loss(obs, action, generator=self.gen)
+        if not torch.isfinite(loss):
+            raise TrainingError(f"loss became {float(loss)} at step {self.global_step}")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.train.grad_clip_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.train.grad_clip_norm)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.ema.update(self.model)
+        self.global_step += 1
+        return float(loss.detach())
+
+    def payload(self) -> dict[str, Any]:
+        """The checkpoint: weights (raw and EMA), optimiser, schedule and random state, and what run time needs
+        (configuration, inference settings, preprocessing, normalisers) with the data's provenance."""
+        import torch
+
+        config, store, samples = self.config, self.store, self.samples
         return {
-            "method": method,
+            "method": self.method,
             "method_config": config.to_dict(),
             "inference": config.inference_settings(),
             "preprocess": store.settings.preprocess.to_dict(),
             "store_settings": store.settings.to_dict(),
             "normalizers": normalizers_state(samples.normalizers),
-            "ema_state_dict": {k: v.detach().cpu() for k, v in ema.averaged.state_dict().items()},
-            "model_state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-            "optimizer": optimizer.state_dict(),
-            "lr_scheduler": scheduler.state_dict(),
-            "rng": {"generator": gen.get_state()},
+            "ema_state_dict": {k: v.detach().cpu() for k, v in self.ema.averaged.state_dict().items()},
+            "model_state_dict": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            "optimizer": self.optimizer.state_dict(),
+            "lr_scheduler": self.scheduler.state_dict(),
+            "rng": {"generator": self.gen.get_state()},
             "data": {
-                "path": str(Path(demos).resolve()),
-                "hash": data_hash,
+                "path": str(Path(self.demos).resolve()),
+                "hash": self.data_hash,
                 "num_episodes": len(store),
                 "num_steps": int(samples.steps["pose"].shape[0]),
                 "num_samples": len(samples),
             },
-            "init_from": init_record,
+            "init_from": self.init_record,
             "train": {
-                "epoch": epoch,
-                "epochs_target": epochs_target,
-                "global_step": global_step,
-                "ema_step": ema.step,
-                "seed": seed,
-                "device": dev,
-                "batch_size": batch_size,
-                "epoch_rows": epoch_rows,
-                "wall_s": wall_before + time.perf_counter() - t_start,
+                "epoch": self.epoch,
+                "epochs_target": self.epochs_target,
+                "global_step": self.global_step,
+                "ema_step": self.ema.step,
+                "seed": self.seed,
+                "device": self.device,
+                "batch_size": self.batch_size,
+                "epoch_rows": self.epoch_rows,
+                "wall_s": self.wall_s(),
                 "torch": str(torch.__version__),
                 "machine": f"{platform.machine()} {platform.system()} cpus={os.cpu_count()} threads={torch.get_num_threads()}",
             },
         }
-
-    total_bar = None
-    if show_progress:
-        from tqdm import tqdm
-
-        total_bar = tqdm(
-            total=steps_per_epoch * epochs_target,
-            initial=global_step,
-            desc=f"{method}: training",
-            unit="batch",
-        )
-    model.train()
-    try:
-        while epoch < epochs_target:
-            perm = torch.randperm(len(samples), generator=gen)
-            losses = []
-            for b in range(steps_per_epoch):
-                ids = perm[b * batch_size : (b + 1) * batch_size]
-                obs, action = samples.batch(ids, dev)
-                loss = model.compute_loss(obs, action, generator=gen)
-                if not torch.isfinite(loss):
-                    raise TrainingError(f"loss became {float(loss)} at step {global_step}")
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if config.train.grad_clip_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.train.grad_clip_norm)
-                optimizer.step()
-                scheduler.step()
-                ema.update(model)
-                losses.append(float(loss.detach()))
-                global_step += 1
-                if total_bar is not None:
-                    total_bar.update(1)
-                    total_bar.set_postfix(loss=f"{losses[-1]:.4f}", epoch=epoch + 1)
-                if on_step is not None:
-                    on_step(StepProgress(epoch=epoch + 1, epochs=epochs_target, step=global_step,
-                                         steps_total=steps_per_epoch * epochs_target, loss=losses[-1]))  # fmt: skip
-            epoch += 1
-            epoch_rows.append(
-                {
-                    "epoch": float(epoch),
-                    "global_step": float(global_step),
-                    "loss": float(np.mean(losses)),
-                    "lr": float(scheduler.get_last_lr()[0]),
-                    "elapsed_s": wall_before + time.perf_counter() - t_start,
-                }
-            )
-            if epoch % config.train.checkpoint_every_epochs == 0 or epoch == epochs_target:
-                save_checkpoint(out, payload())
-                write_loss_curve(out, epoch_rows, title=f"{config.label} on {Path(demos).name}")
-            if on_epoch is not None:
-                on_epoch(epoch, epoch_rows[-1]["loss"])
-    finally:
-        if total_bar is not None:
-            total_bar.close()
-    curve_csv, curve_png = write_loss_curve(out, epoch_rows, title=f"{config.label} on {Path(demos).name}")
-    return TrainResult(
-        out=out,
-        method=method,
-        epochs_done=epoch,
-        global_step=global_step,
-        epoch_losses=[r["loss"] for r in epoch_rows],
-        data_hash=data_hash,
-        wall_s=wall_before + time.perf_counter() - t_start,
-        curve_csv=curve_csv,
-        curve_png=curve_png,
-        model=ema.averaged,
-        normalizers=samples.normalizers,
-        config=config,
-    )
 
 
 def write_loss_curve(out: Path, rows: list[dict[str, float]], *, title: str) -> tuple[Path, Path]:
