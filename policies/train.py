@@ -322,23 +322,7 @@ def train(
     )  # fmt: skip
     run.restore(start, log)
     title = f"{run.config.label} on {Path(demos).name}"
-    with _progress_bar(run, show_progress) as bar:
-
-        def stepped(progress: StepProgress) -> None:
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{progress.loss:.4f}", epoch=progress.epoch)
-            if on_step is not None:
-                on_step(progress)
-
-        run.model.train()
-        while run.epoch < run.epochs_target:
-            run.train_epoch(stepped)
-            if run.epoch % run.config.train.checkpoint_every_epochs == 0 or run.epoch == run.epochs_target:
-                save_checkpoint(out, run.payload())
-                write_loss_curve(out, run.epoch_rows, title=title)
-            if on_epoch is not None:
-                on_epoch(run.epoch, run.epoch_rows[-1]["loss"])
+    run.to_target(out, title=title, show_progress=show_progress, on_step=on_step, on_epoch=on_epoch)
     curve_csv, curve_png = write_loss_curve(out, run.epoch_rows, title=title)
     return TrainResult(
         out=out,
@@ -570,6 +554,38 @@ class _Run:
                 f"fine-tuning {self.method} from {self.init_record['path']} "
                 f"(step {self.init_record['global_step']})"
             )
+
+    def to_target(
+        self,
+        out: Path,
+        *,
+        title: str,
+        show_progress: bool,
+        on_step: Callable[[StepProgress], None] | None,
+        on_epoch: Callable[[int, float], None] | None,
+    ) -> None:
+        """Epochs until the target, a checkpoint (and the loss curve) every ``checkpoint_every_epochs`` and at
+        the end, ``on_epoch`` after each epoch's checkpoint and ``on_step`` after every step."""
+        with _progress_bar(self, show_progress) as bar:
+
+            def stepped(progress: StepProgress) -> None:
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{progress.loss:.4f}", epoch=progress.epoch)
+                if on_step is not None:
+                    on_step(progress)
+
+            self.model.train()
+            while self.epoch < self.epochs_target:
+                self.train_epoch(stepped)
+                if (
+                    self.epoch % self.config.train.checkpoint_every_epochs == 0
+                    or self.epoch == self.epochs_target
+                ):
+                    save_checkpoint(out, self.payload())
+                    write_loss_curve(out, self.epoch_rows, title=title)
+                if on_epoch is not None:
+                    on_epoch(self.epoch, self.epoch_rows[-1]["loss"])
 
     def wall_s(self) -> float:
         """Training time so far, across resumes."""
