@@ -92,94 +92,114 @@ def trial_table(study: StudyHandle, *, deidentified: bool = True) -> tuple[pd.Da
         assert st is not None
         codes = {m.method: m.code for m in s.scalars(select(MethodCode).where(MethodCode.study_id == st.id))}
         checkpoints = {c.method: c.sha256 for c in s.scalars(select(PolicyCheckpoint))}
-        trials = s.scalars(
-            select(Trial)
-            .join(Condition)
-            .join(ParticipantSlot)
-            .where(ParticipantSlot.study_id == st.id)
-            .options(
-                selectinload(Trial.attempts),
-                selectinload(Trial.condition)
-                .selectinload(Condition.slot)
-                .selectinload(ParticipantSlot.participant),
-            )
-            .order_by(ParticipantSlot.slot, Condition.block, Trial.order)
-        ).all()
-        records = []
-        for t in trials:
-            cond, slot = t.condition, t.condition.slot
-            p = slot.participant
-            params = json.loads(cond.params_json)
-            acc = next((a for a in t.attempts if a.accepted), None)
-            ratings = {r.scale: r for r in acc.ratings} if acc else {}
-            fom, com = ratings.get("freedom_of_movement"), ratings.get("comfort")
-            rec: dict[str, Any] = {
-                "study": st.name,
-                "protocol": st.protocol_name,
-                "protocol_kind": st.protocol_kind,
-                "participant": p.pseudonym if p else None,
-                "participant_slot": slot.slot,
-                "sex": p.sex if p else None,
-                "height_cm": p.height_cm if p else None,
-                "arm_length_cm": p.arm_length_cm if p else None,
-                "block": cond.block,
-                "order": t.order,
-                "trial_id": t.id,
-                "garment": cond.garment,
-                "motion": cond.motion,
-                "method": t.method,
-                "method_label": V.METHODS.get(t.method, t.method),
-                "method_code": codes.get(t.method),
-                "speed_rad_s": params.get("speed_rad_s"),
-                "amplitude_cm": params.get("amplitude_cm"),
-                "frequency_hz": params.get("frequency_hz"),
-                "body_model": params.get("body_model", slot.body_model),
-                "motion_seed": cond.motion_seed,
-                "status": t.status,
-                "attempt": acc.number if acc else None,
-                "n_attempts": len(t.attempts),
-                "termination_reason": acc.termination_reason if acc else None,
-                "covered_arm_length_cm": acc.covered_arm_length_cm if acc else None,
-                "dressing_ratio": acc.dressing_ratio if acc else None,
-                "insertion_success": acc.insertion_success if acc else None,
-                "freedom_of_movement": fom.score if fom else None,
-                "comfort": com.score if com else None,
-                "freedom_of_movement_level": fom.level if fom else None,
-                "comfort_level": com.level if com else None,
-                "simulated": acc.simulated if acc else None,
-                "ratings_simulated": (fom.simulated if fom else (com.simulated if com else None)),
-                "backend": acc.backend if acc else None,
-                "tier": acc.tier if acc else None,
-                "started_at": _iso(acc.started_at) if acc else None,
-                "ended_at": _iso(acc.ended_at) if acc else None,
-                "duration_s": (
-                    (acc.ended_at - acc.started_at).total_seconds() if acc and acc.ended_at else None
-                ),
-            }
-            records.append(rec)
-        spec = study.protocol.spec
-        design = spec.design
-        provenance = {
-            "study": st.name,
-            "protocol": st.protocol_name,
-            "protocol_kind": st.protocol_kind,
-            "protocol_sha256": st.protocol_sha256,
-            "seed": st.seed,
-            "software_version": st.software_version,
-            "exported_with": __version__,
-            "exported_at": datetime.now(UTC).isoformat(),
-            "methods": list(spec.methods),
-            "method_labels": {m: V.METHODS.get(m, m) for m in spec.methods},
-            "method_codes": codes,
-            "garments": list(getattr(design, "garments", None) or [getattr(design, "garment", "")]),
-            "motions": list(design.motions),
-            "checkpoints": {m: checkpoints.get(_weights_of(m)) for m in spec.methods},
-            "deidentified": deidentified,
-            "n_planned_trials": len(records),
-        }
+        records = [_trial_record(t, st, codes) for t in _planned_trials(s, st)]
+        provenance = _provenance(
+            study, st, codes, checkpoints, n_planned=len(records), deidentified=deidentified
+        )
     columns = [c for c in COLUMNS if not (deidentified and c in IDENTIFYING)]
     df = pd.DataFrame.from_records(records, columns=list(COLUMNS))[columns]
     return _typed(df), provenance
+
+
+def _planned_trials(s, st: Study) -> list[Trial]:
+    """Every trial of the study with its attempts, condition, slot and participant loaded, in run order."""
+    return s.scalars(
+        select(Trial)
+        .join(Condition)
+        .join(ParticipantSlot)
+        .where(ParticipantSlot.study_id == st.id)
+        .options(
+            selectinload(Trial.attempts),
+            selectinload(Trial.condition)
+            .selectinload(Condition.slot)
+            .selectinload(ParticipantSlot.participant),
+        )
+        .order_by(ParticipantSlot.slot, Condition.block, Trial.order)
+    ).all()
+
+
+def _trial_record(t: Trial, st: Study, codes: dict[str, str]) -> dict[str, Any]:
+    """One row of the table: the trial's plan, and its accepted attempt's outcome and ratings where it has one."""
+    cond, slot = t.condition, t.condition.slot
+    p = slot.participant
+    params = json.loads(cond.params_json)
+    acc = next((a for a in t.attempts if a.accepted), None)
+    ratings = {r.scale: r for r in acc.ratings} if acc else {}
+    fom, com = ratings.get("freedom_of_movement"), ratings.get("comfort")
+    return {
+        "study": st.name,
+        "protocol": st.protocol_name,
+        "protocol_kind": st.protocol_kind,
+        "participant": p.pseudonym if p else None,
+        "participant_slot": slot.slot,
+        "sex": p.sex if p else None,
+        "height_cm": p.height_cm if p else None,
+        "arm_length_cm": p.arm_length_cm if p else None,
+        "block": cond.block,
+        "order": t.order,
+        "trial_id": t.id,
+        "garment": cond.garment,
+        "motion": cond.motion,
+        "method": t.method,
+        "method_label": V.METHODS.get(t.method, t.method),
+        "method_code": codes.get(t.method),
+        "speed_rad_s": params.get("speed_rad_s"),
+        "amplitude_cm": params.get("amplitude_cm"),
+        "frequency_hz": params.get("frequency_hz"),
+        "body_model": params.get("body_model", slot.body_model),
+        "motion_seed": cond.motion_seed,
+        "status": t.status,
+        "attempt": acc.number if acc else None,
+        "n_attempts": len(t.attempts),
+        "termination_reason": acc.termination_reason if acc else None,
+        "covered_arm_length_cm": acc.covered_arm_length_cm if acc else None,
+        "dressing_ratio": acc.dressing_ratio if acc else None,
+        "insertion_success": acc.insertion_success if acc else None,
+        "freedom_of_movement": fom.score if fom else None,
+        "comfort": com.score if com else None,
+        "freedom_of_movement_level": fom.level if fom else None,
+        "comfort_level": com.level if com else None,
+        "simulated": acc.simulated if acc else None,
+        "ratings_simulated": (fom.simulated if fom else (com.simulated if com else None)),
+        "backend": acc.backend if acc else None,
+        "tier": acc.tier if acc else None,
+        "started_at": _iso(acc.started_at) if acc else None,
+        "ended_at": _iso(acc.ended_at) if acc else None,
+        "duration_s": ((acc.ended_at - acc.started_at).total_seconds() if acc and acc.ended_at else None),
+    }
+
+
+def _provenance(
+    study: StudyHandle,
+    st: Study,
+    codes: dict[str, str],
+    checkpoints: dict[str, str],
+    *,
+    n_planned: int,
+    deidentified: bool,
+) -> dict[str, Any]:
+    """What the table was exported from: the study, its protocol and seed, the software, the methods with
+    their labels, blinded codes and checkpoint hashes, the design's levels."""
+    spec = study.protocol.spec
+    design = spec.design
+    return {
+        "study": st.name,
+        "protocol": st.protocol_name,
+        "protocol_kind": st.protocol_kind,
+        "protocol_sha256": st.protocol_sha256,
+        "seed": st.seed,
+        "software_version": st.software_version,
+        "exported_with": __version__,
+        "exported_at": datetime.now(UTC).isoformat(),
+        "methods": list(spec.methods),
+        "method_labels": {m: V.METHODS.get(m, m) for m in spec.methods},
+        "method_codes": codes,
+        "garments": list(getattr(design, "garments", None) or [getattr(design, "garment", "")]),
+        "motions": list(design.motions),
+        "checkpoints": {m: checkpoints.get(_weights_of(m)) for m in spec.methods},
+        "deidentified": deidentified,
+        "n_planned_trials": n_planned,
+    }
 
 
 def _weights_of(method: str) -> str:

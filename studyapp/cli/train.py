@@ -67,53 +67,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from studyapp.training_jobs import check_train_request
-
-    check_train_request(args.method, args.demos, args.epochs)
-    if args.init_from is not None:
-        if args.resume:
-            raise UserError(
-                "--init-from and --resume exclude each other (a resumed fine-tune keeps its origin)"
-            )
-        if not args.init_from.is_file():
-            raise UserError(f"--init-from: no checkpoint at {args.init_from}")
-        if args.prediction_type is not None or args.num_points is not None:
-            raise UserError(
-                "--init-from: the configuration comes from that checkpoint; drop --prediction-type/--num-points"
-            )
-    if args.out.exists() and not (args.resume or args.force):
-        raise UserError(f"--out: {args.out} exists; pass --resume to continue it or --force to overwrite")
-    if args.resume and not args.out.is_file():
-        raise UserError(f"--resume: no checkpoint at {args.out}")
-    for flag, value in (("--num-points", args.num_points), ("--batch-size", args.batch_size)):
-        if value is not None and value < 1:
-            raise UserError(f"{flag}: expected >= 1, got {value}")
-    if args.threads is not None and args.threads < 1:
-        raise UserError(f"--threads: expected >= 1, got {args.threads}")
-    if args.device not in ("auto", "cpu") and not args.device.startswith("cuda"):
-        raise UserError(f"--device: expected cpu, cuda or auto, got {args.device!r}")
-
+    _check_args(args)
     from policies.train import TrainingError, train
 
     if args.threads is not None:
         import torch
 
         torch.set_num_threads(args.threads)
-    config = None
-    if args.prediction_type is not None:
-        import dataclasses
-
-        from policies.methods import method_config
-
-        try:
-            base = method_config(args.method, args.profile)
-        except KeyError as exc:
-            raise UserError(str(exc)) from None
-        if base.diffusion is None:
-            raise UserError(f"--prediction-type: {args.method} is not a diffusion method")
-        config = dataclasses.replace(
-            base, diffusion=dataclasses.replace(base.diffusion, prediction_type=args.prediction_type)
-        )
+    config = _prediction_type_config(args)
     emit = _json_lines(args) if args.progress_json else None
     try:
         result = train(
@@ -145,6 +106,54 @@ def _run(args: argparse.Namespace) -> int:
     print(f"  data hash   {result.data_hash}")
     print(f"  wall time   {result.wall_s:.1f} s")
     return 0
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Refuse what cannot be trained before torch is loaded, each by the flag that is wrong."""
+    from studyapp.training_jobs import check_train_request
+
+    check_train_request(args.method, args.demos, args.epochs)
+    if args.init_from is not None:
+        if args.resume:
+            raise UserError(
+                "--init-from and --resume exclude each other (a resumed fine-tune keeps its origin)"
+            )
+        if not args.init_from.is_file():
+            raise UserError(f"--init-from: no checkpoint at {args.init_from}")
+        if args.prediction_type is not None or args.num_points is not None:
+            raise UserError(
+                "--init-from: the configuration comes from that checkpoint; drop --prediction-type/--num-points"
+            )
+    if args.out.exists() and not (args.resume or args.force):
+        raise UserError(f"--out: {args.out} exists; pass --resume to continue it or --force to overwrite")
+    if args.resume and not args.out.is_file():
+        raise UserError(f"--resume: no checkpoint at {args.out}")
+    for flag, value in (("--num-points", args.num_points), ("--batch-size", args.batch_size)):
+        if value is not None and value < 1:
+            raise UserError(f"{flag}: expected >= 1, got {value}")
+    if args.threads is not None and args.threads < 1:
+        raise UserError(f"--threads: expected >= 1, got {args.threads}")
+    if args.device not in ("auto", "cpu") and not args.device.startswith("cuda"):
+        raise UserError(f"--device: expected cpu, cuda or auto, got {args.device!r}")
+
+
+def _prediction_type_config(args: argparse.Namespace):  # -> MethodConfig | None
+    """The registry's configuration with ``--prediction-type`` set (None without the flag: train's own)."""
+    if args.prediction_type is None:
+        return None
+    import dataclasses
+
+    from policies.methods import method_config
+
+    try:
+        base = method_config(args.method, args.profile)
+    except KeyError as exc:
+        raise UserError(str(exc)) from None
+    if base.diffusion is None:
+        raise UserError(f"--prediction-type: {args.method} is not a diffusion method")
+    return dataclasses.replace(
+        base, diffusion=dataclasses.replace(base.diffusion, prediction_type=args.prediction_type)
+    )
 
 
 class _json_lines:
