@@ -41,65 +41,9 @@ def split_trials(trials: pd.DataFrame) -> TrialSubsets:
     missing, a simulated trial's ratings are taken as simulated.
     """
     notes: list[str] = []
-    has_ratio = trials["dressing_ratio"].notna()
-    if "status" in trials.columns:
-        completed = trials["status"].eq("completed").fillna(False).astype(bool)
-        stray = has_ratio & ~completed
-        if stray.any():
-            by_status = trials.loc[stray, "status"].fillna("(empty)").value_counts().sort_index()
-            notes.append(
-                "excluded "
-                + ", ".join(f"{n} trial(s) with status {s!r}" for s, n in by_status.items())
-                + " that carry a dressing ratio: only completed trials count"
-            )
-        no_ratio = completed & ~has_ratio
-        if no_ratio.any():
-            notes.append(f"{int(no_ratio.sum())} completed trial(s) have no dressing ratio and are left out")
-        counted = completed & has_ratio
-    else:
-        notes.append("no status column: every trial with a dressing ratio counts as completed")
-        counted = has_ratio
-    done = trials.loc[counted]
-    simulated = _flag(done, "simulated").fillna(False).astype(bool)
-    if simulated.any() and not simulated.all():
-        source = "real (simulated trials set apart)"
-        outcomes = done.loc[~simulated]
-        simulated_outcomes = done.loc[simulated]
-        notes.append(
-            f"{int(simulated.sum())} simulated trial(s) are reported apart and never pooled with the "
-            f"{int((~simulated).sum())} real ones"
-        )
-    elif simulated.any():
-        source = "simulated"
-        outcomes = done
-        simulated_outcomes = done.iloc[0:0]
-    else:
-        source = "real"
-        outcomes = done
-        simulated_outcomes = done.iloc[0:0]
-
-    rating_columns = [c for c in RATINGS if c in trials.columns]
-    if rating_columns:
-        has_rating = outcomes[rating_columns].notna().any(axis=1)
-        ratings_flag = _flag(outcomes, "ratings_simulated")
-        trial_flag = _flag(outcomes, "simulated").fillna(False).astype(bool)
-        rated_by_model = ratings_flag.fillna(trial_flag).astype(bool)
-        human_ratings = outcomes.loc[has_rating & ~rated_by_model]
-        simulated_ratings = outcomes.loc[has_rating & rated_by_model]
-        if len(simulated_outcomes):
-            sim_has = simulated_outcomes[rating_columns].notna().any(axis=1)
-            sim_flag = _flag(simulated_outcomes, "ratings_simulated").fillna(True).astype(bool)
-            extra_model = simulated_outcomes.loc[sim_has & sim_flag]
-            simulated_ratings = pd.concat([simulated_ratings, extra_model])
-        if len(simulated_ratings):
-            notes.append(
-                f"{len(simulated_ratings)} trial(s) carry simulated ratings (virtual-participant model): "
-                "described apart, never in the human rating statistics"
-            )
-    else:
-        human_ratings = outcomes.iloc[0:0]
-        simulated_ratings = outcomes.iloc[0:0]
-        notes.append("no rating columns in the table")
+    done = trials.loc[_counted(trials, notes)]
+    source, outcomes, simulated_outcomes = _by_source(done, notes)
+    human_ratings, simulated_ratings = _ratings(trials, outcomes, simulated_outcomes, notes)
     return TrialSubsets(
         planned=trials,
         outcomes=outcomes,
@@ -109,3 +53,66 @@ def split_trials(trials: pd.DataFrame) -> TrialSubsets:
         simulated_ratings=simulated_ratings,
         notes=tuple(notes),
     )
+
+
+def _counted(trials: pd.DataFrame, notes: list[str]) -> pd.Series:
+    """Which trials count: completed with a dressing ratio (any with a ratio without a status column); a note
+    for each kind left out."""
+    has_ratio = trials["dressing_ratio"].notna()
+    if "status" not in trials.columns:
+        notes.append("no status column: every trial with a dressing ratio counts as completed")
+        return has_ratio
+    completed = trials["status"].eq("completed").fillna(False).astype(bool)
+    stray = has_ratio & ~completed
+    if stray.any():
+        by_status = trials.loc[stray, "status"].fillna("(empty)").value_counts().sort_index()
+        notes.append(
+            "excluded "
+            + ", ".join(f"{n} trial(s) with status {s!r}" for s, n in by_status.items())
+            + " that carry a dressing ratio: only completed trials count"
+        )
+    no_ratio = completed & ~has_ratio
+    if no_ratio.any():
+        notes.append(f"{int(no_ratio.sum())} completed trial(s) have no dressing ratio and are left out")
+    return completed & has_ratio
+
+
+def _by_source(done: pd.DataFrame, notes: list[str]) -> tuple[str, pd.DataFrame, pd.DataFrame]:
+    """(source, the trials analysed, the simulated ones set apart): a mixed table analyses its real trials."""
+    simulated = _flag(done, "simulated").fillna(False).astype(bool)
+    if simulated.any() and not simulated.all():
+        notes.append(
+            f"{int(simulated.sum())} simulated trial(s) are reported apart and never pooled with the "
+            f"{int((~simulated).sum())} real ones"
+        )
+        return "real (simulated trials set apart)", done.loc[~simulated], done.loc[simulated]
+    return ("simulated" if simulated.any() else "real"), done, done.iloc[0:0]
+
+
+def _ratings(
+    trials: pd.DataFrame, outcomes: pd.DataFrame, simulated_outcomes: pd.DataFrame, notes: list[str]
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(human ratings, simulated ratings): a rating is the model's where ``ratings_simulated`` says so or, where
+    the flag is missing, its trial was simulated; the set-apart simulated trials' ratings count as the model's
+    unless flagged human."""
+    rating_columns = [c for c in RATINGS if c in trials.columns]
+    if not rating_columns:
+        notes.append("no rating columns in the table")
+        return outcomes.iloc[0:0], outcomes.iloc[0:0]
+    has_rating = outcomes[rating_columns].notna().any(axis=1)
+    ratings_flag = _flag(outcomes, "ratings_simulated")
+    trial_flag = _flag(outcomes, "simulated").fillna(False).astype(bool)
+    rated_by_model = ratings_flag.fillna(trial_flag).astype(bool)
+    human_ratings = outcomes.loc[has_rating & ~rated_by_model]
+    simulated_ratings = outcomes.loc[has_rating & rated_by_model]
+    if len(simulated_outcomes):
+        sim_has = simulated_outcomes[rating_columns].notna().any(axis=1)
+        sim_flag = _flag(simulated_outcomes, "ratings_simulated").fillna(True).astype(bool)
+        extra_model = simulated_outcomes.loc[sim_has & sim_flag]
+        simulated_ratings = pd.concat([simulated_ratings, extra_model])
+    if len(simulated_ratings):
+        notes.append(
+            f"{len(simulated_ratings)} trial(s) carry simulated ratings (virtual-participant model): "
+            "described apart, never in the human rating statistics"
+        )
+    return human_ratings, simulated_ratings
