@@ -68,7 +68,7 @@ def _check(args: argparse.Namespace) -> None:
 
 def _world(args: argparse.Namespace, camera=None):
     from hardware.sim.motions import MotionSpec
-    from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
+    from hardware.sim.world import PyBulletWorld, WorldConfig, WorldSetup
 
     cfg = WorldConfig(tier=args.tier) if camera is None else WorldConfig(tier=args.tier, camera=camera)
     world = PyBulletWorld(cfg)
@@ -77,8 +77,8 @@ def _world(args: argparse.Namespace, camera=None):
     except ValueError as exc:
         world.close()
         raise UserError(str(exc)) from None
-    world.reset(args.seed, Scenario(garment=args.garment, body_model=args.body, motion=motion,
-                                    start_motion_on_insertion=True))  # fmt: skip
+    world.reset(args.seed, WorldSetup(garment=args.garment, body_model=args.body, motion=motion,
+                                      start_motion_on_insertion=True))  # fmt: skip
     return world
 
 

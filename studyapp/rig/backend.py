@@ -24,8 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from hardware.contracts import Device, RobotState
+from hardware.scenario import Scenario
 from studyapp.errors import StateError
-from studyapp.runner.backend import CameraSample, GroundTruth, RobotSample, Scenario
+from studyapp.runner.backend import CameraSample, GroundTruth
 
 
 class RigNotReady(StateError):
@@ -294,7 +296,7 @@ class RigBackend:
         c = self.lab.camera
         return crop_points(points, c.crop_min_m, c.crop_max_m).astype(np.float32)
 
-    def robot_state(self) -> RobotSample | None:
+    def robot_state(self) -> RobotState | None:
         from hardware.contracts import DeviceError
 
         try:
@@ -302,14 +304,7 @@ class RigBackend:
         except DeviceError:
             return None  # the runner's device check ends the trial as a device fault
         self._held = st.T_base_tcp
-        return RobotSample(
-            t_s=st.timestamp_s,
-            T_base_tcp=st.T_base_tcp,
-            joint_momentum_kgms=st.joint_momentum_kgms,
-            tool_force_n=st.tool_force_n,
-            protective_stop=st.is_stopped,
-            stop_message=st.safety_message if st.is_stopped else "",
-        )
+        return st
 
     def camera_frame(self) -> CameraSample | None:
         frame = self.reader.latest(self.frame_timeout_s) if self.reader is not None else None
@@ -355,9 +350,11 @@ class RigBackend:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-class KinematicArm:
+class KinematicArm(Device):
     """A RobotArm that is exactly where it was last sent, under the real adapter's speed caps (the replay's arm:
     the camera side is recorded, the robot side is the command stream itself). No force, no momentum."""
+
+    kind = "robot"
 
     def __init__(self, T_start: np.ndarray, *, max_tcp_speed_mps: float, max_tcp_angular_speed_rad_s: float):
         from hardware.real.motion_limits import SpeedCaps, TargetLimiter
@@ -375,29 +372,22 @@ class KinematicArm:
     def is_connected(self) -> bool:
         return self._connected
 
-    def connect(self) -> None:
-        if not self._connected:
-            self._connected = True
-            self._limiter.reset(self._T)
+    def _open(self) -> None:
+        self._connected = True
+        self._limiter.reset(self._T)
 
-    def disconnect(self) -> None:
+    def _close(self) -> None:
         self._connected = False
 
-    def _check(self) -> None:
-        from hardware.contracts import DeviceNotConnectedError
-
-        if not self._connected:
-            raise DeviceNotConnectedError("robot: not connected")
-
     def send_pose_target(self, T_base_tcp: np.ndarray) -> np.ndarray:
-        self._check()
+        self._require_connected()
         self._T, _ = self._limiter.limit(T_base_tcp)
         return self._T.copy()
 
     def get_state(self):
         from hardware.contracts import RobotState
 
-        self._check()
+        self._require_connected()
         return RobotState(
             timestamp_s=time.monotonic(),
             T_base_tcp=self._T.copy(),
@@ -409,7 +399,7 @@ class KinematicArm:
         )
 
     def stop(self) -> None:
-        self._check()
+        self._require_connected()
         self._limiter.reset(self._T)
 
     def clear_protective_stop(self, confirm=None) -> str:

@@ -1,5 +1,6 @@
-"""What the trial runner needs from a backend (the pybullet world, the real rig, a test fake), and the scenario
-it hands over. Backends adapt the device contracts of ``hardware/`` to this one object.
+"""What the trial runner needs from a backend (the pybullet world, the real rig, a test fake). Backends adapt the
+device contracts of ``hardware/`` to this one object; the scenario it hands over is :class:`hardware.scenario.Scenario`
+and the robot's state the arm contract's own :class:`hardware.contracts.RobotState`, as the arm reports it.
 """
 
 from __future__ import annotations
@@ -9,42 +10,15 @@ from typing import Protocol
 
 import numpy as np
 
+from hardware.contracts import RobotState
+from hardware.scenario import Scenario
 
-@dataclass(frozen=True, kw_only=True)
-class Scenario:
-    """Everything a backend needs to set up one trial (the condition, the participant, the caps)."""
-
-    garment: str
-    motion: str
-    motion_seed: int
-    height_cm: float
-    arm_length_cm: float
-    sex: str
-    body_model: str | None = None
-    speed_rad_s: float | None = None
-    amplitude_cm: float | None = None
-    frequency_hz: float | None = None
-    shoulder_deg: float | None = None
-    elbow_deg: float | None = None
-    max_duration_s: float | None = None  # simulation cap (500 execution steps)
-    # the protocol's [phases]: the participant starts the motion this long after the hand is through, ramping in
-    # over motion_ramp_s (None: the backend's own setting)
-    motion_delay_s: float | None = None
-    motion_ramp_s: float | None = None
-    # the protocol's [outcomes] shoulder_line_cm, in metres (None: the simulator's own)
-    shoulder_line_m: float | None = None
-
-
-@dataclass(frozen=True, kw_only=True)
-class RobotSample:
-    """The robot state the runner reads each control cycle."""
-
-    t_s: float
-    T_base_tcp: np.ndarray  # (4, 4)
-    joint_momentum_kgms: float
-    tool_force_n: np.ndarray  # (3,)
-    protective_stop: bool = False
-    stop_message: str = ""  # the controller's own reason for the stop, where it gives one
+__all__ = [
+    "CameraSample",
+    "GroundTruth",
+    "Scenario",
+    "TrialBackend",
+]  # Scenario: the one in hardware.scenario
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,7 +59,9 @@ class TrialBackend(Protocol):
         """Let `dt_s` of the world pass (simulation: step the physics; rig: nothing, time passes by itself)."""
         ...
 
-    def robot_state(self) -> RobotSample | None: ...
+    def robot_state(self) -> RobotState | None:
+        """The arm's latest state; None when the arm gave none (the runner ends the trial as a device fault)."""
+        ...
 
     def camera_frame(self) -> CameraSample | None: ...
 
