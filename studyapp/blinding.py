@@ -73,7 +73,9 @@ def method_key(study: StudyHandle, *, actor: str, why: str = "viewed") -> dict[s
     _log(study, "key_view", why, actor=actor)
     with study.read() as s:
         return dict(
-            s.execute(select(MethodCode.code, MethodCode.method).where(MethodCode.study_id == study.study_id)).all()
+            s.execute(
+                select(MethodCode.code, MethodCode.method).where(MethodCode.study_id == study.study_id)
+            ).all()
         )
 
 

@@ -307,6 +307,12 @@ def add_synthetic_attempt(
         return attempt_id
     finish_attempt(study, attempt_id, termination_reason=trial.end, recording_path=rel, recording_sha256=sha,
                    actor=actor)  # fmt: skip
+    if trial.end == "operator_stop" and study.protocol.spec.trials.operator_stop == "ask":
+        from studyapp.study.attempts import record_stop
+
+        record_stop(
+            study, attempt_id, why="participant_asked", decision="rerun", actor=actor
+        )  # a stopped one, run again
     if state == "tampered":
         tamper_recording(study.path / rel)
     return attempt_id

@@ -3,7 +3,12 @@ that it is moving and which key stops it, so nothing the operator opens hides th
 
 from __future__ import annotations
 
-from textual.widgets import Static
+from itertools import groupby
+from typing import Any
+
+from textual.app import ComposeResult
+from textual.widgets import Footer, Static
+from textual.widgets._footer import FooterKey, FooterLabel, KeyGroup
 
 
 class StopBar(Static):
@@ -32,3 +37,33 @@ class StopBar(Static):
     def _show(self, line: str) -> None:
         self.set_class(bool(line), "-moving")
         self.update(line)
+
+
+class StudyFooter(Footer):
+    """The footer, with the stop first and the app's keys last, in compact style so that the keys that matter fit
+    80 columns (Textual's own footer lists the app's keys after the screen's, where 80 columns cut them off)."""
+
+    def __init__(self) -> None:
+        super().__init__(compact=True, show_command_palette=False)
+
+    def compose(self) -> ComposeResult:
+        if not self._bindings_ready:
+            return
+        app = self.app
+        shown = [a for a in self.screen.active_bindings.values() if a.binding.show]
+        shown.sort(key=lambda a: (a.binding.action != "stop_robot", a.node is app))
+        by_action: dict[str, Any] = {}
+        for a in shown:
+            by_action.setdefault(a.binding.action, a)
+        for group, members in groupby(by_action.values(), lambda a: a.binding.group):
+            members = list(members)
+            if group is not None and len(members) > 1:
+                with KeyGroup(classes="-compact"):
+                    for a in members:
+                        yield FooterKey(a.binding.key, app.get_key_display(a.binding), "", a.binding.action,
+                                        disabled=not a.enabled, classes="-grouped").data_bind(compact=Footer.compact)  # fmt: skip
+                yield FooterLabel(group.description)
+                continue
+            for a in members:
+                yield FooterKey(a.binding.key, app.get_key_display(a.binding), a.binding.description,
+                                a.binding.action, disabled=not a.enabled).data_bind(compact=Footer.compact)  # fmt: skip

@@ -17,7 +17,7 @@ from textual.widgets import DataTable, Header, Static
 
 from studyapp.overview import Overview, overview
 from studyapp.tui.guard import describe
-from studyapp.tui.widgets import StopBar
+from studyapp.tui.widgets import StopBar, StudyFooter
 
 
 class OverviewRead(Message):
@@ -56,8 +56,6 @@ class DashboardScreen(Screen):
                     yield Static(id="attention-title", classes="box-title")
                     yield DataTable(id="attention", cursor_type="row", zebra_stripes=True)
         yield StopBar()
-        from studyapp.tui.app import StudyFooter
-
         yield StudyFooter()
 
     def on_mount(self) -> None:

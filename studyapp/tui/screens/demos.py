@@ -23,7 +23,7 @@ from studyapp import training_jobs as tj
 from studyapp.demos import DemoSummary, LiveView, TeleopControl, TeleopStep, check_teleop_request
 from studyapp.errors import UserError
 from studyapp.tui.guard import describe
-from studyapp.tui.widgets import StopBar
+from studyapp.tui.widgets import StopBar, StudyFooter
 
 DEVICES = [("keyboard (w/s a/d r/f move, u/o i/k j/l turn)", "keyboard"), ("SpaceMouse", "spacemouse")]
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -125,8 +125,6 @@ class DemosScreen(Screen):
             yield Label("", id="job-log")
             yield Label("", id="train-error", classes="error")
         yield StopBar()
-        from studyapp.tui.app import StudyFooter
-
         yield StudyFooter()
 
     def on_mount(self) -> None:

@@ -28,7 +28,7 @@ from studyapp.study.participants import ParticipantInfo
 from studyapp.study.schedule import ScheduleRow
 from studyapp.tui.guard import describe
 from studyapp.tui.messages import RunnerEvents, TrialDone
-from studyapp.tui.widgets import StopBar
+from studyapp.tui.widgets import StopBar, StudyFooter
 
 DRAW_INTERVAL_S = 0.5  # runner events reach the view in batches at this interval (any non-telemetry at once)
 
@@ -104,8 +104,6 @@ class LiveTrialScreen(Screen[str]):
         yield Static(id="engineering-panel")
         yield Log(id="log", max_lines=200)
         yield StopBar()
-        from studyapp.tui.app import StudyFooter
-
         yield StudyFooter()
 
     @property

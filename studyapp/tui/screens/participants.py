@@ -12,7 +12,7 @@ from textual.widgets import DataTable, Header, Static
 from studyapp.study.participants import list_participants
 from studyapp.tui.guard import guarded
 from studyapp.tui.screens.enrol import EnrolScreen, WithdrawScreen
-from studyapp.tui.widgets import StopBar
+from studyapp.tui.widgets import StopBar, StudyFooter
 
 
 class ParticipantsScreen(Screen):
@@ -30,8 +30,6 @@ class ParticipantsScreen(Screen):
         yield DataTable(id="people", cursor_type="row", zebra_stripes=True)
         yield Static(id="detail")
         yield StopBar()
-        from studyapp.tui.app import StudyFooter
-
         yield StudyFooter()
 
     def on_mount(self) -> None:

@@ -23,7 +23,7 @@ from textual_image.widget import Image as FigureImage  # imported before the app
 from studyapp.reporting import list_reports, make_study_report, report_is_blinded
 from studyapp.tui.guard import describe
 from studyapp.tui.messages import ReportMade
-from studyapp.tui.widgets import StopBar
+from studyapp.tui.widgets import StopBar, StudyFooter
 
 
 class ReportsScreen(Screen):
@@ -55,8 +55,6 @@ class ReportsScreen(Screen):
                 yield OptionList(id="figures")
                 yield self.figure_widget(id="figure")
         yield StopBar()
-        from studyapp.tui.app import StudyFooter
-
         yield StudyFooter()
 
     def on_mount(self) -> None:

@@ -24,7 +24,7 @@ from studyapp.study.outcomes import level_text
 from studyapp.study.participants import ParticipantInfo
 from studyapp.study.schedule import ScheduleRow, schedule_rows
 from studyapp.tui.guard import describe, guarded
-from studyapp.tui.widgets import StopBar
+from studyapp.tui.widgets import StopBar, StudyFooter
 
 
 def pretty(name: str) -> str:
@@ -106,8 +106,6 @@ class SessionScreen(Screen):
         yield DataTable(id="schedule", cursor_type="row", zebra_stripes=True)
         yield Static(id="selected")
         yield StopBar()
-        from studyapp.tui.app import StudyFooter
-
         yield StudyFooter()
 
     def on_mount(self) -> None:

@@ -73,7 +73,12 @@ def test_run_is_real_time_and_ctrl_c_is_the_operator_stop(study_dir) -> None:
         for line in proc.stdout:
             lines.append(line)
             if line.lstrip().startswith("trial ") and "method" in line:
-                time.sleep(3.0)  # the trial is under way (its attempt exists from this line on)
+                # the trial is under way: wait until its recording holds a whole chunk of telemetry (64 ticks
+                # recorded), however slowly a loaded machine runs it, then Ctrl-C
+                first_chunk = study_dir / "recordings" / "a000001" / "telemetry" / "000000.npz"
+                while not first_chunk.exists():
+                    assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)
+                    time.sleep(0.05)
                 os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
                 break
             assert time.monotonic() < deadline, "".join(lines)
@@ -84,15 +89,17 @@ def test_run_is_real_time_and_ctrl_c_is_the_operator_stop(study_dir) -> None:
     text = "".join(lines) + out
     assert proc.returncode == 0, text
     assert "ended: operator_stop" in text and "Traceback" not in text
+    # no terminal to ask at: the stop waits for the operator's word, and the command says how to give it
+    assert "waits for the operator's word: studyapp outcome stop" in text
     with open_study(study_dir) as study, study.read() as s:
         a = s.scalars(select(Attempt)).one()
-        assert a.termination_reason == "operator_stop" and a.status == "completed"
+        assert a.termination_reason == "operator_stop" and a.status == "stopped"
         rec = read_recording(study.path / a.recording_path)
     assert rec["sealed"] and rec["meta"]["pacing"] == "realtime"
     loop = rec["summary"]["loop"]
-    assert loop["clock"].startswith("wall") and loop["ticks"] > 30
-    # stopped soon after the signal, by both clocks (the robot halts in the cycle it arrives in)
-    assert loop["wall_s"] < 6.0 and rec["summary"]["duration_s"] < 6.0
+    assert loop["clock"].startswith("wall") and loop["ticks"] >= 64
+    # stopped at the first tick after the signal (the robot halts in the cycle it arrives in)
+    assert rec["summary"]["operator_stop"]["ticks_after_request"] in (0, 1)
 
 
 def test_bench_loop_json_reports_wall_clock_figures(capsys) -> None:

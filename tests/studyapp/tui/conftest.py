@@ -42,7 +42,11 @@ class FakeSession:
         return self.runner.preflight(trial_id)[1]
 
     def warm_up(self, trial_id: int, loaded: Any) -> Any:
-        return self.runner.warm_up(trial_id, loaded)
+        # the real warm-up of the fake policy; the real adaptation's timing is this machine's, not the test's
+        # (tests of the machine check give it a slow policy instead)
+        from studyapp.runner.warmup import warm_up
+
+        return warm_up(self.runner.study.protocol.spec, loaded.policy, use_adaptation=False)
 
     def run_trial(self, trial_id: int, stop: Any = None) -> Any:
         return self.runner.run_trial(trial_id, stop)
