@@ -21,10 +21,11 @@ outermost uncovered points next to the garment boundary.
 
 from __future__ import annotations
 
-import dataclasses
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
+from scipy.linalg import lapack as _lapack
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -97,9 +98,65 @@ class ArmRegions:
     shoulder_direction: np.ndarray | None = None
 
 
+# ------------------------------------------------------------------------------- small dense helpers
+# The walk works on rings of tens of points; at that size numpy's per-call overhead, not arithmetic, is the
+# cost. These helpers give the same results as their numpy counterparts with fewer calls.
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(v))
+    n = math.sqrt(float(v @ v))
     return v / n if n > 1e-12 else v
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with A x = b for a small dense system: LAPACK's gesv, as np.linalg.solve calls it, without the
+    wrapper's checks (which cost more than a 5x5 solve)."""
+    _, _, x, info = _lapack.dgesv(A, b)
+    if info > 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return x
+
+
+def _quantile(x: np.ndarray, q: float) -> float:
+    """np.quantile(x, q) (its default 'linear' method, same arithmetic) from one partial sort. x (m,), m >= 1."""
+    n = len(x)
+    v = (n - 1) * q
+    lo = math.floor(v)
+    if lo >= n - 1:
+        return float(np.max(x))
+    part = np.partition(x, (lo, lo + 1))
+    a, b = float(part[lo]), float(part[lo + 1])
+    g = v - lo
+    diff = b - a
+    return b - diff * (1 - g) if g >= 0.5 else a + diff * g
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median(x) of a finite (m,) array, m >= 1, from one partial sort."""
+    n = len(x)
+    half = n // 2
+    if n % 2:
+        return float(np.partition(x, half)[half])
+    part = np.partition(x, (half - 1, half))
+    return (float(part[half - 1]) + float(part[half])) / 2
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return min(max(x, lo), hi)
+
+
+def _plane_basis(d: np.ndarray) -> np.ndarray:
+    """(3, 2): two unit columns e1, e2 spanning the plane normal to unit ``d``, so ``rel @ E`` gives both
+    in-plane coordinates at once."""
+    d0, d1, d2 = float(d[0]), float(d[1]), float(d[2])
+    if abs(d0) < 0.9:  # a = x: e1 = a - (a . d) d
+        a0, a1, a2 = 1.0 - d0 * d0, -d0 * d1, -d0 * d2
+    else:  # a = y
+        a0, a1, a2 = -d1 * d0, 1.0 - d1 * d1, -d1 * d2
+    n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    a0, a1, a2 = a0 / n, a1 / n, a2 / n
+    b0, b1, b2 = d1 * a2 - d2 * a1, d2 * a0 - d0 * a2, d0 * a1 - d1 * a0
+    return np.array([[a0, b0], [a1, b1], [a2, b2]])
 
 
 def initial_direction(
@@ -117,26 +174,18 @@ def initial_direction(
     origin = points[source_index]
     sel = (phi >= lo_m) & (phi <= hi_m)
     vec = points[sel] - origin
-    norms = np.linalg.norm(vec, axis=1)
-    vec = vec[norms > 1e-9] / norms[norms > 1e-9, None]
+    norms = np.sqrt(np.einsum("ij,ij->i", vec, vec))
+    ok = norms > 1e-9
+    vec = vec[ok] / norms[ok, None]
     if len(vec) == 0:
         return _unit(np.asarray(hint, dtype=np.float64)) if hint is not None else np.array([1.0, 0.0, 0.0])
-    d = _unit(np.asarray(hint, dtype=np.float64)) if hint is not None else _unit(vec.mean(axis=0))
+    d = _unit(np.asarray(hint, dtype=np.float64)) if hint is not None else _unit(vec.sum(axis=0) / len(vec))
     for gate in (0.3, 0.6, 0.8):
         close = vec[vec @ d > gate]
         if len(close) == 0:
             break
-        d = _unit(close.mean(axis=0))
+        d = _unit(close.sum(axis=0) / len(close))
     return d
-
-
-def _plane_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors spanning the plane normal to unit ``d`` (no np.cross: it is slow on 3-vectors)."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = a - (a @ d) * d
-    e1 /= np.sqrt(e1 @ e1)
-    e2 = np.array([d[1] * e1[2] - d[2] * e1[1], d[2] * e1[0] - d[0] * e1[2], d[0] * e1[1] - d[1] * e1[0]])
-    return e1, e2
 
 
 def _circle_fit(
@@ -148,29 +197,41 @@ def _circle_fit(
     """
     if len(points) < 6:
         return None
-    mean = points.mean(axis=0)
-    e1, e2 = _plane_basis(d)
-    rel = points - mean
-    x, y = rel @ e1, rel @ e2
+    mean = points.sum(axis=0) / len(points)
+    E = _plane_basis(d)
+    xy = (points - mean) @ E
+    x, y = xy[:, 0], xy[:, 1]
     rhs = x * x + y * y
+    F = np.empty((len(points), 3))  # rows [2x, 2y, 1]
+    F[:, :2] = 2 * xy
+    F[:, 2] = 1.0
     inl = np.ones(len(points), dtype=bool)
     for _ in range(trim + 1):
-        A = np.column_stack([2 * x[inl], 2 * y[inl], np.ones(int(inl.sum()))])
+        A = F[inl]
         AtA = A.T @ A
-        if abs(np.linalg.det(AtA)) < 1e-18:
+        if abs(_det3(AtA)) < 1e-18:
             return None
-        a, b, c = np.linalg.solve(AtA, A.T @ rhs[inl])
+        a, b, c = _solve(AtA, A.T @ rhs[inl])
         r2 = c + a * a + b * b
-        if not np.isfinite(r2) or r2 <= 0:
+        if not math.isfinite(r2) or r2 <= 0:
             return None
-        r = float(np.sqrt(r2))
+        r = math.sqrt(r2)
         dev = np.abs(np.hypot(x - a, y - b) - r)
-        scale = max(2.5 * 1.4826 * float(np.median(dev[inl])), 0.004)
+        scale = max(2.5 * 1.4826 * _median(dev[inl]), 0.004)
         new = dev < scale
-        if new.sum() < 6 or np.array_equal(new, inl):
+        if np.count_nonzero(new) < 6 or np.array_equal(new, inl):
             break
         inl = new
-    return mean + a * e1 + b * e2, r, inl
+    return mean + E @ np.array([a, b]), r, inl
+
+
+def _det3(A: np.ndarray) -> float:
+    (a, b, c), (d, e, f), (g, h, i) = A.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
+# The centred ring index t - mean(t) for each window length: the axis fit's only constant.
+_CENTRED_INDEX = {m: np.arange(m, dtype=np.float64) - (m - 1) / 2.0 for m in range(2, 65)}
 
 
 def _axis_direction(centres: list[np.ndarray], d: np.ndarray, window: int) -> np.ndarray:
@@ -182,10 +243,11 @@ def _axis_direction(centres: list[np.ndarray], d: np.ndarray, window: int) -> np
     if len(centres) < 2:
         return d
     c = np.asarray(centres[-window:])
-    t = np.arange(len(c), dtype=np.float64)
-    t -= t.mean()
+    t = _CENTRED_INDEX.get(len(c))
+    if t is None:
+        t = np.arange(len(c), dtype=np.float64) - (len(c) - 1) / 2.0
     v = t @ c  # sum_i (t_i - mean t) c_i: the slope of c against the ring index
-    n = float(np.sqrt(v @ v))
+    n = math.sqrt(float(v @ v))
     if n < 1e-12:
         return d
     v = v / n
@@ -202,18 +264,21 @@ def _tube_update(
     may only drift (the limb tapers slowly). One Gauss-Newton step: the ring's points are already within
     the radial margin of the previous tube.
     """
-    e1, e2 = _plane_basis(d)
-    rel = points - centre
-    x, y = rel @ e1, rel @ e2
-    rad = np.sqrt(x * x + y * y) + 1e-12
-    U = np.stack([x / rad, y / rad, np.ones_like(x)])  # (3, m)
-    m = len(x)
-    H = U @ U.T
+    E = _plane_basis(d)
+    xy = (points - centre) @ E
+    rad = np.sqrt(np.einsum("ij,ij->i", xy, xy)) + 1e-12
+    m = len(rad)
+    F = np.empty((m, 4))  # rows [u_x, u_y, 1, radial - R]: one product gives the normal equations
+    F[:, :2] = xy / rad[:, None]
+    F[:, 2] = 1.0
+    F[:, 3] = rad - radius
+    G = F.T @ F
+    H = G[:3, :3].copy()
     H[0, 0] += 0.05 * m
     H[1, 1] += 0.05 * m
     H[2, 2] += radius_stiffness * m
-    dx, dy, dr = np.linalg.solve(H, U @ (rad - radius))
-    return centre + dx * e1 + dy * e2, float(radius + dr)
+    dx, dy, dr = _solve(H, G[:3, 3].copy())
+    return centre + E @ np.array([dx, dy]), float(radius + dr)
 
 
 def _arm_end(
@@ -279,7 +344,7 @@ def _tube_members(
     arc_all = np.full(len(points), -np.inf)
     if len(cand) == 0:
         return mask, arc_all
-    full_points, points, phi = points, points[cand], phi[cand]
+    points, phi = points[cand], phi[cand]
     seg = np.diff(centres, axis=0)  # (S, 3)
     seg_len = np.sqrt(np.einsum("ij,ij->i", seg, seg))
     seg_len = np.maximum(seg_len, 1e-9)
@@ -297,13 +362,12 @@ def _tube_members(
     phi_here = phis[best] * (1 - tb) + phis[best + 1] * tb
     # Only the ends of the polyline may be "projected past": points beyond the last centre are out.
     inside = ~(((best == 0) & (tb <= 0.0)) | ((best == len(seg) - 1) & (tb >= 1.0)))
-    dist_src = np.linalg.norm(centres - source, axis=1)
+    dist_src = np.sqrt(np.einsum("ij,ij->i", centres - source, centres - source))
     spread = (0.5 * np.pi * r_here) ** 2 / (2.0 * np.maximum(dist_src[best], cfg.cap_m))
     late = phi - phi_here > cfg.continuity_tol_m + spread
     on = (radial - r_here < cfg.radial_margin_m) & (r_here - radial < cfg.inner_margin_m)
     mask[cand] = inside & on & ~late
     arc_all[cand] = arc
-    del full_points
     return mask, arc_all
 
 
@@ -328,15 +392,21 @@ def _cylinder_fit(
 
     res, along, u = residual(c, d, r)
     cost = float(res @ res)
+    J = np.empty((len(points), 5))  # d residual / d (centre e1, e2, tilt e1, e2, radius)
+    J[:, 4] = -1.0
+    diagonal = np.arange(5)
     for _ in range(iterations):
-        e1, e2 = _plane_basis(d)
-        ue1, ue2 = u @ e1, u @ e2
-        J = np.column_stack([-ue1, -ue2, -along * ue1, -along * ue2, -np.ones_like(res)])
+        E = _plane_basis(d)
+        ue = u @ E
+        J[:, :2] = -ue
+        J[:, 2:4] = -along[:, None] * ue
         H = J.T @ J
-        delta = np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-12), -J.T @ res)
-        c_t = c + delta[0] * e1 + delta[1] * e2
-        d_t = _unit(d + delta[2] * e1 + delta[3] * e2)
-        r_t = r + delta[4]
+        A = H.copy()
+        A[diagonal, diagonal] += damping * (H[diagonal, diagonal] + 1e-12)
+        delta = _solve(A, -J.T @ res)
+        c_t = c + E @ delta[:2]
+        d_t = _unit(d + E @ delta[2:4])
+        r_t = r + float(delta[4])
         res_t, along_t, u_t = residual(c_t, d_t, r_t)
         cost_t = float(res_t @ res_t)
         if cost_t < cost:
@@ -344,12 +414,12 @@ def _cylinder_fit(
             damping *= 0.3
         else:
             damping *= 10.0
-    c = c + float(along.mean()) * d
+    c = c + (float(along.sum()) / len(along)) * d
     return c, d, r
 
 
 def _init_tube(
-    points: np.ndarray, phi: np.ndarray, cand: np.ndarray, d0: np.ndarray
+    points: np.ndarray, cand: np.ndarray, d0: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
     """The tube just past the shoulder cap from its candidate points: (point on axis, direction, radius, inliers).
 
@@ -364,19 +434,236 @@ def _init_tube(
     pts = points[cand_fit]
     circle = _circle_fit(pts, d0)
     if circle is None:
-        c0, r0 = pts.mean(axis=0), 0.04
+        c0, r0 = pts.sum(axis=0) / len(pts), 0.04
     else:
-        c0, r0 = circle[0], float(np.clip(circle[1], 0.02, 0.07))
+        c0, r0 = circle[0], _clip(float(circle[1]), 0.02, 0.07)
     c, d, radius = _cylinder_fit(pts, c0, d0, r0)
     if d @ d0 < 0.7 or not 0.015 < radius < 0.075:
         return None
-    del phi
     # Inliers among all candidates: on the fitted cylinder's surface.
     rel = points[cand] - c
     along = rel @ d
     dev = np.abs(np.sqrt(np.maximum(np.einsum("ij,ij->i", rel, rel) - along * along, 0.0)) - radius)
-    cut = max(3.0 * 1.4826 * float(np.median(dev)), 0.004)
+    cut = max(3.0 * 1.4826 * _median(dev), 0.004)
     return c, d, radius, cand[dev < cut]
+
+
+# ------------------------------------------------------------------------------------------ the walk
+
+
+@dataclass
+class _Walk:
+    """The walk's state after its last ring: the tube (a centre on the axis, the axis direction, the radius),
+    the field there (phi at the centre, its slope per metre along the axis, the ring's low offset), the ring
+    centres the axis is fitted through and the ring polyline (centre, radius, phi) U is read from."""
+
+    centre: np.ndarray
+    d: np.ndarray
+    radius: float
+    phi_centre: float
+    slope: float
+    offset: float
+    axis_pts: list[np.ndarray]
+    rings: list[tuple[np.ndarray, float, float]]
+
+
+@dataclass(frozen=True)
+class _Start:
+    """Step 1's result: the cap's mask and its tube candidates (``tube0``, distances from the source), the
+    first tube's inliers, the axis fitted where the arm leaves the shoulder, and the walk's first phi."""
+
+    cap: np.ndarray
+    dist_src: np.ndarray
+    init_idx: np.ndarray
+    shoulder_direction: np.ndarray
+    phi_start: float
+
+
+def _low_offset(residual: np.ndarray) -> float:
+    """The ring's 10th-percentile field residual (the order statistic, not interpolated)."""
+    k = len(residual) // 10
+    return float(np.partition(residual, k)[k])
+
+
+def _shoulder_start(
+    points: np.ndarray, phi: np.ndarray, source_index: int, d: np.ndarray, cfg: ArmRegionConfig,
+    accepted: np.ndarray,
+) -> tuple[_Walk | None, _Start | None, np.ndarray]:  # fmt: skip
+    """Step 1: the shoulder cap and the first rings, by distance from the source (the field's own offset near
+    the source depends on the discretisation): everything in the tube along the initial direction. Marks
+    them in ``accepted``; returns the walk's first state and the start (both None if no tube fits) and the
+    initial tube's candidates."""
+    source = points[source_index]
+    init_hi = cfg.cap_m + cfg.init_m
+    rel = points - source
+    dist_src = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    along0 = rel @ d
+    radial0 = np.sqrt(np.maximum(dist_src**2 - along0 * along0, 0.0))
+    tube0 = (radial0 < cfg.tube_radius_m) & (along0 > -cfg.back_m)
+    # Near the source the field is the arm's (nothing else is that close in phi and space): the cap by phi
+    # too keeps a torso that touches the shoulder out.
+    cap = tube0 & (dist_src < cfg.cap_m)
+    phi_cap = _quantile(phi[cap], 0.9) if np.any(cap) else 0.0
+    accepted[cap & (phi <= phi_cap + cfg.shell_m)] = True
+    init_cand = np.flatnonzero(
+        tube0 & (dist_src >= cfg.cap_m) & (dist_src < init_hi) & (phi < phi_cap + 2 * init_hi)
+    )
+    init = _init_tube(points, init_cand, d)
+    if init is None:
+        return None, None, init_cand
+    axis_c, d, radius, init_idx = init
+    accepted[init_idx] = True
+    last = init_idx[dist_src[init_idx] >= init_hi - cfg.shell_m]
+    if len(last) < 3:
+        last = init_idx
+    pts_last = points[last]
+    centre = axis_c + float((pts_last.sum(axis=0) / len(last) - axis_c) @ d) * d
+    phi_last = phi[last]
+    phi_centre = float(phi_last.sum()) / len(last)
+    offset = _low_offset(phi_last - (phi_centre + 1.0 * ((pts_last - centre) @ d)))
+    walk = _Walk(
+        centre=centre.copy(), d=d, radius=radius, phi_centre=phi_centre, slope=1.0, offset=offset,
+        axis_pts=[centre.copy()], rings=[(centre.copy(), radius, phi_centre)],
+    )  # fmt: skip
+    start = _Start(
+        cap=cap, dist_src=dist_src, init_idx=init_idx, shoulder_direction=d.copy(),
+        phi_start=_quantile(phi_last, 0.75),
+    )  # fmt: skip
+    return walk, start, init_cand
+
+
+def _shell_keep(
+    walk: _Walk, pts: np.ndarray, phi: np.ndarray, source: np.ndarray, cfg: ArmRegionConfig
+) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
+    """One shell's points on the arm: (keep mask, tube points counted, excess phi, radial distance).
+
+    Continuous: phi as the axial advance predicts; smooth: on the arm's radius, inside the tube.
+    """
+    rel = pts - walk.centre
+    along = rel @ walk.d
+    radial = np.sqrt(np.maximum(np.einsum("ij,ij->i", rel, rel) - along * along, 0.0))
+    in_tube = (radial < cfg.tube_radius_m) & (along > -cfg.back_m)
+    n_tube = int(np.count_nonzero(in_tube))
+    if n_tube == 0:
+        return in_tube, 0, radial, radial
+    # Arm points of one shell spread along the axis where the level sets still curve round the source
+    # (geodesic minus axial distance ~ (pi r / 2)^2 / (2 phi)); garment points arrive late.
+    to_source = walk.centre - source
+    spread = (0.5 * np.pi * walk.radius) ** 2 / (
+        2.0 * max(math.sqrt(float(to_source @ to_source)), cfg.cap_m)
+    )
+    excess = phi - (walk.phi_centre + walk.offset) - walk.slope * along
+    # Garment lies outside the arm's radius, so the margin is tight outwards and loose inwards (the limb
+    # narrows past the elbow and at the wrist, and the axis lags at a bend).
+    dr = radial - walk.radius
+    tol = cfg.continuity_tol_m
+    keep = (
+        in_tube
+        & (dr < cfg.radial_margin_m)
+        & (dr > -cfg.inner_margin_m)
+        & (excess > -tol)
+        & (excess < tol + spread)
+    )
+    return keep, n_tube, excess, radial
+
+
+def _next_ring(walk: _Walk, pts: np.ndarray, phi_take: np.ndarray, cfg: ArmRegionConfig) -> None:
+    """Move the walk to the ring of a shell's accepted points ``pts`` (m, 3), ``phi_take`` (m,): refit the
+    tube, and where the ring advanced along the axis, the field's slope, the axis and the polyline."""
+    d, centre = walk.d, walk.centre
+    mean = pts.sum(axis=0) / len(pts)
+    axis_c, r_fit = _tube_update(
+        pts, centre + float((mean - centre) @ d) * d, d, walk.radius, cfg.radius_stiffness
+    )
+    new_centre = axis_c + float((mean - axis_c) @ d) * d
+    new_phi = float(phi_take.sum()) / len(phi_take)
+    advance = float((new_centre - centre) @ d)
+    radius = _clip(r_fit, 0.015, 0.075)
+    if advance > 0.3 * cfg.shell_m:
+        walk.slope = _clip(0.7 * walk.slope + 0.3 * (new_phi - walk.phi_centre) / advance, 0.8, 1.6)
+        walk.axis_pts.append(new_centre.copy())
+        d = walk.d = _axis_direction(walk.axis_pts, d, cfg.axis_window)
+        walk.rings.append((new_centre.copy(), radius, new_phi))
+    walk.radius = radius
+    walk.centre, walk.phi_centre = new_centre, new_phi
+    walk.offset = _low_offset(phi_take - (new_phi + walk.slope * ((pts - new_centre) @ d)))
+
+
+def _walk_shells(
+    points: np.ndarray, phi: np.ndarray, source: np.ndarray, walk: _Walk, phi_start: float,
+    cfg: ArmRegionConfig, accepted: np.ndarray, trace: list[dict] | None,
+) -> bool:  # fmt: skip
+    """Step 2: shell by shell of phi, the points continuous with the arm's field and on the arm's tube, until
+    the first shell without such a continuation. Marks them in ``accepted``; returns whether the walk ended
+    where the arm stops in the data (rather than at ``max_length_m``)."""
+    order = np.argsort(phi, kind="stable")
+    points_sorted = points[order]  # shells are then contiguous slices, not gathers
+    phi_sorted = phi[order]
+    n_shells = int(np.ceil(cfg.max_length_m / cfg.shell_m))
+    edges = phi_start + cfg.shell_m * np.arange(n_shells + 1)
+    starts = np.searchsorted(phi_sorted, edges).tolist()
+    gaps = 0
+    for k in range(n_shells):
+        lo, hi = starts[k], starts[k + 1]
+        pts, phi_shell = points_sorted[lo:hi], phi_sorted[lo:hi]
+        keep, n_tube, excess, radial = _shell_keep(walk, pts, phi_shell, source, cfg)
+        if n_tube == 0:  # a gap in the data (occlusion, or past the end of the cloud)
+            gaps += 1
+            if gaps > cfg.patience:
+                return True  # the arm ends in the data, not at max_length_m
+            continue
+        take = order[lo:hi][keep]
+        ok = len(take) >= max(cfg.min_shell_points, cfg.min_shell_fraction * n_tube)
+        if trace is not None:
+            in_tube = (radial < cfg.tube_radius_m) & (((pts - walk.centre) @ walk.d) > -cfg.back_m)
+            trace.append(
+                {
+                    "k": k, "n": hi - lo, "n_tube": n_tube, "take": len(take), "ok": ok,
+                    "radius": walk.radius, "slope": walk.slope, "offset": walk.offset,
+                    "res": np.round(np.sort(excess[in_tube]), 3),
+                    "rad": np.round(np.sort(radial[in_tube] - walk.radius), 3),
+                }
+            )  # fmt: skip
+        accepted[take] = True
+        if not ok:
+            # Tube points that break continuity: the garment boundary. Its consistent points are the last
+            # ring of arm (settled in step 3); nothing after it is taken.
+            return True
+        gaps = 0
+        _next_ring(walk, pts[keep], phi_shell[keep], cfg)
+    return False
+
+
+def _read_off_regions(
+    points: np.ndarray, phi: np.ndarray, source: np.ndarray, walk: _Walk, start: _Start, boundary: bool,
+    cfg: ArmRegionConfig, accepted: np.ndarray,
+) -> ArmRegions:  # fmt: skip
+    """Step 3: the arm's end past the last ring, then U = the cap and first rings plus every point on the
+    tube of the ring polyline; R = U's ``roi_size`` points furthest along it."""
+    n = len(points)
+    a_end = _arm_end(points, phi, walk.centre, walk.d, walk.radius, walk.phi_centre, walk.slope, cfg)
+    reach = a_end + cfg.slice_m
+    rings = [*walk.rings, (walk.centre + reach * walk.d, walk.radius, walk.phi_centre + walk.slope * reach)]
+    on_tube, arc = _tube_members(points, phi, rings, source, cfg)
+    accepted |= on_tube
+    kept_anyway = start.cap.copy()  # the cap and the first tube's inliers stay even off the polyline's tube
+    kept_anyway[start.init_idx] = True
+    accepted &= ~(~on_tube & (arc > 0.0) & ~kept_anyway)
+    axial = np.full(n, np.nan)
+    idx_u = np.flatnonzero(accepted)
+    axial[idx_u] = arc[idx_u]
+    order_u = idx_u[np.argsort(-axial[idx_u], kind="stable")]
+    roi = order_u[: cfg.roi_size]
+    return ArmRegions(
+        uncovered_mask=accepted,
+        roi_indices=roi,
+        axis_points=np.asarray(walk.axis_pts).reshape(-1, 3),
+        axis_direction=walk.d,
+        axial_m=axial,
+        boundary_reached=boundary,
+        complete=bool(boundary and len(roi) == cfg.roi_size),
+        shoulder_direction=start.shoulder_direction,
+    )
 
 
 def extract_regions(
@@ -405,164 +692,22 @@ def extract_regions(
     if not 0 <= source_index < n:
         raise ValueError(f"source_index: expected 0..{n - 1}, got {source_index}")
 
-    source = points[source_index]
     d = initial_direction(
         points, phi, source_index, lo_m=cfg.cap_m, hi_m=cfg.cap_m + 0.10, hint=direction_hint
     )
     accepted = np.zeros(n, dtype=bool)
-    empty = ArmRegions(
-        uncovered_mask=accepted,
-        roi_indices=np.zeros(0, dtype=np.int64),
-        axis_points=np.zeros((0, 3)),
-        axis_direction=d,
-        axial_m=np.full(n, np.nan),
-        boundary_reached=False,
-        complete=False,
-    )
-
-    # 1. The shoulder cap and the first rings, by distance from the source (the field's own offset near
-    # the source depends on the discretisation): everything in the tube along the initial direction.
-    init_hi = cfg.cap_m + cfg.init_m
-    rel = points - source
-    dist_src = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-    along0 = rel @ d
-    radial0 = np.sqrt(np.maximum(dist_src**2 - along0 * along0, 0.0))
-    tube0 = (radial0 < cfg.tube_radius_m) & (along0 > -cfg.back_m)
-    # Near the source the field is the arm's (nothing else is that close in phi and space): the cap by phi
-    # too keeps a torso that touches the shoulder out.
-    phi_cap = (
-        float(np.quantile(phi[tube0 & (dist_src < cfg.cap_m)], 0.9))
-        if np.any(tube0 & (dist_src < cfg.cap_m))
-        else 0.0
-    )
-    accepted[tube0 & (dist_src < cfg.cap_m) & (phi <= phi_cap + cfg.shell_m)] = True
-    init_cand = np.flatnonzero(
-        tube0 & (dist_src >= cfg.cap_m) & (dist_src < init_hi) & (phi < phi_cap + 2 * init_hi)
-    )
-    init = _init_tube(points, phi, init_cand, d)
-    if init is None:
+    walk, start, init_cand = _shoulder_start(points, phi, source_index, d, cfg, accepted)
+    if walk is None or start is None:
         accepted[init_cand] = True
-        return dataclasses.replace(empty, uncovered_mask=accepted)
-    axis_c, d, radius, init_idx = init
-    shoulder_direction = d.copy()
-    accepted[init_idx] = True
-    last = init_idx[dist_src[init_idx] >= init_hi - cfg.shell_m]
-    if len(last) < 3:
-        last = init_idx
-    centre = axis_c + float((points[last].mean(axis=0) - axis_c) @ d) * d
-    phi_centre = float(phi[last].mean())
-    slope = 1.0
-    res0 = phi[last] - (phi_centre + slope * ((points[last] - centre) @ d))
-    offset = float(np.partition(res0, len(res0) // 10)[len(res0) // 10])
-    axis_pts: list[np.ndarray] = [centre.copy()]
-    rings: list[tuple[np.ndarray, float, float]] = [(centre.copy(), radius, phi_centre)]
-    phi_start = float(np.quantile(phi[last], 0.75))
-
-    # 2. The walk: shell by shell of phi, points continuous with the arm's field and on the arm's tube.
-    order = np.argsort(phi, kind="stable")
-    points_sorted = points[order]  # shells are then contiguous slices, not gathers
-    phi_sorted = phi[order]
-    n_shells = int(np.ceil(cfg.max_length_m / cfg.shell_m))
-    edges = phi_start + cfg.shell_m * np.arange(n_shells + 1)
-    starts = np.searchsorted(phi_sorted, edges)
-    gaps = 0
-    boundary = False
-    tol = cfg.continuity_tol_m
-    for k in range(n_shells):
-        lo, hi = starts[k], starts[k + 1]
-        shell = order[lo:hi]
-        rel = points_sorted[lo:hi] - centre
-        along = rel @ d
-        radial = np.sqrt(np.maximum(np.einsum("ij,ij->i", rel, rel) - along * along, 0.0))
-        in_tube = (radial < cfg.tube_radius_m) & (along > -cfg.back_m)
-        n_tube = int(np.count_nonzero(in_tube))
-        if n_tube == 0:  # a gap in the data (occlusion, or past the end of the cloud)
-            gaps += 1
-            if gaps > cfg.patience:
-                boundary = True  # the arm ends in the data, not at max_length_m
-                break
-            continue
-        # Arm points of one shell spread along the axis where the level sets still curve round the source
-        # (geodesic minus axial distance ~ (pi r / 2)^2 / (2 phi)); garment points arrive late.
-        to_source = centre - source
-        spread = (0.5 * np.pi * radius) ** 2 / (2.0 * max(float(np.sqrt(to_source @ to_source)), cfg.cap_m))
-        excess = phi_sorted[lo:hi] - (phi_centre + offset) - slope * along
-        # Garment lies outside the arm's radius, so the margin is tight outwards and loose inwards (the limb
-        # narrows past the elbow and at the wrist, and the axis lags at a bend).
-        dr = radial - radius
-        keep = (
-            in_tube
-            & (dr < cfg.radial_margin_m)
-            & (dr > -cfg.inner_margin_m)
-            & (excess > -tol)
-            & (excess < tol + spread)
+        return ArmRegions(
+            uncovered_mask=accepted,
+            roi_indices=np.zeros(0, dtype=np.int64),
+            axis_points=np.zeros((0, 3)),
+            axis_direction=d,
+            axial_m=np.full(n, np.nan),
+            boundary_reached=False,
+            complete=False,
         )
-        take = shell[keep]
-        ok = len(take) >= max(cfg.min_shell_points, cfg.min_shell_fraction * n_tube)
-        if trace is not None:
-            trace.append(
-                {
-                    "k": k,
-                    "n": len(shell),
-                    "n_tube": n_tube,
-                    "take": len(take),
-                    "ok": ok,
-                    "radius": radius,
-                    "slope": slope,
-                    "offset": offset,
-                    "res": np.round(np.sort(excess[in_tube]), 3),
-                    "rad": np.round(np.sort(radial[in_tube] - radius), 3),
-                }
-            )
-        if not ok:
-            # Tube points that break continuity: the garment boundary. Its consistent points are the last
-            # ring of arm (settled below); nothing after it is taken.
-            accepted[take] = True
-            boundary = True
-            break
-        gaps = 0
-        accepted[take] = True
-        pts = points_sorted[lo:hi][keep]
-        mean = pts.sum(axis=0) / len(pts)
-        axis_c, r_fit = _tube_update(
-            pts, centre + float((mean - centre) @ d) * d, d, radius, cfg.radius_stiffness
-        )
-        new_centre = axis_c + float((mean - axis_c) @ d) * d
-        phi_take = phi_sorted[lo:hi][keep]
-        new_phi = float(phi_take.sum()) / len(phi_take)
-        step = new_centre - centre
-        advance = float(step @ d)
-        if advance > 0.3 * cfg.shell_m:
-            slope = float(np.clip(0.7 * slope + 0.3 * (new_phi - phi_centre) / advance, 0.8, 1.6))
-            axis_pts.append(new_centre.copy())
-            d = _axis_direction(axis_pts, d, cfg.axis_window)
-            rings.append((new_centre.copy(), float(np.clip(r_fit, 0.015, 0.075)), new_phi))
-        radius = float(np.clip(r_fit, 0.015, 0.075))
-        centre, phi_centre = new_centre, new_phi
-        res_take = phi_take - (phi_centre + slope * ((pts - centre) @ d))
-        offset = float(np.partition(res_take, len(res_take) // 10)[len(res_take) // 10])
-
-    # 3. The arm's end past the last ring, then U = the cap and first rings plus every point on the tube.
-    a_end = _arm_end(points, phi, centre, d, radius, phi_centre, slope, cfg)
-    end_centre = centre + (a_end + cfg.slice_m) * d
-    rings.append((end_centre, radius, phi_centre + slope * (a_end + cfg.slice_m)))
-    on_tube, arc = _tube_members(points, phi, rings, source, cfg)
-    accepted |= on_tube
-    accepted &= ~(
-        ~on_tube & (arc > 0.0) & ~np.isin(np.arange(n), init_idx) & ~(tube0 & (dist_src < cfg.cap_m))
-    )
-    axial = np.full(n, np.nan)
-    idx_u = np.flatnonzero(accepted)
-    axial[idx_u] = arc[idx_u]
-    order_u = idx_u[np.argsort(-axial[idx_u], kind="stable")]
-    roi = order_u[: cfg.roi_size]
-    return ArmRegions(
-        uncovered_mask=accepted,
-        roi_indices=roi,
-        axis_points=np.asarray(axis_pts).reshape(-1, 3),
-        axis_direction=d,
-        axial_m=axial,
-        boundary_reached=boundary,
-        complete=bool(boundary and len(roi) == cfg.roi_size),
-        shoulder_direction=shoulder_direction,
-    )
+    source = points[source_index]
+    boundary = _walk_shells(points, phi, source, walk, start.phi_start, cfg, accepted, trace)
+    return _read_off_regions(points, phi, source, walk, start, boundary, cfg, accepted)
