@@ -7,12 +7,17 @@ source. ``tau`` has units of area (m^2): the field falls off over a length of ab
 
 ``knn_heat_field`` is the run-time variant used by the 50 Hz adaptation loop: the same heat step on a
 Gaussian-weighted k-nearest-neighbour graph Laplacian, scaled to approximate the same Laplace-Beltrami
-operator, built from one KD-tree query and factorised once per frame. The benchmark measures how far its
-regions of interest agree with the straightforward construction.
+operator, built from one KD-tree query and factorised once per frame (envelope Cholesky after reverse
+Cuthill-McKee, compiled). Nothing carries over between frames: each is a fresh sample of a fresh depth
+image, so no two share points, and the graph, its ordering and its factor are the cloud's own. The
+benchmark measures how far its regions of interest agree with the straightforward construction.
 """
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -160,47 +165,160 @@ class KnnHeatField:
     """The run-time heat step: scaled k-NN graph Laplacian, one KD-tree query and one factorisation per cloud.
 
     ``field = KnnHeatField(points, tau); u = field.solve(source_index)``. (M + tau L) is symmetric positive
-    definite and, on a limb-shaped cloud, has a narrow band once reordered by reverse Cuthill-McKee, so it is
-    factorised by a banded Cholesky (LAPACK), faster here than a general sparse LU. The factor is kept: more
-    sources on the same cloud cost two triangular solves each. (Run BLAS single-threaded: on a busy 2-core
-    machine OpenBLAS's threads make this factorisation several times slower.)
+    definite and, on a limb-shaped cloud, has a narrow profile once reordered by reverse Cuthill-McKee: it is
+    factorised by an envelope (skyline) Cholesky, which works only inside each row's profile (a banded
+    factorisation fills the whole band: several times the arithmetic here). The graph, the factorisation
+    and the solves are compiled (:mod:`numba`); the factor is kept, so more sources on the same cloud cost
+    two triangular solves each. The weights are :func:`knn_laplacian`'s (the readable construction the
+    tests compare this one with).
     """
 
     def __init__(self, points: np.ndarray, tau: float, k: int = 8) -> None:
-        import scipy.linalg as sla
         from scipy.sparse.csgraph import reverse_cuthill_mckee
 
         points = _check_points(points)
         self.tau = _check_tau(tau)
         n = self.n = len(points)
-        rows, cols, w, self.mass = _knn_weights(points, k, None)
-        r = np.concatenate([rows, cols, np.arange(n)])
-        c = np.concatenate([cols, rows, np.arange(n)])
-        degree = np.bincount(rows, weights=w, minlength=n) + np.bincount(cols, weights=w, minlength=n)
-        v = np.concatenate([-self.tau * w, -self.tau * w, self.mass + self.tau * degree])
-        A = sp.csr_matrix((v, (r, c)), shape=(n, n))  # sums the two directions of each edge
+        dist, idx = _knn(points, k)
+        indptr, indices, data, self.mass = _heat_system(dist, idx, self.tau, _KNN_GAIN)
+        A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
         self._perm = np.asarray(reverse_cuthill_mckee(A, symmetric_mode=True), dtype=np.int64)
         inv = np.empty(n, dtype=np.int64)
         inv[self._perm] = np.arange(n)
-        pr = inv[np.repeat(np.arange(n), np.diff(A.indptr))]
-        pc = inv[A.indices]
-        upper = pr <= pc
-        pr, pc, pv = pr[upper], pc[upper], A.data[upper]
-        bw = int(np.max(pc - pr))
-        ab = np.zeros((bw + 1, n))
-        ab[bw + pr - pc, pc] = pv  # LAPACK upper banded storage
-        self._chol = sla.cholesky_banded(ab, lower=False, check_finite=False)
-        self.bandwidth = bw
+        self._first, self._offsets, self._factor = _envelope_cholesky(indptr, indices, data, self._perm, inv)
+        if not np.all(np.isfinite(self._factor)):
+            raise np.linalg.LinAlgError("M + tau L is not positive definite (points duplicated?)")
+        self.bandwidth = int(np.max(np.arange(n) - self._first))
         self._inv = inv
 
     def solve(self, source_index: int) -> np.ndarray:
-        import scipy.linalg as sla
-
         source_index = _check_source(source_index, self.n)
         rhs = np.zeros(self.n)
         rhs[self._inv[source_index]] = self.mass[source_index]
-        x = sla.cho_solve_banded((self._chol, False), rhs, check_finite=False)
+        x = _envelope_solve(self._first, self._offsets, self._factor, rhs)
         return x[self._inv]
+
+
+# ------------------------------------------------------------------------------------ compiled kernels
+
+_jit = numba.njit(cache=True, nogil=True)
+
+
+@_jit
+def _heat_system(
+    dist: np.ndarray, idx: np.ndarray, tau: float, gain: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(M + tau L) of :func:`_knn_weights`' graph as CSR (indptr, indices, data) and the lumped mass (N,).
+
+    ``dist``, ``idx`` (N, k+1): the k-NN query, each point itself first. Every undirected edge once (an edge
+    found from both ends is kept from its lower end), then both directions and the diagonal, row by row.
+    """
+    n, k = dist.shape[0], dist.shape[1] - 1
+    mass, h2 = np.empty(n), np.empty(n)
+    for i in range(n):
+        r_k = max(dist[i, k], 1e-9)
+        mass[i] = np.pi * r_k**2 / (k + 1)
+        h2[i] = 0.25 * r_k**2
+    lo, hi, w = np.empty(n * k, np.int64), np.empty(n * k, np.int64), np.empty(n * k)
+    m = 0
+    for i in range(n):
+        for a in range(1, k + 1):
+            j = idx[i, a]
+            if j < i and _lists(idx, j, i):
+                continue  # found from j, its lower end, as well
+            h2_ij = 0.5 * (h2[i] + h2[j])
+            m_ij = 0.5 * (mass[i] + mass[j])
+            d = dist[i, a]
+            lo[m], hi[m] = i, j
+            w[m] = (4.0 * gain / np.pi) * math.exp(-(d**2) / h2_ij) * m_ij**2 / h2_ij**2
+            m += 1
+    count = np.ones(n, np.int64)  # the diagonal
+    degree = np.zeros(n)
+    for e in range(m):
+        count[lo[e]] += 1
+        count[hi[e]] += 1
+        degree[lo[e]] += w[e]
+        degree[hi[e]] += w[e]
+    indptr = np.zeros(n + 1, np.int64)
+    indptr[1:] = np.cumsum(count)
+    fill = indptr[:-1].copy()
+    indices, data = np.empty(indptr[n], np.int64), np.empty(indptr[n])
+    for i in range(n):
+        indices[fill[i]], data[fill[i]] = i, mass[i] + tau * degree[i]
+        fill[i] += 1
+    for e in range(m):
+        for a, b in ((lo[e], hi[e]), (hi[e], lo[e])):
+            indices[fill[a]], data[fill[a]] = b, -tau * w[e]
+            fill[a] += 1
+    return indptr, indices, data, mass
+
+
+@_jit
+def _lists(idx: np.ndarray, j: int, i: int) -> bool:
+    """Whether point j's neighbour list (row j of the k-NN query, itself first) holds i."""
+    for b in range(1, idx.shape[1]):
+        if idx[j, b] == i:
+            return True
+    return False
+
+
+# The factorisation's inner products may be summed in any order (vectorised): the solution is unchanged to
+# ~1e-14 relative on the bench's clouds (tests/policies/test_scalar_field.py holds it to a sparse LU).
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "arcp", "contract"})
+def _envelope_cholesky(
+    indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, perm: np.ndarray, inv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cholesky factor L of the symmetric CSR matrix reordered by ``perm`` (row p of the result is row
+    perm[p]; ``inv`` the inverse permutation), in envelope storage: row p holds columns first[p]..p at
+    factor[offsets[p] : offsets[p + 1]]. L's envelope is A's, so nothing outside it is ever touched. A
+    matrix that is not positive definite leaves NaN in the factor."""
+    n = len(perm)
+    first = np.arange(n)
+    for p in range(n):
+        i = perm[p]
+        for e in range(indptr[i], indptr[i + 1]):
+            first[p] = min(first[p], inv[indices[e]])
+    offsets = np.zeros(n + 1, np.int64)
+    for p in range(n):
+        offsets[p + 1] = offsets[p] + p - first[p] + 1
+    L = np.zeros(offsets[n])
+    for p in range(n):
+        i = perm[p]
+        for e in range(indptr[i], indptr[i + 1]):
+            q = inv[indices[e]]
+            if q <= p:
+                L[offsets[p] + q - first[p]] += data[e]
+    for p in range(n):
+        base_p = offsets[p] - first[p]
+        for q in range(first[p], p + 1):
+            base_q = offsets[q] - first[q]
+            s = L[base_p + q]
+            for t in range(max(first[p], first[q]), q):
+                s -= L[base_p + t] * L[base_q + t]
+            if q < p:
+                L[base_p + q] = s / L[base_q + q]
+            else:
+                L[base_p + p] = math.sqrt(s) if s > 0 else np.nan
+    return first, offsets, L
+
+
+@_jit
+def _envelope_solve(first: np.ndarray, offsets: np.ndarray, L: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """x with L L^T x = rhs, L from :func:`_envelope_cholesky` (permuted order)."""
+    n = len(rhs)
+    y = rhs.copy()
+    for p in range(n):  # L y = rhs
+        base = offsets[p] - first[p]
+        s = y[p]
+        for t in range(first[p], p):
+            s -= L[base + t] * y[t]
+        y[p] = s / L[base + p]
+    for p in range(n - 1, -1, -1):  # L^T x = y, column by column
+        base = offsets[p] - first[p]
+        y[p] /= L[base + p]
+        for t in range(first[p], p):
+            y[t] -= L[base + t] * y[p]
+    return y
 
 
 def knn_heat_field(points: np.ndarray, source_index: int, tau: float, k: int = 8) -> np.ndarray:
