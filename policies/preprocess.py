@@ -87,7 +87,9 @@ def crop_points(points_base: np.ndarray, crop_min_m: Any, crop_max_m: Any) -> np
 
 
 def farthest_point_sample(points: np.ndarray, num_points: int) -> np.ndarray:
-    """Farthest-point sampling to exactly ``num_points`` with open3d's compiled sampler, starting at index 0.
+    """Farthest-point sampling to exactly ``num_points``, starting at index 0, the points kept in their input
+    order: open3d's ``farthest_point_down_sample`` set, by the exact pruned sampler of
+    :mod:`policies.sampling` (the same points; tests/policies/test_preprocess.py holds it to open3d's).
 
     Deterministic. With fewer points than asked, every point is kept and the set is padded by cycling
     through it again (duplicates change neither the max-pooled features nor the neighbourhoods' geometry).
@@ -97,19 +99,15 @@ def farthest_point_sample(points: np.ndarray, num_points: int) -> np.ndarray:
     m = points.shape[0]
     if m == 0:
         raise ValueError("farthest_point_sample: the cloud is empty (nothing inside the crop box?)")
+    points = np.ascontiguousarray(points, dtype=np.float64)
     if m <= num_points:
-        return np.resize(points.astype(np.float64), (num_points, 3))
-    import open3d as o3d
+        return np.resize(points, (num_points, 3))
+    from policies.sampling import farthest_point_order
 
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    sampled = np.asarray(cloud.farthest_point_down_sample(int(num_points)).points)
-    if 0 < sampled.shape[0] < num_points:
-        # open3d stops early once only duplicates remain (a stored cloud padded by cycling, re-cropped):
-        # pad the distinct points it found the same way as a small cloud
-        sampled = np.resize(sampled, (num_points, 3))
-    if sampled.shape != (num_points, 3):  # open3d contract; guards against an API change
-        raise RuntimeError(f"open3d FPS returned {sampled.shape}, expected ({num_points}, 3)")
-    return sampled
+    # The sampler stops early once only duplicates remain (a stored cloud padded by cycling, re-cropped):
+    # the distinct points it found are padded the same way as a small cloud.
+    taken = np.unique(farthest_point_order(points, int(num_points)))
+    return np.resize(points[taken], (num_points, 3))
 
 
 def normalise_points(points_base: np.ndarray, config: PreprocessConfig) -> np.ndarray:

@@ -66,6 +66,35 @@ def test_fps_returns_a_spread_subset_deterministically() -> None:
     assert cover_fps < cover_rand
 
 
+def _open3d_fps(points: np.ndarray, n: int) -> np.ndarray:
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    return np.asarray(cloud.farthest_point_down_sample(n).points)
+
+
+@pytest.mark.parametrize("kind", ["uniform", "float32", "surface", "grid_ties", "duplicates"])
+def test_fps_is_open3ds_sample_point_for_point(kind: str) -> None:
+    # The pruned sampler must pick exactly the greedy sampler's points (training data was sampled by
+    # open3d): ties between equal distances (a grid) and duplicated points included.
+    rng = np.random.default_rng(7)
+    if kind == "uniform":
+        pts = rng.uniform(-0.5, 0.5, (5000, 3))
+    elif kind == "float32":  # what the cameras hand over
+        pts = rng.uniform(-0.5, 0.5, (3000, 3)).astype(np.float32).astype(np.float64)
+    elif kind == "surface":  # a limb-like tube seen from one side, as the depth camera sees it
+        s, a = rng.uniform(0, 0.6, 2500), rng.uniform(0, np.pi, 2500)
+        pts = np.stack([s, 0.04 * np.cos(a), 0.04 * np.sin(a)], axis=1)
+    elif kind == "grid_ties":
+        g = np.stack(np.meshgrid(*[np.arange(14) * 0.01] * 3), axis=-1).reshape(-1, 3)
+        pts = g[rng.permutation(len(g))]
+    else:
+        base = rng.uniform(0, 1, (1500, 3))
+        pts = np.concatenate([base, base[:900], base[:600]])[rng.permutation(3000)]
+    for n in (64, 1024):
+        np.testing.assert_array_equal(farthest_point_sample(pts, n), _open3d_fps(pts, n))
+
+
 def test_fps_pads_small_clouds_and_rejects_empty_ones() -> None:
     pts = np.random.default_rng(2).uniform(0, 1, (10, 3))
     out = farthest_point_sample(pts, 25)
