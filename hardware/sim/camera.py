@@ -139,6 +139,27 @@ def depth_buffer_to_camera_points(
     return z, pixel_rays(cfg) * z[..., None]
 
 
+def crop_depth_window(
+    rays_base: np.ndarray, origin_base: np.ndarray, crop: CropBox, margin: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per ray (N, 3) from ``origin_base``, the depths z (along the optical axis: the point is origin + z ray)
+    at which it is inside the crop box, (z_lo (N,), z_hi (N,)), empty (z_lo > z_hi) where it misses the box.
+    Widened by ``margin`` (relative and absolute) so that rounding never drops a point the box's own test
+    keeps: it preselects the pixels worth unprojecting."""
+    lo, hi = np.asarray(crop.min_base, float), np.asarray(crop.max_base, float)
+    o = np.asarray(origin_base, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - o) / rays_base, (hi - o) / rays_base
+    parallel = rays_base == 0.0  # such a ray is inside the slab everywhere or nowhere
+    inside = (lo <= o) & (o <= hi)
+    near = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+    far = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    z_lo, z_hi = near.max(axis=1), far.min(axis=1)
+    widen_lo = margin * (1.0 + np.minimum(np.abs(z_lo), 1e6))  # (finite: a ray that misses stays empty)
+    widen_hi = margin * (1.0 + np.minimum(np.abs(z_hi), 1e6))
+    return z_lo - widen_lo, z_hi + widen_hi
+
+
 class SimDepthCamera:
     """The :class:`hardware.contracts.DepthCamera` of the simulated rig.
 
@@ -164,6 +185,9 @@ class SimDepthCamera:
         self._gl: tuple[list[float], list[float]] | None = None
         # the base-frame direction of every pixel's ray, computed once: a point is origin + z * ray
         self._rays_base = (pixel_rays(config) @ self._T_base_camera[:3, :3].T).astype(np.float64)
+        self._rays_flat = self._rays_base.reshape(-1, 3)
+        # and the depths at which each ray is inside the crop box: only those pixels are unprojected
+        self._z_window = crop_depth_window(self._rays_flat, self._T_base_camera[:3, 3], config.crop)
 
     def gl_matrices(self) -> tuple[list[float], list[float]]:
         if self._gl is None:
@@ -199,14 +223,17 @@ class SimDepthCamera:
             sigma = cfg.noise_sigma_at_1m_m * depth_m.astype(np.float64) ** 2
             noisy = depth_m + self._rng.standard_normal(depth_m.shape) * sigma  # along the viewing ray
             depth_m = np.where(valid, noisy, 0.0).astype(np.float32)
-        pts_base = (
-            self._rays_base[valid] * depth_m[valid, None].astype(np.float64) + self._T_base_camera[:3, 3]
-        )
+        # Unproject only the pixels whose depth lies in their ray's window through the crop box (a slightly
+        # widened one), then apply the box's own test to those: the same points, in the same pixel order.
+        z = depth_m.reshape(-1)
+        z_lo, z_hi = self._z_window
+        pix = np.flatnonzero(valid.reshape(-1) & (z >= z_lo) & (z <= z_hi))
+        pts_base = self._rays_flat[pix] * z[pix, None].astype(np.float64) + self._T_base_camera[:3, 3]
         keep = cfg.crop.contains(pts_base)
         pts_base = pts_base[keep].astype(np.float32)
         labels = None
         if cfg.with_labels:
-            seg = np.asarray(img[4], dtype=np.int64).reshape(h, w)[valid][keep]
+            seg = np.asarray(img[4], dtype=np.int64).reshape(-1)[pix[keep]]
             lut = self._label_lut()
             idx = np.where((seg >= 0) & (seg < lut.shape[0]), seg, -1)
             labels = np.where(idx >= 0, lut[np.clip(idx, 0, None)], LABEL_NONE).astype(np.uint8)
