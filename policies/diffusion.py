@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -327,19 +328,22 @@ class DiffusionPolicyModel(nn.Module):
         self.action_dim, self.horizon = action_dim, horizon
         self.num_inference_steps, self.prediction_type = num_inference_steps, prediction_type
         self.clip_sample, self.eta = clip_sample, eta
-        self._frozen_unet: torch.jit.ScriptModule | None = None
+        self._frozen_unet: Callable[..., torch.Tensor] | None = None
         self._frozen_batch = 0
+        self.inference_runtime = "eager"  # what samples: "eager", "torchscript" or "onnxruntime"
 
     def train(self, mode: bool = True) -> DiffusionPolicyModel:
         if mode:
             self._frozen_unet = None  # weights will change: a frozen copy would go stale
+            self.inference_runtime = "eager"
         return super().train(mode)
 
     def freeze_for_inference(self, batch: int = 1, atol: float = 1e-4) -> bool:
-        """Trace and freeze the U-Net for (batch, T_p, D_a) inputs (TorchScript: conv/GroupNorm folding and
-        no Python dispatch per layer, ~1.5x faster per DDIM step on CPU). Call after the weights are final.
-        The frozen net is checked against the eager one on random inputs and used only if they agree
-        within ``atol``; returns whether it is in use."""
+        """A faster U-Net for (batch, T_p, D_a) inputs, used only if it agrees with the eager one within
+        ``atol`` on random inputs; returns whether one is in use (``inference_runtime`` says which). On the
+        CPU, ONNX Runtime (:mod:`policies.onnx_denoiser`: ~2x a frozen TorchScript graph per DDIM step),
+        else (or where it is missing) TorchScript, traced and frozen (conv/GroupNorm folding, no Python
+        dispatch per layer: ~1.5x eager). Call after the weights are final."""
         device = next(self.parameters()).device
         gen = torch.Generator().manual_seed(0)
         x = torch.randn(batch, self.horizon, self.action_dim, generator=gen).to(device)
@@ -347,21 +351,34 @@ class DiffusionPolicyModel(nn.Module):
         cond = torch.randn(batch, self.obs_encoder.out_dim, generator=gen)
         cond = cond.to(device)
         self.eval()
-        frozen = None
-        with torch.inference_mode(), warnings.catch_warnings():
-            # torch 2.13 marks TorchScript deprecated; when it goes, this returns False and sampling
-            # stays eager (same results, ~1.5x slower per step).
+        self._frozen_unet, self._frozen_batch, self.inference_runtime = None, batch, "eager"
+        with torch.inference_mode():
+            expected = self.unet(x, k, cond)
+            for runtime, make in (("onnxruntime", self._onnx_unet), ("torchscript", self._torchscript_unet)):
+                if runtime == "onnxruntime" and device.type != "cpu":
+                    continue
+                net = make(x, k, cond)
+                if net is not None and bool(torch.allclose(net(x, k, cond), expected, atol=atol)):
+                    self._frozen_unet, self.inference_runtime = net, runtime
+                    return True
+        return False
+
+    def _onnx_unet(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> Callable | None:
+        from policies.onnx_denoiser import onnx_denoiser
+
+        return onnx_denoiser(self.unet, (x, k, cond))
+
+    def _torchscript_unet(self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> Callable | None:
+        with warnings.catch_warnings():
+            # torch 2.13 marks TorchScript deprecated; when it goes, this returns None and sampling stays
+            # eager (same results, ~1.5x slower per step).
             warnings.simplefilter("ignore", DeprecationWarning)
             try:
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
                 traced = torch.jit.trace(self.unet, (x, k, cond), check_trace=False)
-                frozen = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
-                ok = bool(torch.allclose(frozen(x, k, cond), self.unet(x, k, cond), atol=atol))
+                return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
             except (AttributeError, RuntimeError):
-                ok = False
-        self._frozen_unet = frozen if ok else None
-        self._frozen_batch = batch
-        return ok
+                return None
 
     def _noise_net(self, batch: int) -> Callable[..., torch.Tensor]:
         if self._frozen_unet is not None and batch == self._frozen_batch and not self.training:
@@ -382,14 +399,22 @@ class DiffusionPolicyModel(nn.Module):
         )
 
     @torch.no_grad()
-    def sample(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        """(B, T_p, D_a) normalised actions; the encoder runs once, the U-Net once per DDIM step."""
+    def sample(
+        self,
+        obs: dict[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        timings_ms: dict[str, float] | None = None,
+    ) -> torch.Tensor:
+        """(B, T_p, D_a) normalised actions; the encoder runs once, the U-Net once per DDIM step.
+        ``timings_ms``, if a dict, receives "encode" and "denoise" (wall-clock ms)."""
+        t0 = time.perf_counter_ns()
         cond = self.obs_encoder(obs)
+        t1 = time.perf_counter_ns()
         x_T = randn_like_on(
             torch.empty(cond.shape[0], self.horizon, self.action_dim, device=cond.device), generator
         )
         net = self._noise_net(cond.shape[0])
-        return ddim_sample(
+        out = ddim_sample(
             lambda x, k: net(x, k, cond),
             x_T,
             self.schedule,
@@ -399,3 +424,7 @@ class DiffusionPolicyModel(nn.Module):
             clip_sample=self.clip_sample,
             generator=generator,
         )
+        if timings_ms is not None:
+            timings_ms["encode"] = (t1 - t0) / 1e6
+            timings_ms["denoise"] = (time.perf_counter_ns() - t1) / 1e6
+        return out

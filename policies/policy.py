@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import collections
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -132,6 +133,8 @@ class Policy:
         freeze = getattr(self.model, "freeze_for_inference", None)
         self.accelerated = bool(accelerate and freeze is not None and freeze(1))
         self.checkpoint_info = checkpoint_info or {}
+        # what the last predict_chunk spent (wall-clock ms): preprocess, encode, denoise, postprocess
+        self.last_timings_ms: dict[str, float] = {}
         self._seed = seed
         self.reset(seed)
 
@@ -258,7 +261,9 @@ class Policy:
         asks at every action step."""
         import torch
 
+        t0 = time.perf_counter_ns()
         step = self._step(obs)
+        self.last_timings_ms = timings = {"preprocess": (time.perf_counter_ns() - t0) / 1e6}
         if self.config.family == "diff_mpc":
             return self._plan(step, obs)
         with torch.inference_mode():
@@ -282,11 +287,13 @@ class Policy:
                     else:
                         self._history.append(step)
                     steps = list(self._history)
-                action = self.model.sample(self._batch(steps), self._generator)  # (1, T_p, D_a)
+                action = self.model.sample(self._batch(steps), self._generator, timings)  # (1, T_p, D_a)
+        t1 = time.perf_counter_ns()
         actions = self.normalizers["action"].unnormalize(action[0].float().cpu().numpy()).astype(np.float64)
         # The network's 6-D rotation is only near-orthonormal; hand out its projection onto SO(3).
         actions[:, 3:] = matrix_to_rot6d(rot6d_to_matrix(actions[:, 3:]))
         times = obs.t_s + np.arange(actions.shape[0]) / self.config.control_hz
+        timings["postprocess"] = (time.perf_counter_ns() - t1) / 1e6
         return ActionChunk(
             actions=actions, t_obs_s=float(obs.t_s), times_s=times, n_action_steps=self.config.n_action_steps
         )

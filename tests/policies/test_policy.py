@@ -175,3 +175,33 @@ def test_a_stripped_bundle_acts_like_the_full_checkpoint(trained: dict[str, Any]
     np.testing.assert_array_equal(
         _rollout(Policy.load(ckpt, seed=2), obs), _rollout(Policy.load(bundle, seed=2), obs)
     )
+
+
+BUNDLED = Path(__file__).resolve().parents[2] / "policies" / "checkpoints"
+
+
+@pytest.mark.parametrize("method", ["ours", "dp3", "dp_image"])
+def test_the_fast_denoiser_gives_the_bundled_checkpoints_actions(method: str, tmp_path, monkeypatch) -> None:
+    # ONNX Runtime (or TorchScript where it is missing) runs the denoiser at run time; the actions must be
+    # eager torch's to 1e-4 on fixed seeds, and a second load from the export cache the same again.
+    monkeypatch.setenv("STUDYAPP_ONNX_CACHE", str(tmp_path))
+    torch.set_num_threads(1)
+    eager = Policy.load(BUNDLED / f"{method}.pt", accelerate=False)
+    fast = Policy.load(BUNDLED / f"{method}.pt")
+    cached = Policy.load(BUNDLED / f"{method}.pt")
+    assert fast.accelerated and fast.model.inference_runtime in ("onnxruntime", "torchscript")
+    lo, hi = np.asarray(eager.preprocess.crop_min_m), np.asarray(eager.preprocess.crop_max_m)
+    rng = np.random.default_rng(11)
+    for seed in range(3):
+        points = rng.uniform(lo, hi, (2000, 3)).astype(np.float32)
+        T = np.eye(4)
+        T[:3, 3] = 0.5 * (lo + hi) + rng.uniform(-0.05, 0.05, 3)
+        image = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+        obs = Observation(points_base=points, T_base_tcp=T, t_s=0.0, image_rgb=image)
+        actions = {}
+        for name, policy in (("eager", eager), ("fast", fast), ("cached", cached)):
+            policy.reset(seed)
+            actions[name] = policy.predict_chunk(obs).actions
+        assert np.max(np.abs(actions["fast"] - actions["eager"])) <= 1e-4
+        np.testing.assert_array_equal(actions["cached"], actions["fast"])
+    assert fast.last_timings_ms.keys() == {"preprocess", "encode", "denoise", "postprocess"}
