@@ -19,6 +19,7 @@ import numpy as np
 
 from protocols.vocabulary import METHODS
 
+STAGES = ("preprocess", "encode", "denoise", "postprocess")
 CROP_MIN_M = (-0.4, -0.4, 0.0)
 CROP_MAX_M = (0.4, 0.4, 0.8)
 
@@ -81,17 +82,95 @@ def _time_policy(policy: Any, obs: Any, reps: int, device: str) -> dict[str, Any
         if device.startswith("cuda"):
             torch.cuda.synchronize()
 
-    for _ in range(5):  # warm-up: allocator, kernels, open3d/scipy first calls
+    for _ in range(5):  # warm-up: allocator, kernels, first calls of the compiled sampler
         policy.predict_chunk(obs)
     sync()
     samples = []
+    stages: dict[str, list[float]] = {}
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = time.perf_counter_ns()
         chunk = policy.predict_chunk(obs)
         sync()
-        samples.append(time.perf_counter() - t0)
+        samples.append((time.perf_counter_ns() - t0) / 1e9)
+        for stage, ms in policy.last_timings_ms.items():
+            stages.setdefault(stage, []).append(ms)
     out = _percentiles(samples)
     out["actions_per_call"] = int(chunk.actions.shape[0])
+    # where a chunk's time goes: the observation's preprocessing (crop, FPS, kNN), the encoder (once per
+    # chunk), the DDIM denoising steps, the actions' unnormalising
+    out["stage_p50_ms"] = {stage: float(np.median(v)) for stage, v in stages.items()}
+    out["runtime"] = getattr(policy.model, "inference_runtime", "eager")
+    return out
+
+
+# The denoiser's runtimes compared on Ours' network in one sitting: what freeze_for_inference chooses
+# between, and eager torch, whose actions are the reference.
+RUNTIMES = ("eager", "torchscript", "onnxruntime")
+
+
+def _runtime_policy(key: str, profile: str, num_points: int, runtime: str) -> tuple[Any, float]:
+    """``key``'s fresh network with its denoiser on ``runtime``, and the seconds making that runtime took."""
+    policy = fresh_policy(key, profile, "cpu", num_points)
+    model = policy.model
+    t0 = time.perf_counter()
+    model._frozen_unet, model.inference_runtime = None, "eager"
+    if runtime != "eager":
+        x = torch_randn(1, model.horizon, model.action_dim)
+        k = torch_full(model.schedule.num_train_timesteps // 2)
+        cond = torch_randn(1, model.obs_encoder.out_dim)
+        make = model._onnx_unet if runtime == "onnxruntime" else model._torchscript_unet
+        net = make(x, k, cond)
+        if net is None:
+            raise RuntimeError(f"{runtime} is not available here")
+        model._frozen_unet, model._frozen_batch, model.inference_runtime = net, 1, runtime
+    return policy, time.perf_counter() - t0
+
+
+def torch_randn(*shape: int) -> Any:
+    import torch
+
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(0))
+
+
+def torch_full(k: int) -> Any:
+    import torch
+
+    return torch.full((1,), k, dtype=torch.long)
+
+
+def compare_runtimes(key: str, profile: str, num_points: int, obs: Any, reps: int) -> dict[str, Any]:
+    """Chunk latency per denoiser runtime (interleaved reps, so a burst of load hits all alike), the time
+    each took to make, and the largest difference of its actions from eager torch's on fixed seeds."""
+    policies = {}
+    out: dict[str, Any] = {}
+    for runtime in RUNTIMES:
+        try:
+            policies[runtime], make_s = _runtime_policy(key, profile, num_points, runtime)
+        except RuntimeError as exc:
+            out[runtime] = {"status": str(exc)}
+            continue
+        out[runtime] = {"make_s": make_s}
+    reference = {}
+    for seed in range(3):
+        for runtime, policy in policies.items():
+            policy.reset(seed)
+            actions = policy.predict_chunk(obs).actions
+            if runtime == "eager":
+                reference[seed] = actions
+            else:
+                diff = float(np.max(np.abs(actions - reference[seed])))
+                out[runtime]["max_action_diff"] = max(out[runtime].get("max_action_diff", 0.0), diff)
+    samples: dict[str, list[float]] = {r: [] for r in policies}
+    denoise: dict[str, list[float]] = {r: [] for r in policies}
+    for _ in range(reps):
+        for runtime, policy in policies.items():
+            t0 = time.perf_counter_ns()
+            policy.predict_chunk(obs)
+            samples[runtime].append((time.perf_counter_ns() - t0) / 1e9)
+            denoise[runtime].append(policy.last_timings_ms["denoise"])
+    for runtime, t in samples.items():
+        out[runtime].update(_percentiles(t))
+        out[runtime]["denoise_p50_ms"] = float(np.median(denoise[runtime]))
     return out
 
 
@@ -203,6 +282,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from policies.policy import prepare_points
     from policies.preprocess import PreprocessConfig
 
+    if "ours" in result["methods"] and "cpu" in result["methods"]["ours"]:
+        result["runtimes_ours"] = compare_runtimes(
+            "ours", args.profile, args.points, obs, max(5, args.reps // 2)
+        )
     big = _synthetic_observation(rng, 8 * args.points).points_base
     pp = PreprocessConfig(crop_min_m=CROP_MIN_M, crop_max_m=CROP_MAX_M, num_points=args.points)
     ours = dataclasses.replace(_mc("ours", args.profile), num_points=args.points)
@@ -244,6 +327,30 @@ def format_text(result: dict[str, Any]) -> str:
                 note = (note + "; " if note else "") + "one action per observation (BC-RNN, closed loop)"
             lines.append(
                 f"  {key:<12} {device:<6} {t['p50_ms']:>8.1f} {t['p95_ms']:>8.1f} {t['actions_per_call']:>8}  {note}"
+            )
+    stage_rows = [(k, e) for k, e in result["methods"].items() if "cpu" in e and e["cpu"].get("stage_p50_ms")]
+    if stage_rows:
+        lines += [
+            "",
+            "  where a chunk's time goes (cpu, p50 ms): preprocess / encode / denoise / postprocess, runtime",
+        ]
+        for key, entry in stage_rows:
+            st = entry["cpu"]["stage_p50_ms"]
+            parts = " / ".join(f"{st[s]:.2f}" if s in st else "-" for s in STAGES)
+            lines.append(f"  {key:<12} {parts}   {entry['cpu']['runtime']}")
+    if "runtimes_ours" in result:
+        lines += [
+            "",
+            "  Ours' denoiser by runtime, interleaved in one sitting (max |actions - eager's| on 3 seeds):",
+        ]
+        for runtime, r in result["runtimes_ours"].items():
+            if "p50_ms" not in r:
+                lines.append(f"    {runtime:<12} {r.get('status', '')}")
+                continue
+            diff = f"{r['max_action_diff']:.1e}" if "max_action_diff" in r else "(reference)"
+            lines.append(
+                f"    {runtime:<12} p50 {r['p50_ms']:7.1f} ms  p95 {r['p95_ms']:7.1f} ms  denoise {r['denoise_p50_ms']:6.1f} ms"
+                f"  made in {r['make_s']:.2f} s  actions {diff}"
             )
     if "preprocess_large_cloud" in result:
         p = result["preprocess_large_cloud"]
