@@ -256,7 +256,7 @@ def _heat_system(
 @_jit
 def _lists(idx: np.ndarray, j: int, i: int) -> bool:
     """Whether point j's neighbour list (row j of the k-NN query, itself first) holds i."""
-    for b in range(1, idx.shape[1]):
+    for b in range(1, idx.shape[1]):  # noqa: SIM110 (numba compiles no any() of a generator)
         if idx[j, b] == i:
             return True
     return False
