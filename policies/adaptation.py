@@ -442,6 +442,7 @@ class RegionEstimate:
     region_ms: float
     shoulder_base_m: np.ndarray | None = None
     t_s: float | None = None
+    field_parts_ms: dict[str, float] = field(default_factory=dict)  # the run-time field's own stages
 
 
 @dataclass(frozen=True)
@@ -564,8 +565,11 @@ class TrajectoryAdapter:
         if dist[source] > cfg.shoulder_reset_m:
             self.shoulder_base_m = self._shoulder_calibrated.copy()
             source = int(np.argmin(np.linalg.norm(points - self.shoulder_base_m, axis=1)))
+        field_parts: dict[str, float] = {}
         if cfg.field_method == "knn":
-            u = KnnHeatField(points, cfg.tau_m2, cfg.knn_k).solve(source)
+            heat = KnnHeatField(points, cfg.tau_m2, cfg.knn_k)
+            u = heat.solve(source)
+            field_parts = heat.timings_ms
         else:
             u = diffuse(points, source, cfg.tau_m2)
         phi = distance_like(u, cfg.tau_m2, source)
@@ -585,6 +589,7 @@ class TrajectoryAdapter:
             region_ms=(t2 - t1) * 1e3,
             shoulder_base_m=self.shoulder_base_m.copy(),
             t_s=t_s,
+            field_parts_ms=field_parts,
         )
 
     # ------------------------------------------------------------------------------ the loop
@@ -634,6 +639,7 @@ class TrajectoryAdapter:
             "region": estimate.region_ms,
             "registration": 0.0,
             "projection": 0.0,
+            **{f"field_{k}": v for k, v in estimate.field_parts_ms.items()},
         }
         diag: dict[str, object] = {
             "roi_size": len(estimate.regions.roi_indices),

@@ -16,6 +16,7 @@ benchmark measures how far its regions of interest agree with the straightforwar
 from __future__ import annotations
 
 import math
+import time
 
 import numba
 import numpy as np
@@ -179,13 +180,24 @@ class KnnHeatField:
         points = _check_points(points)
         self.tau = _check_tau(tau)
         n = self.n = len(points)
+        t0 = time.perf_counter_ns()
         dist, idx = _knn(points, k)
+        t1 = time.perf_counter_ns()
         indptr, indices, data, self.mass = _heat_system(dist, idx, self.tau, _KNN_GAIN)
+        t2 = time.perf_counter_ns()
         A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
         self._perm = np.asarray(reverse_cuthill_mckee(A, symmetric_mode=True), dtype=np.int64)
         inv = np.empty(n, dtype=np.int64)
         inv[self._perm] = np.arange(n)
+        t3 = time.perf_counter_ns()
         self._first, self._offsets, self._factor = _envelope_cholesky(indptr, indices, data, self._perm, inv)
+        # where the field's time went (wall-clock ms): k-NN query, graph, ordering, factorisation (+ solve)
+        self.timings_ms = {
+            "knn": (t1 - t0) / 1e6,
+            "graph": (t2 - t1) / 1e6,
+            "order": (t3 - t2) / 1e6,
+            "factor": (time.perf_counter_ns() - t3) / 1e6,
+        }
         if not np.all(np.isfinite(self._factor)):
             raise np.linalg.LinAlgError("M + tau L is not positive definite (points duplicated?)")
         self.bandwidth = int(np.max(np.arange(n) - self._first))
@@ -193,9 +205,11 @@ class KnnHeatField:
 
     def solve(self, source_index: int) -> np.ndarray:
         source_index = _check_source(source_index, self.n)
+        t0 = time.perf_counter_ns()
         rhs = np.zeros(self.n)
         rhs[self._inv[source_index]] = self.mass[source_index]
         x = _envelope_solve(self._first, self._offsets, self._factor, rhs)
+        self.timings_ms["solve"] = (time.perf_counter_ns() - t0) / 1e6
         return x[self._inv]
 
 

@@ -190,7 +190,9 @@ def test_adapter_moves_pending_targets_with_the_arm_and_keeps_orientation():
     assert second.lambda_ == 1.0 and se3.rotation_angle_rad(second.T_applied) < np.deg2rad(1.0)
     assert second.orientations is not None
     np.testing.assert_array_equal(second.orientations, orientations[1:])
-    assert set(second.timings_ms) == {"field", "region", "registration", "projection", "total"}
+    stages = {"field", "region", "registration", "projection", "total"}
+    field_parts = {f"field_{p}" for p in ("knn", "graph", "order", "factor", "solve")}
+    assert set(second.timings_ms) == stages | field_parts  # the run-time field's own parts too
     # The shoulder estimate rides along with the registration (here within its 2 cm tracking limit): 2.2 mm
     # off the arm's motion across itself, carried 30 cm from the band.
     shoulder0 = f0.landmarks_base["shoulder"]
