@@ -3,10 +3,12 @@
 Frames: a synthetic arm (hardware.sim.synthetic_arm) moving at the study's joint speeds with a partly
 dressed sleeve advancing up it, D435-like depth noise, 1024 farthest-point-sampled points, rendered before
 timing starts. Each frame is fed, in turn, to two adapters in the same process: the run-time one (k-NN graph
-heat step, banded Cholesky) and the straightforward reference (robust_laplacian of the whole frame plus a
-sparse LU, every step). Chunks of T_a = 4 steps, the first step of each taking the reference region. The
-figures: per-step latency percentiles for both, their ratio, and the agreement of the two regions of
-interest on the same frame (IoU), plus each ROI's purity against the synthetic ground truth.
+heat step, envelope Cholesky, compiled walk) and the straightforward reference (robust_laplacian of the
+whole frame plus a sparse LU, every step). Chunks of T_a = 4 steps, the first step of each taking the
+reference region. The figures: per-step latency percentiles for both (wall clock and the thread's CPU
+time), their ratio, where a step's time goes (field, with its own k-NN / graph / ordering / factorisation /
+solve; region; GICP; projection), and the agreement of the two regions of interest on the same frame (IoU),
+plus each ROI's purity against the synthetic ground truth.
 """
 
 from __future__ import annotations
@@ -19,9 +21,13 @@ from typing import Any
 
 import numpy as np
 
-TARGET_P99_MS = 20.0
-TARGET_P50_MS = 5.0
+# issue #30: real time on a 2-core laptop with the app open
+TARGET_P99_MS = 6.0
+TARGET_P50_MS = 3.0
+TARGET_RATIO = 10.0  # the reference pipeline's p50 over the run-time one's, same frames, one run
 TARGET_IOU = 0.9
+STAGES = ("field", "region", "registration", "projection")
+FIELD_PARTS = ("knn", "graph", "order", "factor", "solve")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -126,7 +132,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     step_ms: dict[str, list[float]] = {k: [] for k in adapters}
     cpu_ms: dict[str, list[float]] = {k: [] for k in adapters}  # this thread's CPU time: less load-dependent
     stage_ms: dict[str, dict[str, list[float]]] = {
-        k: {s: [] for s in ("field", "region", "registration", "projection")} for k in adapters
+        k: {s: [] for s in (*STAGES, *(f"field_{p}" for p in FIELD_PARTS))} for k in adapters
     }
     purity: dict[str, list[float]] = {k: [] for k in adapters}
     trusted: dict[str, int] = dict.fromkeys(adapters, 0)
@@ -150,7 +156,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             step_ms[name].append(elapsed)
             cpu_ms[name].append(cpu)
             for s in stage_ms[name]:
-                stage_ms[name][s].append(out.timings_ms[s])
+                if s in out.timings_ms:
+                    stage_ms[name][s].append(out.timings_ms[s])
             band = frame.boundary_band_mask(2 * len(out.roi_indices)) if len(out.roi_indices) else None
             purity[name].append(float(band[out.roi_indices].mean()) if band is not None else 0.0)
             if out.registration is not None:
@@ -175,7 +182,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         result[name] = {
             "step": _percentiles(step_ms[name]),
             "step_cpu": _percentiles(cpu_ms[name]),
-            "stage_p50_ms": {s: float(np.median(v)) for s, v in stage_ms[name].items()},
+            "stage_p50_ms": {s: float(np.median(v)) for s, v in stage_ms[name].items() if v},
+            "stage_p99_ms": {s: float(np.percentile(v, 99)) for s, v in stage_ms[name].items() if v},
             "roi_purity_mean": float(np.mean(purity[name])),
             "registrations_trusted": f"{trusted[name]}/{registrations[name]}",
         }
@@ -195,8 +203,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
     result["machine"]["load_average_1m_after"] = _load()
     result["targets"] = {
-        "p99_le_20ms": f["p99_ms"] <= TARGET_P99_MS,
-        "p50_le_5ms": f["p50_ms"] <= TARGET_P50_MS,
+        "p50_le_3ms": f["p50_ms"] <= TARGET_P50_MS,
+        "p99_le_6ms": f["p99_ms"] <= TARGET_P99_MS,
+        "ratio_ge_10x": result["ratio_reference_over_fast"]["p50"] >= TARGET_RATIO,
         "mean_iou_ge_0_9": result["roi_iou"]["mean"] >= TARGET_IOU,
     }
     return result
@@ -233,13 +242,31 @@ def format_text(result: dict[str, Any]) -> str:
         f"ROI IoU run-time vs reference (same frame): mean {iou['mean']:.3f}, median {iou['median']:.3f}, "
         f"p10 {iou['p10']:.3f}, min {iou['min']:.3f}, frames >= 0.9: {100 * iou['fraction_at_least_0_9']:.0f}%"
     )
+    fs = result["fast"]
+    parts = [p for p in FIELD_PARTS if f"field_{p}" in fs["stage_p50_ms"]]
+    if parts:
+        lines.append(
+            "run-time field by part, p50 / p99 ms: "
+            + ", ".join(
+                f"{p} {fs['stage_p50_ms'][f'field_{p}']:.2f} / {fs['stage_p99_ms'][f'field_{p}']:.2f}"
+                for p in parts
+            )
+        )
+    lines.append(
+        "run-time stages p99 ms: "
+        + ", ".join(f"{s} {fs['stage_p99_ms'][s]:.2f}" for s in STAGES if s in fs["stage_p99_ms"])
+    )
     t = result["targets"]
     lines.append(
-        "targets: p99 <= 20 ms "
-        + ("met" if t["p99_le_20ms"] else "MISSED")
-        + ", p50 <= 5 ms "
-        + ("met" if t["p50_le_5ms"] else "MISSED")
-        + ", mean IoU >= 0.9 "
-        + ("met" if t["mean_iou_ge_0_9"] else "MISSED")
+        "targets (idle 2-core machine): "
+        + ", ".join(
+            f"{label} {'met' if t[key] else 'MISSED'}"
+            for key, label in (
+                ("p50_le_3ms", "p50 <= 3 ms"),
+                ("p99_le_6ms", "p99 <= 6 ms"),
+                ("ratio_ge_10x", ">= 10x the reference"),
+                ("mean_iou_ge_0_9", "mean IoU >= 0.9"),
+            )
+        )
     )
     return "\n".join(lines)

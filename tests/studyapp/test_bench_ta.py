@@ -33,5 +33,11 @@ def test_bench_reports_both_pipelines_and_their_agreement():
     assert iou["median"] >= 0.9 and iou["mean"] >= 0.8
     assert 0.0 <= iou["min"] <= iou["mean"] <= 1.0
     assert result["machine"]["cpu_count"] >= 1
+    # where a step's time goes: every stage, and the run-time field's own parts, which add up to the field
+    fast = result["fast"]["stage_p50_ms"]
+    assert set(ta.STAGES) <= set(fast) and all(fast[s] >= 0 for s in ta.STAGES)
+    parts = sum(fast[f"field_{p}"] for p in ta.FIELD_PARTS)
+    assert 0 < parts <= 1.5 * fast["field"]
+    assert set(result["targets"]) == {"p50_le_3ms", "p99_le_6ms", "ratio_ge_10x", "mean_iou_ge_0_9"}
     text = ta.format_text(result)
-    assert "p99" in text and "IoU" in text
+    assert "p99" in text and "IoU" in text and "field by part" in text
