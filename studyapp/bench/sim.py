@@ -1,11 +1,12 @@
 """`studyapp bench sim`: one 500-step simulated trial at 15 Hz with the camera every step, timed by part.
 
 The trial is the scripted expert dressing a shirt while the arm moves after insertion (up_and_down at
-1 rad/s by default); every step renders the camera, unprojects and crops the cloud and farthest-point-samples
-it to 1024 points with the policies' own preprocessing. Reported: wall time split into physics (world
-stepping, incl. ground truth and contact), rendering, point cloud (unproject + crop + FPS) and the rest
-(expert, commands); camera ms per frame; trials per hour with one process per core (wall time scaled by the
-core count: an estimate, no pool is run). ``--baseline`` runs the same trial with the straightforward
+1 rad/s by default); every step renders the camera as the runner does (no segmentation labels), unprojects
+and crops the cloud and farthest-point-samples it to 1024 points with the policies' own preprocessing.
+Reported: wall time split into physics (world stepping, incl. ground truth and contact), rendering (the
+world's visual sync and pybullet's TinyRenderer; the renderer alone is timed apart on the final, unchanged
+scene), unprojection + crop, FPS and the rest (expert, commands); camera ms per frame by the same parts;
+trials per hour with one process per core (wall time scaled by the core count: an estimate, no pool is run). ``--baseline`` runs the same trial with the straightforward
 settings measured before (320-vertex sleeve at 1/480 s for cloth, a 320x240 camera) in the same process.
 """
 
@@ -60,7 +61,7 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
 
     spec = garment_spec(garment)
     cloth = ClothParams()
-    cam = replace(CameraConfig(), width=width, height=height)
+    cam = replace(CameraConfig(), width=width, height=height, with_labels=False)  # as the runner renders
     if naive:  # the straightforward set-up measured before: 320-vertex sleeve at 1/480 s, 320x240 camera
         spec = replace(spec, n_around=20, n_rings_override=16)
         cloth = replace(cloth, physics_dt_s=1.0 / 480.0)
@@ -72,8 +73,9 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
     )  # fmt: skip
     physics = render = cloud = fps = 0.0
     frame_ms: list[float] = []
+    parts_ms: dict[str, list[float]] = {"render": [], "unproject": [], "fps": []}
     n_points: list[int] = []
-    farthest_point_sample(np.random.default_rng(0).random((2 * points, 3)), points)  # import open3d untimed
+    farthest_point_sample(np.random.default_rng(0).random((2 * points, 3)), points)  # compile/load untimed
     t_reset = time.perf_counter()
     with PyBulletWorld(cfg) as world:
         world.reset(seed, scenario)
@@ -94,6 +96,9 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
             cloud += frame.timings_ms["cloud_ms"] / 1e3 + t_fps
             fps += t_fps
             frame_ms.append(frame.timings_ms["render_ms"] + frame.timings_ms["cloud_ms"] + 1e3 * t_fps)
+            parts_ms["render"].append(frame.timings_ms["render_ms"])
+            parts_ms["unproject"].append(frame.timings_ms["cloud_ms"])
+            parts_ms["fps"].append(1e3 * t_fps)
             world.robot.send_pose_target(expert.act(world.robot.get_state(), world.participant.landmarks()))
             t0 = time.perf_counter()
             fault = world.step()
@@ -105,6 +110,11 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
         cpu = time.process_time() - t_cpu
         gt = world.ground_truth.get()
         info = world.info()
+        raster_ms = []  # the renderer alone: the final scene again, nothing left to sync
+        for _ in range(30):
+            t0 = time.perf_counter()
+            world.camera._render(world.camera)
+            raster_ms.append(1e3 * (time.perf_counter() - t0))
     cores = os.cpu_count() or 1
     return {
         "tier": tier,
@@ -119,6 +129,9 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
         "fps_s": fps,
         "other_s": max(0.0, wall - physics - render - cloud),
         "camera_ms_per_frame_mean": float(np.mean(frame_ms)) if frame_ms else 0.0,
+        "camera_ms_per_frame_p50": float(np.median(frame_ms)) if frame_ms else 0.0,
+        "camera_stage_p50_ms": {k: float(np.median(v)) for k, v in parts_ms.items() if v},
+        "renderer_alone_p50_ms": float(np.median(raster_ms)),
         "camera_ms_per_frame_p95": float(np.percentile(frame_ms, 95)) if frame_ms else 0.0,
         "trials_per_hour_one_core": 3600.0 / (wall + reset_s),
         "trials_per_hour_all_cores_estimate": cores * 3600.0 / (wall + reset_s),
@@ -143,7 +156,7 @@ def run(args: argparse.Namespace) -> dict:
     kw = dict(steps=args.steps, garment=args.garment, body=args.body, motion=args.motion,
               speed_rad_s=args.speed_rad_s, width=args.width, height=args.height, points=args.points, seed=args.seed)  # fmt: skip
     result = {"machine": _machine(), "points": args.points, "trial": time_trial(args.tier, **kw)}
-    result["targets"] = {"cloth_wall_s": 30.0, "fast_wall_s": 3.0, "camera_ms_per_frame": 8.0}
+    result["targets"] = {"cloth_wall_s": 30.0, "fast_wall_s": 2.0, "camera_ms_per_frame": 2.0}  # issue #30
     if args.baseline:
         base = time_trial(args.tier, naive=True, **kw)
         result["baseline"] = base
@@ -168,6 +181,9 @@ def format_text(result: dict) -> str:
             f"  camera+cloud+FPS per frame: {r['cropped_points_mean']:.0f} cropped points on average -> "
             f"{result_points} by FPS, mean {r['camera_ms_per_frame_mean']:.2f} ms, "
             f"p95 {r['camera_ms_per_frame_p95']:.2f} ms",
+            "  camera per frame by part, p50 ms: "
+            + " / ".join(f"{k} {v:.2f}" for k, v in r["camera_stage_p50_ms"].items())
+            + f" (the renderer alone, unchanged scene: {r['renderer_alone_p50_ms']:.2f} ms)",
             f"  trials/hour: {r['trials_per_hour_one_core']:.0f} on one core, "
             f"~{r['trials_per_hour_all_cores_estimate']:.0f} with one process per core (estimate)",
             f"  outcome: dressing ratio {o['dressing_ratio']:.3f}, inserted {o['insertion_success']}, "
@@ -178,7 +194,8 @@ def format_text(result: dict) -> str:
     lines = [f"machine: {m['platform']}, {m['cpu_count']} CPUs, torch threads {m['torch_threads']}"]
     lines += block(t, "trial")
     target = result["targets"]["cloth_wall_s" if t["tier"] == "cloth" else "fast_wall_s"]
-    lines.append(f"  target: <= {target:.0f} s per trial, <= 8 ms camera per frame")
+    camera_target = result["targets"]["camera_ms_per_frame"]
+    lines.append(f"  target: <= {target:.0f} s per trial, <= {camera_target:.0f} ms camera per frame")
     if "baseline" in result:
         lines += block(result["baseline"], "baseline (straightforward settings)")
         lines.append(f"speed-up vs baseline: {result['speedup_vs_baseline']:.2f}x")
