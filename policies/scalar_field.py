@@ -7,8 +7,8 @@ source. ``tau`` has units of area (m^2): the field falls off over a length of ab
 
 ``knn_heat_field`` is the run-time variant used by the 50 Hz adaptation loop: the same heat step on a
 Gaussian-weighted k-nearest-neighbour graph Laplacian, scaled to approximate the same Laplace-Beltrami
-operator, built from one KD-tree query and factorised once per frame (envelope Cholesky after reverse
-Cuthill-McKee, compiled). Nothing carries over between frames: each is a fresh sample of a fresh depth
+operator, built from one KD-tree query and factorised once per frame (banded Cholesky after reverse
+Cuthill-McKee). Nothing carries over between frames: each is a fresh sample of a fresh depth
 image, so no two share points, and the graph, its ordering and its factor are the cloud's own. The
 benchmark measures how far its regions of interest agree with the straightforward construction.
 """
@@ -91,7 +91,8 @@ def _knn(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """(distances (N, k+1), indices (N, k+1)) of every point's k nearest neighbours, itself first."""
     import small_gicp
 
-    # small_gicp's compiled KD-tree answers the batch query about twice as fast as scipy's here.
+    # small_gicp's compiled KD-tree answers the batch query about twice as fast as scipy's here (and as
+    # fast as a compiled uniform-grid search tried instead: 1.0-1.3 ms against its 0.97 at 1024 points).
     idx, sq = small_gicp.KdTree(points).batch_knn_search(points, k + 1)
     return np.sqrt(np.asarray(sq)), np.asarray(idx, dtype=np.int64)
 
@@ -166,15 +167,18 @@ class KnnHeatField:
     """The run-time heat step: scaled k-NN graph Laplacian, one KD-tree query and one factorisation per cloud.
 
     ``field = KnnHeatField(points, tau); u = field.solve(source_index)``. (M + tau L) is symmetric positive
-    definite and, on a limb-shaped cloud, has a narrow profile once reordered by reverse Cuthill-McKee: it is
-    factorised by an envelope (skyline) Cholesky, which works only inside each row's profile (a banded
-    factorisation fills the whole band: several times the arithmetic here). The graph, the factorisation
-    and the solves are compiled (:mod:`numba`); the factor is kept, so more sources on the same cloud cost
-    two triangular solves each. The weights are :func:`knn_laplacian`'s (the readable construction the
-    tests compare this one with).
+    definite and, on a limb-shaped cloud, has a narrow band once reordered by reverse Cuthill-McKee, so it is
+    factorised by a banded Cholesky (LAPACK), faster here than a general sparse LU or an envelope Cholesky
+    (measured: the band's blocked kernels beat the envelope's shorter inner products). The graph and its
+    banded storage are built by compiled kernels (:mod:`numba`) straight from the k-NN query; the factor is
+    kept, so more sources on the same cloud cost two triangular solves each. The weights are
+    :func:`knn_laplacian`'s (the readable construction the tests compare this one with). (Run BLAS
+    single-threaded: on a busy 2-core machine OpenBLAS's threads make this factorisation several times
+    slower.)
     """
 
     def __init__(self, points: np.ndarray, tau: float, k: int = 8) -> None:
+        import scipy.linalg as sla
         from scipy.sparse.csgraph import reverse_cuthill_mckee
 
         points = _check_points(points)
@@ -190,7 +194,9 @@ class KnnHeatField:
         inv = np.empty(n, dtype=np.int64)
         inv[self._perm] = np.arange(n)
         t3 = time.perf_counter_ns()
-        self._first, self._offsets, self._factor = _envelope_cholesky(indptr, indices, data, self._perm, inv)
+        ab = _upper_band(indptr, indices, data, inv)
+        self.bandwidth = ab.shape[0] - 1
+        self._chol = sla.cholesky_banded(ab, lower=False, check_finite=False)
         # where the field's time went (wall-clock ms): k-NN query, graph, ordering, factorisation (+ solve)
         self.timings_ms = {
             "knn": (t1 - t0) / 1e6,
@@ -198,17 +204,16 @@ class KnnHeatField:
             "order": (t3 - t2) / 1e6,
             "factor": (time.perf_counter_ns() - t3) / 1e6,
         }
-        if not np.all(np.isfinite(self._factor)):
-            raise np.linalg.LinAlgError("M + tau L is not positive definite (points duplicated?)")
-        self.bandwidth = int(np.max(np.arange(n) - self._first))
         self._inv = inv
 
     def solve(self, source_index: int) -> np.ndarray:
+        import scipy.linalg as sla
+
         source_index = _check_source(source_index, self.n)
         t0 = time.perf_counter_ns()
         rhs = np.zeros(self.n)
         rhs[self._inv[source_index]] = self.mass[source_index]
-        x = _envelope_solve(self._first, self._offsets, self._factor, rhs)
+        x = sla.cho_solve_banded((self._chol, False), rhs, check_finite=False)
         self.timings_ms["solve"] = (time.perf_counter_ns() - t0) / 1e6
         return x[self._inv]
 
@@ -276,63 +281,23 @@ def _lists(idx: np.ndarray, j: int, i: int) -> bool:
     return False
 
 
-# The factorisation's inner products may be summed in any order (vectorised): the solution is unchanged to
-# ~1e-14 relative on the bench's clouds (tests/policies/test_scalar_field.py holds it to a sparse LU).
-@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "arcp", "contract"})
-def _envelope_cholesky(
-    indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, perm: np.ndarray, inv: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cholesky factor L of the symmetric CSR matrix reordered by ``perm`` (row p of the result is row
-    perm[p]; ``inv`` the inverse permutation), in envelope storage: row p holds columns first[p]..p at
-    factor[offsets[p] : offsets[p + 1]]. L's envelope is A's, so nothing outside it is ever touched. A
-    matrix that is not positive definite leaves NaN in the factor."""
-    n = len(perm)
-    first = np.arange(n)
-    for p in range(n):
-        i = perm[p]
+@_jit
+def _upper_band(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, inv: np.ndarray) -> np.ndarray:
+    """The symmetric CSR matrix reordered by the permutation whose inverse is ``inv``, in LAPACK's upper
+    banded storage (bandwidth + 1, N): ab[bw + p - q, q] = A'[p, q] for p <= q."""
+    n = len(inv)
+    bw = 0
+    for i in range(n):
         for e in range(indptr[i], indptr[i + 1]):
-            first[p] = min(first[p], inv[indices[e]])
-    offsets = np.zeros(n + 1, np.int64)
-    for p in range(n):
-        offsets[p + 1] = offsets[p] + p - first[p] + 1
-    L = np.zeros(offsets[n])
-    for p in range(n):
-        i = perm[p]
+            bw = max(bw, abs(inv[i] - inv[indices[e]]))
+    ab = np.zeros((bw + 1, n))
+    for i in range(n):
+        p = inv[i]
         for e in range(indptr[i], indptr[i + 1]):
             q = inv[indices[e]]
-            if q <= p:
-                L[offsets[p] + q - first[p]] += data[e]
-    for p in range(n):
-        base_p = offsets[p] - first[p]
-        for q in range(first[p], p + 1):
-            base_q = offsets[q] - first[q]
-            s = L[base_p + q]
-            for t in range(max(first[p], first[q]), q):
-                s -= L[base_p + t] * L[base_q + t]
-            if q < p:
-                L[base_p + q] = s / L[base_q + q]
-            else:
-                L[base_p + p] = math.sqrt(s) if s > 0 else np.nan
-    return first, offsets, L
-
-
-@_jit
-def _envelope_solve(first: np.ndarray, offsets: np.ndarray, L: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """x with L L^T x = rhs, L from :func:`_envelope_cholesky` (permuted order)."""
-    n = len(rhs)
-    y = rhs.copy()
-    for p in range(n):  # L y = rhs
-        base = offsets[p] - first[p]
-        s = y[p]
-        for t in range(first[p], p):
-            s -= L[base + t] * y[t]
-        y[p] = s / L[base + p]
-    for p in range(n - 1, -1, -1):  # L^T x = y, column by column
-        base = offsets[p] - first[p]
-        y[p] /= L[base + p]
-        for t in range(first[p], p):
-            y[t] -= L[base + t] * y[p]
-    return y
+            if p <= q:
+                ab[bw + p - q, q] += data[e]
+    return ab
 
 
 def knn_heat_field(points: np.ndarray, source_index: int, tau: float, k: int = 8) -> np.ndarray:
