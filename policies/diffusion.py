@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import time
 import warnings
 from collections.abc import Callable
@@ -289,6 +290,17 @@ class ConditionalUnet1D(nn.Module):
 
 # ---------------------------------------------------------------------------------------------- policy model
 
+# The denoiser's runtimes, fastest first: freeze_for_inference takes the first that agrees with eager torch.
+# $STUDYAPP_DENOISER names where to start (e.g. "torchscript" to rule ONNX Runtime out, "eager" for none).
+DENOISER_RUNTIMES = ("onnxruntime", "torchscript", "eager")
+
+
+def _denoiser_choice() -> str:
+    choice = os.environ.get("STUDYAPP_DENOISER", "onnxruntime")
+    if choice not in DENOISER_RUNTIMES:
+        raise ValueError(f"STUDYAPP_DENOISER: expected one of {DENOISER_RUNTIMES}, got {choice!r}")
+    return choice
+
 
 class DiffusionPolicyModel(nn.Module):
     """Observation encoder + noise predictor: o_t conditions the U-Net that denoises a (T_p, D_a) chunk of
@@ -352,10 +364,11 @@ class DiffusionPolicyModel(nn.Module):
         cond = cond.to(device)
         self.eval()
         self._frozen_unet, self._frozen_batch, self.inference_runtime = None, batch, "eager"
+        allowed = DENOISER_RUNTIMES[DENOISER_RUNTIMES.index(_denoiser_choice()) :]
         with torch.inference_mode():
             expected = self.unet(x, k, cond)
             for runtime, make in (("onnxruntime", self._onnx_unet), ("torchscript", self._torchscript_unet)):
-                if runtime == "onnxruntime" and device.type != "cpu":
+                if runtime not in allowed or (runtime == "onnxruntime" and device.type != "cpu"):
                     continue
                 net = make(x, k, cond)
                 if net is not None and bool(torch.allclose(net(x, k, cond), expected, atol=atol)):
