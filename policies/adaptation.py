@@ -299,7 +299,7 @@ def remove_roll(T: np.ndarray, axis: np.ndarray, pivot: np.ndarray) -> np.ndarra
     R = T[:3, :3]
     # The swing is the smallest rotation taking the axis where R takes it: R = swing @ twist(axis).
     b = R @ a
-    v = np.cross(a, b)
+    v = np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])  # a x b
     c = float(a @ b)
     if c < -1.0 + 1e-9:  # the axis flipped: no unique swing; leave T as it is
         return T.copy()
