@@ -106,3 +106,54 @@ def test_config_and_shapes_are_checked(frames):
     pts = frames[0].points_base
     with pytest.raises(ValueError, match="phi"):
         extract_regions(pts, np.zeros(3), 0)
+
+
+def test_the_compiled_walk_is_the_python_it_is_written_in(frames, monkeypatch):
+    # The walk's steps are numba-compiled; run as the plain Python they are written in (what
+    # NUMBA_DISABLE_JIT=1 does), they must give the same regions: typing, integer and ordering slips in the
+    # compiled code would show here.
+    import numba
+
+    from policies import arm_region
+
+    compiled = [_regions(frame, "knn") for frame in frames[:3]]
+    replaced = []
+    for name, value in list(vars(arm_region).items()):
+        if isinstance(value, numba.core.registry.CPUDispatcher):
+            monkeypatch.setattr(arm_region, name, value.py_func)
+            replaced.append(name)
+    assert {"_walk_shells", "_tube_members", "_cylinder_fit"} <= set(replaced)
+    for frame, fast in zip(frames[:3], compiled, strict=True):
+        slow = _regions(frame, "knn")
+        np.testing.assert_array_equal(slow.uncovered_mask, fast.uncovered_mask)
+        np.testing.assert_array_equal(slow.roi_indices, fast.roi_indices)
+        np.testing.assert_allclose(slow.axis_points, fast.axis_points, atol=1e-12)
+
+
+def test_the_order_statistics_are_numpys():
+    from policies.arm_region import _median, _quantile
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 10, 11, 97):
+        x = rng.normal(size=n)
+        assert _median(x) == np.median(x)
+        for q in (0.0, 0.1, 0.5, 0.75, 0.9, 1.0):
+            assert _quantile(x, q) == pytest.approx(np.quantile(x, q), rel=1e-15, abs=1e-15)
+
+
+def test_the_cylinder_fit_recovers_a_cylinder_seen_from_one_side():
+    from policies.arm_region import _cylinder_fit
+
+    rng = np.random.default_rng(6)
+    axis = np.array([0.8, 0.6, 0.0])
+    e1, e2 = np.array([-0.6, 0.8, 0.0]), np.array([0.0, 0.0, 1.0])
+    s, a = rng.uniform(-0.05, 0.05, 80), rng.uniform(0.0, np.pi, 80)  # half the circumference
+    centre = np.array([0.3, -0.1, 0.5])
+    pts = centre + s[:, None] * axis + 0.04 * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
+    c, d, r = _cylinder_fit(
+        pts, centre + 0.01 * e2, np.array([1.0, 0.5, 0.1]) / np.linalg.norm([1, 0.5, 0.1]), 0.03, 6
+    )
+    assert r == pytest.approx(0.04, abs=1e-4)
+    assert abs(d @ axis) > 0.9999
+    off = (c - centre) - ((c - centre) @ axis) * axis
+    assert np.linalg.norm(off) < 1e-4

@@ -121,3 +121,10 @@ def test_arguments_are_checked(arm_frame):
         knn_heat_field(pts, 0, 0.0)
     small = SyntheticArmScene(seed=2, sensor=SensorConfig(num_points=64)).render(seed=1).points_base
     assert diffuse(small, 0, 1e-3).shape == (64,)
+
+
+def test_the_run_time_field_reports_where_its_time_went(arm_frame):
+    field = KnnHeatField(arm_frame.points_base, 1e-3, 8)
+    field.solve(_source(arm_frame))
+    assert set(field.timings_ms) == {"knn", "graph", "order", "factor", "solve"}
+    assert all(v >= 0 for v in field.timings_ms.values())
