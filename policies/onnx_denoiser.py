@@ -102,8 +102,7 @@ def onnx_denoiser(
     """An :class:`OnnxDenoiser` of ``module`` (on the CPU) for ``inputs``' shapes, or None where ONNX Runtime
     or the exporter is not installed or the export fails (the caller then keeps its torch path)."""
     try:
-        import onnx  # noqa: F401  (the exporter needs it)
-        import onnxruntime  # noqa: F401
+        import onnxruntime  # noqa: F401  (the exporter's onnx is imported only when a graph is exported)
     except ImportError:
         return None
     try:
