@@ -10,6 +10,7 @@ an untrusted estimate falls back to the identity and says why.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -350,6 +351,19 @@ def arm_centric_correction(
 # ----------------------------------------------------------------------------------------- the adapter
 
 
+@functools.cache
+def warm_up_kernels() -> None:
+    """Load (or, the first time on a machine, compile: tens of seconds) the compiled field and walk, once per
+    process, on a small synthetic limb: an adapter is made at a trial's start, and its first 50 Hz step
+    should not be the one that waits for the compiler."""
+    rng = np.random.default_rng(0)
+    s, a = rng.uniform(0.0, 0.6, 600), rng.uniform(0.0, np.pi, 600)
+    limb = np.stack([s, 0.04 * np.cos(a), 0.04 * np.sin(a)], axis=1)
+    source = int(np.argmin(s))
+    u = KnnHeatField(limb, 1e-3).solve(source)
+    extract_regions(limb, distance_like(u, 1e-3, source), source)
+
+
 # What a protocol or a sweep may set at run time: the correction's bound and the registration's trust gate.
 TUNABLE_AT_RUN_TIME = ("rho", "max_region_speed_m_s", "speed_slack_m")
 
@@ -491,6 +505,7 @@ class TrajectoryAdapter:
 
     def __init__(self, *, shoulder_base_m: np.ndarray, config: AdapterConfig | None = None) -> None:
         self.config = config or AdapterConfig()
+        warm_up_kernels()  # the compiled field and walk are ready before the first frame needs them
         self._shoulder_calibrated = self._check_shoulder(shoulder_base_m)
         self.shoulder_base_m = self._shoulder_calibrated.copy()
         self._chunk_positions: np.ndarray | None = None
