@@ -100,14 +100,18 @@ def onnx_denoiser(
     module: torch.nn.Module, inputs: tuple[torch.Tensor, ...], threads: int | None = None
 ) -> Callable[..., torch.Tensor] | None:
     """An :class:`OnnxDenoiser` of ``module`` (on the CPU) for ``inputs``' shapes, or None where ONNX Runtime
-    or the exporter is not installed or the export fails (the caller then keeps its torch path)."""
+    or the exporter is not installed or the export fails (the caller then keeps its torch path).
+
+    One intra-op thread unless ``threads`` says otherwise, whatever torch's own setting: the graph's ~150
+    small operators each wake the pool, and on this 2-core machine one thread denoised a chunk faster than
+    two (22.5 against 31 ms, torch at 2 threads beside it, load 1.2), leaving the other core to the loop."""
     try:
         import onnxruntime  # noqa: F401  (the exporter's onnx is imported only when a graph is exported)
     except ImportError:
         return None
     try:
         graph = _graph(module, inputs)
-        return OnnxDenoiser(graph, torch.get_num_threads() if threads is None else threads)
+        return OnnxDenoiser(graph, 1 if threads is None else threads)
     except Exception as exc:  # an exporter or runtime that cannot take this graph: stay on torch
         warnings.warn(f"ONNX Runtime denoiser unavailable ({type(exc).__name__}: {exc})", stacklevel=2)
         return None
