@@ -26,7 +26,15 @@ CROP_MAX_M = (0.4, 0.4, 0.8)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reps", type=int, default=50, help="timed chunks per method (default 50)")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    # One thread is what the runner gives the network's process on this 2-core machine class (the control
+    # loop and the adaptation have the other core). At 2 threads on a busy machine every torch operator
+    # waits to wake a second OpenMP worker: Ours' encoder took 170-210 ms per chunk there instead of 2 ms.
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1, as the runner's network process)",
+    )
     parser.add_argument("--points", type=int, default=1024, help="points per observation (default 1024)")
     parser.add_argument(
         "--profile", default="cpu", choices=("cpu", "field"), help="network sizes (default cpu)"
