@@ -17,6 +17,7 @@ import os
 import platform
 import time
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -52,7 +53,6 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
                height: int, points: int, seed: int, naive: bool = False) -> dict:  # fmt: skip
     """Run one timed trial; returns the figures (seconds, milliseconds) and its ground-truth outcome."""
     from hardware.sim.camera import CameraConfig
-    from hardware.sim.expert import ScriptedExpert
     from hardware.sim.garment_models import ClothParams
     from hardware.sim.garments import garment as garment_spec
     from hardware.sim.motions import MotionSpec
@@ -71,41 +71,14 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
         garment=spec, body_model=body, motion=MotionSpec(pattern=motion, speed_rad_s=speed_rad_s, seed=seed),
         start_motion_on_insertion=True,
     )  # fmt: skip
-    physics = render = cloud = fps = 0.0
-    frame_ms: list[float] = []
-    parts_ms: dict[str, list[float]] = {"render": [], "unproject": [], "fps": []}
-    n_points: list[int] = []
     farthest_point_sample(np.random.default_rng(0).random((2 * points, 3)), points)  # compile/load untimed
     t_reset = time.perf_counter()
     with PyBulletWorld(cfg) as world:
         world.reset(seed, scenario)
         reset_s = time.perf_counter() - t_reset
-        expert = ScriptedExpert()
-        fault = None
         t_wall = time.perf_counter()
         t_cpu = time.process_time()
-        done_steps = 0
-        for _ in range(steps):
-            frame = world.camera.get_frame()
-            n_points.append(frame.points_base.shape[0])
-            t0 = time.perf_counter()
-            if frame.points_base.shape[0]:
-                farthest_point_sample(frame.points_base, points)
-            t_fps = time.perf_counter() - t0
-            render += frame.timings_ms["render_ms"] / 1e3
-            cloud += frame.timings_ms["cloud_ms"] / 1e3 + t_fps
-            fps += t_fps
-            frame_ms.append(frame.timings_ms["render_ms"] + frame.timings_ms["cloud_ms"] + 1e3 * t_fps)
-            parts_ms["render"].append(frame.timings_ms["render_ms"])
-            parts_ms["unproject"].append(frame.timings_ms["cloud_ms"])
-            parts_ms["fps"].append(1e3 * t_fps)
-            world.robot.send_pose_target(expert.act(world.robot.get_state(), world.participant.landmarks()))
-            t0 = time.perf_counter()
-            fault = world.step()
-            physics += time.perf_counter() - t0
-            done_steps += 1
-            if fault:
-                break
+        run = _run_steps(world, steps, points)
         wall = time.perf_counter() - t_wall
         cpu = time.process_time() - t_cpu
         gt = world.ground_truth.get()
@@ -115,6 +88,9 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
             t0 = time.perf_counter()
             world.camera._render(world.camera)
             raster_ms.append(1e3 * (time.perf_counter() - t0))
+    physics, render, cloud, fps = run["physics_s"], run["render_s"], run["cloud_s"], run["fps_s"]
+    frame_ms, parts_ms, n_points = run["frame_ms"], run["parts_ms"], run["n_points"]
+    done_steps, fault = run["steps"], run["fault"]
     cores = os.cpu_count() or 1
     return {
         "tier": tier,
@@ -146,6 +122,38 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
             "simulator_fault": fault,
         },
     }
+
+
+def _run_steps(world: Any, steps: int, points: int) -> dict:
+    """The scripted expert's trial, the camera and FPS every step: seconds by part, per-frame ms by part."""
+    from hardware.sim.expert import ScriptedExpert
+    from policies.preprocess import farthest_point_sample
+
+    expert = ScriptedExpert()
+    out: dict = {"physics_s": 0.0, "render_s": 0.0, "cloud_s": 0.0, "fps_s": 0.0, "steps": 0, "fault": None}
+    out.update(frame_ms=[], n_points=[], parts_ms={"render": [], "unproject": [], "fps": []})
+    for _ in range(steps):
+        frame = world.camera.get_frame()
+        out["n_points"].append(frame.points_base.shape[0])
+        t0 = time.perf_counter()
+        if frame.points_base.shape[0]:
+            farthest_point_sample(frame.points_base, points)
+        t_fps = time.perf_counter() - t0
+        render_ms, cloud_ms = frame.timings_ms["render_ms"], frame.timings_ms["cloud_ms"]
+        out["render_s"] += render_ms / 1e3
+        out["cloud_s"] += cloud_ms / 1e3 + t_fps
+        out["fps_s"] += t_fps
+        out["frame_ms"].append(render_ms + cloud_ms + 1e3 * t_fps)
+        for part, ms in (("render", render_ms), ("unproject", cloud_ms), ("fps", 1e3 * t_fps)):
+            out["parts_ms"][part].append(ms)
+        world.robot.send_pose_target(expert.act(world.robot.get_state(), world.participant.landmarks()))
+        t0 = time.perf_counter()
+        out["fault"] = world.step()
+        out["physics_s"] += time.perf_counter() - t0
+        out["steps"] += 1
+        if out["fault"]:
+            break
+    return out
 
 
 def run(args: argparse.Namespace) -> dict:

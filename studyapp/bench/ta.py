@@ -106,6 +106,57 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return len(sa & sb) / union if union else 1.0
 
 
+def _step_all(adapters: dict[str, Any], frames: list[Any], args: argparse.Namespace) -> dict[str, Any]:
+    """Every frame to every adapter in turn (chunks of T_a steps): per adapter the step's wall and thread CPU
+    times, its stages, its ROI's purity and its registrations; the two ROIs' IoU per frame."""
+    step_ms: dict[str, list[float]] = {k: [] for k in adapters}
+    cpu_ms: dict[str, list[float]] = {k: [] for k in adapters}  # this thread's CPU time: less load-dependent
+    stage_ms: dict[str, dict[str, list[float]]] = {
+        k: {s: [] for s in (*STAGES, *(f"field_{p}" for p in FIELD_PARTS))} for k in adapters
+    }
+    purity: dict[str, list[float]] = {k: [] for k in adapters}
+    trusted: dict[str, int] = dict.fromkeys(adapters, 0)
+    registrations: dict[str, int] = dict.fromkeys(adapters, 0)
+    ious: list[float] = []
+    for i, frame in enumerate(frames):
+        rois = {}
+        for name, adapter in adapters.items():
+            if i % args.chunk == 0:
+                # The chunk's targets: a short approach along the arm near the garment boundary.
+                start = frame.landmarks_base["elbow"]
+                adapter.new_chunk(start + np.outer(np.arange(args.chunk), [0.0, 0.01, 0.0]))
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+            out = adapter.step(frame.points_base)
+            elapsed, cpu = (time.perf_counter_ns() - t0) / 1e6, (time.thread_time_ns() - c0) / 1e6
+            rois[name] = out.roi_indices
+            if i < args.warmup:
+                continue
+            step_ms[name].append(elapsed)
+            cpu_ms[name].append(cpu)
+            for s in stage_ms[name]:
+                if s in out.timings_ms:
+                    stage_ms[name][s].append(out.timings_ms[s])
+            band = frame.boundary_band_mask(2 * len(out.roi_indices)) if len(out.roi_indices) else None
+            purity[name].append(float(band[out.roi_indices].mean()) if band is not None else 0.0)
+            if out.registration is not None:
+                registrations[name] += 1
+                trusted[name] += int(out.registration.trusted)
+        if i >= args.warmup:
+            ious.append(_iou(rois["fast"], rois["reference"]))
+    per_adapter = {
+        name: {
+            "step": _percentiles(step_ms[name]),
+            "step_cpu": _percentiles(cpu_ms[name]),
+            "stage_p50_ms": {s: float(np.median(v)) for s, v in stage_ms[name].items() if v},
+            "stage_p99_ms": {s: float(np.percentile(v, 99)) for s, v in stage_ms[name].items() if v},
+            "roi_purity_mean": float(np.mean(purity[name])),
+            "registrations_trusted": f"{trusted[name]}/{registrations[name]}",
+        }
+        for name in adapters
+    }
+    return {"adapters": per_adapter, "ious": np.asarray(ious)}
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     machine = {
         "platform": platform.platform(),
@@ -129,43 +180,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             shoulder_base_m=shoulder, config=AdapterConfig(tau_m2=args.tau, field_method="robust")
         ),
     }
-    step_ms: dict[str, list[float]] = {k: [] for k in adapters}
-    cpu_ms: dict[str, list[float]] = {k: [] for k in adapters}  # this thread's CPU time: less load-dependent
-    stage_ms: dict[str, dict[str, list[float]]] = {
-        k: {s: [] for s in (*STAGES, *(f"field_{p}" for p in FIELD_PARTS))} for k in adapters
-    }
-    purity: dict[str, list[float]] = {k: [] for k in adapters}
-    trusted: dict[str, int] = dict.fromkeys(adapters, 0)
-    registrations: dict[str, int] = dict.fromkeys(adapters, 0)
-    ious: list[float] = []
-    for i, frame in enumerate(frames):
-        step_in_chunk = i % args.chunk
-        rois = {}
-        for name, adapter in adapters.items():
-            if step_in_chunk == 0:
-                # The chunk's targets: a short approach along the arm near the garment boundary.
-                start = frame.landmarks_base["elbow"]
-                adapter.new_chunk(start + np.outer(np.arange(args.chunk), [0.0, 0.01, 0.0]))
-            t0, c0 = time.perf_counter(), time.thread_time()
-            out = adapter.step(frame.points_base)
-            elapsed = (time.perf_counter() - t0) * 1e3
-            cpu = (time.thread_time() - c0) * 1e3
-            rois[name] = out.roi_indices
-            if i < args.warmup:
-                continue
-            step_ms[name].append(elapsed)
-            cpu_ms[name].append(cpu)
-            for s in stage_ms[name]:
-                if s in out.timings_ms:
-                    stage_ms[name][s].append(out.timings_ms[s])
-            band = frame.boundary_band_mask(2 * len(out.roi_indices)) if len(out.roi_indices) else None
-            purity[name].append(float(band[out.roi_indices].mean()) if band is not None else 0.0)
-            if out.registration is not None:
-                registrations[name] += 1
-                trusted[name] += int(out.registration.trusted)
-        if i >= args.warmup:
-            ious.append(_iou(rois["fast"], rois["reference"]))
-
+    stepped = _step_all(adapters, frames, args)
     result: dict[str, Any] = {
         "machine": machine,
         "config": {
@@ -177,18 +192,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "seed": args.seed,
             "render_s": round(render_s, 2),
         },
+        **stepped["adapters"],
     }
-    for name in adapters:
-        result[name] = {
-            "step": _percentiles(step_ms[name]),
-            "step_cpu": _percentiles(cpu_ms[name]),
-            "stage_p50_ms": {s: float(np.median(v)) for s, v in stage_ms[name].items() if v},
-            "stage_p99_ms": {s: float(np.percentile(v, 99)) for s, v in stage_ms[name].items() if v},
-            "roi_purity_mean": float(np.mean(purity[name])),
-            "registrations_trusted": f"{trusted[name]}/{registrations[name]}",
-        }
     f, r = result["fast"]["step"], result["reference"]["step"]
-    iou = np.asarray(ious)
+    iou = stepped["ious"]
     result["ratio_reference_over_fast"] = {
         "p50": r["p50_ms"] / f["p50_ms"],
         "p95": r["p95_ms"] / f["p95_ms"],
