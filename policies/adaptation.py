@@ -10,6 +10,7 @@ an untrusted estimate falls back to the identity and says why.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -299,7 +300,7 @@ def remove_roll(T: np.ndarray, axis: np.ndarray, pivot: np.ndarray) -> np.ndarra
     R = T[:3, :3]
     # The swing is the smallest rotation taking the axis where R takes it: R = swing @ twist(axis).
     b = R @ a
-    v = np.cross(a, b)
+    v = np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])  # a x b
     c = float(a @ b)
     if c < -1.0 + 1e-9:  # the axis flipped: no unique swing; leave T as it is
         return T.copy()
@@ -348,6 +349,19 @@ def arm_centric_correction(
 
 
 # ----------------------------------------------------------------------------------------- the adapter
+
+
+@functools.cache
+def warm_up_kernels() -> None:
+    """Load (or, the first time on a machine, compile: tens of seconds) the compiled field and walk, once per
+    process, on a small synthetic limb: an adapter is made at a trial's start, and its first 50 Hz step
+    should not be the one that waits for the compiler."""
+    rng = np.random.default_rng(0)
+    s, a = rng.uniform(0.0, 0.6, 600), rng.uniform(0.0, np.pi, 600)
+    limb = np.stack([s, 0.04 * np.cos(a), 0.04 * np.sin(a)], axis=1)
+    source = int(np.argmin(s))
+    u = KnnHeatField(limb, 1e-3).solve(source)
+    extract_regions(limb, distance_like(u, 1e-3, source), source)
 
 
 # What a protocol or a sweep may set at run time: the correction's bound and the registration's trust gate.
@@ -442,6 +456,7 @@ class RegionEstimate:
     region_ms: float
     shoulder_base_m: np.ndarray | None = None
     t_s: float | None = None
+    field_parts_ms: dict[str, float] = field(default_factory=dict)  # the run-time field's own stages
 
 
 @dataclass(frozen=True)
@@ -490,6 +505,7 @@ class TrajectoryAdapter:
 
     def __init__(self, *, shoulder_base_m: np.ndarray, config: AdapterConfig | None = None) -> None:
         self.config = config or AdapterConfig()
+        warm_up_kernels()  # the compiled field and walk are ready before the first frame needs them
         self._shoulder_calibrated = self._check_shoulder(shoulder_base_m)
         self.shoulder_base_m = self._shoulder_calibrated.copy()
         self._chunk_positions: np.ndarray | None = None
@@ -564,8 +580,11 @@ class TrajectoryAdapter:
         if dist[source] > cfg.shoulder_reset_m:
             self.shoulder_base_m = self._shoulder_calibrated.copy()
             source = int(np.argmin(np.linalg.norm(points - self.shoulder_base_m, axis=1)))
+        field_parts: dict[str, float] = {}
         if cfg.field_method == "knn":
-            u = KnnHeatField(points, cfg.tau_m2, cfg.knn_k).solve(source)
+            heat = KnnHeatField(points, cfg.tau_m2, cfg.knn_k)
+            u = heat.solve(source)
+            field_parts = heat.timings_ms
         else:
             u = diffuse(points, source, cfg.tau_m2)
         phi = distance_like(u, cfg.tau_m2, source)
@@ -585,6 +604,7 @@ class TrajectoryAdapter:
             region_ms=(t2 - t1) * 1e3,
             shoulder_base_m=self.shoulder_base_m.copy(),
             t_s=t_s,
+            field_parts_ms=field_parts,
         )
 
     # ------------------------------------------------------------------------------ the loop
@@ -634,6 +654,7 @@ class TrajectoryAdapter:
             "region": estimate.region_ms,
             "registration": 0.0,
             "projection": 0.0,
+            **{f"field_{k}": v for k, v in estimate.field_parts_ms.items()},
         }
         diag: dict[str, object] = {
             "roi_size": len(estimate.regions.roi_indices),

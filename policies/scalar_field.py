@@ -7,12 +7,18 @@ source. ``tau`` has units of area (m^2): the field falls off over a length of ab
 
 ``knn_heat_field`` is the run-time variant used by the 50 Hz adaptation loop: the same heat step on a
 Gaussian-weighted k-nearest-neighbour graph Laplacian, scaled to approximate the same Laplace-Beltrami
-operator, built from one KD-tree query and factorised once per frame. The benchmark measures how far its
-regions of interest agree with the straightforward construction.
+operator, built from one KD-tree query and factorised once per frame (banded Cholesky after reverse
+Cuthill-McKee). Nothing carries over between frames: each is a fresh sample of a fresh depth
+image, so no two share points, and the graph, its ordering and its factor are the cloud's own. The
+benchmark measures how far its regions of interest agree with the straightforward construction.
 """
 
 from __future__ import annotations
 
+import math
+import time
+
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -85,7 +91,8 @@ def _knn(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """(distances (N, k+1), indices (N, k+1)) of every point's k nearest neighbours, itself first."""
     import small_gicp
 
-    # small_gicp's compiled KD-tree answers the batch query about twice as fast as scipy's here.
+    # small_gicp's compiled KD-tree answers the batch query about twice as fast as scipy's here (and as
+    # fast as a compiled uniform-grid search tried instead: 1.0-1.3 ms against its 0.97 at 1024 points).
     idx, sq = small_gicp.KdTree(points).batch_knn_search(points, k + 1)
     return np.sqrt(np.asarray(sq)), np.asarray(idx, dtype=np.int64)
 
@@ -161,9 +168,13 @@ class KnnHeatField:
 
     ``field = KnnHeatField(points, tau); u = field.solve(source_index)``. (M + tau L) is symmetric positive
     definite and, on a limb-shaped cloud, has a narrow band once reordered by reverse Cuthill-McKee, so it is
-    factorised by a banded Cholesky (LAPACK), faster here than a general sparse LU. The factor is kept: more
-    sources on the same cloud cost two triangular solves each. (Run BLAS single-threaded: on a busy 2-core
-    machine OpenBLAS's threads make this factorisation several times slower.)
+    factorised by a banded Cholesky (LAPACK), faster here than a general sparse LU or an envelope Cholesky
+    (measured: the band's blocked kernels beat the envelope's shorter inner products). The graph and its
+    banded storage are built by compiled kernels (:mod:`numba`) straight from the k-NN query; the factor is
+    kept, so more sources on the same cloud cost two triangular solves each. The weights are
+    :func:`knn_laplacian`'s (the readable construction the tests compare this one with). (Run BLAS
+    single-threaded: on a busy 2-core machine OpenBLAS's threads make this factorisation several times
+    slower.)
     """
 
     def __init__(self, points: np.ndarray, tau: float, k: int = 8) -> None:
@@ -173,34 +184,120 @@ class KnnHeatField:
         points = _check_points(points)
         self.tau = _check_tau(tau)
         n = self.n = len(points)
-        rows, cols, w, self.mass = _knn_weights(points, k, None)
-        r = np.concatenate([rows, cols, np.arange(n)])
-        c = np.concatenate([cols, rows, np.arange(n)])
-        degree = np.bincount(rows, weights=w, minlength=n) + np.bincount(cols, weights=w, minlength=n)
-        v = np.concatenate([-self.tau * w, -self.tau * w, self.mass + self.tau * degree])
-        A = sp.csr_matrix((v, (r, c)), shape=(n, n))  # sums the two directions of each edge
+        t0 = time.perf_counter_ns()
+        dist, idx = _knn(points, k)
+        t1 = time.perf_counter_ns()
+        indptr, indices, data, self.mass = _heat_system(dist, idx, self.tau, _KNN_GAIN)
+        t2 = time.perf_counter_ns()
+        A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
         self._perm = np.asarray(reverse_cuthill_mckee(A, symmetric_mode=True), dtype=np.int64)
         inv = np.empty(n, dtype=np.int64)
         inv[self._perm] = np.arange(n)
-        pr = inv[np.repeat(np.arange(n), np.diff(A.indptr))]
-        pc = inv[A.indices]
-        upper = pr <= pc
-        pr, pc, pv = pr[upper], pc[upper], A.data[upper]
-        bw = int(np.max(pc - pr))
-        ab = np.zeros((bw + 1, n))
-        ab[bw + pr - pc, pc] = pv  # LAPACK upper banded storage
+        t3 = time.perf_counter_ns()
+        ab = _upper_band(indptr, indices, data, inv)
+        self.bandwidth = ab.shape[0] - 1
         self._chol = sla.cholesky_banded(ab, lower=False, check_finite=False)
-        self.bandwidth = bw
+        # where the field's time went (wall-clock ms): k-NN query, graph, ordering, factorisation (+ solve)
+        self.timings_ms = {
+            "knn": (t1 - t0) / 1e6,
+            "graph": (t2 - t1) / 1e6,
+            "order": (t3 - t2) / 1e6,
+            "factor": (time.perf_counter_ns() - t3) / 1e6,
+        }
         self._inv = inv
 
     def solve(self, source_index: int) -> np.ndarray:
         import scipy.linalg as sla
 
         source_index = _check_source(source_index, self.n)
+        t0 = time.perf_counter_ns()
         rhs = np.zeros(self.n)
         rhs[self._inv[source_index]] = self.mass[source_index]
         x = sla.cho_solve_banded((self._chol, False), rhs, check_finite=False)
+        self.timings_ms["solve"] = (time.perf_counter_ns() - t0) / 1e6
         return x[self._inv]
+
+
+# ------------------------------------------------------------------------------------ compiled kernels
+
+_jit = numba.njit(cache=True, nogil=True)
+
+
+@_jit
+def _heat_system(
+    dist: np.ndarray, idx: np.ndarray, tau: float, gain: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(M + tau L) of :func:`_knn_weights`' graph as CSR (indptr, indices, data) and the lumped mass (N,).
+
+    ``dist``, ``idx`` (N, k+1): the k-NN query, each point itself first. Every undirected edge once (an edge
+    found from both ends is kept from its lower end), then both directions and the diagonal, row by row.
+    """
+    n, k = dist.shape[0], dist.shape[1] - 1
+    mass, h2 = np.empty(n), np.empty(n)
+    for i in range(n):
+        r_k = max(dist[i, k], 1e-9)
+        mass[i] = np.pi * r_k**2 / (k + 1)
+        h2[i] = 0.25 * r_k**2
+    lo, hi, w = np.empty(n * k, np.int64), np.empty(n * k, np.int64), np.empty(n * k)
+    m = 0
+    for i in range(n):
+        for a in range(1, k + 1):
+            j = idx[i, a]
+            if j < i and _lists(idx, j, i):
+                continue  # found from j, its lower end, as well
+            h2_ij = 0.5 * (h2[i] + h2[j])
+            m_ij = 0.5 * (mass[i] + mass[j])
+            d = dist[i, a]
+            lo[m], hi[m] = i, j
+            w[m] = (4.0 * gain / np.pi) * math.exp(-(d**2) / h2_ij) * m_ij**2 / h2_ij**2
+            m += 1
+    count = np.ones(n, np.int64)  # the diagonal
+    degree = np.zeros(n)
+    for e in range(m):
+        count[lo[e]] += 1
+        count[hi[e]] += 1
+        degree[lo[e]] += w[e]
+        degree[hi[e]] += w[e]
+    indptr = np.zeros(n + 1, np.int64)
+    indptr[1:] = np.cumsum(count)
+    fill = indptr[:-1].copy()
+    indices, data = np.empty(indptr[n], np.int64), np.empty(indptr[n])
+    for i in range(n):
+        indices[fill[i]], data[fill[i]] = i, mass[i] + tau * degree[i]
+        fill[i] += 1
+    for e in range(m):
+        for a, b in ((lo[e], hi[e]), (hi[e], lo[e])):
+            indices[fill[a]], data[fill[a]] = b, -tau * w[e]
+            fill[a] += 1
+    return indptr, indices, data, mass
+
+
+@_jit
+def _lists(idx: np.ndarray, j: int, i: int) -> bool:
+    """Whether point j's neighbour list (row j of the k-NN query, itself first) holds i."""
+    for b in range(1, idx.shape[1]):  # noqa: SIM110 (numba compiles no any() of a generator)
+        if idx[j, b] == i:
+            return True
+    return False
+
+
+@_jit
+def _upper_band(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, inv: np.ndarray) -> np.ndarray:
+    """The symmetric CSR matrix reordered by the permutation whose inverse is ``inv``, in LAPACK's upper
+    banded storage (bandwidth + 1, N): ab[bw + p - q, q] = A'[p, q] for p <= q."""
+    n = len(inv)
+    bw = 0
+    for i in range(n):
+        for e in range(indptr[i], indptr[i + 1]):
+            bw = max(bw, abs(inv[i] - inv[indices[e]]))
+    ab = np.zeros((bw + 1, n))
+    for i in range(n):
+        p = inv[i]
+        for e in range(indptr[i], indptr[i + 1]):
+            q = inv[indices[e]]
+            if p <= q:
+                ab[bw + p - q, q] += data[e]
+    return ab
 
 
 def knn_heat_field(points: np.ndarray, source_index: int, tau: float, k: int = 8) -> np.ndarray:
