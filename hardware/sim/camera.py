@@ -19,7 +19,7 @@ from hardware.contracts import (
     LABEL_NONE,
     CameraIntrinsics,
     DepthFrame,
-    DeviceNotConnectedError,
+    Device,
 )
 from hardware.sim.geometry import normalize
 
@@ -160,12 +160,14 @@ def crop_depth_window(
     return z_lo - widen_lo, z_hi + widen_hi
 
 
-class SimDepthCamera:
+class SimDepthCamera(Device):
     """The :class:`hardware.contracts.DepthCamera` of the simulated rig.
 
     ``render`` is the world's callback: it brings the visuals up to date and returns pybullet's
     ``getCameraImage`` tuple; ``label_of`` maps segmentation ids to ``LABEL_*`` codes (an int8 lookup).
     """
+
+    kind = "camera"
 
     def __init__(
         self,
@@ -201,15 +203,14 @@ class SimDepthCamera:
     def is_connected(self) -> bool:
         return self._connected
 
-    def connect(self) -> None:
+    def _open(self) -> None:
         self._connected = True
 
-    def disconnect(self) -> None:
+    def _close(self) -> None:
         self._connected = False
 
     def get_frame(self) -> DepthFrame:
-        if not self._connected:
-            raise DeviceNotConnectedError("camera: not connected")
+        self._require_connected()
         cfg = self.config
         t0 = time.perf_counter()
         img = self._render(self)

@@ -44,10 +44,6 @@ from hardware.sim.tool import HeldOpening
 
 START_DRAWS = 8  # postures drawn before a scenario counts as out of the robot's reach
 
-# Until studyapp/cli/sim.py and studyapp/bench/sim.py import WorldSetup: the name the world's set-up had, which
-# is not the trial's Scenario (hardware.scenario). Remove with those two imports.
-Scenario = WorldSetup
-
 
 class SimGroundTruth:
     """:class:`hardware.contracts.GroundTruth` of the simulated world (``read``: the world's own readout)."""

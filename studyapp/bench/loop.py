@@ -32,7 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--recording", type=Path, default=None, metavar="FILE", help="with --backend replay")
     parser.add_argument("--method", default="ours", help="method key (default ours: policy + TA)")
     parser.add_argument("--pacing", choices=["realtime", "lockstep"], default="realtime")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1, as the runner's network process)",
+    )
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument(
         "--handover",

@@ -56,7 +56,7 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
     from hardware.sim.garment_models import ClothParams
     from hardware.sim.garments import garment as garment_spec
     from hardware.sim.motions import MotionSpec
-    from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
+    from hardware.sim.world import PyBulletWorld, WorldConfig, WorldSetup
     from policies.preprocess import farthest_point_sample
 
     spec = garment_spec(garment)
@@ -67,7 +67,7 @@ def time_trial(tier: str, *, steps: int, garment: str, body: str, motion: str, s
         cloth = replace(cloth, physics_dt_s=1.0 / 480.0)
         cam = replace(cam, width=320, height=240)
     cfg = WorldConfig(tier=tier, cloth=cloth, camera=cam)
-    scenario = Scenario(
+    scenario = WorldSetup(
         garment=spec, body_model=body, motion=MotionSpec(pattern=motion, speed_rad_s=speed_rad_s, seed=seed),
         start_motion_on_insertion=True,
     )  # fmt: skip

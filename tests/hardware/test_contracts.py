@@ -131,9 +131,18 @@ def test_every_device_class_is_a_device() -> None:
     from hardware.real.realsense import RealSenseCamera
     from hardware.real.spacemouse import SpaceMouseTeleop
     from hardware.real.ur_rtde_arm import URRtdeArm
+    from hardware.sim.camera import SimDepthCamera
     from hardware.sim.teleop import ScriptedTeleop
     from hardware.sim.world import SimRobotArm
 
-    devices = (URRtdeArm, RealSenseCamera, SpaceMouseTeleop, KeyboardTeleop, SimRobotArm, ScriptedTeleop)
+    devices = (
+        URRtdeArm,
+        RealSenseCamera,
+        SimDepthCamera,
+        SpaceMouseTeleop,
+        KeyboardTeleop,
+        SimRobotArm,
+        ScriptedTeleop,
+    )
     for cls in devices:
         assert issubclass(cls, Device) and cls.kind in ("robot", "camera", "teleop"), cls

@@ -82,7 +82,9 @@ async def _to_a_running_trial(app, pilot) -> LiveTrialScreen:
     await wait_for(pilot, lambda: session.checklist.checks["machine"].ok is not None, what="preflight")
     await pilot.press("s")  # garment and participant not confirmed: refused, and it says why
     assert app.screen is session
-    assert any("confirm garment on the gripper" in n.message for n in app._notifications), [n.message for n in app._notifications]
+    assert any("confirm garment on the gripper" in n.message for n in app._notifications), [
+        n.message for n in app._notifications
+    ]
     await pilot.press("g", "y")
     assert session.check_action("start", ()) is True
     await pilot.press("s")
@@ -138,7 +140,9 @@ async def _stop_counts(study) -> None:
         (a,) = trial_attempts(study, first)
         assert a.status == "completed" and a.dressing_ratio == 0.5
         assert a.stop_reason == "participant_asked" and a.stop_decision == "counts"
-        assert a.ratings == {"comfort": 2, "freedom_of_movement": 1} and not a.simulated and a.operator == "JS"
+        assert (
+            a.ratings == {"comfort": 2, "freedom_of_movement": 1} and not a.simulated and a.operator == "JS"
+        )
         with study.read() as s:
             notes = sorted(n.text for n in s.scalars(select(Note)))
         assert notes == ["felt the sleeve pull", "sleeve caught at the elbow"]
@@ -176,7 +180,9 @@ async def _stop_counts(study) -> None:
         await wait_for(pilot, lambda: "Next" in text(again.screen.query_one("#next")), what="the dashboard")
         assert "P01's trial 2 " in text(again.screen.query_one("#next"))
         await pilot.press("n")  # the key does what the text says
-        await wait_for(pilot, lambda: isinstance(again.screen, SessionScreen) and again.screen.data is not None)
+        await wait_for(
+            pilot, lambda: isinstance(again.screen, SessionScreen) and again.screen.data is not None
+        )
         assert again.screen.current.trial_id == second and again.screen.current.number == 2
         assert "1/28 done" in text(again.screen.query_one("#who"))
 
@@ -195,12 +201,19 @@ async def _stop_rerun(study) -> None:
         app.screen.query_one("#why-technical_problem").value = True
         app.screen.query_one("#decision-rerun").value = True
         await pilot.press("ctrl+s")
-        await wait_for(pilot, lambda: app.screen is live and live.result.awaiting is None, what="back to the view")
+        await wait_for(
+            pilot, lambda: app.screen is live and live.result.awaiting is None, what="back to the view"
+        )
         await pilot.press("enter")
-        await wait_for(pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.current is not None)
+        await wait_for(
+            pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.current is not None
+        )
         session = app.screen
         assert session.current.trial_id == first and session.current.status == "pending"  # runs again
-        await wait_for(pilot, lambda: session.checklist is not None and session.checklist.checks["machine"].ok is not None)
+        await wait_for(
+            pilot,
+            lambda: session.checklist is not None and session.checklist.checks["machine"].ok is not None,
+        )
         await pilot.press("g", "y", "s")
         rerun = app.screen
         assert isinstance(rerun, LiveTrialScreen)
@@ -209,7 +222,10 @@ async def _stop_rerun(study) -> None:
         await wait_for(pilot, lambda: isinstance(app.screen, StopDialog))
         await pilot.press("escape")  # later: the stop waits, and the dashboard says so
     attempts = trial_attempts(study, first)
-    assert [(a.number, a.status, a.stop_decision) for a in attempts] == [(1, "aborted", "rerun"), (2, "stopped", None)]
+    assert [(a.number, a.status, a.stop_decision) for a in attempts] == [
+        (1, "aborted", "rerun"),
+        (2, "stopped", None),
+    ]
 
 
 def test_a_real_participant_is_refused_on_the_simulated_backend(enrolled) -> None:
@@ -221,7 +237,9 @@ async def _refused(study) -> None:
     async with app.run_test(size=(80, 24)) as pilot:
         await pilot.pause()
         app.action_session("P01")
-        await wait_for(pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None)
+        await wait_for(
+            pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None
+        )
         session = app.screen
         await wait_for(pilot, lambda: session.checklist.checks["participant"].ok is False, what="the refusal")
         assert "real participant" in session.checklist.refusal

@@ -234,11 +234,15 @@ def test_a_real_participants_trial_is_refused_at_preflight_when_the_machine_is_t
         async with app.run_test(size=(80, 24)) as pilot:
             await pilot.pause()
             app.action_session("P01")
-            await wait_for(pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None)
+            await wait_for(
+                pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None
+            )
             session = app.screen
             await wait_for(pilot, lambda: session.checklist.checks["machine"].ok is not None, timeout_s=30)
             machine = session.checklist.checks["machine"]
-            assert machine.ok is False and "a network chunk takes" in machine.note and "267 ms" in machine.note
+            assert (
+                machine.ok is False and "a network chunk takes" in machine.note and "267 ms" in machine.note
+            )
             await pilot.press("g", "y", "s")
             assert app.screen is session  # refused, with the figures on the checklist
             assert "network chunk takes" in str(session.query_one("#checklist").render())
@@ -257,7 +261,9 @@ def test_a_virtual_participants_trial_runs_on_a_slow_machine_and_says_so(virtual
         async with app.run_test(size=(80, 24)) as pilot:
             await pilot.pause()
             app.action_session("P01")
-            await wait_for(pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None)
+            await wait_for(
+                pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None
+            )
             session = app.screen
             await wait_for(pilot, lambda: session.checklist.ready, timeout_s=30)
             assert "too slow now" in session.checklist.checks["machine"].note
@@ -281,6 +287,8 @@ def test_the_access_log_records_the_engineering_panel(virtual) -> None:
             await wait_for(pilot, lambda: live.done)
         with virtual.read() as s:
             (e,) = s.scalars(select(AccessEntry)).all()
-            assert e.kind == "engineering_panel" and e.actor == "JS" and e.attempt_id == live.result.attempt_id
+            assert (
+                e.kind == "engineering_panel" and e.actor == "JS" and e.attempt_id == live.result.attempt_id
+            )
 
     asyncio.run(go())
