@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from hardware.sim.camera import CameraConfig, CropBox, crop_depth_window, pixel_rays
-from hardware.sim.world import PyBulletWorld, Scenario, WorldConfig
+from hardware.sim.world import PyBulletWorld, WorldConfig, WorldSetup
 
 
 def test_the_depth_window_holds_every_depth_at_which_the_ray_is_in_the_box() -> None:
@@ -42,7 +42,7 @@ def test_the_window_of_a_ray_parallel_to_a_face() -> None:
 def test_frames_are_the_straightforward_unprojection_of_their_own_depth_image() -> None:
     cfg = WorldConfig(tier="fast")
     with PyBulletWorld(cfg) as world:
-        world.reset(3, Scenario())
+        world.reset(3, WorldSetup())
         for _ in range(3):
             frame = world.camera.get_frame()
             z = frame.depth_m.astype(np.float64)
