@@ -1,5 +1,7 @@
 """The embedded default study: a canonical-protocol study folder in the user's data directory, created on first
-use with a virtual participant, so a newcomer runs a simulated trial within a minute of installing.
+use with a virtual participant, so a newcomer runs a simulated trial within a minute of installing, and a
+rehearsal participant, whose simulated trials' outcomes the newcomer enters by hand (the form a real participant's
+trial needs, never seen otherwise before the first real session).
 
 Headless: `studyapp tui` (no --study) and `studyapp walkthrough` both open it through :func:`open_default_study`.
 """
@@ -44,7 +46,7 @@ class DefaultStudy:
 
     study: StudyHandle
     created: bool = False
-    enrolled: list[str] = field(default_factory=list)
+    enrolled: list[tuple[str, str]] = field(default_factory=list)  # (pseudonym, virtual | rehearsal)
 
     def messages(self) -> list[str]:
         out = []
@@ -55,8 +57,12 @@ class DefaultStudy:
             )
         else:
             out.append(f"opened the study {self.study.path}")
-        for p in self.enrolled:
-            out.append(f"enrolled virtual participant {p} (simulated: outcomes and ratings flagged as such)")
+        for p, kind in self.enrolled:
+            out.append(
+                f"enrolled virtual participant {p} (simulated: outcomes and ratings flagged as such)"
+                if kind == "virtual"
+                else f"enrolled rehearsal participant {p} (virtual: you enter its outcomes by hand, to rehearse)"
+            )
         return out
 
 
@@ -76,7 +82,9 @@ def open_default_study(path: Path | None = None, *, actor: str) -> DefaultStudy:
     try:
         if not list_participants(study):
             info = enrol(study, simulated=True, actor=actor, **VIRTUAL_PARTICIPANT)
-            enrolled.append(info.pseudonym)
+            enrolled.append((info.pseudonym, "virtual"))
+            info = enrol(study, rehearsal=True, actor=actor, **VIRTUAL_PARTICIPANT)
+            enrolled.append((info.pseudonym, "rehearsal"))
     except BaseException:
         study.close()
         raise

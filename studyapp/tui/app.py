@@ -40,7 +40,7 @@ from studyapp.tui.screens.reports import ReportsScreen
 
 SessionFactory = Callable[..., Any]  # (study, *, operator, on_event) -> a TrialSession
 STOP_KEY = "f2"  # not escape: Textual may take it, and terminals delay it over SSH
-SCREENS = Binding.Group("screens", compact=True)
+SCREENS = Binding.Group("screens")
 
 
 def session_factory_for(backend_name: str = "sim", tier: str = "fast") -> SessionFactory:
@@ -72,7 +72,7 @@ class StudyApp(App):
     BINDINGS: ClassVar[list[BindingType]] = [
         Binding(STOP_KEY, "stop_robot", "STOP", priority=True),
         Binding("space", "stop_robot_space", "stop", priority=True, show=False),
-        Binding("f1", "help", "Help"),
+        Binding("f1", "help", "Help", priority=True),  # in dialogs too (F1 again closes it)
         Binding("d", "go('dashboard')", "dashboard", group=SCREENS),
         Binding("p", "go('participants')", "participants", group=SCREENS),
         Binding("r", "go('reports')", "reports", group=SCREENS),
@@ -250,6 +250,9 @@ class StudyApp(App):
         self.call_after_refresh(self.screen.run_action, "make_report")
 
     def action_help(self) -> None:
+        if isinstance(self.screen, HelpScreen):
+            self.screen.dismiss(None)
+            return
         self.push_screen(HelpScreen(self.screen))
 
     def action_change_operator(self) -> None:

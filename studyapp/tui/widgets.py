@@ -18,6 +18,7 @@ class StopBar(Static):
     DEFAULT_CSS = """
     StopBar {
         dock: bottom;
+        offset-y: -1;  /* above the footer, which is docked at the bottom too */
         height: 1;
         width: 100%;
         background: $error;

@@ -150,7 +150,10 @@ class DashboardScreen(Screen):
         return None
 
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
-        return None if self.refusal(action, parameters) else True
+        why = self.refusal(action, parameters)
+        if why is not None and action == "replay":
+            return False  # hidden while nothing needs attention; pressed anyway, it says why
+        return None if why else True
 
     def action_next(self) -> None:
         if self.o is None:

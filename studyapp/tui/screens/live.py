@@ -227,7 +227,7 @@ class LiveTrialScreen(Screen[str]):
         detail = (
             "; ".join(problems) if not self.app.blinded or self.engineering else "details: engineering panel"
         )
-        return f"timing: [b red]DEGRADED[/b red], may not count as a trial of its method ({detail})"
+        return f"timing [b red]DEGRADED[/b red]: may not count as a trial of its method ({detail})"
 
     def _draw(self) -> None:
         s = self.state
@@ -295,7 +295,10 @@ class LiveTrialScreen(Screen[str]):
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
         if action == "confirm" and self._operator_confirms() is None:
             return False  # hidden in simulation: the footer keeps its room for the keys that act
-        return None if self.refusal(action, parameters) else True
+        why = self.refusal(action, parameters)
+        if why is not None and action in ("close", "outcome", "explain_stop"):
+            return False  # keys of the ended trial stay hidden while it runs (pressed, they say why)
+        return None if why else True
 
     def _operator_confirms(self):  # the backend of this session, where insertion and dressing are confirmed
         backend = getattr(self.app.open_session(), "backend", None)

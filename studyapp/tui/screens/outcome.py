@@ -22,12 +22,12 @@ from studyapp.tui.guard import describe
 from studyapp.tui.widgets import StopBar
 
 
-def _levels(id_: str, labels: list[str], title: str, current: int | None = None) -> RadioSet:
+def _levels(id_: str, labels: list[str], title: str, current: int | None = None) -> Vertical:
+    """A rating's six labelled levels (level 0 the best), the current one marked, under its name."""
     rs = RadioSet(
         *[RadioButton(f"{i} {label}", value=i == current) for i, label in enumerate(labels)], id=id_
     )
-    rs.border_title = title
-    return rs
+    return Vertical(Static(title, classes="question"), rs, classes="levels", id=f"{id_}-box")
 
 
 def simulator_figures(study: Any, attempt_id: int) -> str | None:
@@ -70,7 +70,7 @@ class OutcomeScreen(ModalScreen[bool]):
     def compose(self) -> ComposeResult:
         spec = self.app.study.protocol.spec
         a, p = self.attempt, self.person
-        with VerticalScroll(classes="dialog"):
+        with VerticalScroll(classes="dialog compact"):
             yield Static(
                 f"Outcome of {p.pseudonym}'s trial {self.row.number} (attempt {a.number}, method "
                 f"{self.row.method_code}) · arm {p.arm_length_cm:g} cm · ended "
@@ -85,11 +85,11 @@ class OutcomeScreen(ModalScreen[bool]):
                 yield Input(id="covered", type="number", classes="short", placeholder="measured")
                 yield Label("ratio –", id="ratio", classes="ratio")
             yield Label("", id="covered-error", classes="error")
-            insertion = RadioSet(
-                RadioButton("yes", id="ins-yes"), RadioButton("no", id="ins-no"), id="inserted"
-            )
-            insertion.border_title = "Hand through the opening?"
-            yield insertion
+            with Horizontal(classes="row"):
+                yield Label("Hand through?", classes="field-label")
+                yield RadioSet(
+                    RadioButton("yes", id="ins-yes"), RadioButton("no", id="ins-no"), id="inserted"
+                )
             yield Label("", id="inserted-error", classes="error")
             with Horizontal(id="ratings"):
                 for r in spec.ratings:
@@ -235,7 +235,7 @@ class CorrectionScreen(ModalScreen[bool]):
         spec = self.app.study.protocol.spec
         flag = " [b][SIMULATED outcome][/b]" if a.simulated or a.ratings_simulated else ""
         trial = f"trial {self.row.number}" if self.row is not None else f"trial id {a.trial_id}"
-        with VerticalScroll(classes="dialog"):
+        with VerticalScroll(classes="dialog compact"):
             yield Static(
                 f"Correct {self.person.pseudonym}'s {trial}, attempt {a.number}{flag}", classes="title"
             )
@@ -243,9 +243,9 @@ class CorrectionScreen(ModalScreen[bool]):
             yield Static(id="current", classes="hint")
             yield Input(id="value", placeholder="new value")
             for r in spec.ratings:
-                rs = _levels(f"level-{r.key}", list(r.levels), f"{r.label} (0 = best)", a.ratings.get(r.key))
-                rs.display = False
-                yield rs
+                box = _levels(f"level-{r.key}", list(r.levels), f"{r.label} (0 = best)", a.ratings.get(r.key))
+                box.display = False
+                yield box
             yield Input(id="reason", placeholder="why it is changed (required)")
             yield Label("", id="error", classes="error")
             with Horizontal(classes="buttons"):
@@ -279,7 +279,7 @@ class CorrectionScreen(ModalScreen[bool]):
         )
         self.query_one("#value", Input).display = not rating
         for r in self.app.study.protocol.spec.ratings:
-            self.query_one(f"#level-{r.key}", RadioSet).display = key == r.key
+            self.query_one(f"#level-{r.key}-box").display = key == r.key
         self.query_one("#current", Static).update(
             ""
             if key is None

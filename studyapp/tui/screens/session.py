@@ -157,11 +157,15 @@ class SessionScreen(Screen):
             mark = "▶" if self.current is not None and r.trial_id == self.current.trial_id else ""
             table.add_row(mark, str(r.number), str(r.block), r.garment, pretty(r.motion), r.method_code,
                           pretty(r.status), str(r.attempts), key=str(r.trial_id))  # fmt: skip
-        if self.current is not None and (
-            self.checklist is None or self.checklist.trial_id != self.current.trial_id
-        ):
-            table.move_cursor(row=d.rows.index(self.current))
+        fresh = (
+            self.checklist is None or self.current is None or self.checklist.trial_id != self.current.trial_id
+        )
+        if self.current is not None and self.current.status != "pending":
+            self.checklist = None  # a stopped trial, or one waiting for its outcome: no preflight now
+        elif self.current is not None and fresh:
             self._new_checklist()
+        if self.current is not None and fresh:
+            table.move_cursor(row=d.rows.index(self.current))
         elif d.rows:
             table.move_cursor(row=min(keep, len(d.rows) - 1))
         self._draw_card()
@@ -179,8 +183,7 @@ class SessionScreen(Screen):
             real_participant=self.data.person.kind == "real",
             simulated_backend=self.app.simulated_backend,
         )
-        if self.current.status == "pending":
-            self._checks(self.checklist)
+        self._checks(self.checklist)
 
     @work(thread=True, exclusive=True, group="preflight", exit_on_error=False)
     def _checks(self, checklist: Checklist) -> None:
@@ -316,8 +319,18 @@ class SessionScreen(Screen):
             return None if self._selected_attempts() else "the selected trial has no attempt to replay yet"
         return None
 
+    # keys that belong to another state are hidden (the footer keeps its 80 columns for the ones that can act);
+    # pressed anyway, they say why (the app's refusal notice); start and its ticks stay visible, greyed
+    HIDDEN_WHEN_REFUSED = ("explain_stop", "outcome", "correct", "replay")
+
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
-        return None if self.refusal(action, parameters) else True
+        why = self.refusal(action, parameters)
+        if why is None:
+            return True
+        if action in self.HIDDEN_WHEN_REFUSED or (action == "tick" and self.checklist is not None
+                                                   and "needs no tick" in (why or "")):  # fmt: skip
+            return False
+        return None
 
     def _waiting(self, status: str) -> AttemptView | None:
         if self.data is None:

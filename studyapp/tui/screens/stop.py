@@ -37,28 +37,23 @@ class StopDialog(ModalScreen[str | None]):
     def compose(self) -> ComposeResult:
         rule = self.app.study.protocol.spec.trials.operator_stop
         self.ask = rule == "ask"
-        with Vertical(classes="dialog"):
+        with Vertical(classes="dialog compact"):
             yield Static(f"The robot was stopped: {self.who}", classes="title")
-            why = RadioSet(
-                *[RadioButton(text, id=f"why-{key}") for key, text in STOP_REASONS.items()], id="why"
-            )
-            why.border_title = "Why was it stopped?"
-            yield why
+            yield Static("Why was it stopped?", classes="question")
+            reasons = [RadioButton(text, id=f"why-{key}") for key, text in STOP_REASONS.items()]
+            yield RadioSet(*reasons, id="why")
             yield Label("", id="why-error", classes="error")
             if self.ask:
-                decision = RadioSet(
-                    *[RadioButton(text, id=f"decision-{key}") for key, text in STOP_DECISIONS.items()],
-                    id="decision",
-                )
-                decision.border_title = "The protocol asks: does it count?"
-                yield decision
+                yield Static("The protocol asks: does it count?", classes="question")
+                choices = [RadioButton(text, id=f"decision-{key}") for key, text in STOP_DECISIONS.items()]
+                yield RadioSet(*choices, id="decision")
                 yield Label("", id="decision-error", classes="error")
             else:
                 yield Static(f"The protocol decides: {STOP_DECISIONS[rule]}.", classes="hint")
             yield Input(id="note", placeholder="note (optional), kept with the answer")
             with Horizontal(classes="buttons"):
-                yield Button("Later", id="later")
-                yield Button("Save", id="save", variant="primary")
+                yield Button("Later (esc)", id="later")
+                yield Button("Save (ctrl+s)", id="save", variant="primary")
         yield StopBar()
 
     def _chosen(self, set_id: str, prefix: str) -> str | None:
@@ -118,7 +113,7 @@ class ConfirmScreen(ModalScreen[bool]):
         self.title_text, self.text, self.yes = title, text, yes
 
     def compose(self) -> ComposeResult:
-        with Vertical(classes="dialog"):
+        with Vertical(classes="dialog compact"):
             yield Static(self.title_text, classes="title")
             yield Static(self.text, classes="hint")
             with Horizontal(classes="buttons"):

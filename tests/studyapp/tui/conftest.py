@@ -149,3 +149,13 @@ async def wait_for(pilot, condition, timeout_s: float = 20.0, what: str = "condi
         if time.monotonic() - t0 > timeout_s:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         await pilot.pause(0.05)
+
+
+def visible_text(app) -> str:
+    """Everything the terminal shows now, as text (the screenshot's characters)."""
+    import html
+    import re
+
+    svg = app.export_screenshot()
+    body = re.sub(r"<style.*?</style>", " ", svg, flags=re.S)
+    return html.unescape(re.sub(r"<[^>]+>", "", body)).replace("\xa0", " ")

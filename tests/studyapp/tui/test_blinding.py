@@ -5,7 +5,6 @@ recorded, and so is every later view of the key."""
 from __future__ import annotations
 
 import asyncio
-import html
 import re
 
 import pytest
@@ -24,7 +23,7 @@ from studyapp.tui.app import StudyApp
 from studyapp.tui.screens.live import LiveTrialScreen
 from studyapp.tui.screens.session import SessionScreen
 
-from .conftest import FakeSession, wait_for
+from .conftest import FakeSession, visible_text, wait_for
 
 # Method names (keys and labels) and the words that tell a method with trajectory adaptation from one without.
 NAMES = sorted({*METHODS, *METHODS.values()}, key=len, reverse=True)
@@ -33,13 +32,6 @@ REVEALING = [r"\bTA\b", r"adaptation", r"\btrusted\b", r"\bheld\b", r"\bcorrecti
 FORBIDDEN = re.compile(
     "|".join([*(rf"(?<![A-Za-z0-9]){re.escape(n)}(?![A-Za-z0-9])" for n in NAMES), *REVEALING]), re.IGNORECASE
 )
-
-
-def visible_text(app) -> str:
-    """Everything the terminal shows now, as text (the screenshot's characters)."""
-    svg = app.export_screenshot()
-    body = re.sub(r"<style.*?</style>", " ", svg, flags=re.S)
-    return html.unescape(re.sub(r"<[^>]+>", "", body)).replace("\xa0", " ")
 
 
 def leaks(app) -> list[str]:
@@ -93,11 +85,12 @@ async def walk(app, pilot, seen: dict[str, list[str]]) -> None:
     await look("enrol form")
     await pilot.press("escape")
     app.action_session("P01")
-    await wait_for(pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None)
+    await wait_for(pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.data is not None)
     session = app.screen
-    await wait_for(pilot, lambda: session.checklist.ready, what="preflight")
     await look("session")
-    await pilot.press("e")  # the committed trial's correction dialog
+    session.query_one("#schedule").move_cursor(row=0)  # the trial the simulator committed
+    await pilot.pause()
+    await pilot.press("e")  # its correction dialog
     await look("correction dialog")
     await pilot.press("escape")
     await pilot.press("v")  # its replay
@@ -106,12 +99,17 @@ async def walk(app, pilot, seen: dict[str, list[str]]) -> None:
     await pilot.press("escape")
     await pilot.press("w")  # the stopped trial's question
     await look("stop dialog")
-    await pilot.press("escape")
+    app.screen.query_one("#why-mistake").value = True
+    app.screen.query_one("#decision-rerun").value = True
+    await pilot.pause()
+    await pilot.press("ctrl+s")
+    await wait_for(pilot, lambda: session.checklist is not None and session.checklist.ready, what="preflight")
     await pilot.press("g", "y")
     await pilot.press("s")
     await wait_for(pilot, lambda: isinstance(app.screen, LiveTrialScreen))
     live = app.screen
     await wait_for(pilot, lambda: live.state.telemetry_samples >= 3, what="telemetry")
+    assert "tool force" in visible_text(app)  # the walk sees the live view's panel itself
     await look("live view")
     await pilot.press("r")
     await look("reports during a trial")

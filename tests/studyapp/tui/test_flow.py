@@ -157,7 +157,7 @@ async def _stop_counts(study) -> None:
         await pilot.pause()
         assert "now: 2 (Slightly comfortable)" in text(fix.query_one("#current"))
         levels = fix.query_one("#level-comfort")
-        assert levels.display and levels.pressed_index == 2
+        assert fix.query_one("#level-comfort-box").display and levels.pressed_index == 2
         levels.query("RadioButton")[4].value = True
         await pilot.pause()
         fix.query_one("#reason").value = ""

@@ -35,7 +35,8 @@ def test_the_default_study_is_made_once_in_the_data_dir_with_a_virtual_participa
 ) -> None:
     monkeypatch.setenv(DATA_DIR_ENV, str(tmp_path))
     first = open_default_study(actor="JS")
-    assert first.created and first.enrolled == ["P01"] and first.study.path == tmp_path / "default-study"
+    assert first.created and first.enrolled == [("P01", "virtual"), ("P02", "rehearsal")]
+    assert first.study.path == tmp_path / "default-study"
     rows = schedule_rows(first.study, "P01")
     assert len(rows) == 28 and first.study.protocol.name == "canonical_motion"
     assert overview(first.study).seed == DEFAULT_SEED
@@ -70,7 +71,8 @@ def test_the_live_state_follows_the_typed_events() -> None:
     s.apply(ev.TrialFinished(trial_id=1, attempt_id=7, t_s=2.0, reason="safety_force", inserted=True,
                              dressing_ratio=0.5))  # fmt: skip
     assert not s.running and s.end_reason == "safety_force" and s.dressing_ratio == 0.5
-    assert any("SAFETY STOP safety_force" in line for line in s.log)
+    assert any("SAFETY STOP safety force" in line for line in s.log)
+    assert s.force_n == 130.0  # the panel shows the value that tripped the stop, not the sample before it
 
 
 def test_the_throttle_batches_telemetry_keeps_every_sample_and_passes_other_events_at_once() -> None:
@@ -97,9 +99,19 @@ def test_the_throttle_never_waits_for_the_face() -> None:
 
 
 def test_the_motion_cue_depends_on_the_condition_and_clock_only() -> None:
+    import inspect
+
+    # nothing of the method reaches the participant's cue: it is made from the condition's motion and the clock
+    assert list(inspect.signature(motion_cue).parameters) == [
+        "motion",
+        "phase",
+        "t_s",
+        "t_motion_s",
+        "delay_s",
+    ]
     a = motion_cue("up_and_down", "motion", 3.2, 1.0)
-    assert a == motion_cue("up_and_down", "motion", 3.2, 1.0)
     assert "raise and lower" in a.headline and a.beat.endswith(("up", "down"))
+    assert motion_cue("waving", "motion", 3.2, 1.0).headline != a.headline  # the condition's motion shows
     assert (
         motion_cue("up_and_down", "motion", 1.2, 1.0).beat
         != motion_cue("up_and_down", "motion", 2.2, 1.0).beat

@@ -41,7 +41,12 @@ def make_app(study) -> StudyApp:
 async def _session(pilot) -> None:
     pilot.app.action_session("P01")
     await wait_for(
-        pilot, lambda: isinstance(pilot.app.screen, SessionScreen) and pilot.app.screen.checks.get("backend")
+        pilot,
+        lambda: (
+            isinstance(pilot.app.screen, SessionScreen)
+            and pilot.app.screen.checklist is not None
+            and pilot.app.screen.checklist.checks["machine"].ok is not None
+        ),
     )
     await pilot.press("g", "y")
 
@@ -57,14 +62,23 @@ async def _live(pilot) -> None:
 
 
 async def _stopped(pilot) -> None:
+    from studyapp.tui.screens.stop import StopDialog
+
     await _live(pilot)
     await pilot.press("space")
-    await wait_for(pilot, lambda: pilot.app.screen.done)
+    await wait_for(pilot, lambda: isinstance(pilot.app.screen, StopDialog))  # why, and does it count?
+    await pilot.pause()
 
 
 async def _outcome(pilot) -> None:
+    from studyapp.tui.screens.outcome import OutcomeScreen
+
     await _stopped(pilot)
-    await pilot.press("o")
+    pilot.app.screen.query_one("#why-participant_asked").value = True
+    pilot.app.screen.query_one("#decision-counts").value = True
+    await pilot.pause()
+    await pilot.press("ctrl+s")
+    await wait_for(pilot, lambda: isinstance(pilot.app.screen, OutcomeScreen))
     await pilot.pause()
 
 
@@ -76,19 +90,37 @@ async def _enrol(pilot) -> None:
     await pilot.press("p", "a")
 
 
+async def _enrol_error(pilot) -> None:
+    await pilot.press("p", "a")
+    form = pilot.app.screen
+    form.query_one("#sex").value = "f"
+    form.query_one("#height").value = "300"
+    form.query_one("#arm").value = "70"
+    await pilot.press("ctrl+s")
+    await pilot.pause()
+
+
 async def _help(pilot) -> None:
     await pilot.press("f1")
+
+
+async def _live_help(pilot) -> None:
+    await _live(pilot)
+    await pilot.press("f1")
+    await pilot.pause()
 
 
 SCREENS = {
     "dashboard": None,
     "participants": _participants,
     "enrol": _enrol,
+    "enrol-error": _enrol_error,
     "session": _session,
     "live": _live,
     "stopped": _stopped,
     "outcome": _outcome,
     "help": _help,
+    "live-help": _live_help,
 }
 
 
