@@ -169,9 +169,17 @@ class StudyApp(App):
     def on_key(self, event: events.Key) -> None:
         """A key that reached the app unhandled: if it is a binding of this screen or of the app that cannot act
         now (greyed, or hidden in this state), say why instead of doing nothing."""
+        from textual.app import ScreenStackError
+
         from studyapp.tui.screens.help import own_bindings
 
-        for node in (self.screen, self):
+        if self.demos_recording:  # a teleoperated recording's keys drive the robot: nothing to refuse aloud
+            return
+        try:
+            screen = self.screen
+        except ScreenStackError:  # closing: no screen left to speak for
+            return
+        for node in (screen, self):
             for b in own_bindings(node):
                 if event.key not in [k.strip() for k in b.key.split(",")]:
                     continue
@@ -229,6 +237,9 @@ class StudyApp(App):
     def action_session(self, pseudonym: str) -> None:
         from studyapp.tui.screens.session import SessionScreen
 
+        if self.demos_recording:
+            self.notify("a recording is running: its keys drive the robot (escape ends it)", severity="warning")
+            return
         if self.trial_running:
             self.switch_mode("participants")  # the live view is on top of the session it belongs to
             self.notify("a trial is running: its live view is in front until it ends", timeout=4)
@@ -243,6 +254,9 @@ class StudyApp(App):
     def action_enrol(self) -> None:
         from studyapp.tui.screens.enrol import EnrolScreen
 
+        if self.demos_recording:
+            self.notify("a recording is running: its keys drive the robot (escape ends it)", severity="warning")
+            return
         self.push_screen(EnrolScreen())
 
     def action_make_report(self) -> None:

@@ -140,6 +140,10 @@ def test_training_runs_the_cli_in_the_background_bundles_and_cancels(study) -> N
 
 
 async def _training(study) -> None:
+    from studyapp.blinding import unblind
+
+    # training names the methods it trains: in a study that blinds the experimenter it needs the study unblinded
+    unblind(study, "pilot study: policies trained here", actor="JS")
     synthetic.make_store(study.path / "tiny", n_episodes=2, n_steps=12, num_points=128, images=False)
     app = make_app(study)
     async with app.run_test(size=(80, 24)) as pilot:

@@ -18,6 +18,7 @@ def _report(study_dir):
     folder = study_dir / "reports" / "20260101T000000Z"
     folder.mkdir(parents=True)
     (folder / "report.md").write_text("# report\n", encoding="utf-8")
+    (folder / "BLINDED").write_text("codes\n", encoding="utf-8")  # the study blinds the experimenter
     (folder / "table_garments.md").write_text("| method | vest |\n|---|---|\n| A | 0.9 |\n", encoding="utf-8")
     ramp = np.linspace(0, 255, 64, dtype=np.uint8)
     red = np.zeros((48, 64, 3), np.uint8)
@@ -64,3 +65,22 @@ async def _figures(study, folder) -> None:
         await pilot.pause(0.2)
         assert image.image == folder / "fig_speed.png"
         assert drawn() == {(0, 0, 255)}
+
+
+def test_a_blinded_study_lists_only_blinded_reports(study) -> None:
+    from studyapp.reporting import BLINDED_MARKER
+
+    shown = _report(study.path)
+    hidden = study.path / "reports" / "20260102T000000Z"  # made by the CLI: names the methods
+    hidden.mkdir()
+    (hidden / "report.md").write_text("# Ours beats DP3\n", encoding="utf-8")
+    assert (shown / BLINDED_MARKER).is_file() and not (hidden / BLINDED_MARKER).exists()
+
+    async def go() -> list[str]:
+        app = StudyApp(study, operator="JS", simulated_backend=False)
+        async with app.run_test(size=(100, 40)) as pilot:
+            await pilot.press("r")
+            await pilot.pause(0.2)
+            return [p.name for p in app.screen.reports]
+
+    assert asyncio.run(go()) == [shown.name]
