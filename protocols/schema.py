@@ -252,7 +252,9 @@ class Blinding(_Model):
     @classmethod
     def _participant_always(cls, v: list[str]) -> list[str]:
         if "participant" not in v:
-            raise ValueError("the participant is always blinded; list 'participant' (and 'experimenter' if so)")
+            raise ValueError(
+                "the participant is always blinded; list 'participant' (and 'experimenter' if so)"
+            )
         if len(set(v)) != len(v):
             raise ValueError(f"lists someone twice: {v}")
         return v

@@ -238,7 +238,9 @@ class StudyApp(App):
         from studyapp.tui.screens.session import SessionScreen
 
         if self.demos_recording:
-            self.notify("a recording is running: its keys drive the robot (escape ends it)", severity="warning")
+            self.notify(
+                "a recording is running: its keys drive the robot (escape ends it)", severity="warning"
+            )
             return
         if self.trial_running:
             self.switch_mode("participants")  # the live view is on top of the session it belongs to
@@ -255,7 +257,9 @@ class StudyApp(App):
         from studyapp.tui.screens.enrol import EnrolScreen
 
         if self.demos_recording:
-            self.notify("a recording is running: its keys drive the robot (escape ends it)", severity="warning")
+            self.notify(
+                "a recording is running: its keys drive the robot (escape ends it)", severity="warning"
+            )
             return
         self.push_screen(EnrolScreen())
 
