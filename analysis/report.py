@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -595,8 +595,13 @@ def build_report(
     *,
     out_dir: Path | str,
     tau_sweep: pd.DataFrame | None = None,
+    appendix: Callable[[Document, Path], list[Path]] | None = None,
 ) -> Report:
-    """Write the whole report for one trial table into ``out_dir`` (created); return what was made."""
+    """Write the whole report for one trial table into ``out_dir`` (created); return what was made.
+
+    ``appendix(doc, out_dir)``: a caller's own last section (the study app adds each safety event's replay
+    figure), written into ``out_dir`` and added to the document before report.md and report.html are written;
+    it returns the files it wrote."""
     provenance = dict(provenance or {})
     trials = validate_trials(trials)
     if tau_sweep is not None:
@@ -628,6 +633,8 @@ def build_report(
     (out / "results.json").write_text(
         json.dumps(_stat_json(results), indent=2, sort_keys=True) + "\n", encoding="utf-8"
     )
+    if appendix is not None:
+        made.files += appendix(doc, out)
     (out / "report.md").write_text(doc.to_markdown(), encoding="utf-8")
     (out / "report.html").write_text(doc.to_html(out), encoding="utf-8")
     made.files += [out / "results.json", out / "report.md", out / "report.html"]

@@ -376,7 +376,9 @@ def study_layout(trials: pd.DataFrame, provenance: Mapping[str, Any] | None = No
         return _ordered(seen, known)
 
     reference = REFERENCE_METHOD if REFERENCE_METHOD in methods else methods[0]
-    if reference != REFERENCE_METHOD:
+    if provenance.get("blinded"):  # methods are codes: the reference is the first code, and no name is said
+        notes.append(f"blinded report: methods by their codes; contrasts are against the first code, {reference!r}")
+    elif reference != REFERENCE_METHOD:
         notes.append(f"no method {REFERENCE_METHOD!r}: contrasts are against {reference!r}")
     return StudyLayout(
         methods=tuple(methods),

@@ -53,7 +53,13 @@ def make_study_report(study_dir: Path, out: Path | None = None, *, blinded: bool
     tau_path = study_dir / "reports" / TAU_SWEEP_NAME
     try:
         tau = read_tau_sweep_csv(tau_path) if tau_path.is_file() else None
-        report = build_report(trials, provenance, out_dir=out, tau_sweep=tau)
+        report = build_report(
+            trials,
+            provenance,
+            out_dir=out,
+            tau_sweep=tau,
+            appendix=safety_replays(study_dir, blinded=blinded),
+        )
     except SchemaError as exc:
         raise UserError(str(exc)) from None
     if blinded:
@@ -62,6 +68,45 @@ def make_study_report(study_dir: Path, out: Path | None = None, *, blinded: bool
             encoding="utf-8",
         )
     return report
+
+
+def safety_replays(study_dir: Path, *, blinded: bool) -> Any:
+    """The report's last section: each safety event of the study with a link to its trial's replay figure (the
+    attempt with the event and any other attempt of its trial on one time axis), drawn by studyapp.replay. A
+    blinded report's figures keep the adaptation's details out, as the app does."""
+
+    def appendix(doc: Any, out: Path) -> list[Path]:
+        from studyapp.overview import overview
+        from studyapp.replay import open_trial
+        from studyapp.replay.figure import write_png
+        from studyapp.study.folders import open_study
+
+        with open_study(study_dir) as study:
+            events = overview(study).safety_events
+            if not events:
+                return []
+            doc.heading(2, "Safety events and their replays")
+            items, written = [], []
+            for e in events:
+                name = f"replays/a{e.attempt_id:06d}.png"
+                limit = f" (limit {e.limit:g})" if e.limit is not None else ""
+                value = f" {e.value:.1f}" if e.value is not None else ""
+                line = f"{e.label}: {e.kind.replace('_', ' ')}{value}{limit} at {e.t_s:.2f} s"
+                replays = open_trial(study, e.attempt_id)
+                if not replays:
+                    items.append(f"{line} (no recording to replay)")
+                    continue
+                (out / "replays").mkdir(exist_ok=True)
+                if not (out / name).exists():
+                    write_png(replays, out / name, engineering=not blinded)
+                    written.append(out / name)
+                items.append(f"{line}: replay {name}")
+            doc.bullets(items)
+            for path in written:
+                doc.image(f"replays/{path.name}", f"replay of attempt {int(path.stem[1:])}")
+            return written
+
+    return appendix
 
 
 def report_is_blinded(folder: Path) -> bool:

@@ -290,7 +290,8 @@ def add_synthetic_attempt(
     """A new attempt of `trial_id` in the study's store, its recording the synthetic one, as a trial leaves it:
     ``sealed`` (ended, its checksum in the store), ``interrupted`` (the runner died 60 % of the way through; the
     attempt is marked interrupted) or ``tampered`` (sealed, then a chunk changed). Returns the attempt id."""
-    from studyapp.study.attempts import finish_attempt, interrupt_attempt, start_attempt
+    from studyapp.attempt import AttemptEnd, SafetyRecord
+    from studyapp.study.attempts import conclude_attempt, interrupt_attempt, start_attempt
     from studyapp.study.schedule import schedule_rows
 
     if state not in ("sealed", "interrupted", "tampered"):
@@ -305,8 +306,19 @@ def add_synthetic_attempt(
         interrupt_recording(study.path / rel, 0.6 * trial.steps * TICKS_PER_STEP / CONTROL_RATE_HZ)
         interrupt_attempt(study, attempt_id, "synthetic: the runner died", actor=actor)
         return attempt_id
-    finish_attempt(study, attempt_id, termination_reason=trial.end, recording_path=rel, recording_sha256=sha,
-                   actor=actor)  # fmt: skip
+    safety = ()
+    if trial.end in (
+        "safety_force",
+        "safety_momentum",
+        "protective_stop",
+        "stall",
+    ):  # the supervisor's record
+        safety = (SafetyRecord(t_s=trial.steps * TICKS_PER_STEP / CONTROL_RATE_HZ, kind=trial.end, value=None,
+                               limit=None, message=f"synthetic {trial.end.replace('_', ' ')}"),)  # fmt: skip
+    end = AttemptEnd(
+        termination_reason=trial.end, recording_path=rel, recording_sha256=sha, safety_events=safety
+    )
+    conclude_attempt(study, attempt_id, end, actor=actor)
     if trial.end == "operator_stop" and study.protocol.spec.trials.operator_stop == "ask":
         from studyapp.study.attempts import record_stop
 
