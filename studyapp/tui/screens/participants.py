@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from typing import ClassVar
 
+from textual import work
 from textual.app import ComposeResult
 from textual.binding import Binding, BindingType
 from textual.screen import Screen
 from textual.widgets import DataTable, Header, Static
 
 from studyapp.study.participants import list_participants
-from studyapp.tui.guard import guarded
+from studyapp.tui.guard import describe
 from studyapp.tui.screens.enrol import EnrolScreen, WithdrawScreen
 from studyapp.tui.widgets import StopBar, StudyFooter
 
@@ -39,12 +40,23 @@ class ParticipantsScreen(Screen):
     def on_screen_resume(self) -> None:
         self.refresh_list()
 
-    @guarded
     def refresh_list(self, select: str | None = None) -> None:
+        self._read(select or self._selected())
+
+    @work(thread=True, exclusive=True, group="participants", exit_on_error=False)
+    def _read(self, keep: str | None) -> None:
+        # read off the UI thread (a PostgreSQL study may be a network away); drawn when it comes back
+        try:
+            people = list_participants(self.app.study)
+        except Exception as exc:
+            self.app.call_from_thread(self.notify, describe(exc), severity="error")
+            return
+        self.app.call_from_thread(self._draw, people, keep)
+
+    def _draw(self, people: list, keep: str | None) -> None:
         t = self.query_one(DataTable)
-        keep = select or self._selected()
         t.clear()
-        self.people = {p.pseudonym: p for p in list_participants(self.app.study)}
+        self.people = {p.pseudonym: p for p in people}
         for p in self.people.values():
             status = f"withdrawn: {p.withdrawal_reason}" if p.withdrawn else p.kind
             t.add_row(p.pseudonym, str(p.slot), p.sex, f"{p.height_cm:g}", f"{p.arm_length_cm:g}",
