@@ -6,7 +6,7 @@ whatever tells methods apart (the trajectory adaptation's details) behind an eng
 typed reason and is recorded (actor, time, reason) in the access log, as is every later view of the method key and
 every opening of the engineering panel: as REDCap's and Sealed Envelope's randomisation modules keep theirs.
 Headless: the app is a face over these; the CLI's reports and exports (the analyst's tools) reveal the mapping, as
-SPEC says reports do.
+docs/SPEC.md says reports do.
 """
 
 from __future__ import annotations

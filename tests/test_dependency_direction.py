@@ -1,4 +1,4 @@
-"""DESIGN.md's dependency direction, checked in fresh interpreters: what each package may not load."""
+"""docs/ARCHITECTURE.md's dependency direction, checked in fresh interpreters: what each package may not load."""
 
 from __future__ import annotations
 

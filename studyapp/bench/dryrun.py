@@ -126,7 +126,7 @@ def format_text(r: dict[str, Any]) -> str:
     lines = [
         f"bench dryrun: {r['trials_per_config']} trials of {r['protocol']} ({r['tier']} tier) per configuration",
         f"  machine: {m['platform']}, {m['cpus']} CPUs; reference (robust_laplacian, 1024 points) "
-        f"{m['reference_laplacian_1024_ms']:.1f} ms (SPEC: 17 ms)",
+        f"{m['reference_laplacian_1024_ms']:.1f} ms (docs/SPEC.md: 17 ms)",
     ]
     for c in r["configs"]:
         lines.append(

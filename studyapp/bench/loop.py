@@ -108,7 +108,7 @@ class _TimedExpert:
 
 
 def machine_reference_ms(repeats: int = 7) -> float:
-    """The median time of one fixed computation (robust_laplacian on 1024 seeded points; SPEC's table: 17 ms),
+    """The median time of one fixed computation (robust_laplacian on 1024 seeded points; docs/SPEC.md's table: 17 ms),
     measured in this process beside the loop's figures: this machine's speed varies up to 3x from day to day,
     so a figure is read against this one."""
     import time
@@ -220,7 +220,7 @@ def format_text(r: dict[str, Any]) -> str:
         f"bench loop: one trial of {r.method} on the {r.get('backend', 'sim')} backend ({r['tier']} tier in "
         f"simulation), {r['pacing']} pacing, weights: {r['weights']}",
         f"  machine: {m['platform']}, {m['cpus']} CPUs, torch threads {m['torch_threads']}; reference "
-        f"(robust_laplacian, 1024 points) {_f(m.get('reference_laplacian_1024_ms'), '.1f')} ms (SPEC: 17 ms)",
+        f"(robust_laplacian, 1024 points) {_f(m.get('reference_laplacian_1024_ms'), '.1f')} ms (docs/SPEC.md: 17 ms)",
         "  every rate and latency below is by the wall clock (perf_counter_ns); [sim] by the simulator's clock",
     ]
     runs = [r["baseline_thread"], r] if "baseline_thread" in r else [r]

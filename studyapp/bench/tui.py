@@ -160,7 +160,7 @@ def format_text(r: dict[str, Any]) -> str:
     lines = [
         f"bench tui: a real-time simulated {r.method} trial without the app and with its live view "
         f"({r['size']}, headless), {r['tier']} tier; machine reference "
-        f"{r['machine']['reference_laplacian_1024_ms']:.1f} ms (robust_laplacian, 1024 points; SPEC 17 ms)",
+        f"{r['machine']['reference_laplacian_1024_ms']:.1f} ms (robust_laplacian, 1024 points; docs/SPEC.md: 17 ms)",
         f"  {'figure':<22}{'without app':>14}{'with app':>14}{'ratio':>9}",
     ]
     for k in FIGURES:

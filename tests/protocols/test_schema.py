@@ -22,7 +22,7 @@ def test_canonical_protocol_encodes_the_paper() -> None:
     assert d.participants == 9
     assert sorted(d.garments) == ["shirt", "vest", "windbreaker"] and d.garments_per_participant == 2
     assert len(d.motions) == 6 and d.motions_per_participant == 2
-    assert len(d.methods) == 7 and "dp3_ta" in d.methods  # the seventh slot (SPEC.md)
+    assert len(d.methods) == 7 and "dp3_ta" in d.methods  # the seventh slot (docs/SPEC.md)
     assert d.participants * d.garments_per_participant * d.motions_per_participant * len(d.methods) == 252
     assert spec.phases.sequence == ["static_insertion", "motion"]
     assert spec.termination.stall_timeout_s == 5.0 and spec.termination.sim_max_steps == 500

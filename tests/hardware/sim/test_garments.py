@@ -13,7 +13,7 @@ def test_three_garments_with_different_sleeves_in_the_stable_mesh_range() -> Non
     lengths = [garment(n).sleeve_length_m for n in ("vest", "shirt", "windbreaker")]
     assert lengths == sorted(lengths) and len(set(lengths)) == 3
     for spec in GARMENTS.values():
-        # the SPEC's measurement: <= 320 vertices stay stable at 1/240 s; every opening clears a hand
+        # docs/SPEC.md's measurement: <= 320 vertices stay stable at 1/240 s; every opening clears a hand
         assert spec.n_vertices <= 320
         assert spec.opening_radius_m > 0.09
 
