@@ -177,7 +177,7 @@ def test_demo_opens_the_default_study_and_walks_the_session_flow(tmp_path: Path,
     assert code == 0
     where = tmp_path / "data" / "default-study"
     assert f"created the default study {where}" in out
-    assert "enrolled virtual participant P01" in out
+    assert "enrolled virtual participant P01" in out and "enrolled rehearsal participant P02" in out
     assert re.search(r"schedule: 252 trials in 9 slots; P01 has 28:", out)
     # 2 garments x 2 motions: four blocks, each running the seven methods under blinded letters
     blocks = re.findall(r"^  block (\d+): .* methods \(blinded\) ((?:[A-G] ?){7})$", out, re.M)
@@ -192,7 +192,10 @@ def test_demo_opens_the_default_study_and_walks_the_session_flow(tmp_path: Path,
     code, out, _ = run(capsys, "walkthrough", "--trials", "0")
     assert code == 0 and f"opened the study {where}" in out and "enrolled" not in out
     code, out, _ = run(capsys, "participant", "list", "--study", str(where), "--json")
-    assert [p["pseudonym"] for p in json.loads(out)] == ["P01"]
+    assert [(p["pseudonym"], p["simulated"], p["rehearsal"]) for p in json.loads(out)] == [
+        ("P01", True, False),
+        ("P02", True, True),
+    ]
 
 
 # ---------------------------------------------------------------------------------------------- checkpoints

@@ -87,12 +87,15 @@ SHOWN = {
 }
 
 
-@pytest.mark.parametrize("opened", list(OPENERS))
-@pytest.mark.parametrize("key", ["f2", "space"])
-def test_the_stop_works_under_whatever_is_open(virtual, opened, key) -> None:
-    if key == "space" and opened in ("palette", "correction dialog"):
-        pytest.skip("a text field has focus there: space types into it, F2 is the stop (tested with f2)")
+# space stops wherever no text field has focus; the palette and the correction dialog have one focused (space
+# types into it there: test_space_types_into_a_focused_text_field_and_f2_still_stops)
+CASES = [(opened, "f2") for opened in OPENERS] + [
+    (opened, "space") for opened in OPENERS if opened not in ("palette", "correction dialog")
+]
 
+
+@pytest.mark.parametrize(("opened", "key"), CASES)
+def test_the_stop_works_under_whatever_is_open(virtual, opened, key) -> None:
     async def go() -> None:
         app = sim_app(virtual)
         async with app.run_test(size=(80, 24)) as pilot:
