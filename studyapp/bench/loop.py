@@ -217,7 +217,7 @@ def _f(v: Any, fmt: str = ".1f") -> str:
 def format_text(r: dict[str, Any]) -> str:
     m = r["machine"]
     lines = [
-        f"bench loop: one trial of {r.method} on the {r.get('backend', 'sim')} backend ({r['tier']} tier in "
+        f"bench loop: one trial of {r['method']} on the {r.get('backend', 'sim')} backend ({r['tier']} tier in "
         f"simulation), {r['pacing']} pacing, weights: {r['weights']}",
         f"  machine: {m['platform']}, {m['cpus']} CPUs, torch threads {m['torch_threads']}; reference "
         f"(robust_laplacian, 1024 points) {_f(m.get('reference_laplacian_1024_ms'), '.1f')} ms (docs/SPEC.md: 17 ms)",

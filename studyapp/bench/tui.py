@@ -17,11 +17,13 @@ import argparse
 import asyncio
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 from studyapp.bench.loop import STATIC_PROTOCOL, machine_reference_ms
 
+DRAWING_BUDGET = 0.05  # of one core: what the live view may take from a two-core machine's control loop
 FIGURES = (
     "control_rate_hz",
     "late_tick_fraction",
@@ -102,10 +104,10 @@ def _trial(args: argparse.Namespace, *, with_app: bool, size: tuple[int, int]) -
         with study:
             enrol_virtual_participants(study, actor="bench")
             row = next(r for r in schedule_rows(study, "P01") if r.method == "ours")
-            drawn = None
+            app_figures: dict[str, Any] = {"telemetry_drawn": None, "ui_cpu_share": None}
             if with_app:
                 person = participant_record(study, "P01")
-                result, drawn = asyncio.run(_in_app(study, row, person, args.tier, size))
+                result, app_figures = asyncio.run(_in_app(study, row, person, args.tier, size))
             else:
                 result = _without_app(study, row, args.tier)
     loop = result.loop
@@ -114,7 +116,9 @@ def _trial(args: argparse.Namespace, *, with_app: bool, size: tuple[int, int]) -
         "termination_reason": result.termination_reason,
         "ticks": loop.get("ticks"),
         "wall_s": loop.get("wall_s"),
-        "telemetry_drawn": drawn,  # samples the live view applied and drew (None: no app)
+        # samples the live view applied and drew, and the share of one core the app's own thread used while the
+        # trial ran (drawing and handling events; None without the app)
+        **app_figures,
         **{k: loop.get(k) for k in FIGURES},
     }
 
@@ -142,14 +146,30 @@ async def _in_app(
     try:
         async with app.run_test(size=size) as pilot:
             screen = LiveTrialScreen(row, person)
+            ui0, t0 = _ui_cpu_s(), time.perf_counter()
             await app.push_screen(screen)
             while not screen.done:
                 await pilot.pause(0.1)
+            drawing = (_ui_cpu_s() - ui0) / max(time.perf_counter() - t0, 1e-9)
             if screen.error:
                 raise RuntimeError(f"the app's trial failed: {screen.error}")
-            return screen.result, screen.state.telemetry_samples
+            return screen.result, {"telemetry_drawn": screen.state.telemetry_samples, "ui_cpu_share": drawing}
     finally:
         app.close_session()
+
+
+def _ui_cpu_s() -> float:
+    """CPU seconds the app's own thread (Textual's, the main thread: composing, rendering, handling events) has
+    used; the runner's worker thread and the child processes are not in it."""
+    import threading
+
+    import psutil
+
+    me = threading.main_thread().native_id
+    for t in psutil.Process().threads():
+        if t.id == me:
+            return t.user_time + t.system_time
+    return 0.0
 
 
 def _f(v: Any, fmt: str = ".2f") -> str:
@@ -158,7 +178,7 @@ def _f(v: Any, fmt: str = ".2f") -> str:
 
 def format_text(r: dict[str, Any]) -> str:
     lines = [
-        f"bench tui: a real-time simulated {r.method} trial without the app and with its live view "
+        f"bench tui: a real-time simulated {r['method']} trial without the app and with its live view "
         f"({r['size']}, headless), {r['tier']} tier; machine reference "
         f"{r['machine']['reference_laplacian_1024_ms']:.1f} ms (robust_laplacian, 1024 points; docs/SPEC.md: 17 ms)",
         f"  {'figure':<22}{'without app':>14}{'with app':>14}{'ratio':>9}",
@@ -167,6 +187,12 @@ def format_text(r: dict[str, Any]) -> str:
         lines.append(
             f"  {k:<22}{_f(r['mean_without_app'].get(k)):>14}{_f(r['mean_with_app'].get(k)):>14}"
             f"{_f(r['ratio_app_to_without'].get(k)):>9}"
+        )
+    shares = [run["ui_cpu_share"] for run in r["runs"] if run.get("ui_cpu_share") is not None]
+    if shares:
+        lines.append(
+            f"  the app's own thread (drawing, events) used {max(shares):.1%} of a core at most while the trial ran"
+            f" (budget {DRAWING_BUDGET:.0%})"
         )
     lines.append(f"  ({len(r['runs']) // 2} pair(s) of runs, alternated; --json for each run)")
     return "\n".join(lines)
