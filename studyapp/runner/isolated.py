@@ -4,6 +4,11 @@ nor a cloud being registered ever holds the control loop's GIL or its core.
 The real-time loop hands each observation to a worker thread that only sends it down a pipe and waits
 (``recv`` releases the GIL); the network runs in a spawned child with its own interpreter and torch threads.
 The child loads the checkpoint itself, so nothing but arrays crosses the pipe.
+
+A child can die under a running trial (killed, out of memory). Neither class then raises into the control
+loop's tick: each says so through ``fault()`` (checked by the loop every cycle: the robot is stopped in that
+cycle and the trial ends as a device fault naming the process), and a call on a dead child raises
+:class:`ChildProcessDied` only where a caller waits for an answer (a chunk, a new trial).
 """
 
 from __future__ import annotations
@@ -58,6 +63,28 @@ def _messages(conn: Any) -> Iterator[tuple]:
         if msg[0] == "stop":
             return
         yield msg
+
+
+class ChildProcessDied(RuntimeError):
+    """A child process a trial depends on is gone (killed, crashed, out of memory); the message names it."""
+
+
+def _death(proc: Any, what: str) -> str:
+    """What became of a child, in words: "the inference process (policy-ours, pid 123) died: killed by SIGKILL"."""
+    proc.join(timeout=0.05)  # reap it, so its exit code is known (a dead child is reaped at once)
+    code = proc.exitcode
+    if code is None:
+        how = "stopped answering"
+    elif code < 0:
+        try:
+            import signal
+
+            how = f"died: killed by {signal.Signals(-code).name}"
+        except ValueError:
+            how = f"died: killed by signal {-code}"
+    else:
+        how = f"died (exit status {code})"
+    return f"the {what} process ({proc.name}, pid {proc.pid}) {how}"
 
 
 def _stop(conn: Any, proc: Any) -> None:
@@ -118,20 +145,52 @@ class ProcessPolicy:
         seed: int = 0,
         niceness: int = 0,
         timeout_s: float = 120.0,
+        answer_timeout_s: float = 30.0,
     ):
         self._conn, self._proc = _spawn(
             _serve, (checkpoint, method, threads, seed, niceness), f"policy-{method}"
         )
-        if not self._conn.poll(timeout_s):
-            self.close()
-            raise RuntimeError(f"the inference process for {method} did not start within {timeout_s:g} s")
-        kind, _ = self._conn.recv()
+        self.answer_timeout_s = answer_timeout_s  # a chunk takes < 0.1 s; a child this slow is hung
+        self._failure: str | None = None
+        try:
+            ready = self._conn.poll(timeout_s)
+            kind = self._conn.recv()[0] if ready else None
+        except (EOFError, OSError):
+            kind = "died"
         if kind != "ready":
-            raise RuntimeError(f"the inference process for {method} failed to start")
+            self.close()
+            why = "did not start within" if kind is None else "failed to start"
+            raise RuntimeError(
+                f"the inference process for {method} {why}"
+                + (f" {timeout_s:g} s" if kind is None else f" ({_death(self._proc, 'inference')})")
+            )
+
+    def fault(self) -> str | None:
+        """Why this child can answer no more (it died), or None. Cheap (a non-blocking wait on the child):
+        the control loop asks every cycle."""
+        if self._failure is None and not self._proc.is_alive():
+            self._failure = _death(self._proc, "inference")
+        return self._failure
+
+    def _ask(self, *msg: Any) -> tuple:
+        """Send a message and wait for the child's answer; ChildProcessDied when it cannot come."""
+        if self.fault() is not None:
+            raise ChildProcessDied(self._failure)
+        try:
+            self._conn.send(msg)
+            if not self._conn.poll(self.answer_timeout_s):
+                self._failure = (
+                    f"the inference process ({self._proc.name}, pid {self._proc.pid}) did not answer "
+                    f"within {self.answer_timeout_s:g} s"
+                )
+                raise ChildProcessDied(self._failure)
+            return self._conn.recv()
+        except (EOFError, OSError):  # the pipe broke: the child is gone
+            self._failure = _death(self._proc, "inference")
+            raise ChildProcessDied(self._failure) from None
 
     def reset(self, seed: int | None = None) -> None:
-        self._conn.send(("reset", seed))
-        self._conn.recv()
+        self._ask("reset", seed)
 
     def predict_poses(
         self,
@@ -140,8 +199,7 @@ class ProcessPolicy:
         image: np.ndarray | None = None,
         history: list[tuple] | None = None,
     ):
-        self._conn.send(("predict", np.ascontiguousarray(points_base), T_base_tcp, image, history))
-        kind, value = self._conn.recv()
+        kind, value = self._ask("predict", np.ascontiguousarray(points_base), T_base_tcp, image, history)
         if kind == "error":
             raise RuntimeError(f"inference process: {value}")
         return value
@@ -265,6 +323,7 @@ class ProcessAdapter:
         self.config = config if config is not None else AdapterConfig()  # what the child runs, for the record
         self._conn, self._proc = _spawn(_serve_adapter, (self.config, niceness, num_points), "adaptation")
         self.timeout_s = timeout_s
+        self._failure: str | None = None  # why the child can answer no more (see fault())
         self._outstanding = 1  # replies not yet read: the "ready"
         self._generation = 0
         self._next_key = 0
@@ -284,10 +343,28 @@ class ProcessAdapter:
         # waiting (the newest won), corrections taken, and corrections dropped (an older chunk's reference)
         self.counts = dict.fromkeys(("clouds", "handed", "superseded", "corrections", "dropped"), 0)
 
+    def fault(self) -> str | None:
+        """Why this child can answer no more (it died), or None. Cheap (a non-blocking wait on the child):
+        the control loop asks every cycle."""
+        if self._failure is None and not self._proc.is_alive():
+            self._failure = _death(self._proc, "adaptation")
+        return self._failure
+
+    def _lost(self) -> ChildProcessDied:
+        if self._failure is None:
+            self._failure = _death(self._proc, "adaptation")
+        return ChildProcessDied(self._failure)
+
     def _receive(self) -> tuple:
-        if not self._conn.poll(self.timeout_s):
+        if self._failure is not None:
+            raise ChildProcessDied(self._failure)
+        try:
+            answered = self._conn.poll(self.timeout_s)
+            msg = self._conn.recv() if answered else None
+        except (EOFError, OSError):  # the pipe broke: the child is gone
+            raise self._lost() from None
+        if msg is None:
             raise RuntimeError(f"the adaptation process did not answer within {self.timeout_s:g} s")
-        msg = self._conn.recv()
         self._outstanding -= 1
         if msg[0] == "error":
             self._in_flight.clear()
@@ -301,8 +378,18 @@ class ProcessAdapter:
         return msg
 
     def _send(self, *msg: Any) -> None:
-        self._conn.send(msg)
+        if self._failure is not None:
+            raise ChildProcessDied(self._failure)
+        try:
+            self._conn.send(msg)
+        except (EOFError, OSError):
+            raise self._lost() from None
         self._outstanding += 1
+
+    def _held(self) -> tuple[np.ndarray, dict[str, Any]]:
+        """The child is gone: the last correction it gave, held (the loop ends the trial in this cycle, or
+        goes on without the adaptation where the protocol says so)."""
+        return self._T, {**self._diag, "fresh": False, "async": True, "held": True, "lost": self._failure}
 
     def start_trial(self, shoulder_base_m: np.ndarray) -> ProcessAdapter:
         """A fresh adapter in the child for a new trial (its shoulder source); waits for what is in flight."""
@@ -353,7 +440,10 @@ class ProcessAdapter:
         self._observed.append((key, points_base))  # the caller's object: set_reference finds it by identity
         del self._observed[:-4]  # a chunk is accepted or dropped long before four more are requested
         sent_at = time.perf_counter()
-        self._send("observe", self._generation, key, np.ascontiguousarray(points_base), t_s, sent_at)
+        try:
+            self._send("observe", self._generation, key, np.ascontiguousarray(points_base), t_s, sent_at)
+        except ChildProcessDied:
+            return  # never raised into a tick: fault() says it
         self._in_flight.add(sent_at)
         self.counts["handed"] += 1
         if frame is not None:
@@ -368,22 +458,31 @@ class ProcessAdapter:
         if key is None:  # not announced by observe(): announce it now (the child estimates it first)
             self.observe(points_base, t_s=t_s)
             key = self._observed[-1][0]
+        try:
+            self._send("reference", self._generation + 1, key)
+        except ChildProcessDied:  # fault() says why; a new chunk's own observation needs no correction
+            self._T, self._diag = np.eye(4), {}
+            return
         self._generation += 1
-        self._send("reference", self._generation, key)
         self._T, self._diag, self._fresh = np.eye(4), {}, False
 
     def correction(
         self, points_base: np.ndarray, t_s: float | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        self._drain()
-        if points_base is not self._last_cloud:  # a new cloud: it waits for the child (newest wins)
-            self.counts["clouds"] += 1
-            self.counts["superseded"] += self._waiting is not None
-            self._last_cloud = self._waiting = points_base
-            self._waiting_t = t_s
-        self._send_waiting()
-        if self.wait:
-            self._drain(block=True)
+        if self._failure is not None:
+            return self._held()
+        try:
+            self._drain()
+            if points_base is not self._last_cloud:  # a new cloud: it waits for the child (newest wins)
+                self.counts["clouds"] += 1
+                self.counts["superseded"] += self._waiting is not None
+                self._last_cloud = self._waiting = points_base
+                self._waiting_t = t_s
+            self._send_waiting()
+            if self.wait:
+                self._drain(block=True)
+        except ChildProcessDied:
+            return self._held()
         fresh, self._fresh = self._fresh, False
         return self._T, {**self._diag, "fresh": fresh, "async": True}
 

@@ -80,7 +80,11 @@ def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, i
     def load(method: str, checkpoint: Path | None = None) -> LoadedMethod:
         """``checkpoint``: a file already resolved (a sweep's driver resolved it against the study)."""
         if method in cache:
-            return cache[method]
+            dead = getattr(cache[method].policy, "fault", lambda: None)()
+            if dead is None:
+                return cache[method]
+            # its inference process died (a trial ended on it as a device fault): the next trial gets a new one
+            cache.pop(method).policy.close()
         from policies.methods import method_config
         from policies.policy import Policy
 

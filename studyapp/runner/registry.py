@@ -32,8 +32,8 @@ def make_backend(name: str, **kwargs: Any):  # -> TrialBackend
 
 def make_adapter_factory(*, isolate: bool = False):  # -> AdapterFactory
     """The trajectory adapter of each trial, its shoulder source from the backend. ``isolate`` (real time):
-    one adaptation process for the session, restarted for every trial (studyapp.runner.isolated); close the
-    factory when done."""
+    one adaptation process for the session, restarted for every trial (studyapp.runner.isolated), and
+    started anew where the last one died; close the factory when done."""
     from studyapp.runner.sim_backend import adapter_for_scenario
 
     return IsolatedAdapters() if isolate else adapter_for_scenario
@@ -51,6 +51,8 @@ class IsolatedAdapters:
 
         if self._adapter is not None and config is not None and self._adapter.config != config:
             self.close()  # the child runs the configuration it was started with: start one with this one
+        if self._adapter is not None and self._adapter.fault() is not None:
+            self.close()  # it died under an earlier trial (that trial ended as a device fault): a new one
         if self._adapter is None:
             self._adapter = ProcessAdapter(config, num_points=self.num_points)
         return self._adapter.start_trial(backend.shoulder_estimate_base())
