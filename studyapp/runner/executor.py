@@ -164,11 +164,17 @@ class TrialExecutor:
         self.settings = settings or LoopSettings()
         self.on_event = on_event or (lambda e: None)
         spec = protocol.spec
+        # A protocol may set how long the camera or the robot may stay silent before a device fault
+        # ([termination] device_timeout_s) and whether a trial goes on without the adaptation when its process
+        # dies ([control] on_adaptation_fault = "end" | "continue"); left out: 0.5 s, and the trial ends.
+        device_timeout_s = getattr(spec.termination, "device_timeout_s", None)
         self.limits = SafetyLimits(
             max_joint_momentum_kgms=spec.safety.max_joint_momentum_kgms,
             max_tool_force_n=spec.safety.max_tool_force_n,
             stall_timeout_s=spec.termination.stall_timeout_s,
+            **({"device_timeout_s": device_timeout_s} if device_timeout_s is not None else {}),
         )
+        self.on_adaptation_fault = getattr(spec.control, "on_adaptation_fault", None) or "end"
         self.control = spec.control
         self.end_on_invalid_contact = spec.termination.end_on_invalid_contact
 
@@ -349,6 +355,7 @@ class TrialExecutor:
             telemetry_every=st.telemetry_every,
             use_adaptation=loaded.use_adaptation,
             timing=TimingRules.of(self.protocol.spec, use_adaptation=loaded.use_adaptation),
+            on_adaptation_fault=self.on_adaptation_fault,
         )
 
     @staticmethod

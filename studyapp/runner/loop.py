@@ -38,7 +38,7 @@ from studyapp.runner.events import (
     SafetyStop,
     Telemetry,
 )
-from studyapp.runner.safety import SafetySample, SafetySupervisor
+from studyapp.runner.safety import SafetySample, SafetySupervisor, SafetyVerdict
 from studyapp.runner.timing import TimingRules
 
 TICK_PARTS = ("sense", "safety", "control", "record", "truth", "advance")
@@ -66,6 +66,9 @@ class LoopState:
     state: RobotSample | None = None
     frame: CameraSample | None = None
     frame_wall_ns: int = 0  # when the current frame was sensed
+    camera_silent: bool = False  # the backend has no current frame this tick (the camera stopped delivering)
+    holding: bool = False  # the robot is held (stopped) until the camera delivers again
+    adaptation_lost: str | None = None  # the adaptation died and the protocol lets the trial go on without it
     sampled: np.ndarray | None = None  # the current frame's observation cloud (FPS), when computed
     last_frame_s: float | None = None
     last_state_s: float | None = None
@@ -241,6 +244,7 @@ class ChunkSource:
         self.dt_action_s = dt_action_s
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference") if realtime else None
         self._pending: Future | None = None
+        self.failure: str | None = None  # the policy failed under a request (its process died, it raised)
         self._pending_obs: tuple[float, np.ndarray, float] | None = None  # request time, cloud, its exposure
         keep = max(1, round((self.obs_steps - 1) * dt_action_s * rate_hz) + 2)
         self._recent: collections.deque[tuple[float, np.ndarray, np.ndarray, np.ndarray | None]] = (
@@ -281,14 +285,29 @@ class ChunkSource:
         """A chunk the worker has finished: (request time, cloud, cloud time, poses, latency ms), or None."""
         if self._pending is None or not self._pending.done():
             return None
-        poses, latency_ms = self._pending.result()
+        try:
+            poses, latency_ms = self._pending.result()
+        except Exception as exc:  # never raised into the tick: fault() says it, and the trial ends on it
+            self._pending = None
+            self.failure = str(exc) if str(exc).startswith("the ") else f"the policy failed: {exc!r}"
+            return None
         assert self._pending_obs is not None
         self._pending = None
         return (*self._pending_obs, poses, latency_ms)
 
+    def fault(self) -> str | None:
+        """Why no chunk can come any more (the policy's process died, or it failed under a request), or None."""
+        return self.failure or _fault_of(self.policy)
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _fault_of(part: Any) -> str | None:
+    """A part's own report that it can no longer work (studyapp.runner.isolated: its child process died)."""
+    fault = getattr(part, "fault", None)
+    return fault() if callable(fault) else None
 
 
 def timed_predict(
@@ -375,6 +394,7 @@ class ControlLoop:
         telemetry_every: int,
         use_adaptation: bool,
         timing: TimingRules | None = None,
+        on_adaptation_fault: str = "end",  # "end": a device fault; "continue": on without TA (recorded)
     ) -> None:
         self.trial_id = trial_id
         self.b = backend
@@ -390,6 +410,7 @@ class ControlLoop:
         self.n_obs = observation_points
         self.telemetry_every = telemetry_every
         self.use_adaptation = use_adaptation
+        self.on_adaptation_fault = on_adaptation_fault
         self.timing = timing if realtime else None  # lockstep trials are not judged on their rates
         self.async_ta = bool(getattr(controller.adapter, "asynchronous", False))
         if self.async_ta:
@@ -473,6 +494,9 @@ class ControlLoop:
         s = self.s
         s.state = self.b.robot_state()
         frame = self.b.camera_frame()
+        s.camera_silent = frame is None
+        if frame is not None:
+            s.holding = False
         if frame is not None and frame is not s.frame:
             s.frame, s.last_frame_s, s.frame_wall_ns = frame, s.now_s, time.perf_counter_ns()
             # One FPS per new frame (the policy still gets the raw frame and crops/samples it itself exactly
@@ -496,6 +520,8 @@ class ControlLoop:
             verdict = self.supervisor.device_check(
                 s.now_s, s.last_frame_s, s.last_state_s if s.state is not None else None
             )
+        if verdict is None:
+            verdict = self.check_processes()
         if verdict is None and s.state is not None:
             force = float(np.linalg.norm(s.state.tool_force_n))
             s.peak_force_n = max(s.peak_force_n, force)
@@ -523,6 +549,23 @@ class ControlLoop:
         self.on_event(SafetyStop.of(self.trial_id, record))
         return True
 
+    def check_processes(self) -> SafetyVerdict | None:
+        """A process the trial depends on is gone (the policy's or the adaptation's child: killed, out of
+        memory), checked every cycle: a device fault naming it, the robot stopped in this cycle. Where the
+        protocol lets a trial go on without the adaptation, its loss switches TA off instead (recorded)."""
+        s = self.s
+        problem = self.chunks.fault()
+        if problem is None and s.adaptation_lost is None:
+            problem = _fault_of(self.controller.adapter)
+            if problem is not None and self.on_adaptation_fault == "continue":
+                # The dead adapter stays in place: it holds its last correction to the current chunk's end and
+                # gives none to the next (a chunk's own observation needs none), so the target never jumps.
+                s.adaptation_lost, problem = problem, None
+                self.rec.event("adaptation_lost", s.now_s, message=s.adaptation_lost, trial_goes_on=True)
+        if problem is None:
+            return None
+        return SafetyVerdict(kind="device_fault", value=None, limit=None, t_s=s.now_s, message=problem)
+
     def check_operator_stop(self) -> bool:
         if not self.stop.is_set():
             return False
@@ -540,6 +583,8 @@ class ControlLoop:
 
     def request_chunk(self) -> None:
         s, c = self.s, self.controller
+        if s.camera_silent:  # never a chunk from an observation the camera no longer delivers
+            return
         if self.chunks.busy or s.frame is None or s.state is None or not c.wants_chunk(s.now_s):
             return
         c.mark_requested(s.now_s)
@@ -554,6 +599,9 @@ class ControlLoop:
     def command(self) -> None:
         """The controller's target for now (the chunk's action, corrected by the adaptation), sent."""
         s = self.s
+        if s.camera_silent:
+            self.hold()
+            return
         t_ta = time.perf_counter_ns()
         frame = s.frame
         cloud = frame.points_base if self.async_ta and frame is not None else s.sampled
@@ -562,8 +610,23 @@ class ControlLoop:
         s.last_command = cmd
         self._sent = self.b.send_target(cmd.T_base_target) if cmd.T_base_target is not None else None
 
+    def hold(self) -> None:
+        """The stale-observation rule: while the camera delivers no current frame nothing is commanded (no
+        chunk's action, no correction of one), and the robot is stopped where it is, once; the device check
+        ends the trial when the silence outlasts its timeout, and a frame that comes back first resumes it."""
+        s, c = self.s, self.controller
+        if not s.holding:
+            self.b.stop_robot()
+            s.holding = True
+            self.rec.event("observation_stale", s.now_s, last_frame_s=s.last_frame_s)
+        c.stats["commands"] += 1
+        c.stats["stale_commands"] += 1
+        s.last_command = Command(None, None, -1.0, np.eye(4), {"stale": True})
+        s.correction = "stale" if self.use_adaptation else "off"
+        self._sent = None
+
     def _correction_state(self, cmd: Command, t_ta_ns: int) -> CorrectionState:
-        if not self.use_adaptation:
+        if not self.use_adaptation or self.s.adaptation_lost is not None:
             return "off"
         if cmd.T_base_target is None:
             return "stale"
@@ -704,6 +767,8 @@ class ControlLoop:
             if sim_s > 0 and self.use_adaptation
             else None,
         }
+        if s.adaptation_lost is not None:
+            out["adaptation_lost"] = s.adaptation_lost
         counts = getattr(c.adapter, "counts", None) if self.async_ta else None
         if (
             counts is not None
