@@ -12,8 +12,10 @@ from ur_rtde's docstrings and the UR dashboard server's manual:
 - ``setWatchdog``/``kickWatchdog`` return True; ``initPeriod``/``waitPeriod`` pace the loop by the wall clock;
 - ``getActualMomentum`` is the controller's figure, ``getSafetyMode`` 1 (normal) or 3 (protective stop).
 
-Robots are looked up by host in ``ROBOTS`` (created on first use); ``UNREACHABLE`` hosts refuse to connect and
-``CONTROL_FAILS`` hosts connect the receive interface but not the control one. Every interface opened is
+Robots are looked up by host in ``ROBOTS`` (created on first use); ``UNREACHABLE`` hosts refuse to connect,
+``CONTROL_FAILS`` hosts connect the receive interface but not the control one, and a ``REFUSES_SERVO_AFTER_S``
+host's ``servoL`` returns False from that long after its first accepted one on (the controller refusing a
+target; module constants, so a servo process sees them too). Every interface opened is
 counted in ``OPEN`` so a test can see a leak.
 """
 
@@ -27,6 +29,7 @@ import numpy as np
 
 UNREACHABLE: set[str] = {"10.0.0.99"}
 CONTROL_FAILS: set[str] = {"10.0.0.98"}
+REFUSES_SERVO_AFTER_S: dict[str, float] = {"10.0.0.97": 1.5}
 OPEN: dict[str, int] = {"control": 0, "receive": 0}
 
 
@@ -43,6 +46,10 @@ class FakeRobot:
         self.script_running = True
         self.unlock_after_s = 5.0
         self.servo_log: list[tuple[float, list[float]]] = []  # (time.monotonic(), pose) per accepted servoL
+        self.refuse_after_s: float | None = (
+            None  # servoL returns False this long after the first accepted one
+        )
+        self.refused = 0
         self.calls: list[str] = []
         self.t0 = time.monotonic()
 
@@ -55,7 +62,10 @@ ROBOTS: dict[str, FakeRobot] = {}
 
 
 def robot(host: str) -> FakeRobot:
-    return ROBOTS.setdefault(host, FakeRobot())
+    if host not in ROBOTS:
+        ROBOTS[host] = FakeRobot()
+        ROBOTS[host].refuse_after_s = REFUSES_SERVO_AFTER_S.get(host)
+    return ROBOTS[host]
 
 
 class RTDEReceiveInterface:
@@ -145,6 +155,13 @@ class RTDEControlInterface:
         r = self._r
         with r.lock:
             if r.protective or r.emergency or not r.script_running or not self._connected:
+                return False
+            if (
+                r.refuse_after_s is not None
+                and r.servo_log
+                and time.monotonic() - r.servo_log[0][0] > r.refuse_after_s
+            ):
+                r.refused += 1
                 return False
             r.pose = [float(x) for x in pose]
             r.servo_log.append((time.monotonic(), list(r.pose)))
