@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -54,18 +55,33 @@ def test_run_refuses_before_writing(study_dir, capsys, participant, code, messag
     assert _files(study_dir) == before
 
 
-def test_run_is_real_time_and_ctrl_c_is_the_operator_stop(study_dir) -> None:
-    """One trial of P01 through the CLI in a subprocess: real-time pacing with the network and the adaptation
-    in their own processes; SIGINT (Ctrl-C) mid-trial stops the robot and records an operator stop."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(
+def _under_way(study_dir: Path, line: str, timeout_s: float = 120.0) -> int:
+    """The attempt a `trial N: method X (attempt id K) ...` line announced, once its recording holds a first
+    whole chunk of telemetry (the trial is running, not starting); its attempt id."""
+    attempt = int(re.search(r"attempt id (\d+)", line).group(1))
+    telemetry = study_dir / f"recordings/a{attempt:06d}/telemetry"
+    deadline = time.monotonic() + timeout_s
+    while not (telemetry.is_dir() and any(telemetry.glob("*.npz"))):
+        assert time.monotonic() < deadline, f"attempt {attempt} recorded no telemetry in {timeout_s:g} s"
+        time.sleep(0.05)
+    return attempt
+
+
+def _start_run(study_dir: Path) -> subprocess.Popen:
+    return subprocess.Popen(
         [*STUDYAPP, "run", "--study", str(study_dir), "--participant", "P01", "--limit", "1"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
-        env=env,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
         start_new_session=True,  # its own process group, as a terminal's foreground job: SIGINT reaches all
     )
+
+
+def test_run_is_real_time_and_ctrl_c_is_the_operator_stop(study_dir) -> None:
+    """One trial of P01 through the CLI in a subprocess: real-time pacing with the network and the adaptation
+    in their own processes; SIGINT (Ctrl-C) mid-trial stops the robot and records an operator stop."""
+    proc = _start_run(study_dir)
     lines = []
     try:
         deadline = time.monotonic() + 240
@@ -73,7 +89,7 @@ def test_run_is_real_time_and_ctrl_c_is_the_operator_stop(study_dir) -> None:
         for line in proc.stdout:
             lines.append(line)
             if line.lstrip().startswith("trial ") and "method" in line:
-                time.sleep(3.0)  # the trial is under way (its attempt exists from this line on)
+                _under_way(study_dir, line)
                 os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
                 break
             assert time.monotonic() < deadline, "".join(lines)
@@ -84,15 +100,56 @@ def test_run_is_real_time_and_ctrl_c_is_the_operator_stop(study_dir) -> None:
     text = "".join(lines) + out
     assert proc.returncode == 0, text
     assert "ended: operator_stop" in text and "Traceback" not in text
+    assert "waits for the operator's word: studyapp outcome stop" in text
     with open_study(study_dir) as study, study.read() as s:
         a = s.scalars(select(Attempt)).one()
-        assert a.termination_reason == "operator_stop" and a.status == "completed"
+        # the canonical protocol asks the operator why (operator_stop = "ask"); without a terminal it waits
+        assert a.termination_reason == "operator_stop" and a.status == "stopped"
         rec = read_recording(study.path / a.recording_path)
     assert rec["sealed"] and rec["meta"]["pacing"] == "realtime"
     loop = rec["summary"]["loop"]
     assert loop["clock"].startswith("wall") and loop["ticks"] > 30
     # stopped soon after the signal, by both clocks (the robot halts in the cycle it arrives in)
     assert loop["wall_s"] < 6.0 and rec["summary"]["duration_s"] < 6.0
+
+
+def test_a_kill_9_of_the_runs_child_processes_ends_the_trial_as_a_device_fault(study_dir) -> None:
+    """kill -9 of the network's and the adaptation's processes mid-trial: the command goes on (no traceback),
+    the robot is stopped, the attempt ends as a device fault naming the process, its recording sealed."""
+    import psutil
+
+    proc = _start_run(study_dir)
+    lines: list[str] = []
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+            if line.lstrip().startswith("trial ") and "method" in line:
+                _under_way(study_dir, line)
+                children = [
+                    c
+                    for c in psutil.Process(proc.pid).children()
+                    if "spawn_main" in " ".join(c.cmdline())
+                    and "resource_tracker" not in " ".join(c.cmdline())
+                ]
+                assert children, "the run has no child processes"
+                for c in children:  # the network's (and, for a TA method, the adaptation's)
+                    os.kill(c.pid, signal.SIGKILL)
+                break
+        out, _ = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    text = "".join(lines) + out
+    assert proc.returncode == 0, text
+    assert "ended: device_fault" in text and "Traceback" not in text and "EOFError" not in text
+    with open_study(study_dir) as study, study.read() as s:
+        a = s.scalars(select(Attempt)).one()
+        assert a.termination_reason == "device_fault" and a.recording_sha256 is not None
+        (details,) = [e.details_json for e in a.safety_events]
+        rec = read_recording(study.path / a.recording_path)
+    assert "process" in details and "SIGKILL" in details
+    assert rec["sealed"] and rec["summary"]["termination_reason"] == "device_fault"
 
 
 def test_bench_loop_json_reports_wall_clock_figures(capsys) -> None:
