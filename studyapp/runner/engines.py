@@ -2,10 +2,13 @@
 
 The driver (:func:`run_sweep`) alone writes the study store. For each trial it checks the method's checkpoint
 (a missing one leaves the trial pending, nothing written), opens the attempt and holds its lock while a worker
-runs it, then lays the returned recording into the study folder, checks it against its manifest and commits the
-end. A worker runs :func:`studyapp.runner.worker.execute_job`, the one trial function of every engine, which
-loads no store code. A worker lost mid-trial (killed, out of memory, its node gone) costs only what it was
-running: the driver marks the attempt interrupted, keeps it, and runs the trial again as a new attempt (once).
+runs it, then checks the recording against its manifest and commits the end. A worker runs
+:func:`studyapp.runner.worker.execute_job`, the one trial function of every engine, which loads no store code.
+Workers on this machine (this process, the local pool, a local Ray instance) write each recording in place,
+into the study folder; a Ray cluster's workers write a scratch folder and hand the recording back, and the
+driver lays it into place. A worker lost mid-trial (killed, out of memory, its node gone) costs only what it
+was running: the driver brings home what it can reach of the partial recording, marks the attempt interrupted,
+keeps it, and runs the trial again as a new attempt (once).
 
 Results do not depend on which worker ran what: each trial resets the simulator to its scenario and the
 policy's sampler to the condition's seed, and lockstep pacing makes the world wait for the computation.
@@ -13,6 +16,7 @@ policy's sampler to the condition's seed, and lockstep pacing makes the world wa
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
 import shutil
@@ -26,7 +30,7 @@ from typing import Any
 from studyapp.errors import StateError
 from studyapp.runner.executor import PreflightError
 from studyapp.runner.trial import AttemptResult, commit_execution, plan_trial
-from studyapp.runner.worker import JobResult, TrialJob, _executors, execute_job
+from studyapp.runner.worker import JobResult, TrialJob, _executors, collect_leftover, execute_job
 from studyapp.study.attempts import interrupt_attempt, open_attempt
 from studyapp.study.handle import StudyHandle
 
@@ -56,6 +60,8 @@ class InProcess:
     """The jobs run one after the other in this process (one worker, nothing spawned)."""
 
     workers = 1
+    in_place = True  # the recording is written straight into the study folder
+    scratch_root: str | None = None
 
     def __init__(self) -> None:
         self._jobs: list[TrialJob] = []
@@ -80,10 +86,13 @@ class InProcess:
 class LocalPool:
     """A pool of spawned local processes (a fresh interpreter each: no forked pybullet/torch state)."""
 
+    in_place = True  # on this machine: each recording is written straight into the study folder
+    scratch_root: str | None = None
+
     def __init__(self, workers: int) -> None:
         self.workers = workers
         self._pool = self._new_pool()
-        self._futures: dict[Any, int] = {}
+        self._futures: dict[Any, tuple[int, Any]] = {}  # future -> (attempt, the pool it was submitted to)
 
     def _new_pool(self):
         import multiprocessing as mp
@@ -97,7 +106,7 @@ class LocalPool:
         )
 
     def submit(self, job: TrialJob) -> None:
-        self._futures[self._pool.submit(execute_job, job)] = job.attempt_id
+        self._futures[self._pool.submit(execute_job, job)] = (job.attempt_id, self._pool)
 
     def results(self) -> Iterator[tuple[int, JobResult | BaseException]]:
         """Each finished job's (attempt id, result or exception), as they finish, until none is in flight."""
@@ -107,21 +116,23 @@ class LocalPool:
         while self._futures:
             done, _ = wait(list(self._futures), return_when=FIRST_COMPLETED)
             broken = False
+            back: list[tuple[int, JobResult | BaseException]] = []
             for f in done:
-                attempt = self._futures.pop(f)
+                attempt, pool = self._futures.pop(f)
                 value: JobResult | BaseException
                 try:
                     value = f.result()
                 except BrokenProcessPool as exc:
                     # A process pool cannot replace a dead worker: every job it had in flight is lost with it.
-                    broken = True
+                    broken = broken or pool is self._pool  # (a job of a pool already replaced: just lost)
                     value = WorkerLost(f"a pool worker died ({exc})")
                 except Exception as exc:  # the trial's own error, reported like the other engines'
                     value = exc
-                yield attempt, value
-            if broken:
+                back.append((attempt, value))
+            if broken:  # a new pool before the driver hears of it: its retry is submitted to this one
                 self._pool.shutdown(wait=False, cancel_futures=True)
                 self._pool = self._new_pool()
+            yield from back
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
@@ -131,9 +142,18 @@ class RayEngine:
     """One Ray task per trial on a Ray cluster (``address``), or a local Ray instance of ``workers`` CPUs.
 
     A local instance is kept on the loopback interface. A task is never retried by Ray itself: the driver
-    does that, so the lost attempt is recorded as interrupted and the retry is a new attempt."""
+    does that, so the lost attempt is recorded as interrupted and the retry is a new attempt. A local
+    instance's workers write each recording in place (``in_place``); a cluster's write a scratch folder under
+    ``scratch_root`` (their node's temporary folder by default) and hand the recording back."""
 
-    def __init__(self, workers: int, address: str | None = None) -> None:
+    def __init__(
+        self,
+        workers: int,
+        address: str | None = None,
+        *,
+        in_place: bool | None = None,
+        scratch_root: str | None = None,
+    ) -> None:
         if address is None:
             # Ray's own switch for a single-machine instance: its processes talk over 127.0.0.1 only.
             os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
@@ -147,6 +167,8 @@ class RayEngine:
                 kwargs["num_cpus"] = workers
             ray.init(address=address, **kwargs)
         self.workers = workers
+        self.in_place = address is None if in_place is None else in_place
+        self.scratch_root = scratch_root
         self._task = ray.remote(num_cpus=1, max_retries=0)(execute_job)
         self._refs: dict[Any, int] = {}
 
@@ -259,6 +281,9 @@ def run_sweep(
                     pacing=pacing,
                     checkpoints={plan.method: str(path)},
                     threads=threads,
+                    study_dir=str(study.path.resolve()) if engine.in_place else None,
+                    scratch_root=engine.scratch_root,
+                    scratch_tag=scratch_tag(study),
                 )
             )
 
@@ -282,6 +307,7 @@ def run_sweep(
         for attempt, value in engine.results():
             trial, tries, lock = running.pop(attempt)
             try:
+                _bring_home(study, attempt, value, engine)
                 _settle(study, trial, attempt, tries, value, queue, out, report, actor)
             finally:
                 lock.close()
@@ -290,6 +316,34 @@ def run_sweep(
         for _, _, lock in running.values():
             lock.close()
     return out
+
+
+def scratch_tag(study: StudyHandle) -> str:
+    """Names a study in its workers' scratch folders (attempt ids are only unique within a study)."""
+    return hashlib.sha256(str(study.path.resolve()).encode()).hexdigest()[:10]
+
+
+def scratch_roots(engine: Any) -> list[Path]:
+    """Where this driver can look for what its workers left: the engine's scratch root, or this machine's
+    temporary folder (a worker on this node, or one that shares it)."""
+    import tempfile
+
+    return [Path(engine.scratch_root or tempfile.gettempdir())]
+
+
+def _bring_home(study: StudyHandle, attempt: int, value: Any, engine: Any) -> None:
+    """Whatever the job's end, the attempt's recording (whole or partial) is laid into the study folder when it
+    came back or can be reached, and the worker's scratch folder is gone: handed back bytes are unpacked; a lost
+    or failed worker's scratch folder is collected where this machine reaches it. In place: already there."""
+    target = study.path / f"recordings/a{attempt:06d}"
+    if isinstance(value, JobResult) and value.recording:
+        _unpack(value.recording, target)
+        return
+    if isinstance(value, JobResult) and value.execution is not None:
+        return  # written in place
+    if isinstance(value, BaseException):
+        for root in scratch_roots(engine):
+            collect_leftover(root, scratch_tag(study), attempt, target)
 
 
 def _settle(study, trial, attempt, tries, value, queue, out, report, actor) -> None:
@@ -307,6 +361,10 @@ def _settle(study, trial, attempt, tries, value, queue, out, report, actor) -> N
         report(trial, error=f"{type(value).__name__}: {value}")
         return
     out.task_wall_s.append(value.wall_s)
+    if value.execution is None and value.started:  # failed mid-trial: its partial recording is kept
+        interrupt_attempt(study, attempt, f"error: {value.error}", actor=actor)
+        report(trial, error=str(value.error))
+        return
     if value.execution is None:
         interrupt_attempt(study, attempt, f"could not start: {value.error}", actor=actor)
         report(trial, skipped=str(value.error))
@@ -314,7 +372,6 @@ def _settle(study, trial, attempt, tries, value, queue, out, report, actor) -> N
     from studyapp.recording import verify_recording
 
     target = study.path / value.execution.end.recording_path
-    _unpack(value.recording, target)
     if verify_recording(target) != value.execution.end.recording_sha256:
         raise RuntimeError(f"recording of attempt {attempt} does not match its manifest after the transfer")
     report(trial, result=commit_execution(study, trial, attempt, value.execution, actor=actor))

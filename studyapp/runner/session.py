@@ -106,6 +106,19 @@ def dry_run_refusal(study: StudyHandle, methods: Collection[str] | None = None) 
     )
 
 
+def _collect_leftovers(study: StudyHandle, attempts: list[int]) -> None:
+    """Attempts whose driver died mid-sweep: what their workers left in this machine's scratch folders (a
+    cluster's worker on this node) comes home to their recordings/aNNNNNN now."""
+    import tempfile
+
+    from studyapp.runner.engines import scratch_tag
+    from studyapp.runner.worker import collect_leftover
+
+    for attempt in attempts:
+        target = study.path / f"recordings/a{attempt:06d}"
+        collect_leftover(Path(tempfile.gettempdir()), scratch_tag(study), attempt, target)
+
+
 def _seed(study: StudyHandle) -> int:
     from studyapp.store.models import Study
 
@@ -328,6 +341,7 @@ def dry_run(
 
         raise StateError(why)
     summary = RunSummary(recovered=recover_interrupted(study, actor="dry-run"))
+    _collect_leftovers(study, summary.recovered)
     enrol_virtual_participants(study)
     # Virtual participants only, whatever else is enrolled: a simulated result never lands in a real trial.
     trials = pending_trials(study, methods=methods, virtual_only=True)[:limit]

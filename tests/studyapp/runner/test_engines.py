@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -82,39 +85,142 @@ def _ray_task_pids() -> list[int]:
     ]
 
 
-def test_a_killed_ray_worker_costs_one_interrupted_attempt_and_the_trial_runs_again(
-    tmp_path, ray_engine
-) -> None:
-    study = _study(tmp_path / "s")
-    # an Ours trial: several seconds of static insertion before anything can end it, time to kill its worker
+def _first_chunk_written(folder: Path, sweep: threading.Thread, timeout_s: float = 180.0) -> Path:
+    """Wait until a recording under ``folder`` holds a whole telemetry chunk (the trial is under way, past its
+    start), the sweep still running; the recording's folder."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        chunks = sorted(folder.glob("**/recordings/a*/telemetry/*.npz"))
+        if chunks:
+            return chunks[0].parents[1]
+        assert time.monotonic() < deadline and sweep.is_alive(), "no trial got under way"
+        time.sleep(0.05)
+
+
+def _no_scratch_left(study, root: Path) -> None:
+    from studyapp.runner.engines import scratch_tag
+
+    assert not list(root.glob(f"studyapp-trial-{scratch_tag(study)}-*")), list(root.iterdir())
+
+
+def _kill_mid_trial(study, engine, kill, scratch_root: Path | None = None) -> tuple:
+    """Run one Ours trial (several seconds of static insertion before anything can end it) on ``engine``, kill
+    its worker once its recording holds a first chunk; the sweep's outcome and the trial's attempts."""
     trial = pending_trials(study, methods=["ours"], virtual_only=True)[0]
     out: dict = {}
-    sweep = threading.Thread(target=lambda: out.update(r=run_sweep(study, [trial], engine=ray_engine)))
+    sweep = threading.Thread(target=lambda: out.update(r=run_sweep(study, [trial], engine=engine)))
     sweep.start()
-    deadline = time.monotonic() + 120
-    while not (pids := _ray_task_pids()):
-        assert time.monotonic() < deadline and sweep.is_alive(), "no Ray task ever ran"
-        time.sleep(0.05)
-    time.sleep(2.0)  # the trial is under way in that worker
-    os.kill(pids[0], signal.SIGKILL)
-    sweep.join(timeout=300)
+    written = _first_chunk_written(scratch_root or study.path, sweep)
+    kill()
+    sweep.join(timeout=600)
     assert not sweep.is_alive()
-    r = out["r"]
-    assert len(r.interrupted) == 1 and len(r.results) == 1 and not r.errors
     with study.read() as s:
         attempts = s.scalars(select(Attempt).where(Attempt.trial_id == trial).order_by(Attempt.number)).all()
-        assert [a.status for a in attempts] == ["interrupted", "completed"]  # both kept
-        assert attempts[1].trial.status == "completed" and attempts[1].accepted
         reasons = [e.reason for e in s.scalars(select(AuditEntry)) if e.reason]
-        path, sha = study.path / attempts[1].recording_path, attempts[1].recording_sha256
+        rows = [(a.status, a.recording_path, a.recording_sha256, a.trial.status) for a in attempts]
+    return out["r"], rows, reasons, written
+
+
+def _check_interrupted_and_rerun(study, r, rows, reasons) -> None:
+    assert len(r.interrupted) == 1 and len(r.results) == 1 and not r.errors
+    (lost_status, lost_path, lost_sha, _), (status, path, sha, trial_status) = rows
+    assert (lost_status, status, trial_status) == ("interrupted", "completed", "completed")  # both kept
     assert any("worker lost" in why for why in reasons)
-    assert verify_recording(path) == sha
+    assert verify_recording(study.path / path) == sha
+    # the interrupted attempt's partial recording is in the study folder, readable to its last whole chunk
+    partial = read_recording(study.path / lost_path)
+    assert not partial["sealed"] and lost_sha is None
+    assert (
+        partial["meta"]["attempt_id"] == r.interrupted[0]
+        and len(partial["streams"]["telemetry"]["t_s"]) >= 64
+    )
     study.close()
-    # a later run finds nothing left running and nothing to recover
-    with open_study(study.path) as again:
+    with open_study(study.path) as again:  # a later run finds nothing left running and nothing to recover
         from studyapp.study.attempts import recover_interrupted
 
         assert recover_interrupted(again) == []
+
+
+def test_a_killed_ray_worker_costs_one_interrupted_attempt_and_the_trial_runs_again(
+    tmp_path, ray_engine
+) -> None:
+    # a local Ray instance writes in place: the killed worker's partial recording is already in the study
+    study = _study(tmp_path / "s")
+    pids: list[int] = []
+    r, rows, reasons, written = _kill_mid_trial(
+        study, ray_engine, lambda: (pids.extend(_ray_task_pids()), os.kill(pids[0], signal.SIGKILL))
+    )
+    assert written.parent == study.path / "recordings"
+    _check_interrupted_and_rerun(study, r, rows, reasons)
+    _no_scratch_left(study, Path(tempfile.gettempdir()))
+
+
+def test_a_killed_ray_cluster_worker_leaves_its_partial_recording_for_the_driver_to_collect(
+    tmp_path, ray_engine
+) -> None:
+    # a cluster's worker writes a scratch folder on its node; killed, it leaves it there, and a driver that
+    # reaches that folder brings the partial recording home and removes the rest
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    study = _study(tmp_path / "s")
+    ray_engine.in_place, ray_engine.scratch_root = False, str(scratch)
+    try:
+        r, rows, reasons, written = _kill_mid_trial(
+            study, ray_engine, lambda: os.kill(_ray_task_pids()[0], signal.SIGKILL), scratch_root=scratch
+        )
+    finally:
+        ray_engine.in_place, ray_engine.scratch_root = True, None
+    assert written.is_relative_to(scratch)
+    _check_interrupted_and_rerun(study, r, rows, reasons)
+    _no_scratch_left(study, scratch)
+
+
+def test_a_killed_pool_worker_keeps_its_partial_recording_in_the_study(tmp_path) -> None:
+    from studyapp.runner.engines import LocalPool
+
+    study = _study(tmp_path / "s")
+    pool = LocalPool(1)
+    try:
+        r, rows, reasons, written = _kill_mid_trial(
+            study, pool, lambda: [os.kill(pid, signal.SIGKILL) for pid in list(pool._pool._processes)]
+        )
+    finally:
+        pool.close()
+    assert written.parent == study.path / "recordings"
+    _check_interrupted_and_rerun(study, r, rows, reasons)
+    _no_scratch_left(study, Path(tempfile.gettempdir()))
+
+
+def test_a_scratch_folder_never_outlives_its_attempt(tmp_path) -> None:
+    """A worker's scratch: gone when the attempt comes back (whole, or failed with its partial recording);
+    one a dead worker left is collected by the driver, or removed by a later job once the grace has passed."""
+    from studyapp.runner.worker import (
+        SCRATCH_GRACE_S,
+        collect_leftover,
+        scratch_name,
+        sweep_stale_scratch,
+    )
+
+    root = tmp_path / "scratch"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    left = root / f"{scratch_name('tag', 7)}{dead.pid}-x1y2"
+    (left / "recordings/a000007/telemetry").mkdir(parents=True)
+    (left / "recordings/a000007/meta.json").write_text("{}")
+    live = root / f"{scratch_name('tag', 8)}{os.getpid()}-x3y4"
+    live.mkdir()
+    assert sweep_stale_scratch(root) == []  # within the grace: the driver's to collect
+    study = tmp_path / "study" / "recordings"
+    study.mkdir(parents=True)
+    assert collect_leftover(root, "tag", 7, study / "a000007")
+    assert (study / "a000007/meta.json").is_file() and not left.exists()
+    old = time.time() - SCRATCH_GRACE_S - 1
+    stale = root / f"{scratch_name('tag', 9)}{dead.pid}-x5y6"
+    stale.mkdir()
+    for p in (stale, live):
+        os.utime(p, (old, old))
+    assert sweep_stale_scratch(root) == [stale]  # a dead worker's, long past: removed; a live one's stays
+    assert live.exists()
 
 
 def test_a_trial_that_raises_in_a_pool_worker_comes_back_as_its_error_and_the_pool_goes_on(tmp_path) -> None:
