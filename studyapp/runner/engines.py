@@ -1,14 +1,14 @@
 """Where a sweep's trials run: this process, a local process pool (the default), or a Ray cluster.
 
-The driver (:func:`run_sweep`) alone writes the study store. For each trial it checks the method's checkpoint
-(a missing one leaves the trial pending, nothing written), opens the attempt and holds its lock while a worker
-runs it, then checks the recording against its manifest and commits the end. A worker runs
-:func:`studyapp.runner.worker.execute_job`, the one trial function of every engine, which loads no store code.
-Workers on this machine (this process, the local pool, a local Ray instance) write each recording in place,
-into the study folder; a Ray cluster's workers write a scratch folder and hand the recording back, and the
-driver lays it into place. A worker lost mid-trial (killed, out of memory, its node gone) costs only what it
-was running: the driver brings home what it can reach of the partial recording, marks the attempt interrupted,
-keeps it, and runs the trial again as a new attempt (once).
+The driver (:func:`run_sweep`) alone writes the study store. For each trial it checks that the method's
+checkpoint loads (one that is missing or does not load leaves the trial pending, nothing written), opens the
+attempt and holds its lock while a worker runs it, then checks the recording against its manifest and commits
+the end. A worker runs :func:`studyapp.runner.worker.execute_job`, the one trial function of every engine,
+which loads no store code. Workers on this machine (this process, the local pool, a local Ray instance) write
+each recording in place, into the study folder; a Ray cluster's workers write a scratch folder and hand the
+recording back, and the driver lays it into place. A worker lost mid-trial (killed, out of memory, its node
+gone) costs only what it was running: the driver brings home what it can reach of the partial recording, marks
+the attempt interrupted, keeps it, and runs the trial again as a new attempt (once).
 
 Results do not depend on which worker ran what: each trial resets the simulator to its scenario and the
 policy's sampler to the condition's seed, and lockstep pacing makes the world wait for the computation.
@@ -246,7 +246,7 @@ def run_sweep(
     actor: str = "dry-run",
 ) -> SweepOutcome:
     """Run ``trials`` on ``engine``, at most one per worker at a time, committing each as it finishes."""
-    from studyapp.runner.methods import resolve_checkpoint
+    from studyapp.runner.methods import check_loads, resolve_checkpoint
 
     out = SweepOutcome(results=[], skipped={}, errors={}, interrupted=[], task_wall_s=[])
     threads = max(1, (os.cpu_count() or 1) // max(engine.workers, 1))
@@ -260,6 +260,7 @@ def run_sweep(
             try:
                 plan = plan_trial(study, trial)
                 path = resolve_checkpoint(plan.method, study.path)  # missing: stays pending, nothing written
+                check_loads(plan.method, path)  # damaged, another method's: likewise, before any attempt
             except PreflightError as exc:
                 report(trial, skipped=str(exc))
                 continue

@@ -70,6 +70,51 @@ def resolve_checkpoint(method: str, study_dir: Path | None) -> Path:
     return path
 
 
+def load_refusal(path: Path, method: str, exc: BaseException) -> PreflightError:
+    """The one line a trial's preflight gives for a checkpoint that does not load: the file, the method and
+    what to do, never the loader's own pages (torch's ``weights_only`` text)."""
+    from policies.checkpoint import CHECKPOINT_FORMAT
+
+    if isinstance(exc, FileNotFoundError | PermissionError | IsADirectoryError):
+        what = exc.strerror or type(exc).__name__
+    elif isinstance(exc, OSError):
+        what = f"it cannot be read ({exc.strerror or type(exc).__name__})"
+    elif "not a readable" in str(exc) or "not a studyapp" in str(exc) or "empty file" in str(exc):
+        what = f"it is damaged, truncated or not a {CHECKPOINT_FORMAT} checkpoint"
+    else:  # it reads, but does not fit (another method's weights, another architecture)
+        first = (str(exc).splitlines() or [""])[0].removeprefix(f"{path}: ")
+        what = f"{type(exc).__name__}: {first[:160]}"
+    bundled = Path(path).resolve().parent == BUNDLED_DIR
+    todo = "reinstall studyapp" if bundled else "replace it, or remove it to run the bundled checkpoint"
+    return PreflightError(f"checkpoint {path} for {method} does not load ({what}); {todo}")
+
+
+_LOADS: dict[tuple[str, str, int, int], str | None] = {}
+
+
+def check_loads(method: str, path: Path) -> None:
+    """PreflightError (one line) unless ``path`` loads as ``method``'s checkpoint: what a sweep's driver checks
+    before it opens an attempt, so a trial that cannot start writes nothing. Remembered per file version."""
+    from policies.policy import Policy
+
+    try:
+        st = path.stat()
+    except OSError as exc:
+        raise load_refusal(path, method, exc) from None
+    key = (method, str(path), st.st_size, st.st_mtime_ns)
+    if key not in _LOADS:
+        problem = None
+        try:
+            policy = Policy.load(path, method=method, device="cpu", seed=0, accelerate=False)
+            if policy.config.key != method:
+                problem = f"checkpoint {path} is for {policy.config.key}, not {method}"
+        except Exception as exc:
+            problem = str(load_refusal(path, method, exc))
+        _LOADS[key] = problem
+    if _LOADS[key] is not None:
+        raise PreflightError(_LOADS[key])
+
+
 def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, isolate: bool = False):
     """A MethodLoader for the runner: method key -> LoadedMethod, or PreflightError saying why not.
 
@@ -93,7 +138,7 @@ def make_loader(study_dir: Path | None, *, device: str = "cpu", seed: int = 0, i
         try:
             policy = Policy.load(path, method=method, device=device, seed=seed)
         except Exception as exc:
-            raise PreflightError(f"checkpoint {path} for {method} does not load: {exc}") from exc
+            raise load_refusal(path, method, exc) from exc
         if policy.config.key != method:
             raise PreflightError(f"checkpoint {path} is for {policy.config.key}, not {method}")
         runner_policy = PolicyAdapter(policy)
