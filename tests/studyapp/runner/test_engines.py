@@ -223,6 +223,22 @@ def test_a_scratch_folder_never_outlives_its_attempt(tmp_path) -> None:
     assert live.exists()
 
 
+def test_a_damaged_checkpoint_costs_no_attempt_on_ray_either(tmp_path, ray_engine, dump_store) -> None:
+    from preflight_support import assert_one_clear_line, damage_checkpoints
+
+    with _study(tmp_path / "s") as study:
+        damage_checkpoints(study.path)
+        trials = pending_trials(study, virtual_only=True)[:4]
+        before = dump_store(study.path)
+        sweep = run_sweep(study, trials, engine=ray_engine)
+        assert not sweep.results and not sweep.errors and not sweep.interrupted
+        assert sorted(sweep.skipped) == sorted(trials)
+        for why in sweep.skipped.values():
+            if "does not load" in why:
+                assert_one_clear_line(why, study.path)
+        assert dump_store(study.path) == before  # no attempt, no audit row
+
+
 def test_a_trial_that_raises_in_a_pool_worker_comes_back_as_its_error_and_the_pool_goes_on(tmp_path) -> None:
     # A seed-101 canonical dry-run once died here: a world that could not place the robot raised in the worker,
     # the pool's results() let it out, and the whole sweep ended at trial 23 of 36 (the other engines already

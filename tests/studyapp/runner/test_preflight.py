@@ -4,33 +4,16 @@ no audit row, in `run`, in `dryrun` on each engine and in the app's session (the
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 from cli_support import cli, sqlite_dump
+from preflight_support import assert_one_clear_line, damage_checkpoints
 
 from studyapp.runner.executor import PreflightError
 from studyapp.runner.session import TrialSession, enrol_virtual_participants, pending_trials
 from studyapp.study.folders import create_study
 from studyapp.study.participants import enrol
-
-WEIGHTS = ("ours", "dp3", "dp_image", "bc_lstm", "diff_mpc")  # every bundled weight a method runs
-
-
-def damage_checkpoints(study_dir: Path, weights=WEIGHTS) -> None:
-    """The study's own checkpoints, as a bad copy leaves them: random bytes where a torch file should be."""
-    (study_dir / "checkpoints").mkdir(exist_ok=True)
-    for w in weights:
-        (study_dir / "checkpoints" / f"{w}.pt").write_bytes(os.urandom(5000))
-
-
-def assert_one_clear_line(why: str, study_dir: Path) -> None:
-    assert "\n" not in why and len(why) < 300, why
-    assert "weights_only" not in why and "Traceback" not in why
-    assert f"checkpoint {study_dir / 'checkpoints'}" in why and "does not load" in why
-    assert "damaged, truncated or not a studyapp.policy/1 checkpoint" in why
-    assert "remove it to run the bundled checkpoint" in why
 
 
 @pytest.fixture
@@ -42,7 +25,9 @@ def virtual_study(tmp_path: Path) -> Path:
     return tmp_path / "s"
 
 
-def test_run_leaves_every_trial_of_a_damaged_checkpoint_pending_and_writes_nothing(virtual_study, capsys) -> None:
+def test_run_leaves_every_trial_of_a_damaged_checkpoint_pending_and_writes_nothing(
+    virtual_study, capsys
+) -> None:
     before = sqlite_dump(virtual_study)
     code, out, err = cli(capsys, "run", "--study", virtual_study, "--participant", "P01")
     assert code == 0, err
@@ -55,7 +40,9 @@ def test_run_leaves_every_trial_of_a_damaged_checkpoint_pending_and_writes_nothi
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_dryrun_leaves_them_pending_on_every_local_engine_and_writes_nothing(virtual_study, capsys, workers) -> None:
+def test_dryrun_leaves_them_pending_on_every_local_engine_and_writes_nothing(
+    virtual_study, capsys, workers
+) -> None:
     before = sqlite_dump(virtual_study)
     code, out, err = cli(capsys, "dryrun", "--study", virtual_study, "--workers", workers, "--limit", 6)
     assert code == 0, err
