@@ -1,5 +1,9 @@
 """A study's progress at a glance: trials by status, attempts, termination reasons, safety events, and whether
 the recordings still match their checksums. Reads only: on a read-only folder it works as anywhere else.
+
+Several rigs may share one PostgreSQL study, each keeping the recordings of the attempts it ran in its own folder
+(``attempts.recording_rig``). This rig checks the recordings it holds; another rig's are named with their rig,
+never counted as failed (a recording of another rig that is in this folder too, copied, is checked as well).
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ from typing import Any
 from sqlalchemy import select
 
 from studyapp.store.models import Attempt, Condition, ParticipantSlot, SafetyEvent, Trial
-from studyapp.study.folders import protocol_file_problem
+from studyapp.study.folders import protocol_file_problem, rig_of
 from studyapp.study.handle import StudyHandle
 from studyapp.study.locks import attempt_alive
 from studyapp.study.participants import list_participants
@@ -28,6 +32,7 @@ class RecordingCheck:
     path: str | None
     ok: bool | None
     problem: str | None = None
+    rig: str | None = None  # another rig that holds this recording (not checked here); None: this one
 
 
 def check_recordings(study: StudyHandle, *, checksums: bool = True) -> list[RecordingCheck]:
@@ -37,7 +42,12 @@ def check_recordings(study: StudyHandle, *, checksums: bool = True) -> list[Reco
     with study.read() as s:
         attempts = s.execute(
             select(
-                Attempt.id, Attempt.trial_id, Attempt.status, Attempt.recording_path, Attempt.recording_sha256
+                Attempt.id,
+                Attempt.trial_id,
+                Attempt.status,
+                Attempt.recording_path,
+                Attempt.recording_sha256,
+                Attempt.recording_rig,
             )
             .join(Trial)
             .join(Condition)
@@ -45,10 +55,25 @@ def check_recordings(study: StudyHandle, *, checksums: bool = True) -> list[Reco
             .where(ParticipantSlot.study_id == study.study_id)
             .order_by(Attempt.id)
         ).all()
-    return [
-        _check_one(study.path, a_id, trial_id, status, rel, sha, checksums)
-        for a_id, trial_id, status, rel, sha in attempts
-    ]
+    here = rig_of(study.path)
+    out = []
+    for a_id, trial_id, status, rel, sha, rig in attempts:
+        if rig not in (None, here) and not (rel and (study.path / rel).is_dir()):
+            what = "sealed" if sha is not None else "not sealed"
+            out.append(
+                RecordingCheck(
+                    attempt_id=a_id,
+                    trial_id=trial_id,
+                    attempt_status=status,
+                    path=rel,
+                    ok=None,
+                    problem=f"held by rig {rig} ({what})",
+                    rig=rig,
+                )
+            )
+            continue
+        out.append(_check_one(study.path, a_id, trial_id, status, rel, sha, checksums))
+    return out
 
 
 def _check_one(
@@ -182,10 +207,16 @@ def study_status(study: StudyHandle, *, verify: bool = True, checksums: bool = T
         }
     if verify:
         checks = check_recordings(study, checksums=checksums)
+        elsewhere: dict[str, int] = {}
+        for c in checks:
+            if c.rig is not None:
+                elsewhere[c.rig] = elsewhere.get(c.rig, 0) + 1
         out["recordings"] = {
+            "rig": rig_of(study.path),
             "sealed": sum(c.ok is not None for c in checks),
             "verified": sum(c.ok is True for c in checks),
             "checksums": checksums,
             "failed": [asdict(c) for c in checks if c.ok is False],
+            "other_rigs": elsewhere,  # rig -> how many of its recordings (checked there, not here)
         }
     return out

@@ -69,4 +69,8 @@ def _dryrun(args: argparse.Namespace) -> int:
     if bar is not None:
         bar.close()
     print_summary(s)
+    if s.elsewhere:
+        print(f"  {len(s.elsewhere)} trial(s) were taken by another runner meanwhile (not run here):")
+        for trial, what in sorted(s.elsewhere.items()):
+            print(f"    trial {trial}: {what}")
     return 0 if not s.errors else 1

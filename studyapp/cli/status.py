@@ -49,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
         f"  recordings: {rec['verified']}/{rec['sealed']} sealed ones "
         + ("match their checksums" if rec["checksums"] else "complete (checksums not checked: --quick)")
     )
+    for rig, n in sorted(rec["other_rigs"].items()):
+        print(f"  {n} recording(s) held by rig {rig} (checked there, with `studyapp status` or `verify`)")
     for f in rec["failed"]:
         print(
             f"  RECORDING FAILS VERIFICATION: attempt {f['attempt_id']} (trial {f['trial_id']}): {f['problem']}"

@@ -231,6 +231,7 @@ class SweepOutcome:
     results: list[AttemptResult]
     skipped: dict[int, str]  # trial -> why it stayed pending (nothing written, or its attempt interrupted)
     errors: dict[int, str]
+    elsewhere: dict[int, str]  # trial -> taken by another runner meanwhile ("completed on rig ...")
     interrupted: list[int]  # attempts whose worker was lost (kept, marked interrupted)
     task_wall_s: list[float]  # each finished job's own wall time in its worker (load + trial + packing)
 
@@ -248,7 +249,7 @@ def run_sweep(
     """Run ``trials`` on ``engine``, at most one per worker at a time, committing each as it finishes."""
     from studyapp.runner.methods import check_loads, resolve_checkpoint
 
-    out = SweepOutcome(results=[], skipped={}, errors={}, interrupted=[], task_wall_s=[])
+    out = SweepOutcome(results=[], skipped={}, errors={}, elsewhere={}, interrupted=[], task_wall_s=[])
     threads = max(1, (os.cpu_count() or 1) // max(engine.workers, 1))
     queue = [(t, 1) for t in trials]
     running: dict[int, tuple[int, int, Any]] = {}  # attempt -> (trial, try, lock)
@@ -269,7 +270,11 @@ def run_sweep(
                     study, trial, backend="sim", tier=tier, simulated=True, actor=actor
                 )
             except StateError as exc:  # another driver has it (several writing one PostgreSQL study)
-                report(trial, skipped=str(exc))
+                taken = _taken_elsewhere(study, trial)
+                if taken:
+                    report(trial, elsewhere=taken)
+                else:
+                    report(trial, skipped=str(exc))
                 continue
             running[attempt] = (trial, tries, lock)
             engine.submit(
@@ -289,18 +294,29 @@ def run_sweep(
             )
 
     def report(
-        trial: int, *, result: AttemptResult | None = None, skipped: str = "", error: str = ""
+        trial: int,
+        *,
+        result: AttemptResult | None = None,
+        skipped: str = "",
+        error: str = "",
+        elsewhere: str = "",
     ) -> None:
         nonlocal finished
         finished += 1
         if result is not None:
             out.results.append(result)
+        elif elsewhere:
+            out.elsewhere[trial] = elsewhere
         elif skipped:
             out.skipped[trial] = skipped
         else:
             out.errors[trial] = error
         if progress is not None:
-            what = result.termination_reason if result else ("skipped" if skipped else "error")
+            what = (
+                result.termination_reason
+                if result
+                else ("elsewhere" if elsewhere else "skipped" if skipped else "error")
+            )
             progress(finished, len(trials), trial, what)
 
     try:
@@ -317,6 +333,20 @@ def run_sweep(
         for _, _, lock in running.values():
             lock.close()
     return out
+
+
+def _taken_elsewhere(study: StudyHandle, trial: int) -> str | None:
+    """What became of a trial another runner took since this sweep listed it ("completed on rig HOST:/folder"),
+    or None when it is still pending (then it was refused for a reason of its own)."""
+    from studyapp.store.models import Trial
+
+    with study.read() as s:
+        t = s.get(Trial, trial)
+        if t is None or t.status == "pending" or not t.attempts:
+            return None
+        last = max(t.attempts, key=lambda a: a.number)
+        where = f"rig {last.recording_rig}" if last.recording_rig else "another runner"
+        return f"{t.status.replace('_', ' ')} on {where} (attempt {last.id})"
 
 
 def scratch_tag(study: StudyHandle) -> str:

@@ -138,6 +138,8 @@ class RunSummary:
         default_factory=list
     )  # stopped, sent back to run again by the protocol
     skipped: dict[int, str] = field(default_factory=dict)  # trial -> preflight reason
+    # trial -> taken by another runner meanwhile (another rig on the same PostgreSQL study): not this run's
+    elsewhere: dict[int, str] = field(default_factory=dict)
     errors: dict[int, str] = field(default_factory=dict)
     recovered: list[int] = field(default_factory=list)
     interrupted: list[int] = field(default_factory=list)  # attempts whose worker was lost (kept, retried)
@@ -359,6 +361,7 @@ def dry_run(
     for res in sweep.results:
         summary.add(res)
     summary.skipped.update(sweep.skipped)
+    summary.elsewhere.update(sweep.elsewhere)
     summary.errors.update(sweep.errors)
     summary.interrupted = sweep.interrupted
     summary.wall_s = time.perf_counter() - t0
