@@ -34,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
             elsewhere[c.rig] = elsewhere.get(c.rig, 0) + 1
     for c in failed:
         print(f"FAIL attempt {c.attempt_id} (trial {c.trial_id}): {c.problem}")
-    print(f"{len(sealed) - len(failed)}/{len(sealed)} sealed recordings this rig holds match their checksums")
+    here = " this rig holds" if elsewhere else ""  # several rigs share the study (PostgreSQL)
+    print(f"{len(sealed) - len(failed)}/{len(sealed)} sealed recordings{here} match their checksums")
     for rig, n in sorted(elsewhere.items()):
         print(f"  {n} recording(s) held by rig {rig}: verify them there")
     if unsealed:
