@@ -155,8 +155,7 @@ class RayEngine:
         scratch_root: str | None = None,
     ) -> None:
         if address is None:
-            # Ray's own switch for a single-machine instance: its processes talk over 127.0.0.1 only.
-            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+            _keep_local_ray_on_loopback()
         import ray
 
         self.ray = ray
@@ -166,6 +165,14 @@ class RayEngine:
             if address is None:
                 kwargs["num_cpus"] = workers
             ray.init(address=address, **kwargs)
+            if address is None:
+                ip = ray.util.get_node_ip_address()
+                if ip not in LOOPBACK:  # never serve this machine's trials to the network: refuse instead
+                    ray.shutdown()
+                    raise StateError(
+                        f"the local Ray instance would listen on {ip}, not on the loopback interface; nothing "
+                        "was run (start Ray yourself and pass --address to use a cluster)"
+                    )
         self.workers = workers
         self.in_place = address is None if in_place is None else in_place
         self.scratch_root = scratch_root
@@ -191,6 +198,26 @@ class RayEngine:
     def close(self) -> None:
         if self._owns:
             self.ray.shutdown()
+
+
+LOOPBACK = frozenset({"127.0.0.1", "::1", "localhost"})
+RAY_CLUSTERS_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"  # Ray's own switch; "0": a node on 127.0.0.1 only
+
+
+def _keep_local_ray_on_loopback() -> None:
+    """A local Ray instance whose processes listen on 127.0.0.1 only, however Ray was imported.
+
+    Ray's switch is an environment variable read once, when ``ray`` is first imported (its
+    ``ray_constants.ENABLE_RAY_CLUSTER``); set after that import it does nothing, and the instance's gcs_server,
+    raylet and workers listen on every interface. So the variable is set (for the processes Ray starts, which
+    read it at their own import) and, where Ray is loaded already, the constant it was read into as well. The
+    node's address is checked after ``ray.init`` in any case (RayEngine)."""
+    import sys
+
+    os.environ[RAY_CLUSTERS_ENV] = "0"
+    constants = sys.modules.get("ray._private.ray_constants")
+    if constants is not None:
+        constants.ENABLE_RAY_CLUSTER = False
 
 
 def make_engine(name: str, workers: int, address: str | None = None) -> LocalPool | RayEngine:

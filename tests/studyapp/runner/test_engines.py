@@ -263,6 +263,45 @@ def test_a_trial_that_raises_in_a_pool_worker_comes_back_as_its_error_and_the_po
     assert "bad.toml" in str(back[1])
 
 
+RAY_LISTENERS = r"""
+import json, sys, time
+import ray  # imported before the app: Ray reads its switch at this import
+import psutil
+from studyapp.runner.engines import RayEngine
+
+engine = RayEngine(workers=1)
+ray.get(ray.remote(lambda: 1).remote())  # a worker process started too
+me = psutil.Process()
+found = []
+for p in [me, *me.children(recursive=True)]:
+    try:
+        name = p.name() + " " + " ".join(p.cmdline())[:60]
+        for c in p.net_connections(kind="inet"):
+            if c.status == psutil.CONN_LISTEN:
+                found.append([p.pid, name, c.laddr.ip, c.laddr.port])
+    except psutil.Error:
+        pass
+engine.close()
+print(json.dumps(found))
+"""
+
+
+def test_a_local_ray_instance_listens_on_loopback_only_whatever_was_imported_first(tmp_path) -> None:
+    # Ray imported first, and its own switch set the other way in the environment: still loopback only.
+    import json
+
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "1"}
+    done = subprocess.run(
+        [sys.executable, "-c", RAY_LISTENERS], capture_output=True, text=True, timeout=300, env=env
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    listening = json.loads(done.stdout.strip().splitlines()[-1])
+    names = " ".join(n for _, n, _, _ in listening)
+    assert "gcs_server" in names and "raylet" in names, listening  # Ray's own servers were looked at
+    exposed = [x for x in listening if x[2] not in ("127.0.0.1", "::1", "::ffff:127.0.0.1")]
+    assert not exposed, f"listening beyond the loopback interface: {exposed}"
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
