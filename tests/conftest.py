@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import glob
 import itertools
 import os
 import shutil
@@ -14,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from pg_support import PG_ROOT_PREFIX, _as_server_user, _pg_bindir, start_server, stop_leftover_servers
 
 from studyapp.study.folders import create_study
 from studyapp.study.handle import StudyHandle
@@ -54,26 +54,10 @@ def dump_store():
 # PostgreSQL: a throwaway server of Debian's package, started once per test session on a unix socket in a temp
 # folder (no TCP listener), so the store's tests run against a real server on both backends. Missing binaries
 # fail the tests that need them: CI must catch a broken install, never skip past it.
-
-PG_BINDIR_ENV = (
-    "STUDYAPP_PG_BINDIR"  # another distribution's server binaries; Debian's are found by themselves
-)
-PG_SERVER_USER = "postgres"  # the server refuses to run as root; Debian's package makes this user
-
-
-def _pg_bindir() -> Path:
-    if os.environ.get(PG_BINDIR_ENV):
-        candidates = [Path(os.environ[PG_BINDIR_ENV])]
-    else:
-        found = glob.glob("/usr/lib/postgresql/*/bin")
-        candidates = sorted((Path(d) for d in found), key=lambda d: int(d.parent.name), reverse=True)
-    for d in candidates:
-        if (d / "initdb").is_file() and (d / "pg_ctl").is_file():
-            return d
-    pytest.fail(
-        "PostgreSQL's server is not installed (no initdb/pg_ctl under /usr/lib/postgresql/*/bin): install "
-        "Debian's `postgresql` package (`./dev setup` does) or name the binaries' folder in $" + PG_BINDIR_ENV
-    )
+#
+# A test run killed outright (kill -9, a closed terminal) cannot stop its server. Each server's folder names the
+# test run that owns it (PG_OWNER_FILE: its pid and start time), and every session first stops the servers whose
+# owner is gone and removes their folders; the servers of test runs still going (another shell's) are left alone.
 
 
 @dataclass
@@ -107,67 +91,14 @@ class PostgresServer:
         self.admin(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
 
 
-def _as_server_user(cmd: list[str]) -> list[str]:
-    if os.geteuid() != 0:
-        return cmd
-    import pwd
-
-    try:
-        pwd.getpwnam(PG_SERVER_USER)
-    except KeyError:
-        pytest.fail(f"the tests run as root and there is no {PG_SERVER_USER!r} user to run PostgreSQL as")
-    return ["runuser", "-u", PG_SERVER_USER, "--", *cmd]
-
-
 @pytest.fixture(scope="session")
 def postgres_server() -> Iterator[PostgresServer]:
     bindir = _pg_bindir()
-    root = Path(tempfile.mkdtemp(prefix="studyapp-pg-"))
-    if os.geteuid() == 0:
-        shutil.chown(root, user=PG_SERVER_USER)
+    stop_leftover_servers(bindir=bindir)  # what killed test runs left behind
+    root = Path(tempfile.mkdtemp(prefix=PG_ROOT_PREFIX))
     data, log = root / "data", root / "server.log"
-    run = {"check": True, "capture_output": True, "text": True, "timeout": 120}
     try:
-        subprocess.run(
-            _as_server_user(
-                [
-                    str(bindir / "initdb"),
-                    "-D",
-                    str(data),
-                    "-U",
-                    "studyapp",
-                    "--auth=trust",
-                    "--no-sync",
-                    "-E",
-                    "UTF8",
-                    "--no-locale",
-                ]
-            ),
-            **run,
-        )
-        # Durability off (a throwaway server); no TCP listener at all, only the socket in `root`.
-        options = (
-            f"-c listen_addresses='' -c unix_socket_directories='{root}' -c fsync=off "
-            "-c synchronous_commit=off -c full_page_writes=off -c max_connections=200"
-        )
-        subprocess.run(
-            _as_server_user(
-                [
-                    str(bindir / "pg_ctl"),
-                    "-D",
-                    str(data),
-                    "-l",
-                    str(log),
-                    "-w",
-                    "-t",
-                    "60",
-                    "-o",
-                    options,
-                    "start",
-                ]
-            ),
-            **run,
-        )
+        start_server(root, bindir)
     except subprocess.CalledProcessError as exc:
         server_log = log.read_text(errors="replace") if log.exists() else ""
         shutil.rmtree(root, ignore_errors=True)
