@@ -277,14 +277,20 @@ def protocol_file_problem(study: StudyHandle) -> str | None:
     return None
 
 
-def check_protocol_file(study: StudyHandle) -> None:
-    """Refuse to run trials when protocol.toml differs from the protocol the schedule was frozen from."""
+def check_protocol_file(study: StudyHandle, refused: str | None = None) -> None:
+    """Refuse to run trials, or to make the change ``refused`` names ("enrolling a participant"), when
+    protocol.toml differs from the protocol the schedule was frozen from."""
     problem = protocol_file_problem(study)
     if problem is not None:
+        what = (
+            "no trial runs against a protocol that is not the study's frozen one"
+            if refused is None
+            else f"{refused} is refused while the protocol file is not the study's frozen one"
+        )
         raise ProtocolChangedError(
-            f"{problem}; no trial runs against a protocol that is not the study's frozen one. Write the frozen "
-            f"text back with `studyapp protocol restore --study {study.path}` (an edited file is kept beside "
-            "it), or start a new study for the changed protocol"
+            f"{problem}; {what}. See what changed with `studyapp protocol diff --study {study.path}`, then "
+            f"write the frozen text back with `studyapp protocol restore --study {study.path}` (an edited file is "
+            "kept beside it), or start a new study for the changed protocol"
         )
 
 

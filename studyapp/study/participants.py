@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from studyapp import validation
 from studyapp.errors import FieldError, StateError, UserError
 from studyapp.store.models import Condition, Participant, ParticipantSlot, Study, Trial
+from studyapp.study.folders import check_protocol_file
 from studyapp.study.handle import StudyHandle, default_actor
 from studyapp.study.rows import participant_row
 
@@ -86,6 +87,7 @@ def enrol(
             )
         consent_date = _consent_date(consent_date or date.today().isoformat())
         consent_obtained_by = consent_obtained_by or actor or default_actor()
+    check_protocol_file(study, "enrolling a participant")  # the schedule they join is the frozen protocol's
     with study.session(actor=actor, reason="participant enrolled") as s:
         # Two rigs enrolling at once on one PostgreSQL study take turns here, so they never pick the same slot
         # (SQLite serialises its writers anyway; FOR UPDATE is a no-op there).
@@ -164,6 +166,7 @@ def withdraw(study: StudyHandle, pseudonym: str, reason: str, *, actor: str | No
     """Withdraw a participant: their finished trials are kept, no further attempt can be started."""
     if not reason.strip():
         raise UserError("--reason must say why the participant is withdrawn")
+    check_protocol_file(study, f"withdrawing {pseudonym}")  # the withdrawal rule is the frozen protocol's
     with study.session(actor=actor, reason=reason) as s:
         p = participant_row(s, study, pseudonym)
         if p.withdrawn_at is not None:

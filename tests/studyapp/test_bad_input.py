@@ -379,3 +379,78 @@ def test_a_bug_is_not_dressed_up_as_an_error_message(exc: Exception) -> None:
     from studyapp.cli import translate_error
 
     assert translate_error(exc) is None  # main() re-raises it: a traceback to report
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The last bad inputs (issue 29): ids no row could have, a full disk under an export, a consent date in the
+# future, and writes on a study whose protocol file was changed.
+
+IMPOSSIBLE_IDS = ["99999999999999999999", str(2**63), "-1", "0"]  # past SQLite's INTEGER, negative, zero
+OUTCOME_ARGS = {
+    "enter": ["--covered-arm-cm", "60", "--inserted", "yes", "--freedom", "0", "--comfort", "1"],
+    "edit": ["--field", "comfort", "--value", "2", "--reason", "typo"],
+    "stop": ["--why", "mistake"],
+}
+
+
+@pytest.mark.parametrize("attempt", IMPOSSIBLE_IDS)
+@pytest.mark.parametrize("command", sorted(OUTCOME_ARGS))
+def test_an_attempt_id_no_row_could_have_is_refused(study: Path, capsys, command: str, attempt: str) -> None:
+    argv = ["outcome", command, "--study", study, f"--attempt={attempt}", *OUTCOME_ARGS[command]]
+    assert_refused(capsys, study, argv, 2, f"no attempt {attempt} in this study")
+
+
+def test_a_consent_date_in_the_future_is_refused(study: Path, capsys) -> None:
+    argv = [
+        "participant",
+        "add",
+        "--study",
+        study,
+        "--sex",
+        "f",
+        "--height-cm",
+        "165",
+        "--arm-length-cm",
+        "70",
+    ]
+    message = "--consent-date: consent date 2999-01-01 is in the future"
+    assert_refused(capsys, study, [*argv, "--consent-date", "2999-01-01"], 2, message)
+
+
+@pytest.fixture
+def edited_protocol(study: Path) -> Path:
+    """The study with a third attempt stopped by the operator (waiting for why), then its protocol.toml edited."""
+    with open_study(study) as s:
+        t3 = schedule_rows(s, "P01")[2].trial_id
+        a = start_attempt(s, t3, backend="real", actor="op")
+        finish_attempt(s, a, termination_reason="operator_stop", actor="op")
+    f = study / "protocol.toml"
+    f.write_text(f.read_text().replace("stall_timeout_s = 5.0", "stall_timeout_s = 9.0") + "\n# edited\n")
+    return study
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["participant", "add", "--sex", "m", "--height-cm", "180", "--arm-length-cm", "75"],
+        ["participant", "withdraw", "P01", "--reason", "felt unwell"],
+        ["outcome", "enter", "--attempt", "1", *OUTCOME_ARGS["enter"]],
+        ["outcome", "edit", "--attempt", "2", *OUTCOME_ARGS["edit"]],
+        ["outcome", "stop", "--attempt", "3", "--why", "mistake", "--decision", "counts"],
+    ],
+    ids=["participant add", "withdraw", "outcome enter", "outcome edit", "outcome stop"],
+)
+def test_writes_on_a_study_whose_protocol_file_was_changed_are_refused(
+    edited_protocol: Path, capsys, argv: list[str]
+) -> None:
+    study = edited_protocol
+    err = assert_refused(
+        capsys, study, [*argv[:2], "--study", study, *argv[2:]], 3, "protocol.toml was changed"
+    )
+    assert (
+        f"studyapp protocol diff --study {study}" in err
+        and f"studyapp protocol restore --study {study}" in err
+    )
+    assert cli(capsys, "protocol", "restore", "--study", study)[0] == 0
+    code, _, err = cli(capsys, *argv[:2], "--study", study, *argv[2:])
+    assert code == 0, err  # with the frozen text back, the same change goes through
