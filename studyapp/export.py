@@ -219,16 +219,28 @@ def read_trial_csv(path: Path) -> pd.DataFrame:
     return _typed(df)
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+def _write_all(files: list[tuple[Path, str]]) -> None:
+    """All the files or none: each written to a temporary name beside it and fsynced, and only once every one is
+    on disk, all renamed into place (the last one last: the table after its dictionary). A write that fails (a
+    full disk) removes every temporary file, leaves whatever was there before, and names the file it failed on."""
+    temps: list[Path] = []
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        for path, text in files:
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+                temps.append(Path(tmp))
+                with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+                    f.write(text)
+                    f.flush()
+                    os.fsync(f.fileno())
+            except OSError as exc:  # the path named, and that nothing of the export was left
+                what = f"{exc.strerror or type(exc).__name__}; nothing was exported"
+                raise OSError(exc.errno, what, str(path)) from exc
+        for (path, _), tmp in zip(files, temps, strict=True):
+            os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        for tmp in temps:
+            tmp.unlink(missing_ok=True)
         raise
 
 
@@ -281,7 +293,7 @@ def dictionary_paths(out: Path) -> tuple[Path, Path]:
 def write_export(
     study: StudyHandle, out: Path, *, deidentified: bool = True
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """Write FILE.csv, FILE.meta.json (provenance + column dictionary) and FILE.dictionary.md, each atomically."""
+    """Write FILE.csv, FILE.meta.json (provenance + column dictionary) and FILE.dictionary.md: all three or none."""
     out = Path(out)
     if out.suffix.lower() != ".csv":
         raise UserError(f"--out must name a .csv file, got {out}")
@@ -308,9 +320,11 @@ def write_export(
         ),
         "",
     ]
-    _atomic_write(out, df.to_csv(index=False))
-    _atomic_write(
-        meta_path, json.dumps({"provenance": provenance, "columns": columns}, indent=2, sort_keys=True)
+    _write_all(
+        [
+            (meta_path, json.dumps({"provenance": provenance, "columns": columns}, indent=2, sort_keys=True)),
+            (md_path, "\n".join(md)),
+            (out, df.to_csv(index=False)),
+        ]
     )
-    _atomic_write(md_path, "\n".join(md))
     return df, provenance

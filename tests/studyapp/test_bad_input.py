@@ -400,6 +400,40 @@ def test_an_attempt_id_no_row_could_have_is_refused(study: Path, capsys, command
     assert_refused(capsys, study, argv, 2, f"no attempt {attempt} in this study")
 
 
+def test_export_onto_a_full_disk_writes_none_of_its_files_and_names_the_path(
+    study: Path, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    import errno
+    import os
+
+    import studyapp.export as export
+
+    out = tmp_path / "out"
+    out.mkdir()
+    assert cli(capsys, "export", "--study", study, "--out", out / "t.csv")[0] == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real_fsync, synced = os.fsync, []
+
+    def fsync(fd: int) -> None:  # the disk is full from the second file on
+        synced.append(fd)
+        if len(synced) >= 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_fsync(fd)
+
+    monkeypatch.setattr(export.os, "fsync", fsync)
+    argv = ["export", "--study", study, "--out", out / "t.csv"]
+    err = assert_refused(capsys, study, argv, 3, f"{out / 't.dictionary.md'}: No space left on device")
+    assert "nothing was exported" in err
+    assert {
+        p.name: p.read_bytes() for p in out.iterdir()
+    } == before  # the earlier export, whole; no temp file
+    other = out / "new.csv"
+    assert_refused(
+        capsys, study, ["export", "--study", study, "--out", other], 3, "new.meta.json"
+    )  # the first
+    assert sorted(p.name for p in out.iterdir()) == sorted(before)  # none of new.* was left
+
+
 def test_a_consent_date_in_the_future_is_refused(study: Path, capsys) -> None:
     argv = [
         "participant",
