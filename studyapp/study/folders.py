@@ -279,7 +279,10 @@ def protocol_file_problem(study: StudyHandle) -> str | None:
 
 def check_protocol_file(study: StudyHandle, refused: str | None = None) -> None:
     """Refuse to run trials, or to make the change ``refused`` names ("enrolling a participant"), when
-    protocol.toml differs from the protocol the schedule was frozen from."""
+    protocol.toml differs from the protocol the schedule was frozen from. A change to a read-only study is
+    refused for that first (its session says so), as what stands in the way of any write."""
+    if refused is not None and study.store.readonly:
+        return
     problem = protocol_file_problem(study)
     if problem is not None:
         what = (
