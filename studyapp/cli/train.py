@@ -77,6 +77,14 @@ def _run(args: argparse.Namespace) -> int:
             )
         if not args.init_from.is_file():
             raise UserError(f"--init-from: no checkpoint at {args.init_from}")
+        from policies.checkpoint import CHECKPOINT_FORMAT, load_checkpoint
+
+        try:  # before anything is written: a damaged file is one line, never a traceback
+            load_checkpoint(args.init_from)
+        except ValueError:
+            raise UserError(
+                f"--init-from: {args.init_from} is damaged, truncated or not a {CHECKPOINT_FORMAT} checkpoint"
+            ) from None
         if args.prediction_type is not None or args.num_points is not None:
             raise UserError(
                 "--init-from: the configuration comes from that checkpoint; drop --prediction-type/--num-points"

@@ -260,3 +260,17 @@ def test_demos_info_counts_episodes_and_prints_the_data_hash(tmp_path: Path, cap
     ]
     code, out, err = run(capsys, "demos", "info", str(tmp_path / "nothing"))
     assert code == 2 and out == "" and "not a readable demonstration store" in err
+
+
+@pytest.mark.parametrize("content", [b"garbage" * 300, b"", b"PK\x03\x04 truncated zip"])
+def test_train_init_from_a_damaged_checkpoint_is_one_line_and_writes_nothing(
+    tmp_path: Path, capsys, content: bytes
+) -> None:
+    demos, bad, out = tmp_path / "demos", tmp_path / "bad.pt", tmp_path / "out.pt"
+    _demo_store(demos)
+    bad.write_bytes(content)
+    argv = ["train", "--method", "dp3", "--demos", demos, "--out", out, "--init-from", bad]
+    code, _, err = run(capsys, *map(str, argv))
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert f"--init-from: {bad} is damaged, truncated or not a studyapp.policy/1 checkpoint" in err
+    assert "weights_only" not in err and not out.exists()
