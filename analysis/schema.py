@@ -300,6 +300,7 @@ def read_trials_csv(path: Path | str, meta_path: Path | str | None = None) -> tu
     if not path.is_file():
         raise SchemaError(f"trial table {str(path)!r} does not exist")
     raw = pd.read_csv(path, dtype=str, keep_default_na=False)
+    _check_export_file(raw, path)
     trials = validate_trials(raw)
     provenance: dict = {}
     meta = Path(meta_path) if meta_path is not None else meta_path_for(path)
@@ -314,6 +315,31 @@ def read_trials_csv(path: Path | str, meta_path: Path | str | None = None) -> tu
             raise SchemaError(f"metadata file {str(meta)!r}: expected a JSON object")
         provenance = dict(content.get("provenance", {}))
     return trials, provenance
+
+
+def _check_export_file(raw: pd.DataFrame, path: Path) -> None:
+    """A trial table read from a file is an export: only the documented columns (a misspelt or foreign one
+    would be carried along unread), and one row per planned trial (a trial id twice would count its trial
+    twice, with conflicting outcomes). A DataFrame handed to :func:`validate_trials` may carry more columns."""
+    unknown = [c for c in raw.columns if c not in TRIAL_COLUMNS]
+    if unknown:
+        raise SchemaError(
+            f"trial table {str(path)!r}: unknown column(s) {', '.join(map(repr, unknown))}; an export has only "
+            "the documented columns (studyapp export writes them, listed in its .dictionary.md)"
+        )
+    if "trial_id" in raw.columns:
+        ids = raw["trial_id"].str.strip()
+        twice = (ids != "") & ids.duplicated(keep=False)
+        if twice.any():
+            lines = [i + 2 for i in raw.index[twice.to_numpy()]]  # the header is line 1
+            raise SchemaError(
+                f"trial table {str(path)!r}: trial id(s) {', '.join(sorted(set(ids[twice]), key=_id_order))} "
+                f"appear in more than one row (lines {_rows_text(lines)}); an export has one row per trial"
+            )
+
+
+def _id_order(text: str) -> tuple[int, str]:
+    return (int(text), "") if text.isdigit() else (1 << 62, text)
 
 
 def read_tau_sweep_csv(path: Path | str) -> pd.DataFrame:
