@@ -488,3 +488,49 @@ def test_writes_on_a_study_whose_protocol_file_was_changed_are_refused(
     assert cli(capsys, "protocol", "restore", "--study", study)[0] == 0
     code, _, err = cli(capsys, *argv[:2], "--study", study, *argv[2:])
     assert code == 0, err  # with the frozen text back, the same change goes through
+
+
+def _exported(study: Path, tmp_path: Path, capsys) -> tuple[list[str], list[list[str]]]:
+    import csv
+
+    out = tmp_path / "export" / "t.csv"
+    out.parent.mkdir()
+    assert cli(capsys, "export", "--study", study, "--out", out)[0] == 0
+    with out.open(newline="") as f:
+        header, *rows = list(csv.reader(f))
+    return header, rows
+
+
+def _write(path: Path, header: list[str], rows: list[list[str]]) -> bytes:
+    import csv
+
+    with path.open("w", newline="") as f:
+        csv.writer(f).writerows([header, *rows])
+    return path.read_bytes()
+
+
+def test_report_refuses_a_trial_table_with_a_trial_twice_naming_it(
+    study: Path, tmp_path: Path, capsys
+) -> None:
+    header, rows = _exported(study, tmp_path, capsys)
+    col = header.index("dressing_ratio")
+    done = next(i for i, r in enumerate(rows) if r[col])
+    twice = [*rows, [*rows[done][:col], "0.1", *rows[done][col + 1 :]]]  # the same trial, another ratio
+    table, out = tmp_path / "t.csv", tmp_path / "rep"
+    content = _write(table, header, twice)
+    tid = rows[done][header.index("trial_id")]
+    message = f"trial id(s) {tid} appear in more than one row (lines {done + 2}, {len(twice) + 1})"
+    assert_refused(capsys, None, ["report", "--trials", table, "--out", out], 2, message)
+    assert not out.exists() and table.read_bytes() == content
+
+
+def test_report_refuses_a_trial_table_with_an_unknown_column_naming_it(
+    study: Path, tmp_path: Path, capsys
+) -> None:
+    header, rows = _exported(study, tmp_path, capsys)
+    table, out = tmp_path / "t.csv", tmp_path / "rep"
+    content = _write(table, [*header, "dressing_ration"], [[*r, "0.9"] for r in rows])
+    assert_refused(
+        capsys, None, ["report", "--trials", table, "--out", out], 2, "unknown column(s) 'dressing_ration'"
+    )
+    assert not out.exists() and table.read_bytes() == content
