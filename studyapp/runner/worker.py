@@ -46,10 +46,9 @@ class TrialJob:
     pacing: str
     checkpoints: dict[str, str]  # method -> checkpoint path (resolved by the driver; same install or shared)
     threads: int = 1
-    study_dir: str | None = (
-        None  # write the recording in place, into this study folder (the driver's machine)
-    )
-    scratch_root: str | None = None  # otherwise: where the scratch folder is made (default: the temp folder)
+    # Write the recording in place, into this study folder (a worker on the driver's machine), or else:
+    study_dir: str | None = None
+    scratch_root: str | None = None  # where the scratch folder is made (default: the node's temp folder)
     scratch_tag: str = "study"  # names the study in the scratch folder's name (attempt ids are per study)
 
 
