@@ -14,6 +14,7 @@ cycle and the trial ends as a device fault naming the process), and a call on a 
 from __future__ import annotations
 
 import multiprocessing as mp
+import multiprocessing.connection
 import os
 import time
 from collections.abc import Callable, Iterator
@@ -69,9 +70,20 @@ class ChildProcessDied(RuntimeError):
     """A child process a trial depends on is gone (killed, crashed, out of memory); the message names it."""
 
 
+def _ended(proc: Any) -> bool:
+    """Whether a child has ended, without blocking: its sentinel is readable once it exits. Unlike
+    ``is_alive()`` (a waitpid) this cannot miss a death another thread is reaping at the same moment (the
+    inference thread, whose pipe broke); the control loop asks every cycle."""
+    return bool(multiprocessing.connection.wait([proc.sentinel], timeout=0))
+
+
 def _death(proc: Any, what: str) -> str:
     """What became of a child, in words: "the inference process (policy-ours, pid 123) died: killed by SIGKILL"."""
-    proc.join(timeout=0.05)  # reap it, so its exit code is known (a dead child is reaped at once)
+    deadline = time.monotonic() + 1.0
+    proc.join(timeout=0.05)  # reap it, so its exit code is known (a dead child is reaped at once) ...
+    while proc.exitcode is None and _ended(proc) and time.monotonic() < deadline:
+        time.sleep(0.005)  # ... or another thread's reaping sets it in a moment
+        proc.join(timeout=0.01)
     code = proc.exitcode
     if code is None:
         how = "stopped answering"
@@ -168,7 +180,7 @@ class ProcessPolicy:
     def fault(self) -> str | None:
         """Why this child can answer no more (it died), or None. Cheap (a non-blocking wait on the child):
         the control loop asks every cycle."""
-        if self._failure is None and not self._proc.is_alive():
+        if self._failure is None and _ended(self._proc):
             self._failure = _death(self._proc, "inference")
         return self._failure
 
@@ -346,7 +358,7 @@ class ProcessAdapter:
     def fault(self) -> str | None:
         """Why this child can answer no more (it died), or None. Cheap (a non-blocking wait on the child):
         the control loop asks every cycle."""
-        if self._failure is None and not self._proc.is_alive():
+        if self._failure is None and _ended(self._proc):
             self._failure = _death(self._proc, "adaptation")
         return self._failure
 
