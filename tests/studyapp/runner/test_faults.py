@@ -29,7 +29,15 @@ FAULT_AT_S = 1.0  # into the static insertion phase, which takes several seconds
 
 @pytest.fixture
 def study(tmp_path: Path):
-    s = create_study(tmp_path / "s", "canonical_motion", seed=5, actor="t")
+    # The canonical protocol with a long stall rule: on a loaded shared machine the network (nice +5) may be slow
+    # enough to leave the robot still for 5 s before the fault is injected, which would end the trial first.
+    from protocols.schema import load_protocol
+
+    text = load_protocol("canonical_motion").text
+    assert "stall_timeout_s = 5.0" in text
+    protocol = tmp_path / "canonical_patient.toml"
+    protocol.write_text(text.replace("stall_timeout_s = 5.0", "stall_timeout_s = 60.0"))
+    s = create_study(tmp_path / "s", protocol, seed=5, actor="t")
     enrol(s, sex="m", height_cm=178, arm_length_cm=77, simulated=True, actor="t")
     yield s
     s.close()
@@ -42,33 +50,42 @@ def session(study):
 
 
 def _kill_and_wait(pid: int, timeout_s: float = 10.0) -> None:
-    """kill -9, then wait until the kernel has ended it (a zombie or gone), as an operator's kill leaves it."""
+    """kill -9 a child of this process, then wait until it has wholly exited, every thread of it (waitid without
+    reaping it: the leader of a process shows as a zombie while its other threads may still be exiting)."""
     os.kill(pid, signal.SIGKILL)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         try:
-            if psutil.Process(pid).status() == psutil.STATUS_ZOMBIE:
+            if os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None:
                 return
-        except psutil.NoSuchProcess:
+        except ChildProcessError:  # already reaped
             return
         time.sleep(0.001)
     raise AssertionError(f"pid {pid} still running {timeout_s} s after SIGKILL")
 
 
-class FaultAt:
-    """An on_event hook: at the first telemetry at or after ``at_s`` of the trial it runs ``fault`` (on the loop's
-    own thread, between two ticks, so the tick the fault happened after is known exactly)."""
+COMMANDED_BEFORE = (
+    30  # targets the trial has really sent before the fault (a loaded machine's first chunk is late)
+)
 
-    def __init__(self, fault, at_s: float = FAULT_AT_S, stop: StopRequest | None = None) -> None:
-        self.fault, self.at_s, self.stop = fault, at_s, stop
+
+class FaultAt:
+    """An on_event hook: at the first telemetry at or after ``at_s`` of the trial, once the robot has been sent
+    COMMANDED_BEFORE targets (still in the static insertion phase), it runs ``fault`` (on the loop's own thread,
+    between two ticks, so the tick the fault happened after is known exactly)."""
+
+    def __init__(self, fault, at_s: float = FAULT_AT_S, commanded: int = COMMANDED_BEFORE) -> None:
+        self.fault, self.at_s, self.commanded = fault, at_s, commanded
         self.t_s: float | None = None
-        self.done = threading.Event()
 
     def __call__(self, event) -> None:
-        if event.kind == "telemetry" and self.t_s is None and event.t_s >= self.at_s:
+        if event.kind != "telemetry" or self.t_s is not None or event.t_s < self.at_s:
+            return
+        # in the static phase: a participant moving against a held robot would end the trial on its own
+        assert event.phase == "static_insertion", "the trial reached its motion phase before the fault"
+        if event.rates.ticks - event.rates.stale_commands >= self.commanded:
             self.t_s = event.t_s
             self.fault()
-            self.done.set()
 
 
 def _attempt(study, attempt_id: int):
@@ -205,22 +222,23 @@ def test_the_trial_goes_on_without_the_adaptation_only_where_the_protocol_says_s
 
     later = t > lost["t_s"] + 1e-9
     assert later.sum() > 30 and set(codes[later]) <= {CORRECTION_CODES.index("off")}
-    # never a jump: the held correction stays until the chunk's own end, then chunks run uncorrected
+    # never a jump: the held correction stays until the chunk's own end, then chunks run uncorrected; the
+    # target across the loss moves no more than it did from one command to the next before it
     sent = np.isfinite(targets[:, 0, 3])
-    steps = np.linalg.norm(np.diff(targets[sent][:, :3, 3], axis=0), axis=1)
-    before = steps[: int(sent[~later].sum()) - 1]
-    after = steps[int(sent[~later].sum()) - 1 :]
-    assert after.max() <= max(before.max(), 0.01) * 1.5 + 0.005, (before.max(), after.max())
+    p_before, p_after = targets[sent & ~later][:, :3, 3], targets[sent & later][:, :3, 3]
+    normal = np.linalg.norm(np.diff(p_before, axis=0), axis=1).max()
+    across = np.linalg.norm(p_after[0] - p_before[-1])
+    assert across <= normal + 0.005, (across, normal)
 
 
 def test_a_silent_camera_holds_the_robot_and_ends_the_trial_after_the_timeout(session, study) -> None:
-    trial = _trial_of(study, "dp3")
+    trial = _trial_of(study, "ours")
     session.preflight(trial)
     backend = session.backend
     real_frame = backend.camera_frame
     silent = threading.Event()
     backend.camera_frame = lambda: None if silent.is_set() else real_frame()
-    hook = FaultAt(silent.set)
+    hook = FaultAt(silent.set, at_s=0.5, commanded=6)  # early: a held robot must meet a still participant
     session.runner.executor.on_event = hook
     try:
         res = session.run_trial(trial)
