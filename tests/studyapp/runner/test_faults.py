@@ -260,3 +260,85 @@ def test_a_silent_camera_holds_the_robot_and_ends_the_trial_after_the_timeout(se
     ev = _safety_event(rec)
     assert ev["safety_kind"] == "device_fault" and "no camera frame" in ev["message"]
     assert hook.t_s + timeout_s <= ev["t_s"] <= hook.t_s + timeout_s + 3 * PERIOD_S
+
+
+class DyingAdapter:
+    """An asynchronous adapter's stand-in that behaves as ProcessAdapter does when its child dies: a constant
+    3 cm correction while alive; once dead, ``fault()`` says so and the last correction is held until the next
+    chunk's reference (identity then: a chunk's own observation needs none)."""
+
+    asynchronous = False
+
+    def __init__(self, config=None) -> None:
+        self.config = config
+        self.dead = False
+        self._T = self._offset()
+
+    @staticmethod
+    def _offset() -> np.ndarray:
+        T = np.eye(4)
+        T[1, 3] = 0.03
+        return T
+
+    def fault(self) -> str | None:
+        return "the adaptation process (adaptation, pid 0) died: killed by SIGKILL" if self.dead else None
+
+    def set_reference(self, points_base, t_s=None) -> None:
+        self._T = np.eye(4) if self.dead else self._offset()
+
+    def correction(self, points_base, t_s=None):
+        return self._T, {"trusted": not self.dead, "held": self.dead}
+
+
+def test_going_on_without_the_adaptation_holds_its_last_correction_to_the_chunks_end(canonical_study, fakes):
+    """The loop's half of an adaptation loss where the protocol lets the trial go on: the adapter stays in place
+    (holding its last correction), so the target does not jump by the correction at the loss; lockstep on the
+    fake world, so the loss falls between two ticks of one action of one chunk."""
+    from studyapp.runner.events import CORRECTION_CODES
+    from studyapp.runner.trial import TrialRunner
+    from studyapp.study.schedule import schedule_rows
+
+    study = canonical_study
+    enrol(study, sex="x", height_cm=170, arm_length_cm=70, simulated=True, actor="t")
+    trial = next(r.trial_id for r in schedule_rows(study, "P01") if r.method in ("ours", "dp3_ta"))
+    adapters: list[DyingAdapter] = []
+
+    def factory(scenario, backend, **kw) -> DyingAdapter:
+        adapters.append(DyingAdapter(**kw))
+        return adapters[-1]
+
+    stop = StopRequest()
+    hook = FaultAt(lambda: setattr(adapters[-1], "dead", True), commanded=0)
+
+    def on_event(event) -> None:
+        hook(event)
+        if event.kind == "telemetry" and hook.t_s is not None and event.t_s >= hook.t_s + 0.5:
+            stop.request()
+
+    runner = TrialRunner(
+        study,
+        fakes["FakeWorld"](speed_mps=0.02),  # slow: still in the static phase at the loss
+        fakes["loader_for"](fakes["TowardShoulder"]()),
+        factory,
+        on_event=on_event,
+        operator="t",
+    )
+    runner.executor.on_adaptation_fault = "continue"
+    res = runner.run_trial(trial, stop)
+    assert res.termination_reason == "operator_stop"
+    with study.read() as s:
+        rel = s.get(Attempt, res.attempt_id).recording_path
+    rec = read_recording(study.path / rel)
+    (lost,) = [e for e in rec["events"] if e["kind"] == "adaptation_lost"]
+    t, targets, _ = _telemetry(rec)
+    corr = rec["streams"]["telemetry"]["correction"]
+    kill = int(np.flatnonzero(np.isclose(t, hook.t_s))[0])
+    assert np.isclose(lost["t_s"], t[kill + 1])  # seen in the next cycle
+    # the loss falls inside one action of one chunk (lockstep: a chunk every 16 ticks, an action every 4)
+    assert kill % 16 not in (15,) and kill % 4 != 3
+    np.testing.assert_allclose(corr[kill + 1], corr[kill])  # held, not dropped
+    assert corr[kill][1, 3] == pytest.approx(0.03)
+    np.testing.assert_allclose(targets[kill + 1], targets[kill], atol=1e-12)  # no jump
+    codes = rec["streams"]["telemetry"]["correction_state"]
+    assert set(codes[kill + 1 :]) == {CORRECTION_CODES.index("off")}
+    assert np.allclose(corr[-1], np.eye(4))  # later chunks run uncorrected
