@@ -108,6 +108,16 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_loads(path: Path) -> None:
+    """A checkpoint to start from that does not load is one line, before anything is written, never a traceback."""
+    from studyapp.checkpoints import load
+
+    try:
+        load(path)
+    except ValueError:
+        raise UserError(f"--init-from: {path} is damaged, truncated or not a studyapp policy checkpoint") from None
+
+
 def _check_args(args: argparse.Namespace) -> None:
     """Refuse what cannot be trained before torch is loaded, each by the flag that is wrong."""
     from studyapp.training_jobs import check_train_request
@@ -120,6 +130,7 @@ def _check_args(args: argparse.Namespace) -> None:
             )
         if not args.init_from.is_file():
             raise UserError(f"--init-from: no checkpoint at {args.init_from}")
+        _check_loads(args.init_from)
         if args.prediction_type is not None or args.num_points is not None:
             raise UserError(
                 "--init-from: the configuration comes from that checkpoint; drop --prediction-type/--num-points"

@@ -106,6 +106,19 @@ def dry_run_refusal(study: StudyHandle, methods: Collection[str] | None = None) 
     )
 
 
+def _collect_leftovers(study: StudyHandle, attempts: list[int]) -> None:
+    """Attempts whose driver died mid-sweep: what their workers left in this machine's scratch folders (a
+    cluster's worker on this node) comes home to their recordings/aNNNNNN now."""
+    import tempfile
+
+    from studyapp.runner.engines import scratch_tag
+    from studyapp.runner.worker import collect_leftover
+
+    for attempt in attempts:
+        target = study.path / f"recordings/a{attempt:06d}"
+        collect_leftover(Path(tempfile.gettempdir()), scratch_tag(study), attempt, target)
+
+
 def _seed(study: StudyHandle) -> int:
     from studyapp.store.models import Study
 
@@ -125,6 +138,8 @@ class RunSummary:
         default_factory=list
     )  # stopped, sent back to run again by the protocol
     skipped: dict[int, str] = field(default_factory=dict)  # trial -> preflight reason
+    # trial -> taken by another runner meanwhile (another rig on the same PostgreSQL study): not this run's
+    elsewhere: dict[int, str] = field(default_factory=dict)
     errors: dict[int, str] = field(default_factory=dict)
     recovered: list[int] = field(default_factory=list)
     interrupted: list[int] = field(default_factory=list)  # attempts whose worker was lost (kept, retried)
@@ -331,6 +346,7 @@ def dry_run(
 
         raise StateError(why)
     summary = RunSummary(recovered=recover_interrupted(study, actor="dry-run"))
+    _collect_leftovers(study, summary.recovered)
     enrol_virtual_participants(study)
     # Virtual participants only, whatever else is enrolled: a simulated result never lands in a real trial.
     trials = pending_trials(study, methods=methods, virtual_only=True)[:limit]
@@ -348,6 +364,7 @@ def dry_run(
     for res in sweep.results:
         summary.add(res)
     summary.skipped.update(sweep.skipped)
+    summary.elsewhere.update(sweep.elsewhere)
     summary.errors.update(sweep.errors)
     summary.interrupted = sweep.interrupted
     summary.wall_s = time.perf_counter() - t0

@@ -379,3 +379,158 @@ def test_a_bug_is_not_dressed_up_as_an_error_message(exc: Exception) -> None:
     from studyapp.cli import translate_error
 
     assert translate_error(exc) is None  # main() re-raises it: a traceback to report
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The last bad inputs (issue 29): ids no row could have, a full disk under an export, a consent date in the
+# future, and writes on a study whose protocol file was changed.
+
+IMPOSSIBLE_IDS = ["99999999999999999999", str(2**63), "-1", "0"]  # past SQLite's INTEGER, negative, zero
+OUTCOME_ARGS = {
+    "enter": ["--covered-arm-cm", "60", "--inserted", "yes", "--freedom", "0", "--comfort", "1"],
+    "edit": ["--field", "comfort", "--value", "2", "--reason", "typo"],
+    "stop": ["--why", "mistake"],
+}
+
+
+@pytest.mark.parametrize("attempt", IMPOSSIBLE_IDS)
+@pytest.mark.parametrize("command", sorted(OUTCOME_ARGS))
+def test_an_attempt_id_no_row_could_have_is_refused(study: Path, capsys, command: str, attempt: str) -> None:
+    argv = ["outcome", command, "--study", study, f"--attempt={attempt}", *OUTCOME_ARGS[command]]
+    assert_refused(capsys, study, argv, 2, f"no attempt {attempt} in this study")
+
+
+def test_export_onto_a_full_disk_writes_none_of_its_files_and_names_the_path(
+    study: Path, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    import errno
+    import os
+
+    import studyapp.export as export
+
+    out = tmp_path / "out"
+    out.mkdir()
+    assert cli(capsys, "export", "--study", study, "--out", out / "t.csv")[0] == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real_fsync, synced = os.fsync, []
+
+    def fsync(fd: int) -> None:  # the disk is full from the second file on
+        synced.append(fd)
+        if len(synced) >= 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_fsync(fd)
+
+    monkeypatch.setattr(export.os, "fsync", fsync)
+    argv = ["export", "--study", study, "--out", out / "t.csv"]
+    err = assert_refused(capsys, study, argv, 3, f"{out / 't.dictionary.md'}: No space left on device")
+    assert "nothing was exported" in err
+    assert {
+        p.name: p.read_bytes() for p in out.iterdir()
+    } == before  # the earlier export, whole; no temp file
+    other = out / "new.csv"
+    assert_refused(
+        capsys, study, ["export", "--study", study, "--out", other], 3, "new.meta.json"
+    )  # the first
+    assert sorted(p.name for p in out.iterdir()) == sorted(before)  # none of new.* was left
+
+
+def test_a_consent_date_in_the_future_is_refused(study: Path, capsys) -> None:
+    argv = [
+        "participant",
+        "add",
+        "--study",
+        study,
+        "--sex",
+        "f",
+        "--height-cm",
+        "165",
+        "--arm-length-cm",
+        "70",
+    ]
+    message = "--consent-date: consent date 2999-01-01 is in the future"
+    assert_refused(capsys, study, [*argv, "--consent-date", "2999-01-01"], 2, message)
+
+
+@pytest.fixture
+def edited_protocol(study: Path) -> Path:
+    """The study with a third attempt stopped by the operator (waiting for why), then its protocol.toml edited."""
+    with open_study(study) as s:
+        t3 = schedule_rows(s, "P01")[2].trial_id
+        a = start_attempt(s, t3, backend="real", actor="op")
+        finish_attempt(s, a, termination_reason="operator_stop", actor="op")
+    f = study / "protocol.toml"
+    f.write_text(f.read_text().replace("stall_timeout_s = 5.0", "stall_timeout_s = 9.0") + "\n# edited\n")
+    return study
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["participant", "add", "--sex", "m", "--height-cm", "180", "--arm-length-cm", "75"],
+        ["participant", "withdraw", "P01", "--reason", "felt unwell"],
+        ["outcome", "enter", "--attempt", "1", *OUTCOME_ARGS["enter"]],
+        ["outcome", "edit", "--attempt", "2", *OUTCOME_ARGS["edit"]],
+        ["outcome", "stop", "--attempt", "3", "--why", "mistake", "--decision", "counts"],
+    ],
+    ids=["participant add", "withdraw", "outcome enter", "outcome edit", "outcome stop"],
+)
+def test_writes_on_a_study_whose_protocol_file_was_changed_are_refused(
+    edited_protocol: Path, capsys, argv: list[str]
+) -> None:
+    study = edited_protocol
+    err = assert_refused(
+        capsys, study, [*argv[:2], "--study", study, *argv[2:]], 3, "protocol.toml was changed"
+    )
+    assert (
+        f"studyapp protocol diff --study {study}" in err
+        and f"studyapp protocol restore --study {study}" in err
+    )
+    assert cli(capsys, "protocol", "restore", "--study", study)[0] == 0
+    code, _, err = cli(capsys, *argv[:2], "--study", study, *argv[2:])
+    assert code == 0, err  # with the frozen text back, the same change goes through
+
+
+def _exported(study: Path, tmp_path: Path, capsys) -> tuple[list[str], list[list[str]]]:
+    import csv
+
+    out = tmp_path / "export" / "t.csv"
+    out.parent.mkdir()
+    assert cli(capsys, "export", "--study", study, "--out", out)[0] == 0
+    with out.open(newline="") as f:
+        header, *rows = list(csv.reader(f))
+    return header, rows
+
+
+def _write(path: Path, header: list[str], rows: list[list[str]]) -> bytes:
+    import csv
+
+    with path.open("w", newline="") as f:
+        csv.writer(f).writerows([header, *rows])
+    return path.read_bytes()
+
+
+def test_report_refuses_a_trial_table_with_a_trial_twice_naming_it(
+    study: Path, tmp_path: Path, capsys
+) -> None:
+    header, rows = _exported(study, tmp_path, capsys)
+    col = header.index("dressing_ratio")
+    done = next(i for i, r in enumerate(rows) if r[col])
+    twice = [*rows, [*rows[done][:col], "0.1", *rows[done][col + 1 :]]]  # the same trial, another ratio
+    table, out = tmp_path / "t.csv", tmp_path / "rep"
+    content = _write(table, header, twice)
+    tid = rows[done][header.index("trial_id")]
+    message = f"trial id(s) {tid} appear in more than one row (lines {done + 2}, {len(twice) + 1})"
+    assert_refused(capsys, None, ["report", "--trials", table, "--out", out], 2, message)
+    assert not out.exists() and table.read_bytes() == content
+
+
+def test_report_refuses_a_trial_table_with_an_unknown_column_naming_it(
+    study: Path, tmp_path: Path, capsys
+) -> None:
+    header, rows = _exported(study, tmp_path, capsys)
+    table, out = tmp_path / "t.csv", tmp_path / "rep"
+    content = _write(table, [*header, "dressing_ration"], [[*r, "0.9"] for r in rows])
+    assert_refused(
+        capsys, None, ["report", "--trials", table, "--out", out], 2, "unknown column(s) 'dressing_ration'"
+    )
+    assert not out.exists() and table.read_bytes() == content
