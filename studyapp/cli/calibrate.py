@@ -35,10 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _store(lab, base, camera, *, force: bool, out: Path | None = None) -> int:
     from studyapp.rig import calibration as cal
 
-    c = cal.solve(base, camera, force=force, camera_serial=lab.camera.serial if lab else None,
-                  robot_host=lab.robot.host if lab else None)  # fmt: skip
-    path = out or lab.calibration_path()
-    cal.save(c, path)
+    c, path = cal.store(lab, base, camera, force=force, out=out)
     print(f"stored {path}: {c.n_pairs} pairs, RMS residual {c.rms_residual_m * 1000:.2f} mm "
           f"(worst {c.max_residual_m * 1000:.2f} mm)")  # fmt: skip
     return 0
@@ -62,8 +59,6 @@ def _solve(args: argparse.Namespace) -> int:
 def _capture(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from hardware.real.realsense import RealSenseCamera
-    from hardware.real.ur_rtde_arm import URRtdeArm
     from studyapp.errors import UserError
     from studyapp.lab_settings import load_lab_settings
     from studyapp.rig import calibration as cal
@@ -74,12 +69,8 @@ def _capture(args: argparse.Namespace) -> int:
     if not sys.stdin.isatty():
         raise UserError("calibrate capture is interactive: run it in a terminal at the rig")
     lab = load_lab_settings(args.lab)
-    arm = URRtdeArm(lab.arm_config())
-    camera = RealSenseCamera(lab.camera_config(np.eye(4)))  # points in the camera's own frame
     base, cam = [], []
-    arm.connect()
-    camera.connect()
-    try:
+    with cal.capture_rig(lab, radius_m=radius) as rig:
         print(f"The TCP must be set on the pendant to the sphere's centre ({radius * 100:.1f} cm radius).")
         print(
             "Move the robot in freedrive so the sphere is the nearest object to the camera, spread the poses"
@@ -87,17 +78,11 @@ def _capture(args: argparse.Namespace) -> int:
         print("over the participant's workspace (near/far, left/right, high/low), press Enter at each.")
         for k in range(poses):
             input(f"pose {k + 1}/{poses}: place the sphere, hands off the robot, Enter ")
-            p_base = arm.get_state().T_base_tcp[:3, 3]
-            p_cam = cal.sphere_centre_camera(camera, radius_m=radius)
+            p_base, p_cam = rig.touch()
             base.append(p_base)
             cam.append(p_cam)
             print(f"  base {np.round(p_base, 4)}  camera {np.round(p_cam, 4)}")
-    finally:
-        camera.disconnect()
-        arm.disconnect()
-    pairs = lab.calibration_path().with_suffix(".pairs.csv")
-    pairs.parent.mkdir(parents=True, exist_ok=True)
-    cal.write_pairs(pairs, np.asarray(base), np.asarray(cam))
+    pairs = cal.keep_pairs(lab, np.asarray(base), np.asarray(cam))
     print(f"pairs kept in {pairs} (re-solve with `studyapp calibrate solve --pairs {pairs}`)")
     return _store(lab, np.asarray(base), np.asarray(cam), force=args.force)
 

@@ -1,4 +1,5 @@
-"""`studyapp hardware check|init-settings|unlock`: the real rig's devices, its settings file, protective stops."""
+"""`studyapp hardware check|init-settings|unlock`: the real rig's devices, its settings file, protective stops
+(the operations: studyapp.rig.check, studyapp.lab_settings, studyapp.rig.unlock)."""
 
 from __future__ import annotations
 
@@ -70,13 +71,10 @@ def _init(args: argparse.Namespace) -> int:
 
 
 def _unlock(args: argparse.Namespace) -> int:
-    from hardware.contracts import DeviceError
-    from hardware.real.ur_rtde_arm import URRtdeArm
-    from studyapp.errors import StateError
     from studyapp.lab_settings import load_lab_settings
+    from studyapp.rig.unlock import clear_protective_stop
 
     lab = load_lab_settings(args.lab)
-    arm = URRtdeArm(lab.arm_config())
 
     def confirm(question: str) -> bool:
         if args.yes:
@@ -85,16 +83,9 @@ def _unlock(args: argparse.Namespace) -> int:
             return False
         return input(f"{question} [y/N] ").strip().lower() in ("y", "yes")
 
-    try:
-        arm.connect()
-        state = arm.get_state()
-        if not state.is_stopped:
-            print("the robot is not stopped; nothing to clear")
-            return 0
-        print(f"robot: {state.safety_message}; waiting out the controller's 5 s before unlocking ...")
-        print(arm.clear_protective_stop(confirm=confirm))
-    except DeviceError as exc:
-        raise StateError(str(exc)) from None
-    finally:
-        arm.disconnect()
+    def waiting(message: str) -> None:
+        print(f"robot: {message}; waiting out the controller's 5 s before unlocking ...")
+
+    done = clear_protective_stop(lab, confirm=confirm, on_stopped=waiting)
+    print("the robot is not stopped; nothing to clear" if done is None else done)
     return 0

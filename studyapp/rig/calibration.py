@@ -1,12 +1,17 @@
 """The camera-to-base calibration as a dated file: solved from TCP-touched points (hardware.calibration's rigid
-fit), stored with its residual, and refused for a trial when it is missing or older than the lab's limit."""
+fit), stored with its residual, and refused for a trial when it is missing or older than the lab's limit. The
+capture itself (the arm and the camera connected, one point pair per touch) is here too: `studyapp calibrate` is
+a face over these operations."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -172,3 +177,68 @@ def write_pairs(path: Path, base: np.ndarray, camera: np.ndarray) -> None:
     lines = ["base_x,base_y,base_z,camera_x,camera_y,camera_z"]
     lines += [",".join(f"{v:.6f}" for v in (*b, *c)) for b, c in zip(base, camera, strict=True)]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def store(lab: Any, points_base: np.ndarray, points_camera: np.ndarray, *, force: bool = False,
+          out: Path | None = None) -> tuple[Calibration, Path]:  # fmt: skip
+    """Solve the calibration from the pairs and save it at ``out`` (default: the lab's calibration file), with the
+    lab's camera serial and robot host when a lab is given. Returns it and where it went."""
+    c = solve(points_base, points_camera, force=force, camera_serial=lab.camera.serial if lab else None,
+              robot_host=lab.robot.host if lab else None)  # fmt: skip
+    path = out or lab.calibration_path()
+    save(c, path)
+    return c, path
+
+
+def keep_pairs(lab: Any, points_base: np.ndarray, points_camera: np.ndarray) -> Path:
+    """Keep captured pairs beside the lab's calibration file (PATH.pairs.csv), so they can be solved again."""
+    pairs = lab.calibration_path().with_suffix(".pairs.csv")
+    pairs.parent.mkdir(parents=True, exist_ok=True)
+    write_pairs(pairs, np.asarray(points_base), np.asarray(points_camera))
+    return pairs
+
+
+class CaptureRig:
+    """The arm and the camera of a capture, connected: each :meth:`touch` is one point pair."""
+
+    def __init__(self, arm: Any, camera: Any, *, radius_m: float) -> None:
+        self._arm, self._camera, self.radius_m = arm, camera, radius_m
+
+    def touch(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where the TCP (the sphere's centre) is in the base frame, and where the camera sees the sphere's centre
+        in its own frame: ``(p_base, p_camera)``, each (3,)."""
+        p_base = self._arm.get_state().T_base_tcp[:3, 3]
+        return p_base, sphere_centre_camera(self._camera, radius_m=self.radius_m)
+
+
+@contextmanager
+def capture_rig(
+    lab: Any,
+    *,
+    radius_m: float,
+    make_arm: Callable[[Any], Any] | None = None,
+    make_camera: Callable[[Any], Any] | None = None,
+) -> Iterator[CaptureRig]:
+    """The lab's arm and camera connected for a capture (the camera streams in its own frame: identity
+    extrinsics), disconnected on leaving. ``make_arm(lab)``/``make_camera(lab)`` replace the real devices."""
+    if make_arm is None:
+        from hardware.real.ur_rtde_arm import URRtdeArm
+
+        def make_arm(lab):
+            return URRtdeArm(lab.arm_config())
+
+    if make_camera is None:
+        from hardware.real.realsense import RealSenseCamera
+
+        def make_camera(lab):
+            return RealSenseCamera(lab.camera_config(np.eye(4)))  # points in the camera's own frame
+
+    arm = make_arm(lab)
+    camera = make_camera(lab)
+    arm.connect()
+    camera.connect()
+    try:
+        yield CaptureRig(arm, camera, radius_m=radius_m)
+    finally:
+        camera.disconnect()
+        arm.disconnect()
