@@ -29,6 +29,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+# re-exported for a face that owns the keys (the app): it makes a KeyFeed, hands it each typed character among
+# MOTION_KEYS, and records with device=key_fed_keyboard(feed), the keyboard teleop reading from the feed
+from hardware.real.key_feed import MOTION_KEYS as MOTION_KEYS
+from hardware.real.key_feed import KeyFeed as KeyFeed
+from hardware.real.key_feed import key_fed_keyboard as key_fed_keyboard
 from protocols import vocabulary as V
 from studyapp.errors import StateError, UserError
 from studyapp.runner.executor import COMPLETE_RATIO
@@ -123,6 +128,41 @@ def _world_end(fault: bool, gt: Any) -> str | None:
     if gt.dressing_ratio >= COMPLETE_RATIO:
         return "dressing_complete"
     return None
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemoStoreInfo:
+    path: Path
+    n_episodes: int
+    data_hash: str
+    by_scene: dict[tuple[str, str], int]  # (garment, body model) -> episodes, sorted
+
+
+def demo_store_info(path: Path) -> DemoStoreInfo:
+    """What a demonstration store holds: its episodes, its data hash and the episodes per garment and body model.
+    A UserError for a file, or a folder that is not a readable store."""
+    from policies.dataset import DemoStore
+
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path} is a file; a demonstration store is a folder with an index.json")
+    try:
+        store = DemoStore.open(path)
+    except (FileNotFoundError, NotADirectoryError, ValueError, KeyError) as exc:  # ValueError: bad JSON too
+        raise UserError(f"{path}: not a readable demonstration store ({exc})") from None
+    with store:
+        by: dict[tuple[str, str], int] = {}
+        for e in store.episodes:
+            key = (e["garment"], e["body_model"])
+            by[key] = by.get(key, 0) + 1
+        return DemoStoreInfo(path=path, n_episodes=len(store.episodes), data_hash=store.data_hash(),
+                             by_scene=dict(sorted(by.items())))  # fmt: skip
+
+
+def demo_store_error(exc: BaseException) -> StateError | None:
+    """The app's error for a demonstration store another process is writing; None for anything else."""
+    from policies.dataset import StoreLockedError
+
+    return StateError(str(exc)) if isinstance(exc, StoreLockedError) else None
 
 
 def check_demo_store_path(out: Path) -> None:

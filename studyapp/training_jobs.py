@@ -15,6 +15,7 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from studyapp.errors import StateError, UserError
 
@@ -37,6 +38,52 @@ def check_train_request(method: str, demos: Path, epochs: int | None) -> None:
         raise UserError(f"--demos: {demos} is not a demonstration store (no index.json)")
     if epochs is not None and epochs < 1:
         raise UserError(f"--epochs: expected >= 1, got {epochs}")
+
+
+def trainable_methods() -> list[str]:
+    """The methods with weights of their own to train, in the registry's order (the app's method list)."""
+    from policies.methods import trainable_methods as registry_trainable
+
+    return registry_trainable()
+
+
+def training_config(
+    method: str, profile: str = "cpu", prediction_type: str | None = None
+):  # -> MethodConfig | None
+    """The registry's configuration of ``method`` with the diffusion target set to ``prediction_type``; None
+    without one (the trainer takes the registry's own). A UserError for an unknown or a non-diffusion method."""
+    if prediction_type is None:
+        return None
+    import dataclasses
+
+    from policies.methods import method_config
+
+    try:
+        base = method_config(method, profile)
+    except KeyError as exc:
+        raise UserError(str(exc)) from None
+    if base.diffusion is None:
+        raise UserError(f"--prediction-type: {method} is not a diffusion method")
+    return dataclasses.replace(
+        base, diffusion=dataclasses.replace(base.diffusion, prediction_type=prediction_type)
+    )
+
+
+def train_policy(*, threads: int | None = None, **train_args: Any):  # -> policies.train.TrainResult
+    """`studyapp train` in this process: torch's CPU threads set (``threads``), then policies.train.train with
+    ``train_args`` (config, method, demos, out, epochs, seed, device, resume, init_from, profile, num_points,
+    batch_size, show_progress, log, on_step, on_epoch). What the trainer refuses (a mismatched store, a checkpoint
+    to resume that does not fit) is a UserError."""
+    from policies.train import TrainingError, train
+
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+    try:
+        return train(**train_args)
+    except TrainingError as exc:
+        raise UserError(str(exc)) from exc
 
 
 def free_checkpoint_path(folder: Path, method: str) -> Path:

@@ -102,11 +102,10 @@ def translate_error(exc: BaseException) -> UserError | StateError | None:
 
         if isinstance(exc, ProtocolError):
             return UserError(str(exc))
-    if "policies.dataset" in sys.modules:
-        from policies.dataset import StoreLockedError as DemoStoreLocked
+    if "policies.dataset" in sys.modules:  # a demonstration store another process is writing
+        from studyapp.demos import demo_store_error
 
-        if isinstance(exc, DemoStoreLocked):
-            return StateError(str(exc))
+        return demo_store_error(exc)
     return None
 
 

@@ -1,4 +1,4 @@
-"""`studyapp demos record|info`: demonstration episode stores."""
+"""`studyapp demos record|info`: demonstration episode stores (the operations: studyapp.demos)."""
 
 from __future__ import annotations
 
@@ -145,22 +145,10 @@ def _record_live(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from policies.dataset import DemoStore
-    from studyapp.errors import UserError
+    from studyapp.demos import demo_store_info
 
-    if args.path.exists() and not args.path.is_dir():
-        raise UserError(f"{args.path} is a file; a demonstration store is a folder with an index.json")
-    try:
-        store = DemoStore.open(args.path)
-    except (FileNotFoundError, NotADirectoryError, ValueError, KeyError) as exc:  # ValueError: bad JSON too
-        raise UserError(f"{args.path}: not a readable demonstration store ({exc})") from None
-    with store:
-        eps = store.episodes
-        print(f"{args.path}: {len(eps)} episodes, data hash {store.data_hash()}")
-        by: dict[tuple[str, str], int] = {}
-        for e in eps:
-            key = (e["garment"], e["body_model"])
-            by[key] = by.get(key, 0) + 1
-        for (g, b), n in sorted(by.items()):
-            print(f"  {g:<12} {b:<13} {n}")
+    info = demo_store_info(args.path)
+    print(f"{args.path}: {info.n_episodes} episodes, data hash {info.data_hash}")
+    for (g, b), n in info.by_scene.items():
+        print(f"  {g:<12} {b:<13} {n}")
     return 0

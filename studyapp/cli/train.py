@@ -1,4 +1,5 @@
-"""`studyapp train --method NAME --demos PATH --out CKPT`: train a policy on a demonstration store."""
+"""`studyapp train --method NAME --demos PATH --out CKPT`: train a policy on a demonstration store (the operation:
+studyapp.training_jobs.train_policy)."""
 
 from __future__ import annotations
 
@@ -68,35 +69,29 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     _check_args(args)
-    from policies.train import TrainingError, train
+    from studyapp.training_jobs import train_policy, training_config
 
-    if args.threads is not None:
-        import torch
-
-        torch.set_num_threads(args.threads)
-    config = _prediction_type_config(args)
+    config = training_config(args.method, args.profile, args.prediction_type)
     emit = _json_lines(args) if args.progress_json else None
-    try:
-        result = train(
-            config=config,
-            method=args.method,
-            demos=args.demos,
-            out=args.out,
-            epochs=args.epochs,
-            seed=args.seed,
-            device=args.device,
-            resume=args.resume,
-            init_from=args.init_from,
-            profile=args.profile,
-            num_points=args.num_points,
-            batch_size=args.batch_size,
-            show_progress=emit is None,
-            log=(lambda msg: print(msg, file=sys.stderr)) if emit is None else emit.log,
-            on_step=emit.step if emit is not None else None,
-            on_epoch=emit.epoch if emit is not None else None,
-        )
-    except TrainingError as exc:
-        raise UserError(str(exc)) from exc
+    result = train_policy(
+        threads=args.threads,
+        config=config,
+        method=args.method,
+        demos=args.demos,
+        out=args.out,
+        profile=args.profile,
+        epochs=args.epochs,
+        seed=args.seed,
+        device=args.device,
+        resume=args.resume,
+        init_from=args.init_from,
+        num_points=args.num_points,
+        batch_size=args.batch_size,
+        show_progress=emit is None,
+        log=(lambda msg: print(msg, file=sys.stderr)) if emit is None else emit.log,
+        on_step=emit.step if emit is not None else None,
+        on_epoch=emit.epoch if emit is not None else None,
+    )
     if emit is not None:
         emit.done(result)
     last = f"{result.epoch_losses[-1]:.5f}" if result.epoch_losses else "-"
@@ -135,25 +130,6 @@ def _check_args(args: argparse.Namespace) -> None:
         raise UserError(f"--threads: expected >= 1, got {args.threads}")
     if args.device not in ("auto", "cpu") and not args.device.startswith("cuda"):
         raise UserError(f"--device: expected cpu, cuda or auto, got {args.device!r}")
-
-
-def _prediction_type_config(args: argparse.Namespace):  # -> MethodConfig | None
-    """The registry's configuration with ``--prediction-type`` set (None without the flag: train's own)."""
-    if args.prediction_type is None:
-        return None
-    import dataclasses
-
-    from policies.methods import method_config
-
-    try:
-        base = method_config(args.method, args.profile)
-    except KeyError as exc:
-        raise UserError(str(exc)) from None
-    if base.diffusion is None:
-        raise UserError(f"--prediction-type: {args.method} is not a diffusion method")
-    return dataclasses.replace(
-        base, diffusion=dataclasses.replace(base.diffusion, prediction_type=args.prediction_type)
-    )
 
 
 class _json_lines:

@@ -18,9 +18,17 @@ from textual.message import Message
 from textual.screen import Screen
 from textual.widgets import Header, Input, Label, ProgressBar, Select, Static
 
-from hardware.real.key_feed import MOTION_KEYS, KeyFeed, key_fed_keyboard
 from studyapp import training_jobs as tj
-from studyapp.demos import DemoSummary, LiveView, TeleopControl, TeleopStep, check_teleop_request
+from studyapp.demos import (
+    MOTION_KEYS,
+    DemoSummary,
+    KeyFeed,
+    LiveView,
+    TeleopControl,
+    TeleopStep,
+    check_teleop_request,
+    key_fed_keyboard,
+)
 from studyapp.errors import UserError
 from studyapp.tui.guard import describe
 from studyapp.tui.widgets import StopBar, StudyFooter
@@ -100,7 +108,7 @@ class DemosScreen(Screen):
 
     # -- layout ----------------------------------------------------------------------------------------------
     def compose(self) -> ComposeResult:
-        from policies.methods import trainable_methods
+        from studyapp.training_jobs import trainable_methods
 
         yield Header()
         with Vertical(id="record", classes="box"):
