@@ -25,27 +25,33 @@ def _modules(package: str) -> dict[str, Path]:
     return {_module_name(p): p for p in sorted((ROOT / package).rglob("*.py")) if "migrations" not in p.parts}
 
 
-def _imports(path: Path, name: str, known: set[str]) -> set[str]:
-    """Every module of ``known`` that the file imports, anywhere in it."""
+def _import_targets(path: Path, name: str, *, names: bool = True) -> set[str]:
+    """Every dotted name the file imports, anywhere in it (relative imports made absolute): for ``from m import x``
+    both ``m.x`` and ``m`` (x may be a module or a name in m), or ``m`` alone without ``names``."""
     is_package = path.name == "__init__.py"
     out: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-        targets: list[str] = []
         if isinstance(node, ast.Import):
-            targets = [a.name for a in node.names]
+            out.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
                 pkg = name.split(".") if is_package else name.split(".")[:-1]
                 pkg = pkg[: len(pkg) - (node.level - 1)]
                 base = ".".join([*pkg, base] if base else pkg)
-            targets = [f"{base}.{a.name}" for a in node.names] + [base]
-        for t in targets:
-            # the longest known module the target names (a name imported from a module is that module)
-            while t and t not in known:
-                t = t.rpartition(".")[0]
-            if t and t != name:
-                out.add(t)
+            out.update([f"{base}.{a.name}" for a in node.names if names] + [base])
+    return out
+
+
+def _imports(path: Path, name: str, known: set[str]) -> set[str]:
+    """Every module of ``known`` that the file imports, anywhere in it."""
+    out: set[str] = set()
+    for t in _import_targets(path, name):
+        # the longest known module the target names (a name imported from a module is that module)
+        while t and t not in known:
+            t = t.rpartition(".")[0]
+        if t and t != name:
+            out.add(t)
     return out
 
 
@@ -151,3 +157,50 @@ def test_the_executor_and_the_workers_load_no_store_code(module: str) -> None:
     )
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "[]", f"{module} loads {out.stdout.strip()}"
+
+
+FACES = ("studyapp.cli", "studyapp.tui")
+BEHIND_THE_HEADLESS_LAYER = ("hardware", "policies")
+
+
+def face_reaches(modules: dict[str, Path] | None = None) -> list[str]:
+    """``face -> target`` for every import of a device or policy module by a face, anywhere in the face's file."""
+    modules = _modules("studyapp") if modules is None else modules
+    return sorted(
+        f"{name} -> {t}"
+        for name, path in modules.items()
+        if name.startswith(FACES)
+        for t in _import_targets(path, name, names=False)
+        if t.split(".")[0] in BEHIND_THE_HEADLESS_LAYER
+    )
+
+
+# Reaches still to be moved by whoever owns the face module, each with the headless name to use instead. An entry
+# that no longer happens fails below, so this list only shrinks; empty, the check is whole.
+PENDING_FACE_REACHES = {
+    "studyapp.cli.run -> policies.controller",  # HANDOVERS: take it from studyapp.runner.executor (LoopSettings')
+}
+
+
+def test_the_faces_call_headless_operations_not_devices_or_policies() -> None:
+    # The CLI and the app are faces over studyapp's headless operations (and protocols' and analysis' pure
+    # ones): an operation only a face can reach is one the other face cannot offer without copying it.
+    reaches = face_reaches()
+    gone = sorted(PENDING_FACE_REACHES - set(reaches))
+    assert not gone, f"moved at last: take these out of PENDING_FACE_REACHES: {gone}"
+    bad = [r for r in reaches if r not in PENDING_FACE_REACHES]
+    assert not bad, (
+        "a face imports past the headless layer (move the operation into studyapp/): " + ", ".join(bad)
+    )
+
+
+def test_the_face_check_sees_an_import_hidden_in_a_function(tmp_path: Path) -> None:
+    f = tmp_path / "x.py"
+    f.write_text(
+        "def later():\n    from hardware.sim.world import PyBulletWorld\n    import policies\n",
+        encoding="utf-8",
+    )
+    g = tmp_path / "y.py"
+    g.write_text("from studyapp.simulation import snapshot\nimport protocols.vocabulary\n", encoding="utf-8")
+    reaches = face_reaches({"studyapp.cli.x": f, "studyapp.cli.y": g, "studyapp.simulation": f})
+    assert reaches == ["studyapp.cli.x -> hardware.sim.world", "studyapp.cli.x -> policies"]
