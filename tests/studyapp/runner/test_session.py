@@ -2,31 +2,56 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
+from sqlalchemy import select
 
 from studyapp.runner.session import dry_run, pending_trials
 from studyapp.store.models import Attempt
 from studyapp.study.participants import list_participants
 from studyapp.study.schedule import schedule_rows
 
+HIDDEN = "dp_image"  # its checkpoint is taken away: with seed 7, P01's 4th trial
 
-def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_study) -> None:
+
+def _bundle_without(folder: Path, method: str) -> Path:
+    """The bundled checkpoints but ``method``'s, as links in ``folder``."""
+    from studyapp.runner import methods
+
+    folder.mkdir()
+    for f in methods.BUNDLED_DIR.iterdir():
+        if f.stem != method:
+            (folder / f.name).symlink_to(f)
+    return folder
+
+
+def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(
+    canonical_study, tmp_path, monkeypatch
+) -> None:
     study = canonical_study
     before = len(pending_trials(study))  # nobody enrolled yet: nothing is runnable
     assert before == 0
-    summary = dry_run(study, workers=1, limit=8, tier="fast")
+    monkeypatch.setattr("studyapp.runner.methods.BUNDLED_DIR", _bundle_without(tmp_path / "bundled", HIDDEN))
+    summary = dry_run(study, workers=1, limit=4, tier="fast")
     people = list_participants(study)
     assert len(people) == 9 and all(p.simulated for p in people)
-    ran = summary.completed + summary.awaiting_outcome
-    assert len(ran) + len(summary.skipped) + len(summary.errors) == 8 and not summary.errors
+    assert (
+        not summary.errors and not summary.awaiting_outcome
+    )  # a virtual trial commits the simulator's outcome
     rows = {r.trial_id: r for r in schedule_rows(study)}
-    for (
-        trial,
-        why,
-    ) in summary.skipped.items():  # a method without a checkpoint: left pending, never a stand-in
-        assert rows[trial].status == "pending" and rows[trial].method in ("diff_mpc", "bc_lstm")
-        assert "no checkpoint" in why or "not available" in why
+    ran = {r.trial_id for r in summary.completed}
+    assert len(ran) + len(summary.skipped) == 4
+    # the trials whose method has a checkpoint ran, the one without was skipped: neither all run nor all skipped
+    assert ran and {rows[t].method for t in ran} <= set(study.protocol.spec.methods) - {HIDDEN}
+    assert {rows[t].method for t in summary.skipped} == {HIDDEN}, "seed 7: P01's first 4 trials include it"
     with study.read() as s:
+        for (
+            trial,
+            why,
+        ) in summary.skipped.items():  # a method without a checkpoint: left pending, never a stand-in
+            assert rows[trial].status == "pending" and f"no checkpoint for {HIDDEN}" in why
+            assert not s.scalars(select(Attempt).where(Attempt.trial_id == trial)).all()  # nothing written
         for res in summary.completed:
             a = s.get(Attempt, res.attempt_id)
             assert a.simulated and a.status == "completed" and a.dressing_ratio is not None
@@ -36,9 +61,10 @@ def test_dry_run_enrols_virtual_participants_runs_and_skips_honestly(canonical_s
 
 
 def test_dry_run_on_a_process_pool_commits_like_in_process(canonical_study) -> None:
-    # two spawned workers, each with its own simulator and store connection (the path `dryrun --workers 2` takes)
+    # two spawned workers, each with its own simulator and store connection (the path `dryrun --workers 2` takes);
+    # every method has a bundled checkpoint, so both trials run and commit
     summary = dry_run(canonical_study, workers=2, limit=2, tier="fast")
-    assert not summary.errors and len(summary.completed) + len(summary.skipped) == 2
+    assert not summary.errors and not summary.skipped and len(summary.completed) == 2
     with canonical_study.read() as s:
         for res in summary.completed:
             a = s.get(Attempt, res.attempt_id)
