@@ -156,11 +156,42 @@ def test_diff_mpc_runs_a_simulated_trial_through_the_runner(canonical_study, sim
     runner = TrialRunner(canonical_study, sim, loader, adapter_for_scenario, operator="t")
     trial = next(r.trial_id for r in schedule_rows(canonical_study, "P01") if r.method == "diff_mpc")
     res = runner.run_trial(trial)
-    assert res.termination_reason in END_REASONS and res.termination_reason != "simulator_fault"
     assert res.loop["sim"]["chunk_rate_hz"] == pytest.approx(15.0, rel=0.02)  # a plan every 15 Hz action
     with canonical_study.read() as s:
         a = s.get(Attempt, res.attempt_id)
         assert a.dressing_ratio is not None
+        stored_end = a.termination_reason
         rec = read_recording(canonical_study.path / a.recording_path)
     assert rec["sealed"] and rec["meta"]["checkpoint_sha256"] == loaded.checkpoint_sha256
     assert rec["meta"]["method"] == "diff_mpc" and len(rec["streams"]["clouds"]["t_obs_s"]) > 10
+    # The trial ended by the method's own doing (not a fault of the stack, not a stop nobody pressed), and the
+    # recording bears that end out: naming any of END_REASONS is not enough.
+    assert res.termination_reason == stored_end == rec["summary"]["termination_reason"]
+    assert [e["reason"] for e in rec["events"] if e["kind"] == "trial_finished"] == [res.termination_reason]
+    evidence = _end_evidence(canonical_study.protocol.spec, rec)
+    assert set(evidence) < set(END_REASONS)
+    end = res.termination_reason
+    assert end in evidence, f"{end}: not an end a method's trial may have"
+    shown = {k: v for k, v in rec["summary"].items() if k != "loop"}
+    assert evidence[end], f"{end}, but the recording shows {shown}"
+
+
+def _end_evidence(spec, rec) -> dict[str, bool]:
+    """For each end a method's simulated trial may have: whether the recording shows what that end means."""
+    from studyapp.runner.executor import COMPLETE_RATIO
+
+    summary, tel = rec["summary"], rec["streams"]["telemetry"]
+    over_force = summary["peak_force_n"] > spec.safety.max_tool_force_n
+    over_momentum = float(np.max(tel["joint_momentum_kgms"])) > spec.safety.max_joint_momentum_kgms
+    cap_s = spec.termination.sim_max_steps / spec.control.chunk_rate_hz
+    return {
+        "dressing_complete": summary["dressing_ratio_gt"] >= COMPLETE_RATIO,
+        # the simulated controller's own stop, at the same 120 N / 20 kg m/s
+        "protective_stop": over_force or over_momentum,
+        "safety_force": over_force,
+        "safety_momentum": over_momentum,
+        "invalid_contact": summary["invalid_contacts"] > 0,
+        "stall": float(tel["stall_s"][-1]) >= spec.termination.stall_timeout_s - 1 / 60,
+        "step_cap": summary["duration_s"] >= cap_s - 1e-6,
+        "garment_dislodged": summary["inserted"],
+    }
