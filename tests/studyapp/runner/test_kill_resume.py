@@ -4,12 +4,16 @@ consistent, and the interrupted attempt kept, marked interrupted, with its trial
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
+import numpy as np
+import pytest
 from sqlalchemy import select
 
 from studyapp.recording import read_recording, verify_recording
@@ -21,8 +25,12 @@ from studyapp.study.folders import open_study
 from studyapp.study.participants import enrol
 from studyapp.study.schedule import schedule_rows
 
+MID_ATTEMPT_S = 2.0  # of a trial that needs > 10 s: a chunk of each stream is on disk by then
+DEADLINE_S = 120.0  # for the child to get there, however loaded the machine
+
 CHILD = r"""
 import sys
+MID_ATTEMPT_S = float(sys.argv[4])
 sys.path.insert(0, sys.argv[2])
 from conftest import FakeWorld, MeanShiftAdapter, TowardShoulder, loader_for
 from studyapp.runner.executor import LoopSettings
@@ -31,7 +39,17 @@ from studyapp.study.folders import open_study
 
 study = open_study(sys.argv[1])
 trial = int(sys.argv[3])
-events = lambda e: print(e.kind, flush=True) if e.kind == "trial_started" else None
+said = set()
+
+
+def events(e):
+    # the attempt is under way once its telemetry (recorded as it runs) reaches MID_ATTEMPT_S of the trial's time
+    kind = "mid_attempt" if e.kind == "telemetry" and e.t_s >= MID_ATTEMPT_S else e.kind
+    if kind in ("trial_started", "mid_attempt") and kind not in said:
+        said.add(kind)
+        print(kind, flush=True)
+
+
 # realtime pacing and a slow arm: the attempt takes many seconds, long enough to be killed in the middle
 runner = TrialRunner(study, FakeWorld(speed_mps=0.02), loader_for(TowardShoulder()), lambda s, b, **kw: MeanShiftAdapter(**kw),
                      settings=LoopSettings(pacing="realtime"), on_event=events, operator="child")
@@ -57,17 +75,17 @@ def test_kill_mid_trial_then_resume(canonical_study, fakes, tmp_path: Path) -> N
 
     here = str(Path(__file__).parent)
     proc = subprocess.Popen(
-        [sys.executable, "-c", CHILD, str(study.path), here, str(killed_trial)],
+        [sys.executable, "-c", CHILD, str(study.path), here, str(killed_trial), str(MID_ATTEMPT_S)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    assert proc.stdout is not None
-    line = proc.stdout.readline().strip()
-    assert line == "trial_started", proc.stderr.read() if proc.stderr else ""
-    time.sleep(1.5)  # well inside the attempt (which needs > 10 s)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait(timeout=10)
+    try:
+        said = _lines_until(proc, "mid_attempt", DEADLINE_S)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)  # well inside the attempt, by its own telemetry
+        proc.wait(timeout=10)
+    assert said == ["trial_started", "mid_attempt"], proc.stderr.read() if proc.stderr else ""
 
     # A fresh process (here: a fresh handle) finds the store consistent and the finished attempt untouched.
     study2 = open_study(study.path)
@@ -89,6 +107,9 @@ def test_kill_mid_trial_then_resume(canonical_study, fakes, tmp_path: Path) -> N
         assert a.status == "interrupted" and a.termination_reason == "interrupted"
         partial = read_recording(study2.path / a.recording_path)
     assert not partial["sealed"] and partial["meta"]["trial_id"] == killed_trial
+    # what it recorded before the kill is there, whole: the telemetry's chunks written as the trial ran
+    t_s = partial["streams"]["telemetry"]["t_s"]
+    assert len(t_s) >= 64 and all(np.diff(t_s) > 0)
 
     # The rerun adds an attempt and keeps the interrupted one.
     res = TrialRunner(
@@ -108,6 +129,29 @@ def test_kill_mid_trial_then_resume(canonical_study, fakes, tmp_path: Path) -> N
             (2, "completed", True),
         ]
     study2.close()
+
+
+def _lines_until(proc: subprocess.Popen, last: str, deadline_s: float) -> list[str]:
+    """The child's stdout lines up to ``last`` (or its end), read on a thread so the wait has a deadline."""
+    lines: queue.Queue[str | None] = queue.Queue()
+
+    def read() -> None:
+        for line in proc.stdout:
+            lines.put(line)
+        lines.put(None)  # the child's end
+
+    threading.Thread(target=read, daemon=True).start()
+    said: list[str] = []
+    end = time.monotonic() + deadline_s
+    while not said or said[-1] != last:
+        try:
+            line = lines.get(timeout=max(end - time.monotonic(), 0.0))
+        except queue.Empty:
+            pytest.fail(f"the child did not say {last!r} within {deadline_s:g} s; it said {said}")
+        if line is None:
+            break
+        said.append(line.strip())
+    return said
 
 
 def test_recovery_leaves_a_live_runner_alone(canonical_study, fakes) -> None:
