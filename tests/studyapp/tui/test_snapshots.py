@@ -8,7 +8,9 @@ from __future__ import annotations
 import datetime
 
 import pytest
+from textual.widgets import Static
 
+from studyapp.live import motion_cue
 from studyapp.tui.app import StudyApp
 from studyapp.tui.screens.live import LiveTrialScreen
 from studyapp.tui.screens.session import SessionScreen
@@ -58,7 +60,21 @@ async def _live(pilot) -> None:
     await wait_for(
         pilot, lambda: isinstance(app.screen, LiveTrialScreen) and app.screen.state.telemetry_samples == 40
     )
-    await pilot.pause(0.3)  # the cue's timer draws once more
+    # the cue panel redraws on its own timer: wait until it shows the cue of the state the events left
+    await wait_for(
+        pilot, lambda: _cue_shown(app.screen) == _cue_due(app.screen), what="the cue of the last event"
+    )
+
+
+def _cue_due(screen: LiveTrialScreen) -> list[str]:
+    s = screen.state
+    delay_s = screen.app.study.protocol.spec.phases.motion_delay_s or 0.0
+    cue = motion_cue(screen.row.motion, s.phase, s.t_s, s.t_motion_s, delay_s)
+    return [cue.headline, cue.beat, cue.detail]
+
+
+def _cue_shown(screen: LiveTrialScreen) -> list[str]:
+    return [str(screen.query_one(f"#cue-{part}", Static).content) for part in ("headline", "beat", "detail")]
 
 
 async def _stopped(pilot) -> None:
