@@ -35,6 +35,22 @@ def arm():
     a.disconnect()
 
 
+def _until(condition, what: str, timeout_s: float = 10.0) -> None:
+    """Wait for what the servo loop (a thread of its own) does, however long a busy machine takes to run it."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out after {timeout_s:g} s waiting for {what}"
+        time.sleep(0.001)
+
+
+def _refuses(call) -> bool:
+    try:
+        call()
+    except DeviceError:
+        return True
+    return False
+
+
 def _far(arm: URRtdeArm, dz: float = 1.0) -> np.ndarray:
     T = arm.get_state().T_base_tcp.copy()
     T[:3, 3] += [0.0, 0.0, dz]
@@ -149,7 +165,7 @@ def test_a_refused_servo_is_a_safety_event_not_a_crash(arm) -> None:
     target = _far(arm)
     _drive(arm, target, [0.01] * 3)
     robot.script_running = False  # e.g. the program stopped on the pendant: servoL now returns False
-    time.sleep(0.05)
+    _until(lambda: arm.get_state().control_fault, "the servo loop to see servoL refused")
     state = arm.get_state()
     assert state.control_fault and state.is_stopped and "servoL returned False" in state.safety_message
     held = state.T_base_tcp
@@ -159,8 +175,7 @@ def test_a_refused_servo_is_a_safety_event_not_a_crash(arm) -> None:
     assert "re-uploaded" in arm.clear_protective_stop(confirm=lambda q: True)
     assert robot.script_running and not arm.get_state().is_stopped
     _drive(arm, target, [0.02] * 5)
-    time.sleep(0.05)
-    assert arm.get_state().T_base_tcp[2, 3] > held[2, 3]
+    _until(lambda: arm.get_state().T_base_tcp[2, 3] > held[2, 3], "the arm to move again")
 
 
 def test_protective_stop_recovery_waits_unlocks_reuploads_and_asks_the_operator() -> None:
@@ -172,7 +187,7 @@ def test_protective_stop_recovery_waits_unlocks_reuploads_and_asks_the_operator(
         target = _far(arm)
         _drive(arm, target, [0.01] * 3)
         robot.protective_stop()
-        time.sleep(0.02)
+        _until(lambda: arm.get_state().is_protective_stopped, "the servo loop to see the stop")
         state = arm.get_state()
         assert state.is_protective_stopped and state.safety_message == "protective stop"
         np.testing.assert_allclose(arm.send_pose_target(target), state.T_base_tcp)
@@ -190,9 +205,8 @@ def test_protective_stop_recovery_waits_unlocks_reuploads_and_asks_the_operator(
         assert order == ["closeSafetyPopup", "unlockProtectiveStop", "reuploadScript"]
         assert not arm.get_state().is_stopped
         z0 = arm.get_state().T_base_tcp[2, 3]
-        _drive(arm, target, [0.02] * 5)
-        time.sleep(0.05)
-        assert arm.get_state().T_base_tcp[2, 3] > z0  # servoL works again after the re-upload
+        _drive(arm, target, [0.02] * 5)  # servoL works again after the re-upload
+        _until(lambda: arm.get_state().T_base_tcp[2, 3] > z0, "the arm to move again")
     finally:
         arm.disconnect()
 
@@ -204,7 +218,7 @@ def test_unlocking_without_the_controllers_wait_is_refused() -> None:
     try:
         arm.connect()
         robot.protective_stop()
-        time.sleep(0.02)
+        _until(lambda: arm.get_state().is_protective_stopped, "the servo loop to see the stop")
         with pytest.raises(DeviceError, match="Cannot unlock protective stop until 5s"):
             arm.clear_protective_stop(confirm=lambda q: True)
         assert arm.get_state().is_protective_stopped
@@ -220,8 +234,8 @@ def test_watchdog_holds_the_arm_when_targets_stop_coming() -> None:
         arm.send_pose_target(_far(arm))
         time.sleep(0.01)
         arm.send_pose_target(_far(arm))
-        time.sleep(0.2)  # the runner hung
-        assert "servoStop" in robot.calls
+        # the runner hung: no target comes while the watchdog's 50 ms pass
+        _until(lambda: "servoStop" in robot.calls, "the watchdog to hold the arm")
         assert arm.servo_figures()["watchdog_holds"] >= 1
         n = len(robot.servo_log)
         time.sleep(0.05)
@@ -254,10 +268,9 @@ def test_servo_stop_and_stop_script_on_every_way_out(monkeypatch) -> None:
     robot = fake.robot("192.168.1.17")
     arm.connect()
     monkeypatch.setattr(fake.RTDEReceiveInterface, "getActualQ", lambda self: 1 / 0)
-    time.sleep(0.05)
-    assert robot.calls[-2:] == ["servoStop", "stopScript"]
+    _until(lambda: robot.calls[-2:] == ["servoStop", "stopScript"], "the failed loop's way out")
+    _until(lambda: _refuses(arm.get_state), "the state to be refused once the loop is gone")
     with pytest.raises(DeviceError, match="no state"):
-        time.sleep(0.15)
         arm.get_state()
     arm.disconnect()
     assert fake.OPEN == {"control": 0, "receive": 0}

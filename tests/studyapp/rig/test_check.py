@@ -66,11 +66,13 @@ def _stopped(arm):
     connect = arm.connect
 
     def connect_then_stop():
-        connect()
-        fake_ur_rtde.robot(arm.config.host).protective_stop()
         import time
 
-        time.sleep(0.02)
+        connect()
+        fake_ur_rtde.robot(arm.config.host).protective_stop()
+        deadline = time.monotonic() + 10.0  # however long a busy machine takes to run the servo loop
+        while not arm.get_state().is_stopped and time.monotonic() < deadline:
+            time.sleep(0.001)
 
     arm.connect = connect_then_stop
     return arm
