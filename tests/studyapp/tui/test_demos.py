@@ -123,8 +123,9 @@ async def _recording(study, monkeypatch) -> None:
         assert (s.kept, s.discarded) == (1, 2), s
         assert s.reasons == {"operator_redo": 1, "operator_discard": 1, "dressing_complete": 1}
         assert "kept 1 · discarded 2" in _text(screen, "#rec-status")
-        await pilot.pause(0.2)
-        assert "episode 3" in _text(screen, "#teleop") and "sleeve" in _text(screen, "#teleop")
+        # the teleop panel is drawn by the screen's own 10 Hz timer: wait for it to show the last episode's step
+        await wait_for(pilot, lambda: "episode 3" in _text(screen, "#teleop"), what="the last step drawn")
+        assert "sleeve" in _text(screen, "#teleop")
     # re-recording repeats the scenario; dropping moves on to the next one
     assert operator.seeds[0] == operator.seeds[1] != operator.seeds[2]
     assert max(float(np.abs(t).max()) for t in operator.twists) == pytest.approx(0.6)  # the keyboard's level

@@ -5,11 +5,14 @@ reason beside the ones that cannot act."""
 from __future__ import annotations
 
 import asyncio
+import time
 
 from studyapp.study.participants import enrol
 from studyapp.tui.app import StudyApp, _parse
+from studyapp.tui.screens.demos import DemosScreen
 from studyapp.tui.screens.help import HelpScreen, own_bindings
 from studyapp.tui.screens.live import LiveTrialScreen
+from studyapp.tui.screens.reports import ReportsScreen
 from studyapp.tui.screens.session import SessionScreen
 
 from .conftest import fake_factory, visible_text, wait_for
@@ -27,7 +30,7 @@ async def press_every_refused_key(app, pilot, where: str) -> list[str]:
                 continue
             before = {id(n) for n in app._notifications}
             await pilot.press(key)
-            await pilot.pause(0.05)
+            await _answered(pilot, screen, before)
             said = [n.message for n in app._notifications if id(n) not in before]
             if app.screen is not screen:
                 silent.append(f"{where}: {key} acted although refused")
@@ -35,6 +38,16 @@ async def press_every_refused_key(app, pilot, where: str) -> list[str]:
             elif not said or not all(m.strip() for m in said):
                 silent.append(f"{where}: {key} ({b.action}) said nothing")
     return silent
+
+
+async def _answered(pilot, screen, before: set[int], timeout_s: float = 5.0) -> None:
+    """Until the key said something (a new notification) or acted (another screen), or ``timeout_s`` passed: a
+    refusal is said at once, so only a silent key waits the deadline out, and the test then reports it."""
+    app, end = pilot.app, time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if app.screen is not screen or any(id(n) not in before for n in app._notifications):
+            return
+        await pilot.pause(0.02)
 
 
 def test_every_key_that_cannot_act_says_why_on_every_screen(study) -> None:
@@ -50,10 +63,10 @@ def test_every_key_that_cannot_act_says_why_on_every_screen(study) -> None:
             await pilot.press("p")
             silent += await press_every_refused_key(app, pilot, "participants, nobody enrolled")
             await pilot.press("r")
-            await pilot.pause(0.3)
+            await wait_for(pilot, lambda: isinstance(app.screen, ReportsScreen), what="the reports screen")
             silent += await press_every_refused_key(app, pilot, "reports, none yet")
             await pilot.press("t")
-            await pilot.pause(0.3)
+            await wait_for(pilot, lambda: isinstance(app.screen, DemosScreen), what="the demos screen")
             silent += await press_every_refused_key(app, pilot, "demos, not recording")
             enrol(study, sex="f", height_cm=165, arm_length_cm=70, actor="t")
             app.action_session("P01")
@@ -83,8 +96,7 @@ def test_help_lists_the_apps_own_keys_with_the_reason_and_no_textual_internals(s
         async with app.run_test(size=(80, 40)) as pilot:
             await pilot.pause()
             await pilot.press("p", "f1")
-            await pilot.pause(0.2)
-            assert isinstance(app.screen, HelpScreen)
+            await wait_for(pilot, lambda: isinstance(app.screen, HelpScreen), what="the help screen")
             return visible_text(app)
 
     text = asyncio.run(go())

@@ -13,6 +13,8 @@ from textual_image.widget import HalfcellImage
 from studyapp.tui.app import StudyApp
 from studyapp.tui.screens.reports import ReportsScreen
 
+from .conftest import wait_for
+
 
 def _report(study_dir):
     folder = study_dir / "reports" / "20260101T000000Z"
@@ -30,6 +32,14 @@ def _report(study_dir):
     return folder
 
 
+def _figure_drawn(screen, path) -> bool:
+    """The reports screen is up with ``path`` in its figure widget, laid out (it has room to draw)."""
+    if not isinstance(screen, ReportsScreen):
+        return False
+    image = screen.query_one("#figure", HalfcellImage)
+    return image.image == path and image.region.height > 4 and image.region.width > 4
+
+
 def test_a_reports_figures_are_listed_and_the_highlighted_one_is_drawn(study, monkeypatch) -> None:
     folder = _report(study.path)
     monkeypatch.setattr(ReportsScreen, "figure_widget", HalfcellImage)
@@ -40,7 +50,9 @@ async def _figures(study, folder) -> None:
     app = StudyApp(study, operator="JS", simulated_backend=False)
     async with app.run_test(size=(100, 40)) as pilot:
         await pilot.press("r")
-        await pilot.pause(0.2)
+        await wait_for(
+            pilot, lambda: _figure_drawn(app.screen, folder / "fig_ratio.png"), what="the first figure"
+        )
         screen = app.screen
         listed = screen.query_one("#figures", OptionList)
         names = [str(listed.get_option_at_index(i).prompt) for i in range(listed.option_count)]
@@ -62,8 +74,7 @@ async def _figures(study, folder) -> None:
         red = drawn()
         assert len(red) > 8 and all(g == b == 0 for _, g, b in red), red  # the ramp, in its reds
         await pilot.press("f")  # the next figure
-        await pilot.pause(0.2)
-        assert image.image == folder / "fig_speed.png"
+        await wait_for(pilot, lambda: image.image == folder / "fig_speed.png", what="the next figure")
         assert drawn() == {(0, 0, 255)}
 
 
@@ -80,7 +91,7 @@ def test_a_blinded_study_lists_only_blinded_reports(study) -> None:
         app = StudyApp(study, operator="JS", simulated_backend=False)
         async with app.run_test(size=(100, 40)) as pilot:
             await pilot.press("r")
-            await pilot.pause(0.2)
-            return [p.name for p in app.screen.reports]
+            await wait_for(pilot, lambda: isinstance(app.screen, ReportsScreen), what="the reports screen")
+            return [p.name for p in app.screen.reports]  # listed as the screen comes up
 
     assert asyncio.run(go()) == [shown.name]
