@@ -63,17 +63,21 @@ def lanes(view: TimelineView) -> dict[str, str]:
 async def opened(app: StudyApp, attempt_ids, **kw) -> ReplayScreen:
     screen = ReplayScreen(app.study, attempt_ids, **{"blinded": True, **kw})
     app.push_screen(screen)
-    await wait_for_pilot(app, lambda: screen.replays or screen.error)
+    # open: refused with its error, or loaded and drawn once (the draw after the first refresh makes its picture)
+    await wait_for_pilot(app, lambda: screen.error or (screen.replays and screen._shown_picture is not None))
     return screen
 
 
-async def wait_for_pilot(app, condition, timeout_s: float = 20.0) -> None:
+async def wait_for_pilot(app, condition, timeout_s: float = 20.0, what: str = "the replay to open") -> None:
     t0 = time.monotonic()
     while not condition():
         if time.monotonic() - t0 > timeout_s:
-            raise AssertionError("timed out waiting for the replay to open")
+            raise AssertionError(f"timed out waiting for {what}")
         await asyncio.sleep(0.05)
-    await asyncio.sleep(0.1)
+
+
+def _said(app, words: str) -> bool:
+    return any(words in n.message for n in app._notifications)
 
 
 def run(study, body, size=(100, 32)) -> None:
@@ -230,11 +234,11 @@ def test_a_blinded_replay_keeps_the_adaptation_behind_the_engineering_panel(stud
             assert schedule_rows(study, "P01")[0].method not in text
         assert "engineering panel" in lanes(screen.query_one(TimelineView))["corr."]
         await pilot.press("e")  # refused by the callback: stays closed
-        await pilot.pause(0.1)
+        await wait_for_pilot(app, lambda: _said(app, "stays closed"), what="the refusal")
         assert asked == [True] and not screen.engineering
         await pilot.press("e")
-        await pilot.pause(0.1)
-        assert asked == [True, True] and screen.engineering
+        await wait_for_pilot(app, lambda: screen.engineering, what="the engineering panel")
+        assert asked == [True, True]
         assert "ENGINEERING" in _text(screen.query_one("#status"))
         await pilot.press("home", "n", "n")
         corr = lanes(screen.query_one(TimelineView))["corr."]
@@ -252,9 +256,8 @@ def test_without_a_way_to_open_it_the_panel_stays_closed_and_says_why(study, tri
     async def body(app, pilot) -> None:
         screen = await opened(app, [a], blinded=True, open_engineering=None)
         await pilot.press("e")
-        await pilot.pause(0.1)
+        await wait_for_pilot(app, lambda: _said(app, "cannot be opened here"), what="the refusal")
         assert not screen.engineering
-        assert any("cannot be opened here" in n.message for n in app._notifications)
 
     run(study, body)
 

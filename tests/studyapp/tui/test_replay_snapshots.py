@@ -7,6 +7,7 @@ half-blocks (the terminal's own choice varies). Update after an intended change 
 from __future__ import annotations
 
 import asyncio
+import time
 
 import pytest
 from textual_image.widget import HalfcellImage
@@ -48,15 +49,21 @@ def _open(ids: list[int], *, blinded: bool, keys: tuple[str, ...] = ()):
     async def run_before(pilot) -> None:
         screen = ReplayScreen(pilot.app.study, ids, blinded=blinded, open_engineering=lambda: True)
         pilot.app.push_screen(screen)
-        for _ in range(400):
-            if screen.replays:
-                break
-            await asyncio.sleep(0.05)
-        await pilot.pause(0.2)
+        # loaded (a worker thread) and drawn once (after the first refresh: the picture is made)
+        await _until(lambda: screen.replays and screen._shown_picture is not None, "the replay drawn")
         await pilot.press(*keys)
-        await pilot.pause(0.2)
+        if "e" in keys:  # the panel opens from a worker, once its callback said yes
+            await _until(lambda: screen.engineering, "the engineering panel")
+        await pilot.pause()
 
     return run_before
+
+
+async def _until(condition, what: str, timeout_s: float = 20.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < end, f"timed out after {timeout_s:g} s waiting for {what}"
+        await asyncio.sleep(0.05)
 
 
 CASES = {
