@@ -9,6 +9,7 @@ import re
 
 import pytest
 from sqlalchemy import select
+from textual.command import CommandList, CommandPalette
 
 from protocols.vocabulary import METHODS
 from studyapp.attempt import AttemptEnd, SimulatedOutcome
@@ -20,8 +21,17 @@ from studyapp.study.attempts import conclude_attempt, start_attempt
 from studyapp.study.participants import enrol
 from studyapp.study.schedule import schedule_rows
 from studyapp.tui.app import StudyApp
+from studyapp.tui.screens.dashboard import DashboardScreen
+from studyapp.tui.screens.demos import DemosScreen
+from studyapp.tui.screens.enrol import EnrolScreen
+from studyapp.tui.screens.help import HelpScreen
 from studyapp.tui.screens.live import LiveTrialScreen
+from studyapp.tui.screens.outcome import CorrectionScreen
+from studyapp.tui.screens.participants import ParticipantsScreen
+from studyapp.tui.screens.replay import ReplayScreen
+from studyapp.tui.screens.reports import ReportsScreen
 from studyapp.tui.screens.session import SessionScreen
+from studyapp.tui.screens.stop import StopDialog
 
 from .conftest import FakeSession, visible_text, wait_for
 
@@ -65,40 +75,39 @@ def sim_factory(study, *, operator, on_event):
 
 
 async def walk(app, pilot, seen: dict[str, list[str]]) -> None:
-    """Visit every screen and dialog a blinded experimenter can reach; record what each showed that it must not."""
+    """Visit every screen and dialog a blinded experimenter can reach; record what each showed that it must not.
+    Each look waits for the screen it names (and what that screen loads): a look at the wrong or an empty screen
+    would find nothing to leak and prove nothing."""
 
-    async def look(name: str) -> None:
-        await pilot.pause(0.2)
+    async def look(name: str, shows: type, ready=lambda screen: True) -> None:
+        await wait_for(pilot, lambda: isinstance(app.screen, shows) and ready(app.screen), what=name)
         seen[name] = leaks(app)
         await pilot.press("f1")  # and the keys of that screen
-        await pilot.pause(0.1)
+        await wait_for(pilot, lambda: isinstance(app.screen, HelpScreen), what=f"{name} + help")
         seen[f"{name} + help"] = leaks(app)
         await pilot.press("escape")
-        await pilot.pause()
+        await wait_for(pilot, lambda: isinstance(app.screen, shows), what=f"back to {name}")
 
     await pilot.pause()
-    await wait_for(pilot, lambda: app.screen.o is not None, what="the dashboard")
-    await look("dashboard")
+    await look("dashboard", DashboardScreen, lambda screen: screen.o is not None)
     await pilot.press("p")
-    await look("participants")
+    await look("participants", ParticipantsScreen, lambda screen: screen.people)
     await pilot.press("a")
-    await look("enrol form")
+    await look("enrol form", EnrolScreen)
     await pilot.press("escape")
     app.action_session("P01")
-    await wait_for(pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.data is not None)
+    await look("session", SessionScreen, lambda screen: screen.data is not None)
     session = app.screen
-    await look("session")
     session.query_one("#schedule").move_cursor(row=0)  # the trial the simulator committed
     await pilot.pause()
     await pilot.press("e")  # its correction dialog
-    await look("correction dialog")
+    await look("correction dialog", CorrectionScreen)
     await pilot.press("escape")
-    await pilot.press("v")  # its replay
-    await pilot.pause(1.0)
-    await look("replay")
+    await pilot.press("v")  # its replay: drawn, or (no recording) the reason it cannot be
+    await look("replay", ReplayScreen, lambda s: s.error or (s.replays and s._shown_picture is not None))
     await pilot.press("escape")
     await pilot.press("w")  # the stopped trial's question
-    await look("stop dialog")
+    await look("stop dialog", StopDialog)
     app.screen.query_one("#why-mistake").value = True
     app.screen.query_one("#decision-rerun").value = True
     await pilot.pause()
@@ -108,22 +117,26 @@ async def walk(app, pilot, seen: dict[str, list[str]]) -> None:
     await pilot.press("s")
     await wait_for(pilot, lambda: isinstance(app.screen, LiveTrialScreen))
     live = app.screen
-    await wait_for(pilot, lambda: live.state.telemetry_samples >= 3, what="telemetry")
+    await look("live view", LiveTrialScreen, lambda screen: screen.state.telemetry_samples >= 3)
     assert "tool force" in visible_text(app)  # the walk sees the live view's panel itself
-    await look("live view")
     await pilot.press("r")
-    await look("reports during a trial")
+    await look("reports during a trial", ReportsScreen, lambda screen: screen.reports)
     await pilot.press("p", "f2")
     await wait_for(pilot, lambda: live.done, what="the stop")
-    await look("stop dialog after the live trial")
+    await look("stop dialog after the live trial", StopDialog)
     await pilot.press("escape")
-    await look("live view, ended")
+    await look("live view, ended", LiveTrialScreen)
     await pilot.press("t")
-    await look("demos and training")
+    await look("demos and training", DemosScreen)
     await pilot.press("ctrl+p")
-    await pilot.pause(0.3)
+    await wait_for(pilot, lambda: _palette_listed(app), what="the command palette's commands")
     seen["palette"] = leaks(app)
     await pilot.press("escape")
+
+
+def _palette_listed(app) -> bool:
+    """The command palette is open with the commands it offers listed (its providers answer asynchronously)."""
+    return isinstance(app.screen, CommandPalette) and app.screen.query_one(CommandList).option_count > 0
 
 
 @pytest.mark.parametrize("size", [(80, 24), (120, 40)])
@@ -150,7 +163,7 @@ def test_the_walk_would_see_a_method_name(blinded_study) -> None:
         async with app.run_test(size=(120, 40)) as pilot:
             await pilot.pause()
             await pilot.press("r")
-            await pilot.pause(0.5)
+            await wait_for(pilot, lambda: isinstance(app.screen, ReportsScreen) and app.screen.reports)
             return leaks(app)
 
     assert set(asyncio.run(go())) & set(NAMES)
@@ -179,7 +192,7 @@ def test_unblinding_in_the_app_takes_a_typed_reason_and_a_confirmation(blinded_s
         async with app.run_test(size=(80, 24)) as pilot:
             await pilot.pause()
             await pilot.press("r")
-            await pilot.pause(0.3)
+            await wait_for(pilot, lambda: isinstance(app.screen, ReportsScreen), what="the reports screen")
             await pilot.press("u")
             dialog = app.screen
             assert app.focused is dialog.query_one("#reason")
@@ -188,8 +201,7 @@ def test_unblinding_in_the_app_takes_a_typed_reason_and_a_confirmation(blinded_s
             assert "type UNBLIND" in str(dialog.query_one("#error").render()) and app.blinded
             dialog.query_one("#confirm").value = "UNBLIND"
             dialog._unblind()
-            await pilot.pause(0.3)
-            assert not app.blinded
+            await wait_for(pilot, lambda: not app.blinded, what="the study unblinded")
             assert app.screen.refusal("unblind", ()) == "the study is unblinded already"
         with blinded_study.read() as s:
             kinds = [e.kind for e in s.scalars(select(AccessEntry).order_by(AccessEntry.id))]
