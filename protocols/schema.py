@@ -149,6 +149,9 @@ class Termination(_Model):
     stall_timeout_s: float = Field(gt=0, le=60)
     sim_max_steps: int = Field(ge=1, le=100_000)
     end_on_invalid_contact: bool = True
+    # How long the camera or the robot may stay silent before the trial ends as a device fault (left out: the
+    # runner's 0.5 s, studyapp.runner.safety.SafetyLimits).
+    device_timeout_s: float | None = Field(default=None, gt=0, le=5)
 
 
 class Safety(_Model):
@@ -179,6 +182,9 @@ class Control(_Model):
     prediction_horizon: int = Field(ge=1, le=64)
     execution_horizon: int = Field(ge=1, le=64)
     adaptation: Adaptation = Adaptation()
+    # When the adaptation's process dies mid-trial: "end" the trial as a device fault (the robot held), or
+    # "continue" with the correction in force held and later chunks uncorrected (the event is recorded).
+    on_adaptation_fault: Literal["end", "continue"] = "end"
 
     @model_validator(mode="after")
     def _horizons(self) -> Control:

@@ -177,9 +177,7 @@ def face_reaches(modules: dict[str, Path] | None = None) -> list[str]:
 
 # Reaches still to be moved by whoever owns the face module, each with the headless name to use instead. An entry
 # that no longer happens fails below, so this list only shrinks; empty, the check is whole.
-PENDING_FACE_REACHES = {
-    "studyapp.cli.run -> policies.controller",  # HANDOVERS: take it from studyapp.runner.executor (LoopSettings')
-}
+PENDING_FACE_REACHES: set[str] = set()
 
 
 def test_the_faces_call_headless_operations_not_devices_or_policies() -> None:

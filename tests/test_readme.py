@@ -52,7 +52,9 @@ def test_every_command_is_in_the_readme() -> None:
 def test_each_readme_command_line_parses_as_it_stands(line: str) -> None:
     if line.startswith("PROGRAM "):
         program = line.split()[1]
-        assert shutil.which(program) is not None, f"README pipes a `studyapp` line into {program!r}, no program"
+        assert shutil.which(program) is not None, (
+            f"README pipes a `studyapp` line into {program!r}, no program"
+        )
         return
     parser = build_parser()
     try:

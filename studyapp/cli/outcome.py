@@ -94,7 +94,7 @@ def _history(args: argparse.Namespace) -> int:
     from studyapp.store.models import AuditEntry
     from studyapp.validation import whole
 
-    limit = whole("--limit", args.limit, lo=1)
+    limit = whole("--limit", args.limit, lo=1, hi=2**63 - 1)
     with open_from(args) as study, study.read() as s:
         entries = s.scalars(select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit)).all()
         rows = [

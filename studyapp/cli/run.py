@@ -8,7 +8,6 @@ import signal
 import sys
 from pathlib import Path
 
-from policies.controller import HANDOVERS
 from studyapp.cli._common import (
     add_pacing,
     add_study_arg,
@@ -17,6 +16,7 @@ from studyapp.cli._common import (
     print_runner_event,
     print_summary,
 )
+from studyapp.runner.executor import HANDOVERS
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -109,8 +109,8 @@ def _check_loads(path: Path) -> None:
 
     try:
         load(path)
-    except ValueError:
-        raise UserError(f"--init-from: {path} is damaged, truncated or not a studyapp policy checkpoint") from None
+    except UserError as exc:
+        raise UserError(f"--init-from: {exc}") from None
 
 
 def _check_args(args: argparse.Namespace) -> None:

@@ -175,14 +175,14 @@ class TrialExecutor:
         # A protocol may set how long the camera or the robot may stay silent before a device fault
         # ([termination] device_timeout_s) and whether a trial goes on without the adaptation when its process
         # dies ([control] on_adaptation_fault = "end" | "continue"); left out: 0.5 s, and the trial ends.
-        device_timeout_s = getattr(spec.termination, "device_timeout_s", None)
+        device_timeout_s = spec.termination.device_timeout_s
         self.limits = SafetyLimits(
             max_joint_momentum_kgms=spec.safety.max_joint_momentum_kgms,
             max_tool_force_n=spec.safety.max_tool_force_n,
             stall_timeout_s=spec.termination.stall_timeout_s,
             **({"device_timeout_s": device_timeout_s} if device_timeout_s is not None else {}),
         )
-        self.on_adaptation_fault = getattr(spec.control, "on_adaptation_fault", None) or "end"
+        self.on_adaptation_fault = spec.control.on_adaptation_fault
         self.control = spec.control
         self.end_on_invalid_contact = spec.termination.end_on_invalid_contact
 

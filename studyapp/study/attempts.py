@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from studyapp.attempt import STOP_DECISIONS, STOP_REASONS, AttemptEnd
 from studyapp.errors import FieldError, StateError
 from studyapp.store.models import Attempt, Condition, ParticipantSlot, PolicyCheckpoint, SafetyEvent, Trial
-from studyapp.study.folders import check_protocol_file
+from studyapp.study.folders import check_protocol_file, rig_of
 from studyapp.study.handle import StudyHandle, default_actor
 from studyapp.study.locks import attempt_alive, forget_attempt_lock, hold_attempt_lock
 from studyapp.study.notes import write_note
@@ -122,6 +122,9 @@ def _open_attempt(
                 tier=tier,
                 simulated=simulated,
                 operator=actor or default_actor(),
+                recording_rig=rig_of(
+                    study.path
+                ),  # several rigs may share one study: this one holds the files
             )
             s.add(a)
             t.status = "running"

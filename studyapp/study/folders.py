@@ -14,7 +14,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import event, func, inspect, select, text
+from sqlalchemy import func, inspect, select, text
 from sqlalchemy.orm import Session
 
 from protocols.design import build_schedule
@@ -29,7 +29,7 @@ from studyapp.errors import (
     UserError,
 )
 from studyapp.store.db import open_store, redacted
-from studyapp.store.models import Attempt, Condition, MethodCode, ParticipantSlot, Study, Trial
+from studyapp.store.models import Condition, MethodCode, ParticipantSlot, Study, Trial
 from studyapp.study.handle import StudyHandle, default_actor
 from studyapp.study.location import (
     DB_ENV,
@@ -230,7 +230,6 @@ def open_study(path: Path) -> StudyHandle:
                     f"{where}: the frozen protocol text does not match its own recorded sha256; restore "
                     f"{DB_NAME if url is None else 'the database'} from a backup"
                 )
-            _stamp_recording_rig(store, rig_of(path))
             return StudyHandle(path=path, store=store, study_id=study.id, protocol=proto)
     except BaseException:
         store.close()
@@ -241,17 +240,6 @@ def rig_of(path: Path) -> str:
     """Which rig a study folder is: this machine and the folder (``host:/absolute/path``). Several rigs share one
     PostgreSQL study, each with its own folder; an attempt's recording lives in the folder of the rig that ran it."""
     return f"{socket.gethostname()}:{Path(path).resolve()}"[:300]
-
-
-def _stamp_recording_rig(store: Any, rig: str) -> None:
-    """Every attempt opened through this folder's store records that this rig holds its recording (the one
-    place all the ways of opening an attempt pass: the session's flush), unless it was given one."""
-
-    @event.listens_for(store.sessions, "before_flush")
-    def _stamp(session: Session, _ctx: Any, _instances: Any) -> None:
-        for obj in session.new:
-            if isinstance(obj, Attempt) and obj.recording_rig is None:
-                obj.recording_rig = rig
 
 
 PROTOCOL_FILE = "protocol.toml"

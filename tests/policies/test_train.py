@@ -132,9 +132,13 @@ def test_cli_trains_and_reports_user_errors(
     assert main([*other, "--init-from", str(out), "--resume"]) == 2
     assert main([*other, "--init-from", str(tmp_path / "none.pt")]) == 2
     assert main([*other, "--init-from", str(out), "--num-points", "64"]) == 2
+    damaged = tmp_path / "damaged.pt"
+    damaged.write_bytes(out.read_bytes()[:100])
+    assert main([*other, "--init-from", str(damaged)]) == 2
     assert not (tmp_path / "t.pt").exists()
     err = capsys.readouterr().err
     assert "exclude each other" in err and "no checkpoint at" in err and "comes from that checkpoint" in err
+    assert f"--init-from: {damaged}" in err and "Traceback" not in err
     assert main([*other, "--init-from", str(out), "--epochs", "1"]) == 0
     assert load_checkpoint(tmp_path / "t.pt")["init_from"]["path"] == str(out.resolve())
 

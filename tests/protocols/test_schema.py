@@ -72,6 +72,21 @@ def _bad(old: str, new: str) -> str:
         ("motion_delay_s = 3.0", "motion_delay_s = 45.0", "bad.toml: phases.motion_delay_s: "),
         ('"motion"]\n', '"motion"]\nmotion_ramp_s = -0.1\n', "bad.toml: phases.motion_ramp_s: "),
         (
+            "stall_timeout_s = 5.0",
+            "stall_timeout_s = 5.0\ndevice_timeout_s = 0",
+            "termination.device_timeout_s: ",
+        ),
+        (
+            "stall_timeout_s = 5.0",
+            "stall_timeout_s = 5.0\ndevice_timeout_s = 9",
+            "termination.device_timeout_s: ",
+        ),
+        (
+            "chunk_rate_hz = 15.0",
+            'chunk_rate_hz = 15.0\non_adaptation_fault = "ignore"',
+            "control.on_adaptation_fault: ",
+        ),
+        (
             "insertion_success = true",
             "insertion_success = true\nshoulder_line_cm = 40",
             "bad.toml: outcomes.shoulder_line_cm: ",
@@ -153,3 +168,20 @@ def test_the_shoulder_line_defaults_to_the_simulators_and_a_protocol_may_set_the
     spec = load_protocol("sim_benchmark").spec
     assert spec.outcomes.shoulder_line_cm / 100.0 == SHOULDER_LINE_M  # one line: the demonstrations end there
     assert spec.phases.motion_delay_s is None and spec.phases.motion_ramp_s is None
+
+
+def test_a_protocol_may_set_the_device_timeout_and_going_on_without_the_adaptation() -> None:
+    from studyapp.runner.executor import TrialExecutor
+
+    silent = load_protocol("canonical_motion")
+    assert (
+        silent.spec.termination.device_timeout_s is None and silent.spec.control.on_adaptation_fault == "end"
+    )
+    text = _bad("stall_timeout_s = 5.0", "stall_timeout_s = 5.0\ndevice_timeout_s = 1.5")
+    text = text.replace("chunk_rate_hz = 15.0", 'chunk_rate_hz = 15.0\non_adaptation_fault = "continue"', 1)
+    said = parse_protocol(text, "said.toml")
+    # The executor takes both from the protocol (the runner's own 0.5 s where it is silent)
+    quiet = TrialExecutor(silent, backend=None, load_method=None, adapter_factory=None)  # type: ignore[arg-type]
+    loud = TrialExecutor(said, backend=None, load_method=None, adapter_factory=None)  # type: ignore[arg-type]
+    assert (quiet.limits.device_timeout_s, quiet.on_adaptation_fault) == (0.5, "end")
+    assert (loud.limits.device_timeout_s, loud.on_adaptation_fault) == (1.5, "continue")

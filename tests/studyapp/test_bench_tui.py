@@ -93,12 +93,6 @@ def test_bench_tui_runs_without_and_with_the_app_and_reports_wall_clock_figures(
         )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AttributeError,
-    reason="format_text reads r.method of a dict (studyapp/bench/tui.py, not this branch's file; the fix is in "
-    "#28's note); strict: once fixed this passes and the mark must go",
-)
 def test_bench_tui_prints_every_figure_side_by_side(short_bench) -> None:
     r, _ = short_bench
     text = bench_tui.format_text(r)

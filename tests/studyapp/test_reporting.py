@@ -23,7 +23,9 @@ def _study_with_a_safety_stop(study):
     stopped = add_synthetic_attempt(study, rows[0].trial_id, SyntheticTrial(steps=60, end="safety_force"))
     for row in rows[1:8]:
         a = start_attempt(study, row.trial_id, backend="sim", simulated=True, actor="t")
-        conclude_attempt(study, a, AttemptEnd(termination_reason="dressing_complete", outcome=OUTCOME), actor="t")
+        conclude_attempt(
+            study, a, AttemptEnd(termination_reason="dressing_complete", outcome=OUTCOME), actor="t"
+        )
     return stopped
 
 

@@ -50,7 +50,9 @@ class FakeRobot:
         # itself may run many milliseconds later
         self.servo_log: list[tuple[float, list[float]]] = []
         self.t_period = time.monotonic()
-        self.refuse_after_s: float | None = None  # servoL returns False this long after the first accepted one
+        self.refuse_after_s: float | None = (
+            None  # servoL returns False this long after the first accepted one
+        )
         self.refused = 0
         self.calls: list[str] = []
         self.t0 = time.monotonic()
