@@ -596,12 +596,14 @@ def build_report(
     out_dir: Path | str,
     tau_sweep: pd.DataFrame | None = None,
     appendix: Callable[[Document, Path], list[Path]] | None = None,
+    exclude_timing_degraded: bool = False,
 ) -> Report:
     """Write the whole report for one trial table into ``out_dir`` (created); return what was made.
 
     ``appendix(doc, out_dir)``: a caller's own last section (the study app adds each safety event's replay
     figure), written into ``out_dir`` and added to the document before report.md and report.html are written;
-    it returns the files it wrote."""
+    it returns the files it wrote. ``exclude_timing_degraded``: leave out the trials whose loop missed the
+    protocol's rates (see :func:`analysis.subsets.split_trials`; the report's notes say how many)."""
     provenance = dict(provenance or {})
     trials = validate_trials(trials)
     if tau_sweep is not None:
@@ -609,7 +611,7 @@ def build_report(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     layout = study_layout(trials, provenance)
-    subsets = split_trials(trials)
+    subsets = split_trials(trials, exclude_timing_degraded=exclude_timing_degraded)
     made = _Made(out=out)
     tables = _write_tables(trials, subsets.outcomes, layout, made)
     headline = st.headline(subsets.outcomes, layout.methods)
@@ -629,6 +631,7 @@ def build_report(
         "simulated_ratings": sections["simulated_ratings"],
         "simulated_trials_headline": sections["simulated_trials_headline"],
         "notes": made.notes,
+        "exclude_timing_degraded": exclude_timing_degraded,
     }
     (out / "results.json").write_text(
         json.dumps(_stat_json(results), indent=2, sort_keys=True) + "\n", encoding="utf-8"

@@ -64,6 +64,9 @@ TRIAL_COLUMNS: dict[str, str] = {
     "started_at": "str",
     "ended_at": "str",
     "duration_s": "float",
+    "timing_degraded": "bool",
+    "stop_reason": "str",
+    "stop_decision": "str",
 }
 
 # Without these no table, figure or test can be made.
@@ -403,7 +406,9 @@ def study_layout(trials: pd.DataFrame, provenance: Mapping[str, Any] | None = No
 
     reference = REFERENCE_METHOD if REFERENCE_METHOD in methods else methods[0]
     if provenance.get("blinded"):  # methods are codes: the reference is the first code, and no name is said
-        notes.append(f"blinded report: methods by their codes; contrasts are against the first code, {reference!r}")
+        notes.append(
+            f"blinded report: methods by their codes; contrasts are against the first code, {reference!r}"
+        )
     elif reference != REFERENCE_METHOD:
         notes.append(f"no method {REFERENCE_METHOD!r}: contrasts are against {reference!r}")
     return StudyLayout(

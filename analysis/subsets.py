@@ -32,16 +32,20 @@ def _flag(trials: pd.DataFrame, column: str) -> pd.Series:
     return trials[column].astype("boolean")
 
 
-def split_trials(trials: pd.DataFrame) -> TrialSubsets:
+def split_trials(trials: pd.DataFrame, *, exclude_timing_degraded: bool = False) -> TrialSubsets:
     """Cut a validated trial table (see :func:`analysis.schema.validate_trials`) into the analysis sets.
 
     A trial counts when its status is ``completed`` (when the table has a status column) and it has a
-    dressing ratio. If real and simulated trials are mixed, the real ones are analysed and the simulated
-    ones set apart. Ratings count as human only where ``ratings_simulated`` is False; where that flag is
-    missing, a simulated trial's ratings are taken as simulated.
+    dressing ratio; with ``exclude_timing_degraded``, not when its accepted attempt's loop missed the
+    protocol's rates (``timing_degraded``), and either way a note says how many such trials there are. If real
+    and simulated trials are mixed, the real ones are analysed and the simulated ones set apart. Ratings count
+    as human only where ``ratings_simulated`` is False; where that flag is missing, a simulated trial's ratings
+    are taken as simulated.
     """
     notes: list[str] = []
-    done = trials.loc[_counted(trials, notes)]
+    counted = _counted(trials, notes)
+    counted &= _timing(trials, counted, notes, exclude=exclude_timing_degraded)
+    done = trials.loc[counted]
     source, outcomes, simulated_outcomes = _by_source(done, notes)
     human_ratings, simulated_ratings = _ratings(trials, outcomes, simulated_outcomes, notes)
     return TrialSubsets(
@@ -75,6 +79,24 @@ def _counted(trials: pd.DataFrame, notes: list[str]) -> pd.Series:
     if no_ratio.any():
         notes.append(f"{int(no_ratio.sum())} completed trial(s) have no dressing ratio and are left out")
     return completed & has_ratio
+
+
+def _timing(trials: pd.DataFrame, counted: pd.Series, notes: list[str], *, exclude: bool) -> pd.Series:
+    """Which counted trials the timing rule keeps (all, unless ``exclude``); a note for the degraded ones."""
+    degraded = _flag(trials, "timing_degraded").fillna(False).astype(bool) & counted
+    n = int(degraded.sum())
+    if n and exclude:
+        notes.append(
+            f"excluded {n} trial(s) whose loop missed the protocol's rates (timing degraded): not valid trials "
+            "of their method"
+        )
+        return ~degraded
+    if n:
+        notes.append(
+            f"{n} counted trial(s) ran with the loop missing the protocol's rates (timing degraded); "
+            "`studyapp report --exclude-timing-degraded` leaves them out"
+        )
+    return pd.Series(True, index=trials.index)
 
 
 def _by_source(done: pd.DataFrame, notes: list[str]) -> tuple[str, pd.DataFrame, pd.DataFrame]:

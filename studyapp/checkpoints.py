@@ -32,6 +32,17 @@ def load(path: Path) -> dict[str, Any]:
     return payload
 
 
+def check_readable(path: Path) -> None:
+    """Refuse, in a person's words, a file that is not a readable policy checkpoint (torch.load's own words name
+    its internals); a UserError naming the file."""
+    from policies.checkpoint import CHECKPOINT_FORMAT
+
+    try:
+        load(path)
+    except UserError:
+        raise UserError(f"{path} is damaged, truncated or not a {CHECKPOINT_FORMAT} checkpoint") from None
+
+
 def describe(path: Path) -> dict[str, Any]:
     """Method, data hash, inference settings and training figures (without the loss rows) of a checkpoint."""
     payload = load(path)

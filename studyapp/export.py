@@ -53,7 +53,10 @@ COLUMNS: dict[str, tuple[str, str]] = {
         "int",
         "seed of the condition's motion sequence, the same for every method of the condition",
     ),
-    "status": ("str", "pending | running | awaiting_outcome | completed | skipped"),
+    "status": (
+        "str",
+        "pending | running | stopped (waits for the operator's word) | awaiting_outcome | completed | skipped",
+    ),
     "attempt": ("int", "number of the accepted attempt (empty if none)"),
     "n_attempts": ("int", "attempts made at this trial, all kept in the store"),
     "termination_reason": (
@@ -74,6 +77,19 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "started_at": ("str", "attempt start, ISO 8601 UTC"),
     "ended_at": ("str", "attempt end, ISO 8601 UTC"),
     "duration_s": ("float", "attempt duration in seconds"),
+    "timing_degraded": (
+        "bool",
+        "the accepted attempt's loop missed the protocol's [timing] rates (late ticks, stale commands, fresh "
+        "corrections): not a valid trial of the method; empty where not judged (lockstep simulation)",
+    ),
+    "stop_reason": (
+        "str",
+        "an operator stop's reason (participant_asked, safety_concern, technical_problem, mistake); empty otherwise",
+    ),
+    "stop_decision": (
+        "str",
+        "what the operator made of the stop: counts (as it is) | rerun; empty otherwise",
+    ),
 }
 IDENTIFYING = ("height_cm", "arm_length_cm")
 
@@ -167,6 +183,9 @@ def _trial_record(t: Trial, st: Study, codes: dict[str, str]) -> dict[str, Any]:
         "started_at": _iso(acc.started_at) if acc else None,
         "ended_at": _iso(acc.ended_at) if acc else None,
         "duration_s": ((acc.ended_at - acc.started_at).total_seconds() if acc and acc.ended_at else None),
+        "timing_degraded": acc.timing_degraded if acc else None,
+        "stop_reason": acc.stop_reason if acc else None,
+        "stop_decision": acc.stop_decision if acc else None,
     }
 
 

@@ -39,7 +39,16 @@ def blind_table(trials: Any, provenance: dict[str, Any]) -> tuple[Any, dict[str,
     return out, blinded
 
 
-def make_study_report(study_dir: Path, out: Path | None = None, *, blinded: bool = False) -> Any:  # -> Report
+def make_study_report(
+    study_dir: Path,
+    out: Path | None = None,
+    *,
+    blinded: bool = False,
+    exclude_timing_degraded: bool = False,
+    tau_sweep: Any = None,
+) -> Any:  # -> Report
+    """The study's report (the app's and `studyapp report --study`'s): ``tau_sweep`` a table read by the caller,
+    or None for the study's own reports/tau_sweep.csv when it has one."""
     from analysis.report import build_report
     from analysis.schema import SchemaError, read_tau_sweep_csv
     from studyapp.errors import UserError
@@ -52,13 +61,18 @@ def make_study_report(study_dir: Path, out: Path | None = None, *, blinded: bool
     out = out if out is not None else study_dir / "reports" / report_dir_name(blinded)
     tau_path = study_dir / "reports" / TAU_SWEEP_NAME
     try:
-        tau = read_tau_sweep_csv(tau_path) if tau_path.is_file() else None
+        tau = (
+            tau_sweep
+            if tau_sweep is not None
+            else (read_tau_sweep_csv(tau_path) if tau_path.is_file() else None)
+        )
         report = build_report(
             trials,
             provenance,
             out_dir=out,
             tau_sweep=tau,
             appendix=safety_replays(study_dir, blinded=blinded),
+            exclude_timing_degraded=exclude_timing_degraded,
         )
     except SchemaError as exc:
         raise UserError(str(exc)) from None

@@ -182,6 +182,23 @@ def study_status(study: StudyHandle, *, verify: bool = True, checksums: bool = T
                     if a.termination_reason or a.id in dead
                 )
             ),
+            # real-time attempts whose loop missed the protocol's rates: not valid trials of their method
+            "timing_degraded": [
+                {"attempt_id": a.id, "trial_id": a.trial_id, "accepted": bool(a.accepted)}
+                for a in attempts
+                if a.timing_degraded
+            ],
+            # operator stops by their reason and the operator's word (None: not given yet; the trial waits)
+            "operator_stops": [
+                {
+                    "attempt_id": a.id,
+                    "trial_id": a.trial_id,
+                    "reason": a.stop_reason,
+                    "decision": a.stop_decision,
+                }
+                for a in attempts
+                if a.termination_reason == "operator_stop"
+            ],
             "participants": [
                 {
                     "id": p.pseudonym,

@@ -125,6 +125,63 @@ def machine_reference_ms(repeats: int = 7) -> float:
     return float(np.median(times))
 
 
+class CpuMeter:
+    """Where the CPU goes during one trial: each process's CPU time (user + system, psutil) per second of the
+    trial's wall time, from its "trial_started" event to its "trial_finished" (so the children's start-up and
+    the network's first load are not counted), and the control thread's own (``time.thread_time``: the events
+    are emitted on it). The children are named by their pid: the network's process, the adaptation's, any
+    other (multiprocessing's resource tracker) as "other"."""
+
+    def __init__(self, network_pid: int | None) -> None:
+        import psutil
+
+        self._psutil = psutil
+        self.network_pid = network_pid
+        self.me = psutil.Process()
+        self.start: tuple[int, float, dict[int, tuple[str, float]]] | None = None
+        self.result: dict[str, Any] | None = None
+
+    def _sample(self) -> tuple[int, float, dict[int, tuple[str, float]]]:
+        import time
+
+        procs: dict[int, tuple[str, float]] = {}
+        for p in [self.me, *self.me.children(recursive=True)]:
+            try:
+                t = p.cpu_times()
+                procs[p.pid] = (self._name(p), t.user + t.system)
+            except self._psutil.Error:  # ended between the listing and the read
+                continue
+        return time.perf_counter_ns(), time.thread_time(), procs
+
+    def _name(self, p: Any) -> str:
+        if p.pid == self.me.pid:
+            return "control process"
+        if p.pid == self.network_pid:
+            return "network process"
+        try:
+            line = " ".join(p.cmdline())
+        except self._psutil.Error:
+            line = ""
+        return "other" if "resource_tracker" in line or "semaphore_tracker" in line else "adaptation process"
+
+    def __call__(self, event: Any) -> None:
+        if event.kind == "trial_started":
+            self.start = self._sample()
+        elif event.kind == "trial_finished" and self.start is not None:
+            end = self._sample()
+            wall_s = (end[0] - self.start[0]) / 1e9
+            cores: dict[str, float] = {}
+            for pid, (name, cpu) in end[2].items():
+                before = self.start[2].get(pid, (name, 0.0))[1]  # a child born in the trial: all its time
+                cores[name] = cores.get(name, 0.0) + (cpu - before) / wall_s
+            cores["control thread"] = (end[1] - self.start[1]) / wall_s
+            self.result = {
+                "wall_s": wall_s,
+                "cores": cores,
+                "total_cores": sum(v for k, v in cores.items() if k != "control thread"),
+            }
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     modes = ["thread", "process"] if args.inference == "both" else [args.inference]
     reference = machine_reference_ms()
@@ -167,6 +224,8 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
 
                 loaded = dataclasses.replace(loaded, policy=_TimedExpert(loaded.policy, backend))
                 weights += "; targets from the scripted expert"
+            network = getattr(getattr(loaded.policy, "network", loaded.policy), "_proc", None)
+            cpu = CpuMeter(network.pid if network is not None else None)
             try:
                 runner = TrialRunner(
                     study,
@@ -174,6 +233,7 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
                     lambda m: loaded,
                     adapters,
                     settings=LoopSettings(pacing=args.pacing, handover=getattr(args, "handover", "bridge")),
+                    on_event=cpu,
                     operator="bench",
                 )
                 res = runner.run_trial(trial.trial_id)
@@ -205,6 +265,14 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
             "chunk_rate_hz": 15.0 / 4,
             "adaptation_rate_hz_min": 50.0,
             "missed_deadlines_max": 0.01,
+        },
+        # cores used per second of the trial, by process (the control thread's share of its process beside)
+        "cpu": cpu.result,
+        # the control thread's tick parts as milliseconds of wall time per second of the trial
+        "tick_parts_ms_per_s": {
+            k: v["mean"] * loop["ticks"] / loop["wall_s"]
+            for k, v in loop.get("tick_parts_ms", {}).items()
+            if v.get("mean") is not None and loop.get("wall_s")
         },
         **loop,
     }
@@ -256,6 +324,23 @@ def format_text(r: dict[str, Any]) -> str:
             ),
             "  tick parts, mean ms: "
             + ", ".join(f"{k} {_f(v['mean'], '.2f')}" for k, v in run.get("tick_parts_ms", {}).items()),
+            *(
+                [
+                    "  CPU, cores per second of the trial: "
+                    + ", ".join(f"{k} {v:.2f}" for k, v in run["cpu"]["cores"].items())
+                    + f"; all processes {run['cpu']['total_cores']:.2f} of {m['cpus']}"
+                ]
+                if run.get("cpu")
+                else []
+            ),
+            *(
+                [
+                    "  control thread, ms per second of the trial: "
+                    + ", ".join(f"{k} {v:.0f}" for k, v in run["tick_parts_ms_per_s"].items())
+                ]
+                if run.get("tick_parts_ms_per_s")
+                else []
+            ),
             f"  missed deadlines: {run['late_ticks']} late ticks ({_f(100 * (run['late_tick_fraction'] or 0), '.2f')} %), "
             f"{run['stale_commands']} stale commands ({_f(100 * run['stale_fraction'], '.2f')} %)   (target <= 1 %)",
         ]

@@ -1,18 +1,17 @@
 """`studyapp report`: the paper's tables, figures and statistics for a study folder or an exported CSV.
 
-Two spellings, one result: ``--study DIR`` reads the store through the exporter's ``load_trial_table``;
-``--trials FILE.csv`` reads an export (with FILE.meta.json beside it for the provenance).
+Two spellings, one result: ``--study DIR`` is the app's own report (studyapp.reporting.make_study_report: the
+store read through the exporter, each safety event's replay in an appendix); ``--trials FILE.csv`` reads an export
+(with FILE.meta.json beside it for the provenance).
 """
 
 from __future__ import annotations
 
 import argparse
-from datetime import UTC, datetime
 from pathlib import Path
 
-from studyapp.errors import StateError, UserError
-
-TAU_SWEEP_NAME = "tau_sweep.csv"  # looked for in DIR/reports/ when --tau-sweep is not given
+from studyapp.errors import UserError
+from studyapp.reporting import TAU_SWEEP_NAME  # looked for in DIR/reports/ when --tau-sweep is not given
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,6 +42,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="FILE.csv",
         help=f"diffusion-time sweep for Fig. 6 (tau, trial, scalar_rmse, registration_rmse); "
         f"default with --study: DIR/reports/{TAU_SWEEP_NAME} when present",
+    )
+    p.add_argument(
+        "--exclude-timing-degraded",
+        action="store_true",
+        help="leave out trials whose loop missed the protocol's rates (flagged `timing_degraded`); the report "
+        "says how many either way",
     )
     p.set_defaults(func=run)
 
@@ -75,13 +80,15 @@ def _read_table(reader, path: Path, *args, what: str):
         raise UserError(f"{what} {path} cannot be read as CSV ({first})") from None
 
 
-def _timestamp() -> str:
-    return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+def _check_out(out: Path | None) -> None:
+    if out is not None and out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
 
 
 def run(args: argparse.Namespace) -> int:
     from analysis.report import build_report
     from analysis.schema import SchemaError, read_tau_sweep_csv, read_trials_csv
+    from studyapp.reporting import make_study_report, report_dir_name
 
     if args.meta is not None and args.trials is None:
         raise UserError("--meta goes with --trials (a study folder carries its own provenance)")
@@ -91,28 +98,35 @@ def run(args: argparse.Namespace) -> int:
             study_dir = Path(args.study)
             if not study_dir.is_dir():
                 raise UserError(f"--study {study_dir}: no such folder")
-            try:
-                from studyapp.export import load_trial_table
-            except ImportError as exc:
-                raise StateError(
-                    f"the study exporter is not available ({exc}); export the trials with `studyapp export` "
-                    "and use `studyapp report --trials FILE.csv --out DIR`"
-                ) from None
-            trials, provenance = load_trial_table(study_dir)
-            out = args.out if args.out is not None else study_dir / "reports" / _timestamp()
             if tau_path is None and (study_dir / "reports" / TAU_SWEEP_NAME).is_file():
                 tau_path = study_dir / "reports" / TAU_SWEEP_NAME
+            tau = (
+                _read_table(read_tau_sweep_csv, tau_path, what="tau sweep") if tau_path is not None else None
+            )
+            _check_out(args.out)
+            report = make_study_report(
+                study_dir,
+                args.out if args.out is not None else study_dir / "reports" / report_dir_name(),
+                tau_sweep=tau,
+                exclude_timing_degraded=args.exclude_timing_degraded,
+            )
         else:
             if args.out is None:
                 raise UserError("--out DIR is required with --trials")
             trials, provenance = _read_table(read_trials_csv, args.trials, args.meta, what="trial table")
             if len(trials) == 0:
                 raise UserError(f"--trials {args.trials}: the table has a header but no trial rows")
-            out = args.out
-        tau = _read_table(read_tau_sweep_csv, tau_path, what="tau sweep") if tau_path is not None else None
-        if out.exists() and not out.is_dir():
-            raise UserError(f"--out {out} exists and is not a folder")
-        report = build_report(trials, provenance, out_dir=out, tau_sweep=tau)
+            tau = (
+                _read_table(read_tau_sweep_csv, tau_path, what="tau sweep") if tau_path is not None else None
+            )
+            _check_out(args.out)
+            report = build_report(
+                trials,
+                provenance,
+                out_dir=args.out,
+                tau_sweep=tau,
+                exclude_timing_degraded=args.exclude_timing_degraded,
+            )
     except SchemaError as exc:
         raise UserError(str(exc)) from None
     n_figures = sum(1 for f in report.files if f.suffix == ".png")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import Counter
 
 from studyapp.cli._common import add_study_arg, open_from, table
 
@@ -57,6 +58,31 @@ def run(args: argparse.Namespace) -> int:
         )
     if st["termination_reasons"]:
         print("  ends: " + ", ".join(f"{k} {v}" for k, v in sorted(st["termination_reasons"].items())))
+    stops = st["operator_stops"]
+    if stops:
+        said = Counter(f"{s['reason']} ({s['decision']})" for s in stops if s["decision"] is not None)
+        waiting = [s for s in stops if s["decision"] is None]
+        print(
+            f"  operator stops {len(stops)}: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(said.items()))
+            + (", " if said and waiting else "")
+            + (
+                "waiting for the operator's word: trial "
+                + ", ".join(str(s["trial_id"]) for s in waiting)
+                + " (`studyapp outcome stop`)"
+                if waiting
+                else ""
+            )
+        )
+    degraded = st["timing_degraded"]
+    if degraded:
+        accepted = [d for d in degraded if d["accepted"]]
+        print(
+            f"  TIMING DEGRADED (the loop missed the protocol's rates): {len(degraded)} attempt(s), "
+            f"{len(accepted)} of them accepted (trial "
+            + (", ".join(str(d["trial_id"]) for d in accepted) or "none")
+            + "); `studyapp report --exclude-timing-degraded` leaves them out"
+        )
     if st["participants"]:
         rows = [
             [

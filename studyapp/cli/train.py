@@ -105,10 +105,10 @@ def _run(args: argparse.Namespace) -> int:
 
 def _check_loads(path: Path) -> None:
     """A checkpoint to start from that does not load is one line, before anything is written, never a traceback."""
-    from studyapp.checkpoints import load
+    from studyapp.checkpoints import check_readable
 
     try:
-        load(path)
+        check_readable(path)
     except UserError as exc:
         raise UserError(f"--init-from: {exc}") from None
 

@@ -6,7 +6,6 @@ import importlib.util
 import json
 import random
 import re
-import sys
 from pathlib import Path
 
 import pytest
@@ -131,11 +130,3 @@ def test_trials_reads_the_meta_beside_the_csv(tmp_path: Path, capsys) -> None:
     assert code == 0 and "wrote the report" in out
     assert "| seed | 1234 |" in (tmp_path / "r" / "report.md").read_text()
     assert (tmp_path / "r" / "table_garments.tex").stat().st_size > 0
-
-
-def test_study_without_exporter_says_what_to_do(
-    real_study: Path, tmp_path: Path, capsys, monkeypatch
-) -> None:
-    monkeypatch.setitem(sys.modules, "studyapp.export", None)  # import now raises ImportError
-    code, _, err = run(capsys, "report", "--study", real_study, "--out", tmp_path / "r")
-    assert code == 3 and "studyapp report --trials" in err

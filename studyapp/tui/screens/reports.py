@@ -33,6 +33,7 @@ class ReportsScreen(Screen):
         Binding("g", "make_report", "Generate"),
         Binding("f", "next_figure", "Next figure"),
         Binding("u", "unblind", "Unblind"),
+        Binding("x", "toggle_timing", "Degraded in/out"),
     ]
     figure_widget: ClassVar[type] = FigureImage  # the tests pin one rendering (the terminal's choice varies)
 
@@ -42,6 +43,9 @@ class ReportsScreen(Screen):
         self.reports: list[Path] = []
         self.figures: list[Path] = []
         self._logged: set[Path] = set()  # unblinded reports whose showing this visit was recorded
+        self.exclude_timing_degraded = (
+            False  # `x`: the next report leaves out trials whose loop missed the rates
+        )
 
     def compose(self) -> ComposeResult:
         yield Header()
@@ -65,10 +69,19 @@ class ReportsScreen(Screen):
         self._load()
 
     def _hint(self) -> str:
+        timing = (
+            "[b]x[/b] timing-degraded trials: [b]left out[/b]"
+            if self.exclude_timing_degraded
+            else "[b]x[/b] timing-degraded trials: counted (flagged in the notes)"
+        )
         if self.app.blinded:
             return ("Reports · [b]blinded[/b]: methods by their codes · [b]g[/b] generates one from the store · "
-                    "[b]u[/b] unblinds the study (a typed reason, recorded)")  # fmt: skip
-        return "Reports · [b]g[/b] generates one from the store (tables, figures, statistics)"
+                    f"[b]u[/b] unblinds the study (a typed reason, recorded) · {timing}")  # fmt: skip
+        return f"Reports · [b]g[/b] generates one from the store (tables, figures, statistics) · {timing}"
+
+    def action_toggle_timing(self) -> None:
+        self.exclude_timing_degraded = not self.exclude_timing_degraded
+        self.query_one("#hint", Static).update(self._hint())
 
     def _load(self, select: Path | None = None) -> None:
         self.query_one("#hint", Static).update(self._hint())
@@ -148,12 +161,14 @@ class ReportsScreen(Screen):
         self.making = True
         self.query_one("#busy").display = True
         self.refresh_bindings()
-        self._make(self.app.blinded)
+        self._make(self.app.blinded, self.exclude_timing_degraded)
 
     @work(thread=True, exclusive=True, group="report", exit_on_error=False)
-    def _make(self, blinded: bool) -> None:
+    def _make(self, blinded: bool, exclude_timing_degraded: bool) -> None:
         try:
-            report = make_study_report(self.app.study.path, blinded=blinded)
+            report = make_study_report(
+                self.app.study.path, blinded=blinded, exclude_timing_degraded=exclude_timing_degraded
+            )
         except Exception as exc:
             self.post_message(ReportMade(error=describe(exc)))
             return

@@ -165,6 +165,27 @@ def test_bench_loop_json_reports_wall_clock_figures(capsys) -> None:
     assert 0 <= r["late_tick_fraction"] <= 1 and r["stale_commands"] >= 0
 
 
+def test_bench_loop_says_where_the_cpu_goes_process_by_process(capsys) -> None:
+    from studyapp.bench.loop import format_text
+
+    assert main(["bench", "loop", "--json", "--inference", "process", "--method", "ours"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    cores = r["cpu"]["cores"]
+    # the network and the adaptation each ran in a process of its own and did work there during the trial
+    assert cores["network process"] > 0.01 and cores["adaptation process"] > 0.01, cores
+    # the control thread is one thread of the control process: never more than it
+    assert 0 < cores["control thread"] <= cores["control process"] + 0.02, cores
+    assert r["cpu"]["total_cores"] == pytest.approx(sum(v for k, v in cores.items() if k != "control thread"))
+    parts = r["tick_parts_ms_per_s"]
+    assert {"sense", "safety", "control", "record"} <= set(parts) and all(v >= 0 for v in parts.values()), (
+        parts
+    )
+    # the parts are wall time of the control thread: together never more than the trial's second
+    assert sum(parts.values()) <= 1000.0 * 1.05, parts
+    text = format_text(r)
+    assert "CPU, cores per second of the trial: " in text and "network process" in text
+
+
 def test_bench_loop_on_the_replay_backend_needs_its_recording(capsys) -> None:
     assert main(["bench", "loop", "--backend", "replay"]) == 2
     err = capsys.readouterr().err

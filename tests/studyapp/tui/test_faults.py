@@ -9,10 +9,12 @@ import time
 
 import numpy as np
 
+from studyapp.preflight import AUTOMATIC
 from studyapp.recording import read_recording
 from studyapp.store.models import Attempt
 from studyapp.tui.app import StudyApp
 from studyapp.tui.screens.live import LiveTrialScreen
+from studyapp.tui.screens.session import SessionScreen
 
 from .conftest import fake_factory, wait_for
 
@@ -30,12 +32,19 @@ async def _blocked(study) -> None:
     async with app.run_test(size=(80, 24)) as pilot:
         await pilot.pause()
         app.action_session("P01")
-        await pilot.pause()
-        session = app.screen
         await wait_for(
-            pilot, lambda: session.checks["backend"] and session.checks["checkpoint"], what="preflight"
+            pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None
         )
-        await pilot.press("g", "y", "s")
+        session = app.screen
+        await wait_for(  # what the app checks itself (the warm-up too); then the operator's two ticks
+            pilot,
+            lambda: all(session.checklist.checks[n].ok for n in AUTOMATIC),
+            what="preflight",
+            timeout_s=30,
+        )
+        await pilot.press("g", "y")
+        await wait_for(pilot, lambda: session.checklist.ready, what="the operator's ticks")
+        await pilot.press("s")
         live = app.screen
         assert isinstance(live, LiveTrialScreen)
         await wait_for(pilot, lambda: live.state.telemetry_samples >= 3, what="telemetry")

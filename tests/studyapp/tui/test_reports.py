@@ -95,3 +95,38 @@ def test_a_blinded_study_lists_only_blinded_reports(study) -> None:
             return [p.name for p in app.screen.reports]  # listed as the screen comes up
 
     assert asyncio.run(go()) == [shown.name]
+
+
+def test_x_leaves_the_timing_degraded_trials_out_of_the_next_report(study, monkeypatch) -> None:
+    from types import SimpleNamespace
+
+    import studyapp.tui.screens.reports as reports
+
+    folder = _report(study.path)
+    asked: list[dict] = []
+
+    def make(path, **kwargs):
+        asked.append(kwargs)
+        return SimpleNamespace(out_dir=folder, partial=())
+
+    monkeypatch.setattr(reports, "make_study_report", make)
+
+    async def go() -> list[str]:
+        app = StudyApp(study, operator="JS", simulated_backend=False)
+        hints = []
+        async with app.run_test(size=(100, 40)) as pilot:
+            await pilot.press("r")
+            await wait_for(pilot, lambda: isinstance(app.screen, ReportsScreen), what="the reports screen")
+            hint = app.screen.query_one("#hint")
+            hints.append(str(hint.render()))
+            await pilot.press("g")
+            await wait_for(pilot, lambda: len(asked) == 1 and not app.screen.making, what="the first report")
+            await pilot.press("x")
+            hints.append(str(hint.render()))
+            await pilot.press("g")
+            await wait_for(pilot, lambda: len(asked) == 2 and not app.screen.making, what="the second report")
+        return hints
+
+    counted, left_out = asyncio.run(go())
+    assert [a["exclude_timing_degraded"] for a in asked] == [False, True]
+    assert "timing-degraded trials: counted" in counted and "timing-degraded trials: left out" in left_out

@@ -98,16 +98,35 @@ async def _outcome(pilot) -> None:
     await pilot.pause()
 
 
+async def _dashboard(pilot) -> None:
+    """The dashboard with its overview read (in a worker: a snapshot before it lands shows an empty frame)."""
+    from studyapp.tui.screens.dashboard import DashboardScreen
+
+    app = pilot.app
+    await wait_for(
+        pilot, lambda: isinstance(app.screen, DashboardScreen) and app.screen.o is not None, what="overview"
+    )
+
+
 async def _participants(pilot) -> None:
+    from studyapp.tui.screens.participants import ParticipantsScreen
+
+    await _dashboard(pilot)
     await pilot.press("p")
+    await wait_for(
+        pilot,
+        lambda: isinstance(pilot.app.screen, ParticipantsScreen) and pilot.app.screen.people,
+        what="the participants",
+    )
 
 
 async def _enrol(pilot) -> None:
-    await pilot.press("p", "a")
+    await _participants(pilot)
+    await pilot.press("a")
 
 
 async def _enrol_error(pilot) -> None:
-    await pilot.press("p", "a")
+    await _enrol(pilot)
     form = pilot.app.screen
     form.query_one("#sex").value = "f"
     form.query_one("#height").value = "300"
@@ -117,13 +136,35 @@ async def _enrol_error(pilot) -> None:
 
 
 async def _help(pilot) -> None:
+    from studyapp.tui.screens.help import HelpScreen
+
+    await _dashboard(pilot)
     await pilot.press("f1")
+    await wait_for(pilot, lambda: isinstance(pilot.app.screen, HelpScreen), what="help")
 
 
 async def _live_help(pilot) -> None:
     await _live(pilot)
     await pilot.press("f1")
     await pilot.pause()
+
+
+def _settled(before):
+    """Run ``before``, then hold every text cursor still (a blinking one is caught on or off by chance) and let
+    the screen draw what it now shows."""
+
+    async def run(pilot) -> None:
+        from textual.widgets import Input, TextArea
+
+        await (before or _dashboard)(pilot)
+        for screen in pilot.app.screen_stack:
+            for widget in screen.query("Input, TextArea"):
+                if isinstance(widget, Input | TextArea):
+                    widget.cursor_blink = False
+        await pilot.pause()
+        await pilot.pause()
+
+    return run
 
 
 SCREENS = {
@@ -143,4 +184,4 @@ SCREENS = {
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
 @pytest.mark.parametrize("screen", list(SCREENS))
 def test_screen(snap_compare, enrolled, screen, size) -> None:
-    assert snap_compare(make_app(enrolled), terminal_size=size, run_before=SCREENS[screen])
+    assert snap_compare(make_app(enrolled), terminal_size=size, run_before=_settled(SCREENS[screen]))
