@@ -119,7 +119,7 @@ class LiveTrialScreen(Screen[str]):
             lambda batch: self.post_message(RunnerEvents(batch)), interval_s=DRAW_INTERVAL_S
         )
         self.app.set_event_sink(self.throttle)
-        self.query_one(Log).write_line(f"{self.who}: preflight (loading the method, warming up)…")
+        self.query_one(Log).write_line(f"{self.who}: preflight started (loading the method, warming up)")
         self._draw()
         self._cue_timer = self.set_interval(0.25, self._draw_cue)
         # the throttle's trailing samples (a runner that went quiet) are fetched at the same rate

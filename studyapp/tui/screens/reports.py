@@ -33,7 +33,7 @@ class ReportsScreen(Screen):
         Binding("g", "make_report", "Generate"),
         Binding("f", "next_figure", "Next figure"),
         Binding("u", "unblind", "Unblind"),
-        Binding("x", "toggle_timing", "Degraded in/out"),
+        Binding("x", "toggle_timing", "Degraded"),
     ]
     figure_widget: ClassVar[type] = FigureImage  # the tests pin one rendering (the terminal's choice varies)
 
