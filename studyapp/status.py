@@ -127,29 +127,7 @@ def study_status(study: StudyHandle, *, verify: bool = True, checksums: bool = T
     """Everything `studyapp status` shows. A running attempt whose runner is gone (its lock is free) is shown as
     interrupted, as the next run will record it; nothing is written here."""
     with study.read() as s:
-        base = (
-            select(Trial, ParticipantSlot.slot)
-            .join(Condition, Trial.condition_id == Condition.id)
-            .join(ParticipantSlot, Condition.slot_id == ParticipantSlot.id)
-            .where(ParticipantSlot.study_id == study.study_id)
-        )
-        trials = s.execute(base).all()
-        attempts = s.scalars(
-            select(Attempt)
-            .join(Trial)
-            .join(Condition)
-            .join(ParticipantSlot)
-            .where(ParticipantSlot.study_id == study.study_id)
-        ).all()
-        events = s.execute(
-            select(SafetyEvent, Attempt.trial_id)
-            .join(Attempt)
-            .join(Trial)
-            .join(Condition)
-            .join(ParticipantSlot)
-            .where(ParticipantSlot.study_id == study.study_id)
-            .order_by(SafetyEvent.id)
-        ).all()
+        trials, attempts, events = _study_rows(s, study.study_id)
         dead = {
             a.id: a.trial_id for a in attempts if a.status == "running" and not attempt_alive(study, a.id)
         }
@@ -157,9 +135,6 @@ def study_status(study: StudyHandle, *, verify: bool = True, checksums: bool = T
 
         def trial_status(t: Trial) -> str:
             return "pending" if t.id in dead_trials and t.status == "running" else t.status
-
-        def attempt_status(a: Attempt) -> str:
-            return "interrupted" if a.id in dead else a.status
 
         per_slot: dict[int, Counter[str]] = {}
         for t, slot in trials:
@@ -172,33 +147,7 @@ def study_status(study: StudyHandle, *, verify: bool = True, checksums: bool = T
             "read_only": study.store.readonly,
             "trials": len(trials),
             "trials_by_status": dict(Counter(trial_status(t) for t, _ in trials)),
-            "attempts": len(attempts),
-            "attempts_by_status": dict(Counter(attempt_status(a) for a in attempts)),
-            "interrupted_unrecorded": sorted(dead),  # runner gone; the next run records them as interrupted
-            "termination_reasons": dict(
-                Counter(
-                    "interrupted" if a.id in dead else a.termination_reason
-                    for a in attempts
-                    if a.termination_reason or a.id in dead
-                )
-            ),
-            # real-time attempts whose loop missed the protocol's rates: not valid trials of their method
-            "timing_degraded": [
-                {"attempt_id": a.id, "trial_id": a.trial_id, "accepted": bool(a.accepted)}
-                for a in attempts
-                if a.timing_degraded
-            ],
-            # operator stops by their reason and the operator's word (None: not given yet; the trial waits)
-            "operator_stops": [
-                {
-                    "attempt_id": a.id,
-                    "trial_id": a.trial_id,
-                    "reason": a.stop_reason,
-                    "decision": a.stop_decision,
-                }
-                for a in attempts
-                if a.termination_reason == "operator_stop"
-            ],
+            **_attempt_summary(attempts, dead),
             "participants": [
                 {
                     "id": p.pseudonym,
@@ -223,17 +172,78 @@ def study_status(study: StudyHandle, *, verify: bool = True, checksums: bool = T
             ],
         }
     if verify:
-        checks = check_recordings(study, checksums=checksums)
-        elsewhere: dict[str, int] = {}
-        for c in checks:
-            if c.rig is not None:
-                elsewhere[c.rig] = elsewhere.get(c.rig, 0) + 1
-        out["recordings"] = {
-            "rig": rig_of(study.path),
-            "sealed": sum(c.ok is not None for c in checks),
-            "verified": sum(c.ok is True for c in checks),
-            "checksums": checksums,
-            "failed": [asdict(c) for c in checks if c.ok is False],
-            "other_rigs": elsewhere,  # rig -> how many of its recordings (checked there, not here)
-        }
+        out["recordings"] = _recordings_summary(study, checksums=checksums)
     return out
+
+
+def _study_rows(s: Any, study_id: int) -> tuple[list[Any], list[Attempt], list[Any]]:
+    """The study's (trial, slot) rows, its attempts and its (safety event, trial id) rows in order."""
+    trials = s.execute(
+        select(Trial, ParticipantSlot.slot)
+        .join(Condition, Trial.condition_id == Condition.id)
+        .join(ParticipantSlot, Condition.slot_id == ParticipantSlot.id)
+        .where(ParticipantSlot.study_id == study_id)
+    ).all()
+    attempts = s.scalars(
+        select(Attempt)
+        .join(Trial)
+        .join(Condition)
+        .join(ParticipantSlot)
+        .where(ParticipantSlot.study_id == study_id)
+    ).all()
+    events = s.execute(
+        select(SafetyEvent, Attempt.trial_id)
+        .join(Attempt)
+        .join(Trial)
+        .join(Condition)
+        .join(ParticipantSlot)
+        .where(ParticipantSlot.study_id == study_id)
+        .order_by(SafetyEvent.id)
+    ).all()
+    return list(trials), list(attempts), list(events)
+
+
+def _attempt_summary(attempts: list[Attempt], dead: dict[int, int]) -> dict[str, Any]:
+    """The attempts by status and end, the interrupted ones not yet recorded (``dead``: attempt -> trial), the
+    timing-degraded ones and the operator stops."""
+    return {
+        "attempts": len(attempts),
+        "attempts_by_status": dict(Counter("interrupted" if a.id in dead else a.status for a in attempts)),
+        "interrupted_unrecorded": sorted(dead),  # runner gone; the next run records them as interrupted
+        "termination_reasons": dict(
+            Counter(
+                "interrupted" if a.id in dead else a.termination_reason
+                for a in attempts
+                if a.termination_reason or a.id in dead
+            )
+        ),
+        # real-time attempts whose loop missed the protocol's rates: not valid trials of their method
+        "timing_degraded": [
+            {"attempt_id": a.id, "trial_id": a.trial_id, "accepted": bool(a.accepted)}
+            for a in attempts
+            if a.timing_degraded
+        ],
+        # operator stops by their reason and the operator's word (None: not given yet; the trial waits)
+        "operator_stops": [
+            {"attempt_id": a.id, "trial_id": a.trial_id, "reason": a.stop_reason, "decision": a.stop_decision}
+            for a in attempts
+            if a.termination_reason == "operator_stop"
+        ],
+    }
+
+
+def _recordings_summary(study: StudyHandle, *, checksums: bool) -> dict[str, Any]:
+    """The sealed recordings checked on this rig; those of other rigs counted by rig (checked there)."""
+    checks = check_recordings(study, checksums=checksums)
+    elsewhere: dict[str, int] = {}
+    for c in checks:
+        if c.rig is not None:
+            elsewhere[c.rig] = elsewhere.get(c.rig, 0) + 1
+    return {
+        "rig": rig_of(study.path),
+        "sealed": sum(c.ok is not None for c in checks),
+        "verified": sum(c.ok is True for c in checks),
+        "checksums": checksums,
+        "failed": [asdict(c) for c in checks if c.ok is False],
+        "other_rigs": elsewhere,  # rig -> how many of its recordings (checked there, not here)
+    }

@@ -243,6 +243,13 @@ def _one(args: argparse.Namespace, *, isolate: bool) -> dict[str, Any]:
                     close = getattr(owner, "close", None)
                     if close is not None:
                         close()
+    return _result(args, res, loaded, weights, isolate, cpu)
+
+
+def _result(
+    args: argparse.Namespace, res: Any, loaded: Any, weights: str, isolate: bool, cpu: CpuMeter
+) -> dict[str, Any]:
+    """One run's figures: the trial's loop statistics, what ran where, the targets and the CPU profile."""
     loop = res.loop
     return {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": args.threads},

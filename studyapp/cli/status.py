@@ -45,7 +45,34 @@ def run(args: argparse.Namespace) -> int:
     if st["interrupted_unrecorded"]:
         ids = ", ".join(str(i) for i in st["interrupted_unrecorded"])
         print(f"  interrupted (runner gone, recorded at the next run): attempt {ids}")
-    rec = st["recordings"]
+    _print_recordings(st["recordings"])
+    _print_ends(st)
+    if st["participants"]:
+        rows = [
+            [
+                p["id"],
+                str(p["slot"]),
+                "yes" if p["simulated"] else "",
+                "yes" if p["withdrawn"] else "",
+                str(p["trials"].get("completed", 0)),
+                str(sum(p["trials"].values())),
+            ]
+            for p in st["participants"]
+        ]
+        print()
+        print(table(rows, ["id", "slot", "virtual", "withdrawn", "done", "trials"]))
+    if st["safety_events"]:
+        print(f"\nsafety events ({len(st['safety_events'])}):")
+        for e in st["safety_events"][-10:]:
+            print(
+                f"  trial {e['trial_id']} attempt {e['attempt_id']}: {e['kind']} at {e['t_s']:.2f} s "
+                f"(value {e['value']}, limit {e['limit']})"
+            )
+    return 0
+
+
+def _print_recordings(rec: dict) -> None:
+    """The sealed recordings' check, those held by other rigs and every one that fails."""
     print(
         f"  recordings: {rec['verified']}/{rec['sealed']} sealed ones "
         + ("match their checksums" if rec["checksums"] else "complete (checksums not checked: --quick)")
@@ -56,6 +83,11 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"  RECORDING FAILS VERIFICATION: attempt {f['attempt_id']} (trial {f['trial_id']}): {f['problem']}"
         )
+
+
+def _print_ends(st: dict) -> None:
+    """How attempts ended, the operator stops (and the ones still waiting for the operator's word) and the
+    timing-degraded attempts."""
     if st["termination_reasons"]:
         print("  ends: " + ", ".join(f"{k} {v}" for k, v in sorted(st["termination_reasons"].items())))
     stops = st["operator_stops"]
@@ -83,25 +115,3 @@ def run(args: argparse.Namespace) -> int:
             + (", ".join(str(d["trial_id"]) for d in accepted) or "none")
             + "); `studyapp report --exclude-timing-degraded` leaves them out"
         )
-    if st["participants"]:
-        rows = [
-            [
-                p["id"],
-                str(p["slot"]),
-                "yes" if p["simulated"] else "",
-                "yes" if p["withdrawn"] else "",
-                str(p["trials"].get("completed", 0)),
-                str(sum(p["trials"].values())),
-            ]
-            for p in st["participants"]
-        ]
-        print()
-        print(table(rows, ["id", "slot", "virtual", "withdrawn", "done", "trials"]))
-    if st["safety_events"]:
-        print(f"\nsafety events ({len(st['safety_events'])}):")
-        for e in st["safety_events"][-10:]:
-            print(
-                f"  trial {e['trial_id']} attempt {e['attempt_id']}: {e['kind']} at {e['t_s']:.2f} s "
-                f"(value {e['value']}, limit {e['limit']})"
-            )
-    return 0

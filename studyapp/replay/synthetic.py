@@ -138,19 +138,7 @@ def write_synthetic_recording(
             force = min(force + (i - (last - 30)) * 3.7, LIMITS["max_tool_force_n"] - 1.5)
         momentum = 1.2 + 0.8 * abs(math.cos(t)) + rng.normal(0, 0.05)
         if i == last and stops_before_record:
-            if trial.end == "safety_force":
-                value = max(force, LIMITS["max_tool_force_n"] + 3.4)
-                data = {"safety_kind": "safety_force", "value": value, "limit": LIMITS["max_tool_force_n"],
-                        "message": f"tool force {value:.1f} N over the {LIMITS['max_tool_force_n']:g} N limit"}  # fmt: skip
-                rec.flush()
-                rec.event("safety", t, **data)
-            elif trial.end == "stall":
-                data = {"safety_kind": "stall", "value": stall_s, "limit": LIMITS["stall_timeout_s"],
-                        "message": f"stalled {stall_s:.1f} s (limit {LIMITS['stall_timeout_s']:g} s)"}  # fmt: skip
-                rec.flush()
-                rec.event("safety", t, **data)
-            else:
-                rec.event("operator_stop", t)
+            _write_stop(rec, trial.end, t, force, stall_s)
             duration = t
             break
         if i % CHUNK_TICKS == 0:  # a chunk installed: its observation cloud
@@ -188,28 +176,7 @@ def write_synthetic_recording(
             )
         rec.record("telemetry", **row)
         if state in ("fresh", "held"):
-            k = 60 + (i % 37)  # the region's size varies: a ragged row in the chunk
-            roi = np.stack(
-                [np.linspace(0.7 - 0.6 * ratio - 0.06, 0.7 - 0.6 * ratio, k), np.full(k, 0.30 + 0.045),
-                 np.full(k, 0.40 - 0.15 * (1 - ratio) + lift * (1 - ratio))], axis=1)  # fmt: skip
-            diag: dict[str, Any] = dict(
-                t_s=t,
-                stale=False,
-                roi_size=96,
-                region_complete=True,
-                roi_indices=np.arange(96),
-                T=correction,
-                lambda_=1.0,
-                trusted=not held,
-                held=held,
-                converged=True,
-                inliers=96 if not held else 12,
-                rmse_m=0.0015 if not held else 0.02,
-                fitness=1.0 if not held else 0.2,
-            )
-            if trial.extended:
-                diag["roi_points_base"] = roi
-            rec.record("adaptation", **diag)
+            rec.record("adaptation", **_adaptation_row(i, t, ratio, lift, correction, held, trial.extended))
         if i == inserted_at:
             rec.event("phase", t, phase="motion")
         if trial.contact_at_s is not None and abs(t - trial.contact_at_s) < dt / 2:
@@ -220,10 +187,9 @@ def write_synthetic_recording(
                 contacts += 1
                 rec.event("invalid_contact", t, contact="gripper_body", ends=True)
             duration = t + dt  # the loop advances the clock once more after an end rule's tick
-    reason = trial.end
-    rec.event("trial_finished", duration, reason=reason)
+    rec.event("trial_finished", duration, reason=trial.end)
     summary = {
-        "termination_reason": reason,
+        "termination_reason": trial.end,
         "duration_s": duration,
         "ticks": last + (0 if stops_before_record else 1),
         "inserted": True,
@@ -235,6 +201,49 @@ def write_synthetic_recording(
         "loop": {"late_ticks": (ticks - 13) // 97 + 1, "stale_commands": 4 if trial.stale_at_s else 0},
     }
     return rec.close(summary)
+
+
+def _write_stop(rec: Recorder, end: str, t: float, force: float, stall_s: float) -> None:
+    """The event of a stop that ends the trial before its tick is recorded (a safety limit or the operator)."""
+    if end == "operator_stop":
+        rec.event("operator_stop", t)
+        return
+    if end == "safety_force":
+        value = max(force, LIMITS["max_tool_force_n"] + 3.4)
+        data = {"safety_kind": "safety_force", "value": value, "limit": LIMITS["max_tool_force_n"],
+                "message": f"tool force {value:.1f} N over the {LIMITS['max_tool_force_n']:g} N limit"}  # fmt: skip
+    else:
+        data = {"safety_kind": "stall", "value": stall_s, "limit": LIMITS["stall_timeout_s"],
+                "message": f"stalled {stall_s:.1f} s (limit {LIMITS['stall_timeout_s']:g} s)"}  # fmt: skip
+    rec.flush()
+    rec.event("safety", t, **data)
+
+
+def _adaptation_row(
+    i: int, t: float, ratio: float, lift: float, correction: np.ndarray, held: bool, extended: bool
+) -> dict[str, Any]:
+    """TA's diagnostics of tick ``i``: a trusted registration, or a held one (few inliers, poor fitness)."""
+    diag: dict[str, Any] = dict(
+        t_s=t,
+        stale=False,
+        roi_size=96,
+        region_complete=True,
+        roi_indices=np.arange(96),
+        T=correction,
+        lambda_=1.0,
+        trusted=not held,
+        held=held,
+        converged=True,
+        inliers=96 if not held else 12,
+        rmse_m=0.0015 if not held else 0.02,
+        fitness=1.0 if not held else 0.2,
+    )
+    if extended:
+        k = 60 + (i % 37)  # the region's size varies: a ragged row in the chunk
+        diag["roi_points_base"] = np.stack(
+            [np.linspace(0.7 - 0.6 * ratio - 0.06, 0.7 - 0.6 * ratio, k), np.full(k, 0.30 + 0.045),
+             np.full(k, 0.40 - 0.15 * (1 - ratio) + lift * (1 - ratio))], axis=1)  # fmt: skip
+    return diag
 
 
 def interrupt_recording(path: Path, at_s: float) -> None:
