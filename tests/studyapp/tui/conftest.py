@@ -151,6 +151,19 @@ async def wait_for(pilot, condition, timeout_s: float = 20.0, what: str = "condi
         await pilot.pause(0.05)
 
 
+async def open_session(app, pilot, pseudonym: str = "P01"):
+    """Open ``pseudonym``'s session screen and return it once its preflight checklist exists."""
+    from studyapp.tui.screens.session import SessionScreen
+
+    app.action_session(pseudonym)
+    await wait_for(
+        pilot,
+        lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None,
+        what=f"{pseudonym}'s session screen",
+    )
+    return app.screen
+
+
 def visible_text(app) -> str:
     """Everything the terminal shows now, as text (the screenshot's characters)."""
     import html

@@ -14,9 +14,8 @@ from studyapp.recording import read_recording
 from studyapp.store.models import Attempt
 from studyapp.tui.app import StudyApp
 from studyapp.tui.screens.live import LiveTrialScreen
-from studyapp.tui.screens.session import SessionScreen
 
-from .conftest import fake_factory, wait_for
+from .conftest import fake_factory, open_session, wait_for
 
 BLOCK_S = 2.0
 
@@ -31,11 +30,7 @@ async def _blocked(study) -> None:
     )
     async with app.run_test(size=(80, 24)) as pilot:
         await pilot.pause()
-        app.action_session("P01")
-        await wait_for(
-            pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None
-        )
-        session = app.screen
+        session = await open_session(app, pilot)
         await wait_for(  # what the app checks itself (the warm-up too); then the operator's two ticks
             pilot,
             lambda: all(session.checklist.checks[n].ok for n in AUTOMATIC),

@@ -21,7 +21,7 @@ from studyapp.tui.screens.outcome import CorrectionScreen, OutcomeScreen, ReadBa
 from studyapp.tui.screens.session import SessionScreen
 from studyapp.tui.screens.stop import StopDialog
 
-from .conftest import fake_factory, wait_for
+from .conftest import fake_factory, open_session, wait_for
 
 
 def make_app(study, **kw) -> StudyApp:
@@ -76,9 +76,7 @@ async def _operator_and_enrolment(study) -> None:
 
 async def _to_a_running_trial(app, pilot) -> LiveTrialScreen:
     await pilot.pause()
-    app.action_session("P01")
-    await wait_for(pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None)
-    session = app.screen
+    session = await open_session(app, pilot)
     await wait_for(pilot, lambda: session.checklist.checks["machine"].ok is not None, what="preflight")
     await pilot.press("s")  # garment and participant not confirmed: refused, and it says why
     assert app.screen is session
@@ -236,11 +234,7 @@ async def _refused(study) -> None:
     app = StudyApp(study, operator="JS", session_factory=fake_factory(), simulated_backend=True)
     async with app.run_test(size=(80, 24)) as pilot:
         await pilot.pause()
-        app.action_session("P01")
-        await wait_for(
-            pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None
-        )
-        session = app.screen
+        session = await open_session(app, pilot)
         await wait_for(pilot, lambda: session.checklist.checks["participant"].ok is False, what="the refusal")
         assert "real participant" in session.checklist.refusal
         await pilot.press("y")  # ticking by hand does not undo the refusal, and it says why

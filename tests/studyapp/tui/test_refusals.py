@@ -13,9 +13,8 @@ from studyapp.tui.screens.demos import DemosScreen
 from studyapp.tui.screens.help import HelpScreen, own_bindings
 from studyapp.tui.screens.live import LiveTrialScreen
 from studyapp.tui.screens.reports import ReportsScreen
-from studyapp.tui.screens.session import SessionScreen
 
-from .conftest import fake_factory, visible_text, wait_for
+from .conftest import fake_factory, open_session, visible_text, wait_for
 
 NOT_PRESSED = {"escape", "ctrl+q", "ctrl+p"}  # they close, quit or open what has its own test
 
@@ -69,11 +68,7 @@ def test_every_key_that_cannot_act_says_why_on_every_screen(study) -> None:
             await wait_for(pilot, lambda: isinstance(app.screen, DemosScreen), what="the demos screen")
             silent += await press_every_refused_key(app, pilot, "demos, not recording")
             enrol(study, sex="f", height_cm=165, arm_length_cm=70, actor="t")
-            app.action_session("P01")
-            await wait_for(
-                pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None
-            )
-            session = app.screen
+            session = await open_session(app, pilot)
             await wait_for(
                 pilot, lambda: session.checklist.checks["machine"].ok is not None, what="preflight"
             )

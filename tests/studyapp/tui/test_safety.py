@@ -21,10 +21,9 @@ from studyapp.tui.screens.help import HelpScreen
 from studyapp.tui.screens.live import LiveTrialScreen
 from studyapp.tui.screens.outcome import CorrectionScreen
 from studyapp.tui.screens.reports import ReportsScreen
-from studyapp.tui.screens.session import SessionScreen
 from studyapp.tui.screens.stop import StopDialog
 
-from .conftest import FakeSession, fakes, wait_for
+from .conftest import FakeSession, fakes, open_session, wait_for
 
 
 @pytest.fixture
@@ -42,9 +41,7 @@ def sim_app(study, factory=None) -> StudyApp:
 
 async def start_trial(app, pilot) -> LiveTrialScreen:
     await pilot.pause()
-    app.action_session("P01")
-    await wait_for(pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None)
-    session = app.screen
+    session = await open_session(app, pilot)
     await wait_for(pilot, lambda: session.checklist.ready, what="preflight")
     await pilot.press("s")
     live = app.screen
@@ -236,11 +233,7 @@ def test_a_real_participants_trial_is_refused_at_preflight_when_the_machine_is_t
         app = StudyApp(enrolled, operator="JS", session_factory=make, simulated_backend=False)
         async with app.run_test(size=(80, 24)) as pilot:
             await pilot.pause()
-            app.action_session("P01")
-            await wait_for(
-                pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None
-            )
-            session = app.screen
+            session = await open_session(app, pilot)
             await wait_for(pilot, lambda: session.checklist.checks["machine"].ok is not None, timeout_s=30)
             machine = session.checklist.checks["machine"]
             assert (
@@ -263,11 +256,7 @@ def test_a_virtual_participants_trial_runs_on_a_slow_machine_and_says_so(virtual
         app = sim_app(virtual, factory=make)
         async with app.run_test(size=(80, 24)) as pilot:
             await pilot.pause()
-            app.action_session("P01")
-            await wait_for(
-                pilot, lambda: isinstance(app.screen, SessionScreen) and app.screen.checklist is not None
-            )
-            session = app.screen
+            session = await open_session(app, pilot)
             await wait_for(pilot, lambda: session.checklist.ready, timeout_s=30)
             assert "too slow now" in session.checklist.checks["machine"].note
 
