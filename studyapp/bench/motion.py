@@ -10,18 +10,26 @@ the sim_benchmark protocol with the same seed, so all see the same scenarios; th
 conditions of each speed in the schedule. Each scenario's peak arm speeds at the hand and elbow are computed from
 its motion, and a scenario whose hand outruns the robot's 1 m/s TCP limit is flagged: no robot within that limit
 could follow the opening there, so its cell says how many such scenarios it holds.
+
+With ``--workers N`` (a local pool) or ``--engine ray`` the trials run as tasks of a few scenarios of one method
+each (:class:`MotionTask`, at most ``MAX_PER_TASK``), every task on its own throwaway study of the same protocol
+and seed, so on the same scenarios; the rows are the same as one process's, in the same order (each trial
+resets the simulator to its scenario and the policy's sampler to the condition's seed; lockstep pacing).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import re
 import shutil
 import sys
 import tempfile
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -33,6 +41,9 @@ EXPERTS = ("expert", "expert_static_plan")
 DEFAULT_METHODS = ("expert", "expert_static_plan", "ours", "ours_no_ta", "dp3", "dp3_ta")
 SPEEDS_RAD_S = (0.0, 1.0, 2.0)
 TCP_LIMIT_MPS = 1.0  # the UR10e's TCP speed limit (hardware.sim.world.RobotConfig)
+# A task's scenarios at most: a task pays its own study and the method's load (about 6 s on a 2-core machine),
+# a trial 20-40 s; ten keep that near 2 % while a sweep still splits into enough tasks to keep the workers busy.
+MAX_PER_TASK = 10
 # The seed whose scenarios chose TA's bound and trust gate (the sweep recorded in sim_benchmark.toml); an
 # evaluation runs on other scenarios (bench motion's default seed 1, a study's own seed).
 TUNING_SEED = 101
@@ -93,6 +104,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "compare a retrained method with the bundle on the same scenarios",
     )
     parser.add_argument("--progress", action="store_true", help="one line per trial on stderr")
+    parser.add_argument(
+        "--engine",
+        choices=["local", "ray"],
+        default="local",
+        help="where the trials run, as dryrun's: local worker processes (default) or Ray tasks (--address, or "
+        "a local Ray instance of --workers CPUs); one worker: this process, no spawn",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=1, metavar="N", help="worker processes or Ray CPUs (default 1)"
+    )
+    parser.add_argument(
+        "--address", default=None, metavar="ADDR", help="a Ray cluster's address (with --engine ray)"
+    )
     parser.add_argument(
         "--figure",
         type=Path,
@@ -238,8 +262,11 @@ def _untrusted_by(a: dict[str, Any], rows) -> dict[str, int]:
     return out
 
 
-def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any]]:
-    """One method's trials on its own throwaway study; a row per trial."""
+def run_method(
+    method: str, args: argparse.Namespace, log, only: set[tuple[float, int]] | None = None
+) -> list[dict[str, Any]]:
+    """One method's trials on its own throwaway study; a row per trial. ``only``: just these (speed, scenario)
+    of the ones ``args`` asks for (a task's share of a sweep)."""
     from hardware.sim.motions import peak_speeds
     from studyapp.runner.executor import LoopSettings
     from studyapp.runner.methods import make_loader
@@ -255,13 +282,6 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
         study = create_study(Path(tmp) / "study", protocol, args.seed, actor="bench")
         with study:
             protocol_methods = list(study.protocol.spec.methods)
-            if method not in EXPERTS and method not in protocol_methods:
-                from studyapp.errors import UserError
-
-                raise UserError(
-                    f"--methods: {method!r} is neither {' nor '.join(EXPERTS)} nor one of the protocol's "
-                    f"({', '.join(protocol_methods)})"
-                )
             own = getattr(args, "checkpoints", None)
             if own is not None:  # a study's own checkpoints/ take precedence over the bundled ones
                 (study.path / "checkpoints").mkdir(exist_ok=True)
@@ -275,6 +295,8 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
                 protocol_methods[0] if method in EXPERTS else method,
                 skip=getattr(args, "skip", 0),
             )
+            if only is not None:
+                rows = [(n, r) for n, r in rows if (float(r.params["speed_rad_s"]), n) in only]
             backend = SimBackend(
                 args.tier, motion_delay_s=args.motion_delay_s, motion_onset_s=args.motion_onset_s
             )
@@ -316,6 +338,79 @@ def run_method(method: str, args: argparse.Namespace, log) -> list[dict[str, Any
                     if close is not None:
                         close()
     return out
+
+
+# The arguments a task's trials depend on (the rest only shape the driver's output).
+TASK_ARGS = ("trials", "tier", "skip", "seed", "rho", "max_region_speed", "speed_slack", "speeds",
+             "motion_delay_s", "motion_onset_s", "checkpoints")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class MotionTask:
+    """A few scenarios of one method, run by a worker on its own throwaway study (:func:`run_task`)."""
+
+    method: str
+    settings: dict[str, Any]  # TASK_ARGS of the command line (plain values: it is pickled)
+    scenarios: tuple[tuple[float, int], ...]  # (speed, scenario) of the sweep's numbering
+    threads: int | None = None  # the worker's torch threads (the machine's cores shared among the workers)
+
+
+def run_task(task: MotionTask) -> list[dict[str, Any]]:
+    """A worker's side: the task's trials, a row each (the function every engine runs for bench motion)."""
+    if task.threads:
+        import torch
+
+        torch.set_num_threads(task.threads)
+    args = argparse.Namespace(**task.settings)
+    return run_method(task.method, args, lambda _row: None, only=set(task.scenarios))
+
+
+def make_tasks(args: argparse.Namespace, workers: int) -> list[MotionTask]:
+    """Each method's scenarios in tasks of at most MAX_PER_TASK, fewer where the sweep is small, so that every
+    worker has about four tasks to run (a short tail); methods first, then speeds and scenarios."""
+    settings = {k: getattr(args, k, None) for k in TASK_ARGS}
+    settings["checkpoints"] = None if settings["checkpoints"] is None else Path(settings["checkpoints"])
+    pairs = [(float(v), args.skip + j) for v in args.speeds for j in range(args.trials)]
+    per = max(1, min(MAX_PER_TASK, math.ceil(len(pairs) * len(args.methods) / (4 * workers))))
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    return [
+        MotionTask(method, settings, tuple(pairs[i : i + per]), threads)
+        for method in args.methods
+        for i in range(0, len(pairs), per)
+    ]
+
+
+def run_on_engine(args: argparse.Namespace, log) -> tuple[list[dict[str, Any]], int]:
+    """The sweep's tasks on ``--engine``/``--workers`` (a worker lost mid-task: its task runs once more); the rows
+    in one process's order, and how many tasks ran."""
+    from studyapp.errors import StateError
+    from studyapp.runner.engines import MAX_TRIES, WorkerLost, make_engine
+
+    engine = make_engine(args.engine, args.workers, getattr(args, "address", None))
+    tasks = make_tasks(args, engine.workers)
+    rows: list[dict[str, Any]] = []
+    try:
+        for key, task in enumerate(tasks):
+            engine.submit_call(key, run_task, task)
+        tries = dict.fromkeys(range(len(tasks)), 1)
+        for key, value in engine.results():
+            if isinstance(value, WorkerLost) and tries[key] < MAX_TRIES:
+                tries[key] += 1
+                engine.submit_call(key, run_task, tasks[key])
+                continue
+            if isinstance(value, WorkerLost):
+                raise StateError(f"bench motion: a worker was lost twice running {tasks[key]}: {value}")
+            if isinstance(value, BaseException):
+                raise value
+            for row in value:
+                log(row)
+            rows += value
+    finally:
+        engine.close()
+    order = {m: i for i, m in enumerate(args.methods)}
+    speeds = {float(v): i for i, v in enumerate(args.speeds)}
+    rows.sort(key=lambda t: (order[t["method"]], speeds[t["speed_rad_s"]], t["scenario"]))
+    return rows, len(tasks)
 
 
 def adaptation_overrides(args: argparse.Namespace) -> dict[str, float]:
@@ -489,6 +584,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     own = getattr(args, "checkpoints", None)
     if own is not None and not (own.is_dir() and any(own.glob("*.pt"))):
         raise UserError(f"--checkpoints: {own} is not a folder of checkpoints (<method>.pt)")
+    workers = getattr(args, "workers", 1)
+    engine = getattr(args, "engine", "local")
+    if workers < 1:
+        raise UserError(f"--workers must be at least 1, got {workers}")
+    if getattr(args, "address", None) is not None and engine != "ray":
+        raise UserError("--address names a Ray cluster; it goes with --engine ray")
+    from protocols.schema import load_protocol
+
+    protocol_methods = list(load_protocol(PROTOCOL).spec.methods)
+    unknown = [m for m in args.methods if m not in EXPERTS and m not in protocol_methods]
+    if unknown:
+        raise UserError(
+            f"--methods: {', '.join(map(repr, unknown))} neither {' nor '.join(EXPERTS)} nor one of the "
+            f"protocol's ({', '.join(protocol_methods)})"
+        )
     figure = getattr(args, "figure", None)
     if figure is not None and figure.suffix.lower() not in (".png", ".pdf", ".svg"):
         raise UserError(f"--figure: expected a .png, .pdf or .svg file, got {figure}")
@@ -500,10 +610,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     t0 = time.perf_counter()
     trials: list[dict[str, Any]] = []
     wall: dict[str, float] = {}
-    for method in args.methods:
-        tm = time.perf_counter()
-        trials += run_method(method, args, log)
-        wall[method] = time.perf_counter() - tm
+    serial = engine == "local" and workers == 1 and getattr(args, "address", None) is None
+    if serial:  # one worker: this process, no spawn, each row logged as its trial ends
+        tasks = len(args.methods)
+        for method in args.methods:
+            tm = time.perf_counter()
+            trials += run_method(method, args, log)
+            wall[method] = time.perf_counter() - tm
+    else:
+        trials, tasks = run_on_engine(args, log)
     from analysis.stats import SPEED_CONTRASTS  # the comparisons the paper's claim is about, as the report's
 
     result = {
@@ -520,7 +635,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "pattern_speeds": pattern_speed_table(list(args.speeds)),
         "trials": trials,
         "wall_s": time.perf_counter() - t0,
-        "wall_s_per_method": wall,
+        "engine": "process" if serial else engine,
+        "workers": workers,
+        "tasks": tasks,
+        "wall_s_per_method": wall,  # one process only (the engines run the methods side by side)
+        "trial_s_per_method": {m: sum(t["wall_s"] for t in trials if t["method"] == m) for m in args.methods},
     }
     if figure is not None:
         result["figure"] = str(draw_fig5(trials, figure))
@@ -531,10 +650,17 @@ def _pct(share: float | None) -> str:
     return "-" if share is None else f"{100 * share:.0f} %"
 
 
+def _where(r: dict[str, Any]) -> str:
+    if r.get("engine", "process") == "process":
+        return ""
+    return f" ({r['engine']} engine, {r['workers']} workers, {r['tasks']} tasks)"
+
+
 def format_text(r: dict[str, Any]) -> str:
     lines = [
         f"bench motion: {r['trials_per_speed']} scenarios per speed, tier {r['tier']}, seed {r['seed']}, "
-        f"{r['wall_s']:.0f} s wall; a scenario is flagged when the hand outruns the {r['tcp_limit_mps']} m/s TCP limit",
+        f"{r['wall_s']:.0f} s wall{_where(r)}; a scenario is flagged when the hand outruns the {r['tcp_limit_mps']} m/s "
+        "TCP limit",
         f"  {'speed':>5} {'method':<20} {'n':>3} {'ratio':>6} {'insert':>6} {'done':>4} {'contact':>7} "
         f"{'dislodged':>9} {'flagged':>7} {'untrust':>7}  ends",
     ]

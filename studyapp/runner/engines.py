@@ -64,18 +64,22 @@ class InProcess:
     scratch_root: str | None = None
 
     def __init__(self) -> None:
-        self._jobs: list[TrialJob] = []
+        self._jobs: list[tuple[int, Callable[[Any], Any], Any]] = []
 
     def submit(self, job: TrialJob) -> None:
-        self._jobs.append(job)
+        self.submit_call(job.attempt_id, execute_job, job)
 
-    def results(self) -> Iterator[tuple[int, JobResult | BaseException]]:
+    def submit_call(self, key: int, fn: Callable[[Any], Any], arg: Any) -> None:
+        """Any one-argument task (``fn`` importable by name), its value handed back under ``key``."""
+        self._jobs.append((key, fn, arg))
+
+    def results(self) -> Iterator[tuple[int, Any]]:
         while self._jobs:
-            job = self._jobs.pop(0)
+            key, fn, arg = self._jobs.pop(0)
             try:
-                yield job.attempt_id, execute_job(job)
+                yield key, fn(arg)
             except Exception as exc:  # the trial's own error, reported like a worker's
-                yield job.attempt_id, exc
+                yield key, exc
 
     def close(self) -> None:
         for ex in _executors.values():
@@ -106,9 +110,13 @@ class LocalPool:
         )
 
     def submit(self, job: TrialJob) -> None:
-        self._futures[self._pool.submit(execute_job, job)] = (job.attempt_id, self._pool)
+        self.submit_call(job.attempt_id, execute_job, job)
 
-    def results(self) -> Iterator[tuple[int, JobResult | BaseException]]:
+    def submit_call(self, key: int, fn: Callable[[Any], Any], arg: Any) -> None:
+        """Any one-argument task (``fn`` importable by name, ``arg`` picklable), handed back under ``key``."""
+        self._futures[self._pool.submit(fn, arg)] = (key, self._pool)
+
+    def results(self) -> Iterator[tuple[int, Any]]:
         """Each finished job's (attempt id, result or exception), as they finish, until none is in flight."""
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
@@ -176,13 +184,19 @@ class RayEngine:
         self.workers = workers
         self.in_place = address is None if in_place is None else in_place
         self.scratch_root = scratch_root
-        self._task = ray.remote(num_cpus=1, max_retries=0)(execute_job)
+        self._tasks: dict[Callable[[Any], Any], Any] = {}  # each function as a Ray task, made once
         self._refs: dict[Any, int] = {}
 
     def submit(self, job: TrialJob) -> None:
-        self._refs[self._task.remote(job)] = job.attempt_id
+        self.submit_call(job.attempt_id, execute_job, job)
 
-    def results(self) -> Iterator[tuple[int, JobResult | BaseException]]:
+    def submit_call(self, key: int, fn: Callable[[Any], Any], arg: Any) -> None:
+        """Any one-argument task (``fn`` importable on the workers), its value handed back under ``key``."""
+        if fn not in self._tasks:
+            self._tasks[fn] = self.ray.remote(num_cpus=1, max_retries=0)(fn)
+        self._refs[self._tasks[fn].remote(arg)] = key
+
+    def results(self) -> Iterator[tuple[int, Any]]:
         ray = self.ray
         while self._refs:
             done, _ = ray.wait(list(self._refs), num_returns=1)

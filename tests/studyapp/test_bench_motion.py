@@ -250,3 +250,48 @@ def test_a_folder_of_checkpoints_runs_in_place_of_the_bundled_ones(tmp_path: Pat
     (t,) = out["trials"]
     assert t["checkpoint_sha256"] == sha and out["checkpoints"] == str(own)
     assert "checkpoints from" in bench_motion.format_text(out)
+
+
+def test_tasks_split_each_methods_scenarios_in_the_sweeps_numbering() -> None:
+    args = _args(methods=["ours", "dp3"], speeds=[0.0, 1.0], trials=3, skip=2)
+    tasks = bench_motion.make_tasks(args, workers=1)  # 12 trials, 1 worker: about 4 tasks, at most 3 each
+    assert [t.method for t in tasks] == ["ours", "ours", "dp3", "dp3"]
+    assert tasks[0].scenarios == ((0.0, 2), (0.0, 3), (0.0, 4)) and tasks[1].scenarios == (
+        (1.0, 2),
+        (1.0, 3),
+        (1.0, 4),
+    )
+    assert tasks[0].settings["skip"] == 2 and tasks[0].settings["speeds"] == [0.0, 1.0]
+    # every scenario of every method in exactly one task, whatever the workers
+    for workers in (1, 2, 64):
+        got = sorted((t.method, s) for t in bench_motion.make_tasks(args, workers) for s in t.scenarios)
+        assert got == sorted((m, (v, n)) for m in ("ours", "dp3") for v in (0.0, 1.0) for n in (2, 3, 4))
+    big = bench_motion.make_tasks(_args(methods=["ours"], trials=60), workers=1)
+    assert max(len(t.scenarios) for t in big) == bench_motion.MAX_PER_TASK
+
+
+def test_engine_arguments_are_checked_before_anything_runs() -> None:
+    with pytest.raises(UserError, match="--workers"):
+        bench_motion.run(_args(workers=0, trials=1, speeds=[0.0]))
+    with pytest.raises(UserError, match="--address"):
+        bench_motion.run(_args(address="ray://head:10001", trials=1, speeds=[0.0]))
+
+
+@pytest.mark.slow
+def test_a_local_pool_gives_the_rows_of_one_process_and_a_stop_scores_the_ratio_it_reached() -> None:
+    # ~40-60 s on 2 cores: Ours w/o TA on the first two 1 rad/s scenarios of seed 1 (one dresses in ~13 s, the
+    # other ends in a protective stop in ~3 s), in this process and as two tasks on a pool of two workers
+    serial = bench_motion.run(_args(trials=2, speeds=[1.0], methods=["ours_no_ta"]))
+    pooled = bench_motion.run(_args(trials=2, speeds=[1.0], methods=["ours_no_ta"], workers=2))
+    assert (serial["engine"], pooled["engine"], pooled["tasks"]) == ("process", "local", 2)
+
+    def strip(rows):
+        return [{k: v for k, v in t.items() if k != "wall_s"} for t in rows]
+
+    assert strip(pooled["trials"]) == strip(serial["trials"])
+    assert [t["scenario"] for t in pooled["trials"]] == [0, 1]
+    assert pooled["cells"] == serial["cells"]
+    # the robot's own protective stop (120 N / 20 kg m/s) ends the trial as a failure scored where it stopped
+    stopped = [t for t in serial["trials"] if t["termination_reason"] in ("protective_stop", "safety_force")]
+    assert stopped, [t["termination_reason"] for t in serial["trials"]]
+    assert all(t["insertion_success"] and 0.0 < t["dressing_ratio"] < 1.0 for t in stopped)
