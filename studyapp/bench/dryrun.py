@@ -2,9 +2,17 @@
 (1 in this process, a local pool of 2, Ray with 2 local workers), the overhead per task, and what a cluster of N
 such machines would do.
 
-Every configuration runs the same trials (a fresh study of one protocol and seed each, static arms so each
-trial runs to completion). A task's own wall time is measured in its worker; the overhead per task is what the
-driver's wall clock spent beyond the tasks' own time (spawning, loading, the store, the transfer), per task.
+Every configuration runs the same trials (a fresh study of one protocol and seed each; by default static arms so
+each trial runs to completion, ``--protocol`` for another). A task's own wall time is measured in its worker; the
+driver's time per task is what the one driver spent on it itself (planning, the checkpoint checks, opening the
+attempt, bringing the recording home, verifying and committing), measured around its own work; the overhead per
+task is what the wall clock spent beyond the tasks' own time on all workers (spawning, loading, the store, the
+transfer, idle workers), per task.
+
+The projection to N machines: each worker's cycle per trial is the task and the driver's turn on it (the driver
+commits a result and dispatches that worker's next task before it starts), and the one driver serves every
+worker in turn, so one trial takes max((task + driver) / workers, driver) of wall clock: a cluster never does
+better than one trial per driver's turn. The trial count is the protocol's own (its schedule's total).
 """
 
 from __future__ import annotations
@@ -36,6 +44,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"comma-separated, of {', '.join(CONFIGS)} (default all)",
     )
     parser.add_argument("--nodes", type=int, default=8, help="cluster size for the projection (default 8)")
+    parser.add_argument(
+        "--protocol",
+        type=Path,
+        default=STATIC_PROTOCOL,
+        metavar="TOML",
+        help=f"the protocol whose trials run and whose schedule the projection counts (default "
+        f"{STATIC_PROTOCOL.relative_to(STATIC_PROTOCOL.parents[2])}; e.g. protocols/builtin/sim_benchmark.toml)",
+    )
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -49,8 +65,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         )
     if args.trials < 1 or args.nodes < 1:
         raise UserError("--trials and --nodes must be at least 1")
+    protocol = Path(getattr(args, "protocol", STATIC_PROTOCOL))
+    if not protocol.is_file():
+        raise UserError(f"--protocol: no protocol file {protocol}")
     reference = machine_reference_ms()
-    rows = [_one(name, args) for name in names]
+    rows = [_one(name, args, protocol) for name in names]
     base = next((r for r in rows if r["config"] == "process"), rows[0])
     for r in rows:
         r["speedup_vs_" + base["config"]] = r["trials_per_hour"] / base["trials_per_hour"]
@@ -61,24 +80,27 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "cpus": os.cpu_count(),
             "reference_laplacian_1024_ms": reference,
         },
-        "protocol": STATIC_PROTOCOL.stem,
+        "protocol": rows[0]["protocol"],
+        "protocol_file": str(protocol),
         "tier": args.tier,
         "trials_per_config": args.trials,
         "configs": rows,
-        "projection": _projection(ray or rows[-1], args.nodes),
+        "projection": _projection(ray or rows[-1], args.nodes, rows[0]["protocol_trials"]),
     }
 
 
-def _one(name: str, args: argparse.Namespace) -> dict[str, Any]:
+def _one(name: str, args: argparse.Namespace, protocol: Path) -> dict[str, Any]:
     from studyapp.runner.engines import InProcess, make_engine, run_sweep
     from studyapp.runner.session import enrol_virtual_participants, pending_trials
     from studyapp.study.folders import create_study
+    from studyapp.study.schedule import schedule_rows
 
     engine_name, workers = CONFIGS[name]
     with tempfile.TemporaryDirectory(prefix="bench-dryrun-") as tmp:
-        study = create_study(Path(tmp) / "study", STATIC_PROTOCOL, args.seed, actor="bench")
+        study = create_study(Path(tmp) / "study", protocol, args.seed, actor="bench")
         with study:
             enrol_virtual_participants(study, actor="bench")
+            name_of, total = study.protocol.spec.name, len(schedule_rows(study))
             trials = pending_trials(study, virtual_only=True)[: args.trials]
             t0 = time.perf_counter()
             engine = InProcess() if name == "process" else make_engine(engine_name, workers)
@@ -92,6 +114,8 @@ def _one(name: str, args: argparse.Namespace) -> dict[str, Any]:
     busy = sum(sweep.task_wall_s)
     return {
         "config": name,
+        "protocol": name_of,
+        "protocol_trials": total,  # its schedule's total: the trials a sweep of this protocol runs
         "engine": engine_name,
         "workers": workers,
         "trials": done,
@@ -100,24 +124,31 @@ def _one(name: str, args: argparse.Namespace) -> dict[str, Any]:
         "engine_start_s": t_started - t0,
         "trials_per_hour": 3600.0 * done / wall if wall > 0 else 0.0,
         "task_wall_s_mean": busy / done if done else None,
-        # what the driver's clock spent beyond the tasks' own time, per task (the workers share the wall)
+        # the one driver's own time per task (paid one trial after the other, whatever the workers)
+        "driver_s_per_task": sweep.driver_s / done if done else None,
+        # what the wall clock spent beyond the tasks' own time on all workers, per task (spawning, idle workers)
         "overhead_per_task_s": (wall * workers - busy) / done if done else None,
     }
 
 
-def _projection(r: dict[str, Any], nodes: int) -> dict[str, Any]:
-    """N machines like this one, each with the measured configuration's workers: the tasks' own time scales
-    with the workers; the per-task overhead measured here is kept per task (one driver dispatching)."""
+def _projection(r: dict[str, Any], nodes: int, trials: int) -> dict[str, Any]:
+    """N machines like this one, each with the measured configuration's workers, one driver: a trial takes
+    max((task + driver) / workers, driver) of wall clock (see the module's text); ``trials``: the protocol's."""
     task = r["task_wall_s_mean"] or 0.0
-    per_task = task / r["workers"] / nodes + max(r["overhead_per_task_s"] or 0.0, 0.0) / (
-        r["workers"] * nodes
-    )
+    driver = r.get("driver_s_per_task") or 0.0
+    workers = r["workers"] * nodes
+    per_task = max((task + driver) / workers, driver)
     return {
         "from": r["config"],
         "nodes": nodes,
-        "workers": r["workers"] * nodes,
+        "workers": workers,
+        "task_s": task,
+        "driver_s_per_task": driver,
+        "driver_bound": driver > 0 and driver >= (task + driver) / workers,
         "trials_per_hour": 3600.0 / per_task if per_task > 0 else None,
-        "hours_for_1470_trials": 1470 * per_task / 3600.0 if per_task > 0 else None,
+        "trials": trials,
+        "trials_from": f"{r['protocol']}'s schedule",
+        "hours": trials * per_task / 3600.0 if per_task > 0 else None,
     }
 
 
@@ -132,12 +163,16 @@ def format_text(r: dict[str, Any]) -> str:
         lines.append(
             f"  {c['config']:<8} {c['engine']:<5} x{c['workers']}: {c['trials_per_hour']:7.1f} trials/h, "
             f"wall {c['wall_s']:.1f} s (engine start {c['engine_start_s']:.1f} s), task {c['task_wall_s_mean'] or 0:.1f} s, "
-            f"overhead {c['overhead_per_task_s'] or 0:.1f} s/task, errors {c['errors']}"
+            f"driver {c['driver_s_per_task'] or 0:.2f} s/task, overhead {c['overhead_per_task_s'] or 0:.1f} s/task, "
+            f"errors {c['errors']}"
         )
     p = r["projection"]
     if p["trials_per_hour"]:
+        bound = " (bound by the one driver's time per trial)" if p["driver_bound"] else ""
         lines.append(
-            f"  projection: {p['nodes']} such machines ({p['workers']} workers, from {p['from']}): "
-            f"{p['trials_per_hour']:.0f} trials/h, the 1470-trial benchmark in {p['hours_for_1470_trials']:.2f} h"
+            f"  projection: {p['nodes']} such machines ({p['workers']} workers, from {p['from']}; task "
+            f"{p['task_s']:.1f} s, the one driver's {p['driver_s_per_task']:.2f} s per trial, not divided by the "
+            f"workers): {p['trials_per_hour']:.0f} trials/h{bound}; the {p['trials']} trials of "
+            f"{p['trials_from']} ({r['protocol_file']}) in {p['hours']:.2f} h"
         )
     return "\n".join(lines)

@@ -275,6 +275,9 @@ class SweepOutcome:
     elsewhere: dict[int, str]  # trial -> taken by another runner meanwhile ("completed on rig ...")
     interrupted: list[int]  # attempts whose worker was lost (kept, marked interrupted)
     task_wall_s: list[float]  # each finished job's own wall time in its worker (load + trial + packing)
+    # the driver's own time (planning, the checkpoint checks, opening attempts, bringing recordings home,
+    # verifying and committing): what the one driver pays per trial, one after the other, however many workers
+    driver_s: float = 0.0
 
 
 def run_sweep(
@@ -361,8 +364,14 @@ def run_sweep(
             progress(finished, len(trials), trial, what)
 
     try:
+        t0 = time.perf_counter()
         dispatch()
-        for attempt, value in engine.results():
+        out.driver_s += time.perf_counter() - t0
+        for (
+            attempt,
+            value,
+        ) in engine.results():  # the wait (and an in-process engine's trial) is not the driver's
+            t0 = time.perf_counter()
             trial, tries, lock = running.pop(attempt)
             try:
                 _bring_home(study, attempt, value, engine)
@@ -370,6 +379,7 @@ def run_sweep(
             finally:
                 lock.close()
             dispatch()
+            out.driver_s += time.perf_counter() - t0
     finally:
         for _, _, lock in running.values():
             lock.close()

@@ -315,3 +315,29 @@ def test_bench_dryrun_refuses_bad_arguments(capsys, argv, message) -> None:
 
     assert main(["bench", "dryrun", *argv]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_bench_dryrun_projection_pays_the_one_drivers_time_per_trial_and_counts_the_protocols_trials() -> (
+    None
+):
+    from studyapp.bench.dryrun import _projection
+
+    row = {"config": "ray2", "workers": 2, "task_wall_s_mean": 20.0, "driver_s_per_task": 0.5,
+           "protocol": "sim_benchmark", "overhead_per_task_s": 3.0}  # fmt: skip
+    p = _projection(row, nodes=8, trials=1470)
+    # 16 workers: each trial's cycle is its task and the driver's turn on it; the driver is not the bound
+    assert p["workers"] == 16 and not p["driver_bound"]
+    assert p["trials_per_hour"] == pytest.approx(3600 * 16 / 20.5)
+    assert p["hours"] == pytest.approx(1470 * 20.5 / 16 / 3600) and p["trials"] == 1470
+    assert p["trials_from"] == "sim_benchmark's schedule"
+    # so many workers that the one driver, serving them in turn, is the limit: its time is not divided by them
+    big = _projection(row, nodes=1000, trials=84)
+    assert big["driver_bound"] and big["trials_per_hour"] == pytest.approx(3600 / 0.5)
+    assert big["hours"] == pytest.approx(84 * 0.5 / 3600)
+
+
+def test_bench_dryrun_refuses_a_protocol_file_that_is_not_there(capsys, tmp_path) -> None:
+    from studyapp.cli import main
+
+    assert main(["bench", "dryrun", "--protocol", str(tmp_path / "none.toml")]) == 2
+    assert "--protocol: no protocol file" in capsys.readouterr().err
