@@ -463,3 +463,24 @@ def test_a_real_time_trial_that_holds_its_rates_is_not_flagged_and_lockstep_is_n
     with study.read() as s:
         assert s.get(Attempt, rt.attempt_id).timing_degraded is False
         assert s.get(Attempt, ls.attempt_id).timing_degraded is None
+
+
+@pytest.mark.parametrize("fault", ["force_spike_at_s", "momentum_spike_at_s"])
+def test_a_protective_stop_is_a_failed_trial_that_scores_the_ratio_it_reached(study, fakes, fault) -> None:
+    # The simulation benchmark keeps the 120 N / 20 kg m/s stops (issue 31, item 4): the trial ends there, is
+    # committed as the trial's result (not re-run), and scores the dressing ratio the sleeve had reached.
+    world = fakes["FakeWorld"](faults=fakes["Faults"](**{fault: 1.6}))
+    res = runner(study, world, fakes).run_trial(first_trial(study, "ours"))
+    assert res.termination_reason == fault.replace("_spike_at_s", "").replace(
+        "force", "safety_force"
+    ).replace("momentum", "safety_momentum")
+    assert res.committed and res.insertion_success
+    with study.read() as s:
+        a = s.get(Attempt, res.attempt_id)
+        tel = read_recording(study.path / a.recording_path)["streams"]["telemetry"]
+        assert a.status == "completed" and a.accepted
+    reached = float(tel["dressing_ratio"][-1])  # the ground truth at the last recorded tick
+    assert 0.05 < reached < 0.95  # stopped part-way up the arm
+    # scored at the stop: the last recorded tick's ratio, or the stop tick's (at most one tick of the robot's
+    # 0.3 m/s along the fake's 0.6 m arm further)
+    assert reached - 1e-9 <= res.dressing_ratio <= reached + 0.3 / 60 / 0.6 + 1e-9
