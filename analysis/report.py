@@ -477,6 +477,7 @@ def _speed_section(
                 "insertion_rate": r["success"]["rate"],
                 "insertion_wilson_low": r["success"]["wilson_low"],
                 "insertion_wilson_high": r["success"]["wilson_high"],
+                **{f"end_{k}": v for k, v in (r["ends"] or {}).items()},
             }
             for r in summary
         ]
@@ -496,6 +497,21 @@ def _speed_section(
     header = ["Method", *(f"{v:g} rad/s: ratio / insertion" for v in speeds)]
     doc.heading(2, "Fig. 5 table: dressing ratio (mean ± sd) and insertion success per arm speed")
     doc.table(header, table)
+    if all(r["ends"] is not None for r in summary):
+        doc.paragraph(
+            "How the trials ended, per method and speed: dressed; stop (the robot's protective stop at 120 N tool "
+            "force or 20 kg m/s joint momentum: a failure, scored at the ratio it had reached); stall; step cap; "
+            "contact (an invalid contact, where the protocol ends on one); dislodged (the garment off the arm); "
+            "other (a fault, an operator stop)."
+        )
+        doc.table(
+            ["Method", "Speed (rad/s)", *(k.replace("_", " ") for k in st.END_CLASSES)],
+            [
+                [layout.label(m), f"{v:g}", *(str(by[(m, v)]["ends"][k]) for k in st.END_CLASSES)]
+                for m in layout.methods
+                for v in speeds
+            ],
+        )
     contrasts: list[dict[str, Any]] = []
     if {"participant", "block"} <= set(outcomes.columns):
         for a, b in st.SPEED_CONTRASTS:

@@ -148,10 +148,41 @@ def headline(outcomes: pd.DataFrame, methods: Sequence[str]) -> dict[str, Any]:
 SPEED_CONTRASTS = (("ours", "ours_no_ta"), ("ours", "dp3"), ("dp3_ta", "dp3"))
 
 
+# How Fig. 5's trials ended, in the table's order: the termination reasons grouped as the issue reads them. A
+# stop is the robot's protective stop (the supervisor's 120 N tool force or 20 kg m/s joint momentum, or the
+# controller's own at the same limits): a failure, scored at the ratio the sleeve had reached when it stopped.
+END_CLASSES = ("dressed", "stop", "stall", "step_cap", "contact", "dislodged", "other")
+_END_OF = {
+    "dressing_complete": "dressed",
+    "safety_force": "stop",
+    "safety_momentum": "stop",
+    "protective_stop": "stop",
+    "stall": "stall",
+    "step_cap": "step_cap",
+    "invalid_contact": "contact",  # only where the protocol ends on one (the simulation benchmark does not)
+    "garment_dislodged": "dislodged",
+}
+
+
+def end_class(reason: str | None) -> str:
+    """The END_CLASSES entry of a termination reason (a fault, an operator stop, none: ``other``)."""
+    return _END_OF.get(str(reason), "other")
+
+
+def end_counts(reasons: Sequence[str | None]) -> dict[str, int]:
+    """How many of ``reasons`` fall in each END_CLASSES entry (every entry, zeros included, in order)."""
+    counts = dict.fromkeys(END_CLASSES, 0)
+    for r in reasons:
+        counts[end_class(r)] += 1
+    return counts
+
+
 def speed_summary(outcomes: pd.DataFrame, methods: Sequence[str]) -> list[dict[str, Any]]:
-    """Fig. 5's numbers: per method (in order) and arm speed, the dressing ratio and the insertion success."""
+    """Fig. 5's numbers: per method (in order) and arm speed, the dressing ratio, the insertion success and how the
+    trials ended (END_CLASSES)."""
     rows = outcomes.loc[outcomes["speed_rad_s"].notna()]
     speeds = sorted(rows["speed_rad_s"].unique())
+    has_ends = "termination_reason" in rows.columns and bool(rows["termination_reason"].notna().any())
     out = []
     for m in methods:
         for speed in speeds:
@@ -162,6 +193,8 @@ def speed_summary(outcomes: pd.DataFrame, methods: Sequence[str]) -> list[dict[s
                     "speed_rad_s": float(speed),
                     "dressing_ratio": describe(sel["dressing_ratio"]),
                     "success": success_summary(sel),
+                    # how the trials ended (None where the table has no termination reasons)
+                    "ends": end_counts(list(sel["termination_reason"])) if has_ends else None,
                 }
             )
     return out

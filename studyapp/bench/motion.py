@@ -238,6 +238,10 @@ def _registration_counts(path: Path, t_motion_s: float | None) -> dict[str, int]
     return out
 
 
+# What rejected an untrusted registration, in the order policies.adaptation checks (see _untrusted_by).
+UNTRUSTED_CAUSES = ("too_few_points", "not_converged", "few_inliers", "rmse", "other")
+
+
 def _untrusted_by(a: dict[str, Any], rows) -> dict[str, int]:
     """Which check rejected each untrusted registration, in the order policies.adaptation checks them (the
     recording keeps the figures, not the reason's text): a region too small to register (GICP never ran, and
@@ -250,12 +254,16 @@ def _untrusted_by(a: dict[str, Any], rows) -> dict[str, int]:
     cfg = RegistrationConfig()
     left = rows.copy()
     out = {}
-    for name, failed in (
-        ("too_few_points", a["roi_size"] < cfg.min_points),
-        ("not_converged", ~a["converged"].astype(bool)),
-        ("few_inliers", a["fitness"] < cfg.min_inlier_fraction),
-        ("rmse", ~(a["rmse_m"] <= cfg.max_rmse_m)),
-        ("other", np.ones_like(left)),
+    for name, failed in zip(
+        UNTRUSTED_CAUSES,
+        (
+            a["roi_size"] < cfg.min_points,
+            ~a["converged"].astype(bool),
+            a["fitness"] < cfg.min_inlier_fraction,
+            ~(a["rmse_m"] <= cfg.max_rmse_m),
+            np.ones_like(left),
+        ),
+        strict=True,
     ):
         out[name] = int((left & failed).sum())
         left &= ~failed
@@ -448,7 +456,11 @@ def protocol_with_adaptation(protocol: Path, overrides: dict[str, float], folder
 
 
 def cells(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per (speed, method): the issue's figures, plus contacts, dislodged sleeves and flagged scenarios."""
+    """Per (speed, method): the issue's figures, plus contacts, dislodged sleeves and flagged scenarios; how the
+    trials ended as Fig. 5's table groups the ends (analysis.stats.END_CLASSES: a protective stop is a failure
+    scored at the ratio it reached); TA's registrations in motion, the trusted share and what rejected the rest."""
+    from analysis.stats import end_counts
+
     groups: dict[tuple[float, str], list[dict[str, Any]]] = {}
     for t in trials:
         groups.setdefault((t["speed_rad_s"], t["method"]), []).append(t)
@@ -468,12 +480,14 @@ def cells(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "insertion_rate": sum(t["insertion_success"] for t in ts) / n,
                 "completed": sum(t["termination_reason"] == "dressing_complete" for t in ts),
                 "ends": dict(Counter(t["termination_reason"] for t in ts)),
+                "end_classes": end_counts([t["termination_reason"] for t in ts]),
                 "trials_with_invalid_contact": sum(t["invalid_contacts"] > 0 for t in ts),
                 "invalid_contact_kinds": dict(kinds),
                 "garment_dislodged": sum(t["garment_dislodged"] for t in ts),
                 "beyond_robot": n - len(followable),
                 "registrations_motion": sum(t.get("registrations_motion", 0) for t in ts),
                 "untrusted_share_motion": _share(ts, "untrusted_motion", "registrations_motion"),
+                "trusted_share_motion": _trusted(ts),
                 "untrusted_share": _share(ts, "untrusted", "registrations"),
                 "bounded_share_motion": _share(ts, "bounded_motion", "registrations_motion"),
                 "untrusted_motion_by": dict(
@@ -517,6 +531,11 @@ def draw_fig5(trials: list[dict[str, Any]], path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=150)
     return path
+
+
+def _trusted(ts: list[dict[str, Any]]) -> float | None:
+    untrusted = _share(ts, "untrusted_motion", "registrations_motion")
+    return None if untrusted is None else 1.0 - untrusted
 
 
 def _share(ts: list[dict[str, Any]], part: str, whole: str) -> float | None:
@@ -657,23 +676,48 @@ def _where(r: dict[str, Any]) -> str:
 
 
 def format_text(r: dict[str, Any]) -> str:
+    from analysis.stats import END_CLASSES
+
+    short = {"step_cap": "cap", "dislodged": "off"}
+    ends_head = " ".join(f"{short.get(k, k):>7}" for k in END_CLASSES)
     lines = [
         f"bench motion: {r['trials_per_speed']} scenarios per speed, tier {r['tier']}, seed {r['seed']}, "
         f"{r['wall_s']:.0f} s wall{_where(r)}; a scenario is flagged when the hand outruns the {r['tcp_limit_mps']} m/s "
         "TCP limit",
-        f"  {'speed':>5} {'method':<20} {'n':>3} {'ratio':>6} {'insert':>6} {'done':>4} {'contact':>7} "
-        f"{'dislodged':>9} {'flagged':>7} {'untrust':>7}  ends",
+        f"  {'speed':>5} {'method':<20} {'n':>3} {'ratio':>6} {'insert':>6}  {ends_head}  {'touched':>7} "
+        f"{'dislodged':>9} {'flagged':>7} {'trusted':>7}",
     ]
     if r.get("adaptation_overrides"):
         lines.insert(1, f"  TA set by the command line: {r['adaptation_overrides']}")
     if r.get("checkpoints", "bundled") != "bundled":
         lines.insert(1, f"  checkpoints from {r['checkpoints']} where it has one, bundled elsewhere")
     for c in sorted(r["cells"], key=lambda c: (c["speed_rad_s"], c["method"])):
-        ends = ", ".join(f"{k} {v}" for k, v in sorted(c["ends"].items()))
+        ends = " ".join(f"{c['end_classes'][k]:>7}" for k in END_CLASSES)
         lines.append(
             f"  {c['speed_rad_s']:>5.1f} {c['method']:<20} {c['n']:>3} {c['mean_ratio']:>6.3f} "
-            f"{c['insertion_rate']:>6.2f} {c['completed']:>4} {c['trials_with_invalid_contact']:>7} "
-            f"{c['garment_dislodged']:>9} {c['beyond_robot']:>7} {_pct(c.get('untrusted_share_motion')):>7}  {ends}"
+            f"{c['insertion_rate']:>6.2f}  {ends}  {c['trials_with_invalid_contact']:>7} "
+            f"{c['garment_dislodged']:>9} {c['beyond_robot']:>7} {_pct(c.get('trusted_share_motion')):>7}"
+        )
+    lines += [
+        "  ends: dressed; stop = the robot's protective stop (120 N tool force, 20 kg m/s joint momentum), a failure",
+        "  scored at the ratio it reached; stall; cap = the step cap; contact = an invalid contact that ended it (the",
+        "  benchmark counts contacts, 'touched', and goes on); off = the garment off the arm; other = a fault",
+    ]
+    ta = [c for c in r["cells"] if c.get("registrations_motion")]
+    if ta:
+        lines.append(
+            "  TA's registrations in motion, trusted, and what rejected the others (in the adapter's order of checks; "
+            "'other': the implausible-motion check or the region-speed gate, which the recording does not tell apart)"
+        )
+    for c in sorted(ta, key=lambda c: (c["speed_rad_s"], c["method"])):
+        n, by = c["registrations_motion"], c.get("untrusted_motion_by", {})
+        untrusted = sum(by.values())
+        causes = ", ".join(
+            f"{k} {by[k]:,} ({100 * by[k] / untrusted:.0f} %)" for k in UNTRUSTED_CAUSES if by.get(k)
+        )
+        lines.append(
+            f"  {c['speed_rad_s']:>5.1f} {c['method']:<20} {_pct(c.get('trusted_share_motion')):>5} of {n:,} "
+            f"trusted; untrusted {untrusted:,}{': ' + causes if causes else ''}"
         )
     for p in r.get("paired", []):
         lo, hi = p["ci95"]

@@ -199,6 +199,9 @@ def sim_benchmark_trials(seed: int = 0, per_cell: int = 6, paired: bool = False)
                         "protocol_kind": "sim_benchmark",
                     }
                 )
+                if paired:  # how it ended: dressed, or a protective stop / the step cap short of the shoulder
+                    end = "dressing_complete" if success else ("safety_force" if i % 2 else "step_cap")
+                    rows[-1]["termination_reason"] = end
     return pd.DataFrame(rows)
 
 

@@ -15,6 +15,7 @@ import synth_trials as synth
 from scipy import stats as sps
 
 from analysis import build_report, validate_trials
+from analysis import stats as st
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -297,6 +298,13 @@ def test_simulation_benchmark_table_and_paired_contrasts_per_speed(tmp_path: Pat
         row = table.loc[(table["method"] == method) & (table["speed_rad_s"] == speed)].iloc[0]
         assert row["ratio_mean"] == pytest.approx(grp["dressing_ratio"].mean(), abs=1e-4)
         assert row["insertion_rate"] == pytest.approx(grp["insertion_success"].mean(), abs=1e-4)
+        # each method's ends per speed (issue 31): a stop is a failure, counted apart from the step cap
+        ends = grp["termination_reason"].value_counts()
+        assert row["end_dressed"] == ends.get("dressing_complete", 0)
+        assert row["end_stop"] == ends.get("safety_force", 0) and row["end_step_cap"] == ends.get(
+            "step_cap", 0
+        )
+        assert sum(row[f"end_{k}"] for k in st.END_CLASSES) == row["n"]
     results = json.loads((tmp_path / "results.json").read_text())
     contrasts = results["speed"]["contrasts"]
     assert {(c["a"], c["b"]) for c in contrasts} == {
@@ -316,8 +324,13 @@ def test_simulation_benchmark_table_and_paired_contrasts_per_speed(tmp_path: Pat
         assert c["a_better"] == (d > 1e-9).sum() and c["b_better"] == (d < -1e-9).sum()
     md = (tmp_path / "report.md").read_text()
     assert "Fig. 5 table" in md and "Ours − Ours w/o TA" in md
+    assert "How the trials ended, per method and speed" in md and "step cap" in md
     assert report.statistics["success"]["design"].startswith("matched")
     # Without scenario keys the table is made and nothing is paired.
     build_report(synth.sim_benchmark_trials(), {}, out_dir=tmp_path / "unpaired")
     assert json.loads((tmp_path / "unpaired" / "results.json").read_text())["speed"]["contrasts"] == []
     assert (tmp_path / "unpaired" / "table_speeds.csv").exists()
+    # no termination reasons in the table: no ends columns (rather than every trial counted as "other")
+    assert not any(
+        c.startswith("end_") for c in pd.read_csv(tmp_path / "unpaired" / "table_speeds.csv").columns
+    )

@@ -295,3 +295,48 @@ def test_a_local_pool_gives_the_rows_of_one_process_and_a_stop_scores_the_ratio_
     stopped = [t for t in serial["trials"] if t["termination_reason"] in ("protective_stop", "safety_force")]
     assert stopped, [t["termination_reason"] for t in serial["trials"]]
     assert all(t["insertion_success"] and 0.0 < t["dressing_ratio"] < 1.0 for t in stopped)
+
+
+def test_cells_group_the_ends_as_fig5s_table_and_count_tas_trusted_registrations_per_speed() -> None:
+    def trial(method, reason, ratio, reg=0, untrusted=0, by=None):
+        return {"method": method, "speed_rad_s": 1.0, "termination_reason": reason, "dressing_ratio": ratio,
+                "insertion_success": True, "garment_dislodged": False, "beyond_robot": False, "invalid_contacts": 0,
+                "contact_kinds": {}, "registrations_motion": reg, "untrusted_motion": untrusted,
+                "untrusted_motion_by": by or {}}  # fmt: skip
+
+    trials = [
+        trial("ours", "dressing_complete", 1.0, 100, 10, {"too_few_points": 6, "rmse": 4}),
+        trial("ours", "protective_stop", 0.3, 50, 30, {"too_few_points": 20, "not_converged": 10}),
+        trial("ours", "safety_force", 0.2),
+        trial("ours", "step_cap", 0.6),
+        trial("ours", "stall", 0.5),
+        trial("ours", "garment_dislodged", 0.1),
+        trial("ours_no_ta", "simulator_fault", 0.0),
+    ]
+    ours, no_ta = sorted(bench_motion.cells(trials), key=lambda c: c["method"])
+    assert ours["end_classes"] == {"dressed": 1, "stop": 2, "stall": 1, "step_cap": 1, "contact": 0,
+                                   "dislodged": 1, "other": 0}  # fmt: skip
+    assert no_ta["end_classes"]["other"] == 1 and no_ta["trusted_share_motion"] is None
+    # the stopped trials count at the ratio they reached, not as zero
+    assert ours["mean_ratio"] == pytest.approx((1.0 + 0.3 + 0.2 + 0.6 + 0.5 + 0.1) / 6)
+    assert ours["registrations_motion"] == 150 and ours["trusted_share_motion"] == pytest.approx(110 / 150)
+    assert ours["untrusted_motion_by"] == {"too_few_points": 26, "rmse": 4, "not_converged": 10}
+    text = bench_motion.format_text(
+        {
+            "trials_per_speed": 6,
+            "tier": "fast",
+            "seed": 1,
+            "wall_s": 1.0,
+            "tcp_limit_mps": 1.0,
+            "cells": [ours, no_ta],
+            "engine": "local",
+            "workers": 2,
+            "tasks": 3,
+        }  # fmt: skip
+    )
+    assert "(local engine, 2 workers, 3 tasks)" in text and "dressed    stop   stall     cap contact" in text
+    line = next(x for x in text.splitlines() if "of 150 trusted" in x)
+    assert (
+        "73 % of 150 trusted; untrusted 40: too_few_points 26 (65 %), not_converged 10 (25 %), rmse 4 (10 %)"
+        in line
+    )
