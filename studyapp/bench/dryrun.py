@@ -138,6 +138,10 @@ def _projection(r: dict[str, Any], nodes: int, trials: int) -> dict[str, Any]:
     driver = r.get("driver_s_per_task") or 0.0
     workers = r["workers"] * nodes
     per_task = max((task + driver) / workers, driver)
+    # what the measured run spent beyond its trials at that pace (starting the engine and its workers, their
+    # imports, the last trials' tail): paid once per sweep, not per trial
+    mine = max((task + driver) / r["workers"], driver)
+    start = max(r.get("wall_s", 0.0) - r.get("trials", 0) * mine, 0.0)
     return {
         "from": r["config"],
         "nodes": nodes,
@@ -148,7 +152,8 @@ def _projection(r: dict[str, Any], nodes: int, trials: int) -> dict[str, Any]:
         "trials_per_hour": 3600.0 / per_task if per_task > 0 else None,
         "trials": trials,
         "trials_from": f"{r['protocol']}'s schedule",
-        "hours": trials * per_task / 3600.0 if per_task > 0 else None,
+        "start_s": start,
+        "hours": (trials * per_task + start) / 3600.0 if per_task > 0 else None,
     }
 
 
@@ -173,6 +178,7 @@ def format_text(r: dict[str, Any]) -> str:
             f"  projection: {p['nodes']} such machines ({p['workers']} workers, from {p['from']}; task "
             f"{p['task_s']:.1f} s, the one driver's {p['driver_s_per_task']:.2f} s per trial, not divided by the "
             f"workers): {p['trials_per_hour']:.0f} trials/h{bound}; the {p['trials']} trials of "
-            f"{p['trials_from']} ({r['protocol_file']}) in {p['hours']:.2f} h"
+            f"{p['trials_from']} ({r['protocol_file']}) in {p['hours']:.2f} h, with the measured run's "
+            f"{p['start_s']:.0f} s of start and tail once"
         )
     return "\n".join(lines)

@@ -332,7 +332,7 @@ def test_cells_group_the_ends_as_fig5s_table_and_count_tas_trusted_registrations
             "engine": "local",
             "workers": 2,
             "tasks": 3,
-        }  # fmt: skip
+        }
     )
     assert "(local engine, 2 workers, 3 tasks)" in text and "dressed    stop   stall     cap contact" in text
     line = next(x for x in text.splitlines() if "of 150 trusted" in x)

@@ -328,12 +328,18 @@ def test_bench_dryrun_projection_pays_the_one_drivers_time_per_trial_and_counts_
     # 16 workers: each trial's cycle is its task and the driver's turn on it; the driver is not the bound
     assert p["workers"] == 16 and not p["driver_bound"]
     assert p["trials_per_hour"] == pytest.approx(3600 * 16 / 20.5)
-    assert p["hours"] == pytest.approx(1470 * 20.5 / 16 / 3600) and p["trials"] == 1470
+    assert p["start_s"] == 0.0 and p["trials"] == 1470  # no wall time measured beyond the trials'
+    assert p["hours"] == pytest.approx(1470 * 20.5 / 16 / 3600)
     assert p["trials_from"] == "sim_benchmark's schedule"
     # so many workers that the one driver, serving them in turn, is the limit: its time is not divided by them
     big = _projection(row, nodes=1000, trials=84)
     assert big["driver_bound"] and big["trials_per_hour"] == pytest.approx(3600 / 0.5)
     assert big["hours"] == pytest.approx(84 * 0.5 / 3600)
+    # the measured run's start and tail (its wall beyond its trials at its own pace) is paid once, not per trial
+    timed = _projection({**row, "wall_s": 30.0, "trials": 2}, nodes=8, trials=1470)
+    assert timed["start_s"] == pytest.approx(30.0 - 2 * 20.5 / 2)
+    assert timed["hours"] == pytest.approx((1470 * 20.5 / 16 + 9.5) / 3600)
+    assert timed["trials_per_hour"] == p["trials_per_hour"]
 
 
 def test_bench_dryrun_refuses_a_protocol_file_that_is_not_there(capsys, tmp_path) -> None:
