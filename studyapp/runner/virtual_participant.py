@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 FREEDOM_MEAN_FORCE_CUTS_N = (5.0, 10.0, 20.0, 35.0, 55.0)
 COMFORT_PEAK_FORCE_CUTS_N = (10.0, 20.0, 40.0, 70.0, 100.0)
-EARLY_END_REASONS = ("stall", "safety_force", "safety_momentum", "invalid_contact")
+# the robot stopped the dressing early: the supervisor's limits, the controller's own protective stop, a stall, a contact
+EARLY_END_REASONS = ("stall", "safety_force", "safety_momentum", "protective_stop", "invalid_contact")
 
 
 @dataclass(frozen=True, kw_only=True)
