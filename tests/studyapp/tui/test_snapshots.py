@@ -150,17 +150,25 @@ async def _live_help(pilot) -> None:
 
 
 def _settled(before):
-    """Run ``before``, then hold every text cursor still (a blinking one is caught on or off by chance) and let
-    the screen draw what it now shows."""
+    """Run ``before``, then hold every text cursor still (a blinking one is caught on or off by chance), take
+    down the toasts (each expires on its own timer: a loaded machine caught them in one run and not the next;
+    what they say is tested in test_flow and test_safety) and let the screen draw what it now shows."""
 
     async def run(pilot) -> None:
-        from textual.widgets import Input, TextArea
+        from textual.widgets import DataTable, Input, TextArea
 
         await (before or _dashboard)(pilot)
         for screen in pilot.app.screen_stack:
             for widget in screen.query("Input, TextArea"):
                 if isinstance(widget, Input | TextArea):
                     widget.cursor_blink = False
+        pilot.app.clear_notifications()
+        # a table sizes its columns to new rows when the app is next idle; a busy machine drew one before that
+        await wait_for(
+            pilot,
+            lambda: not any(t._require_update_dimensions for t in pilot.app.screen.query(DataTable)),
+            what="the tables' columns sized to their rows",
+        )
         await pilot.pause()
         await pilot.pause()
 
