@@ -148,8 +148,11 @@ async def _in_app(
             screen = LiveTrialScreen(row, person)
             ui0, t0 = _ui_cpu_s(), time.perf_counter()
             await app.push_screen(screen)
+            # Poll with a plain sleep: Pilot.pause() first waits on every widget of the screen (a message to each)
+            # and then forces a screen update, ten times a second here; that was the bench's own cost, counted
+            # as the app's (measured: 95 compositor renders and ~7,300 dispatched messages in one trial).
             while not screen.done:
-                await pilot.pause(0.1)
+                await asyncio.sleep(0.1)
             drawing = (_ui_cpu_s() - ui0) / max(time.perf_counter() - t0, 1e-9)
             if screen.error:
                 raise RuntimeError(f"the app's trial failed: {screen.error}")
