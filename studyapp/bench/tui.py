@@ -144,7 +144,7 @@ async def _in_app(
 
     app = StudyApp(study, operator="bench", session_factory=session_factory_for("sim", tier))
     try:
-        async with app.run_test(size=size) as pilot:
+        async with app.run_test(size=size):
             screen = LiveTrialScreen(row, person)
             ui0, t0 = _ui_cpu_s(), time.perf_counter()
             await app.push_screen(screen)
