@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,6 +29,7 @@ class AttemptInfo:
 
     attempt_id: int
     trial_id: int
+    trial_number: int  # the trial's place in its participant's schedule (1, 2, ...: what the session shows)
     number: int  # the attempt's number within its trial
     of: int  # the trial's attempts so far
     participant: str | None
@@ -43,9 +44,13 @@ class AttemptInfo:
 
     @property
     def title(self) -> str:
-        who = f"{self.participant} · " if self.participant else ""
+        who = (
+            f"{self.participant}'s trial {self.trial_number}"
+            if self.participant
+            else f"trial {self.trial_id}"
+        )
         return (
-            f"trial {self.trial_id} · {who}{self.garment} × {self.motion.replace('_', ' ')} · method "
+            f"{who} · {self.garment} × {self.motion.replace('_', ' ')} · method "
             f"{self.method_code} · attempt {self.number}/{self.of} (id {self.attempt_id})"
         )
 
@@ -80,6 +85,7 @@ def attempt_info(study: StudyHandle, attempt_id: int) -> AttemptInfo:
         return AttemptInfo(
             attempt_id=a.id,
             trial_id=t.id,
+            trial_number=_trial_number(s, t),
             number=a.number,
             of=len(ids),
             participant=person.pseudonym if person else None,
@@ -92,6 +98,23 @@ def attempt_info(study: StudyHandle, attempt_id: int) -> AttemptInfo:
             recording_sha256=a.recording_sha256,
             trial_attempt_ids=ids,
         )
+
+
+def _trial_number(s: Any, trial: Any) -> int:
+    """The trial's number in its participant's schedule: the trials of its slot before it in block and order
+    (as :func:`studyapp.study.schedule.schedule_rows` numbers them), plus one."""
+    from sqlalchemy import and_, func, or_, select
+
+    from studyapp.store.models import Condition, Trial
+
+    block, order = trial.condition.block, trial.order
+    before = s.scalar(
+        select(func.count(Trial.id))
+        .join(Condition, Trial.condition_id == Condition.id)
+        .where(Condition.slot_id == trial.condition.slot_id)
+        .where(or_(Condition.block < block, and_(Condition.block == block, Trial.order < order)))
+    )
+    return int(before or 0) + 1
 
 
 class AttemptReplay:

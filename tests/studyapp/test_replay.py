@@ -231,6 +231,15 @@ def study(tmp_path):
     s.close()
 
 
+def test_an_attempt_is_titled_by_its_participants_trial_number_as_the_session_shows_it(study) -> None:
+    enrol(study, sex="m", height_cm=180, arm_length_cm=75, simulated=True, actor="tester")
+    rows = schedule_rows(study, "P02")
+    for row in (rows[0], rows[9]):
+        assert row.trial_id != row.number  # the database id is not what the session shows
+        r = open_attempt(study, add_synthetic_attempt(study, row.trial_id, SyntheticTrial(steps=40)))
+        assert r.title.startswith(f"P02's trial {row.number} · "), r.title
+
+
 def test_an_attempt_of_a_study_is_named_by_its_code_and_checked_against_the_store(study) -> None:
     row = schedule_rows(study, "P01")[0]
     stopped = add_synthetic_attempt(study, row.trial_id, SyntheticTrial(steps=60), state="interrupted")
