@@ -291,46 +291,93 @@ def run_sweep(
     actor: str = "dry-run",
 ) -> SweepOutcome:
     """Run ``trials`` on ``engine``, at most one per worker at a time, committing each as it finishes."""
-    from studyapp.runner.methods import check_loads, resolve_checkpoint
+    sweep = _Sweep(study, trials, engine=engine, tier=tier, pacing=pacing, progress=progress, actor=actor)
+    return sweep.run()
 
-    out = SweepOutcome(results=[], skipped={}, errors={}, elsewhere={}, interrupted=[], task_wall_s=[])
-    threads = max(1, (os.cpu_count() or 1) // max(engine.workers, 1))
-    queue = [(t, 1) for t in trials]
-    running: dict[int, tuple[int, int, Any]] = {}  # attempt -> (trial, try, lock)
-    finished = 0
 
-    def dispatch() -> None:
-        while queue and len(running) < engine.workers:
-            trial, tries = queue.pop(0)
+class _Sweep:
+    """One sweep's driver: the queue of trials, the attempts running on the engine and the tally."""
+
+    def __init__(
+        self,
+        study: StudyHandle,
+        trials: list[int],
+        *,
+        engine: InProcess | LocalPool | RayEngine,
+        tier: str,
+        pacing: str,
+        progress: Callable[[int, int, int, str], None] | None,
+        actor: str,
+    ) -> None:
+        self.study, self.trials, self.engine = study, trials, engine
+        self.tier, self.pacing, self.progress, self.actor = tier, pacing, progress, actor
+        self.out = SweepOutcome(
+            results=[], skipped={}, errors={}, elsewhere={}, interrupted=[], task_wall_s=[]
+        )
+        self.threads = max(1, (os.cpu_count() or 1) // max(engine.workers, 1))
+        self.queue = [(t, 1) for t in trials]
+        self.running: dict[int, tuple[int, int, Any]] = {}  # attempt -> (trial, try, lock)
+        self.finished = 0
+
+    def run(self) -> SweepOutcome:
+        study, engine, out = self.study, self.engine, self.out
+        try:
+            t0 = time.perf_counter()
+            self.dispatch()
+            out.driver_s += time.perf_counter() - t0
+            # the wait (and an in-process engine's trial) is not the driver's time
+            for attempt, value in engine.results():
+                t0 = time.perf_counter()
+                trial, tries, lock = self.running.pop(attempt)
+                try:
+                    _bring_home(study, attempt, value, engine)
+                    _settle(study, trial, attempt, tries, value, self.queue, out, self.report, self.actor)
+                finally:
+                    lock.close()
+                self.dispatch()
+                out.driver_s += time.perf_counter() - t0
+        finally:
+            for _, _, lock in self.running.values():
+                lock.close()
+        return out
+
+    def dispatch(self) -> None:
+        """Open an attempt for each queued trial while a worker is free, and hand it to the engine; a trial that
+        cannot run (no or a damaged checkpoint, another driver has it) is reported and nothing is written."""
+        from studyapp.runner.methods import check_loads, resolve_checkpoint
+
+        study, engine = self.study, self.engine
+        while self.queue and len(self.running) < engine.workers:
+            trial, tries = self.queue.pop(0)
             try:
                 plan = plan_trial(study, trial)
                 path = resolve_checkpoint(plan.method, study.path)  # missing: stays pending, nothing written
                 check_loads(plan.method, path)  # damaged, another method's: likewise, before any attempt
             except PreflightError as exc:
-                report(trial, skipped=str(exc))
+                self.report(trial, skipped=str(exc))
                 continue
             try:
                 attempt, lock = open_attempt(
-                    study, trial, backend="sim", tier=tier, simulated=True, actor=actor
+                    study, trial, backend="sim", tier=self.tier, simulated=True, actor=self.actor
                 )
             except StateError as exc:  # another driver has it (several writing one PostgreSQL study)
                 taken = _taken_elsewhere(study, trial)
                 if taken:
-                    report(trial, elsewhere=taken)
+                    self.report(trial, elsewhere=taken)
                 else:
-                    report(trial, skipped=str(exc))
+                    self.report(trial, skipped=str(exc))
                 continue
-            running[attempt] = (trial, tries, lock)
+            self.running[attempt] = (trial, tries, lock)
             engine.submit(
                 TrialJob(
                     plan=plan,
                     attempt_id=attempt,
                     protocol_text=study.protocol.text,
                     protocol_source=f"{study.path.name}/protocol (frozen)",
-                    tier=tier,
-                    pacing=pacing,
+                    tier=self.tier,
+                    pacing=self.pacing,
                     checkpoints={plan.method: str(path)},
-                    threads=threads,
+                    threads=self.threads,
                     study_dir=str(study.path.resolve()) if engine.in_place else None,
                     scratch_root=engine.scratch_root,
                     scratch_tag=scratch_tag(study),
@@ -338,6 +385,7 @@ def run_sweep(
             )
 
     def report(
+        self,
         trial: int,
         *,
         result: AttemptResult | None = None,
@@ -345,8 +393,9 @@ def run_sweep(
         error: str = "",
         elsewhere: str = "",
     ) -> None:
-        nonlocal finished
-        finished += 1
+        """Count one trial as finished: its result, or why it was skipped, is elsewhere or failed."""
+        out = self.out
+        self.finished += 1
         if result is not None:
             out.results.append(result)
         elif elsewhere:
@@ -355,35 +404,13 @@ def run_sweep(
             out.skipped[trial] = skipped
         else:
             out.errors[trial] = error
-        if progress is not None:
+        if self.progress is not None:
             what = (
                 result.termination_reason
                 if result
                 else ("elsewhere" if elsewhere else "skipped" if skipped else "error")
             )
-            progress(finished, len(trials), trial, what)
-
-    try:
-        t0 = time.perf_counter()
-        dispatch()
-        out.driver_s += time.perf_counter() - t0
-        for (
-            attempt,
-            value,
-        ) in engine.results():  # the wait (and an in-process engine's trial) is not the driver's
-            t0 = time.perf_counter()
-            trial, tries, lock = running.pop(attempt)
-            try:
-                _bring_home(study, attempt, value, engine)
-                _settle(study, trial, attempt, tries, value, queue, out, report, actor)
-            finally:
-                lock.close()
-            dispatch()
-            out.driver_s += time.perf_counter() - t0
-    finally:
-        for _, _, lock in running.values():
-            lock.close()
-    return out
+            self.progress(self.finished, len(self.trials), trial, what)
 
 
 def _taken_elsewhere(study: StudyHandle, trial: int) -> str | None:
