@@ -485,6 +485,15 @@ def _speed_section(
     rows.to_csv(out / "table_speeds.csv", index=False, float_format="%.4f", lineterminator="\n")
     files.append(out / "table_speeds.csv")
     by = {(r["method"], r["speed_rad_s"]): r for r in summary}
+    _speed_table(doc, by, layout, speeds)
+    if all(r["ends"] is not None for r in summary):
+        _speed_ends(doc, by, layout, speeds)
+    contrasts = _speed_contrasts(doc, outcomes, layout)
+    return {"summary": summary, "contrasts": contrasts}
+
+
+def _speed_table(doc: Document, by: dict, layout: StudyLayout, speeds: list[float]) -> None:
+    """Fig. 5's table: per method, the ratio (mean ± sd) and insertion success at each speed."""
     table = [
         [layout.label(m)]
         + [
@@ -497,21 +506,28 @@ def _speed_section(
     header = ["Method", *(f"{v:g} rad/s: ratio / insertion" for v in speeds)]
     doc.heading(2, "Fig. 5 table: dressing ratio (mean ± sd) and insertion success per arm speed")
     doc.table(header, table)
-    if all(r["ends"] is not None for r in summary):
-        doc.paragraph(
-            "How the trials ended, per method and speed: dressed; stop (the robot's protective stop at 120 N tool "
-            "force or 20 kg m/s joint momentum: a failure, scored at the ratio it had reached); stall; step cap; "
-            "contact (an invalid contact, where the protocol ends on one); dislodged (the garment off the arm); "
-            "other (a fault, an operator stop)."
-        )
-        doc.table(
-            ["Method", "Speed (rad/s)", *(k.replace("_", " ") for k in st.END_CLASSES)],
-            [
-                [layout.label(m), f"{v:g}", *(str(by[(m, v)]["ends"][k]) for k in st.END_CLASSES)]
-                for m in layout.methods
-                for v in speeds
-            ],
-        )
+
+
+def _speed_ends(doc: Document, by: dict, layout: StudyLayout, speeds: list[float]) -> None:
+    """How the trials ended, per method and speed (analysis.stats.END_CLASSES)."""
+    doc.paragraph(
+        "How the trials ended, per method and speed: dressed; stop (the robot's protective stop at 120 N tool "
+        "force or 20 kg m/s joint momentum: a failure, scored at the ratio it had reached); stall; step cap; "
+        "contact (an invalid contact, where the protocol ends on one); dislodged (the garment off the arm); "
+        "other (a fault, an operator stop)."
+    )
+    doc.table(
+        ["Method", "Speed (rad/s)", *(k.replace("_", " ") for k in st.END_CLASSES)],
+        [
+            [layout.label(m), f"{v:g}", *(str(by[(m, v)]["ends"][k]) for k in st.END_CLASSES)]
+            for m in layout.methods
+            for v in speeds
+        ],
+    )
+
+
+def _speed_contrasts(doc: Document, outcomes: pd.DataFrame, layout: StudyLayout) -> list[dict[str, Any]]:
+    """The paired contrasts (Ours - Ours w/o TA, Ours - DP3) per speed over the scenarios both methods ran."""
     contrasts: list[dict[str, Any]] = []
     if {"participant", "block"} <= set(outcomes.columns):
         for a, b in st.SPEED_CONTRASTS:
@@ -543,7 +559,7 @@ def _speed_section(
                 for c in contrasts
             ],
         )
-    return {"summary": summary, "contrasts": contrasts}
+    return contrasts
 
 
 def _simulated_ratings_section(
