@@ -16,6 +16,7 @@ import numpy as np
 import psutil
 import pytest
 
+from hardware.sim.setup import RobotConfig
 from studyapp.recording import read_recording, verify_recording
 from studyapp.runner.executor import LoopSettings, StopRequest
 from studyapp.runner.session import TrialSession, pending_trials
@@ -158,10 +159,13 @@ def test_a_killed_policy_process_holds_the_robot_and_ends_the_trial_as_a_device_
     _assert_nothing_more_commanded(rec, hook.t_s)
     message = _safety_event(rec)["message"]
     assert f"inference process (policy-ours, pid {pids[0]})" in message and "SIGKILL" in message
-    # the arm stayed where the last commanded tick left it
+    # the arm stayed where the last commanded tick left it: the last recorded row is the tick before the fault's
+    # (that tick ends before it records), so the arm may have gone one more control step, at most the TCP speed
+    # limit for 1/60 s (16.7 mm); under load it was measured 14 mm, a slow arm moves ~3 mm
     _, _, tcp = _telemetry(rec)
     now = session.backend.robot_state().T_base_tcp
-    assert np.linalg.norm(now[:3, 3] - tcp[-1][:3, 3]) < 0.01
+    one_step_m = RobotConfig().max_tcp_speed_mps / LoopSettings().control_rate_hz
+    assert np.linalg.norm(now[:3, 3] - tcp[-1][:3, 3]) <= one_step_m + 1e-3
     _run_next_and_stop(session, study, "ours", killed=pids[0])
 
 

@@ -163,6 +163,7 @@ def _settled(before):
                 if isinstance(widget, Input | TextArea):
                     widget.cursor_blink = False
         pilot.app.clear_notifications()
+        await wait_for(pilot, lambda: not pilot.app.screen.query("Toast"), what="the toasts taken down")
         # a table sizes its columns to new rows when the app is next idle; a busy machine drew one before that
         await wait_for(
             pilot,
