@@ -47,27 +47,11 @@ class StudyFooter(Footer):
     def __init__(self) -> None:
         super().__init__(compact=True, show_command_palette=False)
 
-    def on_mount(self) -> None:
-        super().on_mount()
-        # A dialog over this screen takes its keys; the footer says so instead of listing keys that do nothing now.
-        self.app.screen_change_signal.subscribe(self, self._screen_changed)
-
-    def on_unmount(self) -> None:
-        super().on_unmount()
-        self.app.screen_change_signal.unsubscribe(self)
-
-    def _screen_changed(self, _screen: Any) -> None:
-        if self.is_attached:
-            self.call_after_refresh(self.recompose)
-
     def compose(self) -> ComposeResult:
         if not self._bindings_ready:
             return
         app = self.app
         shown = [a for a in self.screen.active_bindings.values() if a.binding.show]
-        covered = self.screen is not app.screen  # a dialog (help, palette, a form) is open over this screen
-        if covered:
-            shown = [a for a in shown if a.binding.action == "stop_robot"]
         shown.sort(key=lambda a: (a.binding.action != "stop_robot", a.node is app))
         by_action: dict[str, Any] = {}
         for a in shown:

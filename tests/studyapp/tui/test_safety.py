@@ -44,8 +44,13 @@ async def start_trial(app, pilot) -> LiveTrialScreen:
     session = await open_session(app, pilot)
     await wait_for(pilot, lambda: session.checklist.ready, what="preflight")
     await pilot.press("s")
-    live = app.screen
-    assert isinstance(live, LiveTrialScreen)
+
+    def live_screen() -> LiveTrialScreen | None:
+        # on a loaded machine a short trial can already have ended, and its stop dialog be on top
+        return next((sc for sc in app.screen_stack if isinstance(sc, LiveTrialScreen)), None)
+
+    await wait_for(pilot, lambda: live_screen() is not None, what="the live view")
+    live = live_screen()
     await wait_for(pilot, lambda: live.state.telemetry_samples >= 2, what="telemetry")
     return live
 

@@ -37,7 +37,12 @@ def _fixed_today(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def make_app(study) -> StudyApp:
-    return StudyApp(study, operator="JS", session_factory=scripted_factory(), simulated_backend=False)
+    app = StudyApp(study, operator="JS", session_factory=scripted_factory(), simulated_backend=False)
+    # No toasts in a snapshot: each is posted from an event that lands when it lands and expires on its own
+    # timer, so a loaded machine drew one in one run and not the next; what they say is tested in test_flow,
+    # test_safety and test_refusals.
+    app.notify = lambda *args, **kwargs: None
+    return app
 
 
 async def _session(pilot) -> None:
@@ -150,9 +155,8 @@ async def _live_help(pilot) -> None:
 
 
 def _settled(before):
-    """Run ``before``, then hold every text cursor still (a blinking one is caught on or off by chance), take
-    down the toasts (each expires on its own timer: a loaded machine caught them in one run and not the next;
-    what they say is tested in test_flow and test_safety) and let the screen draw what it now shows."""
+    """Run ``before``, then hold every text cursor still (a blinking one is caught on or off by chance), wait for
+    the tables' columns to settle, and let the screen draw what it now shows."""
 
     async def run(pilot) -> None:
         from textual.widgets import DataTable, Input, TextArea
@@ -162,8 +166,6 @@ def _settled(before):
             for widget in screen.query("Input, TextArea"):
                 if isinstance(widget, Input | TextArea):
                     widget.cursor_blink = False
-        pilot.app.clear_notifications()
-        await wait_for(pilot, lambda: not pilot.app.screen.query("Toast"), what="the toasts taken down")
         # a table sizes its columns to new rows when the app is next idle; a busy machine drew one before that
         await wait_for(
             pilot,
