@@ -63,8 +63,16 @@ def lanes(view: TimelineView) -> dict[str, str]:
 async def opened(app: StudyApp, attempt_ids, **kw) -> ReplayScreen:
     screen = ReplayScreen(app.study, attempt_ids, **{"blinded": True, **kw})
     app.push_screen(screen)
+
     # open: refused with its error, or loaded and drawn once (the draw after the first refresh makes its picture)
-    await wait_for_pilot(app, lambda: screen.error or (screen.replays and screen._shown_picture is not None))
+    # with each timeline laid out (it draws its lanes to its width: a loaded machine read one still 0 wide)
+    def drawn() -> bool:
+        views = list(screen.query(TimelineView))
+        return bool(views) and all(v.size.width > 0 and _text(v).splitlines()[0].strip() for v in views)
+
+    await wait_for_pilot(
+        app, lambda: screen.error or (screen.replays and screen._shown_picture is not None and drawn())
+    )
     return screen
 
 
