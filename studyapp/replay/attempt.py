@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -69,6 +69,7 @@ def check_attempt_id(value: object) -> int:
 def attempt_info(study: StudyHandle, attempt_id: int) -> AttemptInfo:
     """The attempt's place in the study, or UserError when the study has no such attempt."""
     from studyapp.store.models import Attempt, MethodCode
+    from studyapp.study.schedule import schedule_rows
 
     attempt_id = check_attempt_id(attempt_id)
     with study.read() as s:
@@ -82,10 +83,9 @@ def attempt_info(study: StudyHandle, attempt_id: int) -> AttemptInfo:
         code = s.get(MethodCode, (study.study_id, t.method))
         person = cond.slot.participant
         ids = tuple(x.id for x in t.attempts)
-        return AttemptInfo(
+        fields = dict(
             attempt_id=a.id,
             trial_id=t.id,
-            trial_number=_trial_number(s, t),
             number=a.number,
             of=len(ids),
             participant=person.pseudonym if person else None,
@@ -98,23 +98,10 @@ def attempt_info(study: StudyHandle, attempt_id: int) -> AttemptInfo:
             recording_sha256=a.recording_sha256,
             trial_attempt_ids=ids,
         )
-
-
-def _trial_number(s: Any, trial: Any) -> int:
-    """The trial's number in its participant's schedule: the trials of its slot before it in block and order
-    (as :func:`studyapp.study.schedule.schedule_rows` numbers them), plus one."""
-    from sqlalchemy import and_, func, or_, select
-
-    from studyapp.store.models import Condition, Trial
-
-    block, order = trial.condition.block, trial.order
-    before = s.scalar(
-        select(func.count(Trial.id))
-        .join(Condition, Trial.condition_id == Condition.id)
-        .where(Condition.slot_id == trial.condition.slot_id)
-        .where(or_(Condition.block < block, and_(Condition.block == block, Trial.order < order)))
-    )
-    return int(before or 0) + 1
+    # the trial's number as the session shows it: the schedule numbers it (one numbering for every face)
+    rows = schedule_rows(study, fields["participant"])
+    number = next(r.number for r in rows if r.trial_id == fields["trial_id"])
+    return AttemptInfo(trial_number=number, **fields)
 
 
 class AttemptReplay:
